@@ -417,14 +417,53 @@ def _dof_fn(tx: optax.GradientTransformation, net_shapes) -> Callable | None:
 
 
 class _Program(NamedTuple):
-    """The pieces of a run; ``make_train`` and ``fit`` both assemble them."""
+    """The pieces of one config's run; ``make_train``, ``make_train_many`` and ``fit`` assemble
+    them, and :func:`_run_blocks` drives one or several of them through the same loop."""
 
+    config: TrainConfig
     policy: Policy
     arrays: _Arrays
     init: Callable  # key -> TrainState
-    run_blocks: Callable  # (TrainState, _Arrays, n_blocks) -> (TrainState, _Chunk)
+    step: Callable  # (_Arrays, TrainState) -> (TrainState, loss): one optimizer step
+    record: Callable  # TrainState -> dof pytree or None
+    validate: Callable  # (_Arrays, TrainState, loss sums, dof) -> (TrainState, _Chunk)
     finish: Callable  # (TrainState, _Chunk over all blocks, _Arrays) -> TrainResult
     has_dof: bool
+
+    def run_blocks(self, state: TrainState, arr: _Arrays, n_blocks: int):
+        (state,), (chunk,) = _run_blocks((self,), (state,), (arr,), n_blocks)
+        return state, chunk
+
+
+def _run_blocks(progs: Sequence[_Program], states: tuple, arrs: tuple, n_blocks: int):
+    """Run ``n_blocks`` validation blocks of every program in one ``lax.scan``.
+
+    Each iteration of the innermost scan steps every program's model once, so several configs'
+    independent work sits side by side in one loop body, where the runtime can overlap it. All
+    programs share ``eval_every`` and ``log_dof_every`` (checked by the callers). Returns the
+    final states and one ``_Chunk`` per program, each with a leading ``n_blocks`` axis.
+    """
+    cfg = progs[0].config
+    records_per_block = cfg.eval_every // cfg.log_dof_every
+
+    def one(states, _):
+        out = [p.step(a, s) for p, a, s in zip(progs, arrs, states, strict=True)]
+        return tuple(s for s, _ in out), tuple(loss for _, loss in out)
+
+    def record(states, _):
+        states, losses = jax.lax.scan(one, states, None, length=cfg.log_dof_every)
+        dofs = tuple(p.record(s) for p, s in zip(progs, states, strict=True))
+        return states, (tuple(jnp.sum(x) for x in losses), dofs)
+
+    def block(states, _):
+        states, (loss_sums, dofs) = jax.lax.scan(record, states, None, length=records_per_block)
+        out = [
+            p.validate(a, s, ls, d)
+            for p, a, s, ls, d in zip(progs, arrs, states, loss_sums, dofs, strict=True)
+        ]
+        return tuple(s for s, _ in out), tuple(c for _, c in out)
+
+    return jax.lax.scan(block, tuple(states), None, length=n_blocks)
 
 
 def _program(config: TrainConfig, data) -> _Program:
@@ -437,7 +476,6 @@ def _program(config: TrainConfig, data) -> _Program:
     net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
     dof_fn = _dof_fn(tx, net_shapes)
     batch, eta = config.batch_size, float(config.obs_noise)
-    records_per_block = config.eval_every // config.log_dof_every
 
     def full(net, arr: _Arrays) -> dict:
         return {"net": net, "obs_mean": arr.obs_mean, "obs_std": arr.obs_std}
@@ -468,11 +506,10 @@ def _program(config: TrainConfig, data) -> _Program:
             best_step=jnp.zeros((), jnp.int32),
         )
 
-    def sgd_step(arr: _Arrays, state: TrainState, _):
+    def step(arr: _Arrays, state: TrainState):
         key = jax.random.fold_in(state.data_key, state.step)
         idx_key, noise_key = jax.random.split(key)
-        n = arr.obs.shape[0]
-        idx = jax.random.randint(idx_key, (batch,), 0, n)
+        idx = jax.random.randint(idx_key, (batch,), 0, arr.obs.shape[0])
         obs, actions = arr.obs[idx], arr.actions[idx]
         if eta > 0:
             obs = obs + eta * jax.random.normal(noise_key, obs.shape, obs.dtype)
@@ -481,17 +518,10 @@ def _program(config: TrainConfig, data) -> _Program:
         net = optax.apply_updates(state.net, updates)
         return state._replace(net=net, opt_state=opt_state, step=state.step + 1), loss
 
-    def dof_record(arr: _Arrays, state: TrainState, _):
-        state, losses = jax.lax.scan(
-            lambda s, x: sgd_step(arr, s, x), state, None, length=config.log_dof_every
-        )
-        dof = dof_fn(state.opt_state, state.net) if dof_fn is not None else None
-        return state, (jnp.sum(losses), dof)
+    def record(state: TrainState):
+        return dof_fn(state.opt_state, state.net) if dof_fn is not None else None
 
-    def val_block(arr: _Arrays, state: TrainState, _):
-        state, (loss_sums, dof) = jax.lax.scan(
-            lambda s, x: dof_record(arr, s, x), state, None, length=records_per_block
-        )
+    def validate(arr: _Arrays, state: TrainState, loss_sums, dof):
         v = val_nll(state.net, arr)
         # NaN never compares smaller, so a diverged model never becomes the best one.
         better = v < state.best_val_nll
@@ -501,9 +531,6 @@ def _program(config: TrainConfig, data) -> _Program:
             best_step=jnp.where(better, state.step, state.best_step),
         )
         return state, _Chunk(jnp.sum(loss_sums) / config.eval_every, v, dof)
-
-    def run_blocks(state: TrainState, arr: _Arrays, n_blocks: int):
-        return jax.lax.scan(lambda s, x: val_block(arr, s, x), state, None, length=n_blocks)
 
     def finish(state: TrainState, chunk: _Chunk, arr: _Arrays) -> TrainResult:
         n_eval = config.num_steps // config.eval_every
@@ -524,7 +551,9 @@ def _program(config: TrainConfig, data) -> _Program:
             dof=dof,
         )
 
-    return _Program(policy, arrays, init, run_blocks, finish, dof_fn is not None)
+    return _Program(
+        config, policy, arrays, init, step, record, validate, finish, dof_fn is not None
+    )
 
 
 def make_train(config: TrainConfig, data) -> Callable[[jax.Array], TrainResult]:
@@ -543,6 +572,52 @@ def make_train(config: TrainConfig, data) -> Callable[[jax.Array], TrainResult]:
     def train(key: jax.Array) -> TrainResult:
         state, chunk = prog.run_blocks(prog.init(key), arrays, n_blocks)
         return prog.finish(state, chunk, arrays)
+
+    return train
+
+
+_LOOP_FIELDS = ("num_steps", "eval_every", "log_dof_every")
+
+
+def make_train_many(
+    configs: Sequence[TrainConfig], data
+) -> Callable[[jax.Array], tuple[TrainResult, ...]]:
+    """Build ``train(key) -> (TrainResult, ...)``: several configs trained in one ``lax.scan``.
+
+    Every iteration steps one model of each config, so a comparison (e.g. the paper's four
+    optimizers, ``[paper_config(n) for n in PAPER_OPTIMIZERS]``) runs as one loop whose body holds
+    the configs' independent work side by side; on a CPU the runtime overlaps it, where separate
+    scans run one op at a time. The configs may differ in anything but ``num_steps``,
+    ``eval_every`` and ``log_dof_every`` (optimizer, learning rate, batch size, noise, network),
+    and all see the same ``key``, hence the same seeds. Result ``i`` equals
+    ``make_train(configs[i], data)(key)`` to float rounding (the compiler may fuse the shared loop
+    body differently; on a CPU the parameters come out bit-identical)::
+
+        train = jax.jit(jax.vmap(make_train_many(configs, mix)))
+        results = train(seed_keys(range(1, 11)))   # len(configs) results of ten models each
+    """
+    configs = tuple(configs) if isinstance(configs, Sequence) else configs
+    if not isinstance(configs, tuple) or not configs:
+        raise ValueError("configs must be a non-empty sequence of TrainConfig")
+    for i, c in enumerate(configs):
+        if not isinstance(c, TrainConfig):
+            raise ValueError(f"configs[{i}] must be a TrainConfig, got {type(c).__name__}")
+        for name in _LOOP_FIELDS:
+            if getattr(c, name) != getattr(configs[0], name):
+                raise ValueError(
+                    f"configs must share {name}: configs[0] has {getattr(configs[0], name)}, "
+                    f"configs[{i}] has {getattr(c, name)}"
+                )
+    progs = tuple(_program(c, data) for c in configs)
+    n_blocks = configs[0].num_steps // configs[0].eval_every
+    arrays = tuple(p.arrays for p in progs)
+
+    def train(key: jax.Array) -> tuple[TrainResult, ...]:
+        states = tuple(p.init(key) for p in progs)
+        states, chunks = _run_blocks(progs, states, arrays, n_blocks)
+        return tuple(
+            p.finish(s, c, a) for p, s, c, a in zip(progs, states, chunks, arrays, strict=True)
+        )
 
     return train
 

@@ -12,8 +12,9 @@ the whole run in one ``lax.scan``; the PyTorch side is the usual Python loop wit
 Cases:
   * ``seeds``: N models of one optimizer (``--scale-optimizer``, At-Adam lambda=0.999 by default,
     the most work per step) in one vmapped jit, for each N of ``--seeds``;
-  * ``grid``: the paper's four optimizers x ``--grid-seeds`` seeds, once as four jits run one
-    after the other and once as one jit holding all four vmapped programs;
+  * ``grid``: the paper's four optimizers x ``--grid-seeds`` seeds: as four jits run one after
+    the other, as one jit holding the four vmapped scans, and as one scan stepping all four
+    (``atmom.train.make_train_many``);
   * ``torch``: one model, PyTorch CPU loop with ``TAdam`` (and with ``torch.optim.Adam``).
 
 Timings exclude compilation (reported separately) and are the best of ``--repeats`` runs.
@@ -121,7 +122,7 @@ def bench_seeds(args, data) -> list[dict]:
 
 
 def bench_grid(args, data) -> list[dict]:
-    from atmom.train import make_train
+    from atmom.train import make_train, make_train_many
 
     n = args.grid_seeds
     keys = seed_keys(range(1, n + 1))
@@ -146,19 +147,25 @@ def bench_grid(args, data) -> list[dict]:
         )
     )
     _print(rows[-1])
-    one = jax.jit(lambda k: tuple(t(k) for t in trains))
-    compile_s, run_s, cores = _time(one, (keys,), args.repeats)
-    rows.append(
-        dict(
-            rows[-1],
-            case="grid: 1 jit",
-            compile_s=compile_s,
-            run_s=run_s,
-            cores_used=cores,
-            model_steps_per_s=total_models * args.steps / run_s,
+    many = jax.vmap(make_train_many([_config(name, args) for name in PAPER_OPTIMIZERS], data))
+    for case, fn in (
+        # Four scans in one program, run one after the other ...
+        ("grid: 1 jit", jax.jit(lambda k: tuple(t(k) for t in trains))),
+        # ... and one scan whose body steps all four optimizers' models side by side.
+        ("grid: 1 scan", jax.jit(many)),
+    ):
+        compile_s, run_s, cores = _time(fn, (keys,), args.repeats)
+        rows.append(
+            dict(
+                rows[-1],
+                case=case,
+                compile_s=compile_s,
+                run_s=run_s,
+                cores_used=cores,
+                model_steps_per_s=total_models * args.steps / run_s,
+            )
         )
-    )
-    _print(rows[-1])
+        _print(rows[-1])
     return rows
 
 

@@ -20,6 +20,7 @@ from atmom.train import (
     TrainConfig,
     check_data,
     make_train,
+    make_train_many,
     optimizer_config,
     optimizer_label,
     optimizer_row_names,
@@ -145,6 +146,40 @@ def test_known_best_step_and_statistics_never_reach_the_optimizer(data):
         np.testing.assert_array_equal(p["obs_mean"], np.broadcast_to(mean, (2, 12)))
         np.testing.assert_array_equal(p["obs_std"], np.broadcast_to(std, (2, 12)))
     assert res.dof is None and res.dof_step is None
+
+
+def test_make_train_many_equals_separate_runs(adam_run, data):
+    """Configs trained in one scan (each its own optimizer, batch, noise and network) give the
+    results of their own runs, on the same seeds."""
+    adam_cfg, _, adam_res = adam_run
+    other = paper_config("at_adam_0.9", **{**TINY, "batch_size": 16, "obs_noise": 0.0,
+                                          "hidden_sizes": (8,)})
+    many = jax.jit(jax.vmap(make_train_many([adam_cfg, other], data)))(seed_keys(SEEDS))
+    alone = jax.jit(jax.vmap(make_train(other, data)))(seed_keys(SEEDS))
+    assert len(many) == 2
+    for got, want in ((many[0], adam_res), (many[1], alone)):
+        assert jax.tree.structure(got) == jax.tree.structure(want)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert many[0].dof is None and many[1].dof is not None
+    assert not np.allclose(many[0].metrics.val_nll, many[1].metrics.val_nll)
+
+
+@pytest.mark.parametrize(
+    "configs, match",
+    [
+        ([], "non-empty sequence"),
+        (TrainConfig(**TINY), "non-empty sequence"),
+        ([TrainConfig(**TINY), "adam"], r"configs\[1\] must be a TrainConfig"),
+        ([TrainConfig(**TINY), TrainConfig(**{**TINY, "num_steps": 600})], "share num_steps"),
+        ([TrainConfig(**TINY), TrainConfig(**{**TINY, "eval_every": 100})], "share eval_every"),
+        ([TrainConfig(**TINY), TrainConfig(**{**TINY, "log_dof_every": 50})],
+         "share log_dof_every"),
+    ],
+)
+def test_make_train_many_rejects_bad_configs(data, configs, match):
+    with pytest.raises(ValueError, match=match):
+        make_train_many(configs, data)
 
 
 def test_dof_is_absent_for_adam(adam_run):
