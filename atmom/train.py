@@ -3,7 +3,8 @@
 ``make_train(config, data) -> train(key)`` builds the whole run: mini-batch sampling, state-noise
 augmentation, the Gaussian NLL step, periodic validation with best-model selection and the dof
 trace of t-momentum optimizers, all inside ``lax.scan``. Many seeds train at once with
-``jax.jit(jax.vmap(train))(seed_keys(seeds))``.
+``jax.jit(jax.vmap(train))(seed_keys(seeds))``. ``make_train_many(configs, data)`` trains several
+configs (e.g. the paper's four optimizers) in one scan, each iteration stepping one model of each.
 
 ``fit(config, data, seeds)`` runs the same computation in chunks (one jitted, vmapped call per
 chunk), so a long run shows progress, writes orbax checkpoints between chunks and can resume. A
