@@ -52,12 +52,13 @@ PAPER_OPTIMIZERS: Mapping[str, tuple[str, Mapping[str, float]]] = MappingProxyTy
         "at_adam_0.999": ("at_adam", MappingProxyType({"dof_decay": 0.999})),
     }
 )
+# How figures, tables and the experiments' JSON call them.
 PAPER_LABELS: Mapping[str, str] = MappingProxyType(
     {
         "adam": "Adam",
-        "t_adam": "t-Adam",
-        "at_adam_0.9": "At-Adam (λ=0.9)",
-        "at_adam_0.999": "At-Adam (λ=0.999)",
+        "t_adam": "t-Adam (k=1)",
+        "at_adam_0.9": "At-Adam λ=0.9",
+        "at_adam_0.999": "At-Adam λ=0.999",
     }
 )
 
@@ -79,11 +80,11 @@ EXTRA_LABELS: Mapping[str, str] = MappingProxyType(
     {
         "adaterm": "AdaTerm",
         "radam": "RAdam",
-        "at_radam_0.999": "At-RAdam (λ=0.999)",
+        "at_radam_0.999": "At-RAdam λ=0.999",
         "adabelief": "AdaBelief",
-        "at_adabelief_0.999": "At-AdaBelief (λ=0.999)",
+        "at_adabelief_0.999": "At-AdaBelief λ=0.999",
         "yogi": "Yogi",
-        "at_yogi_0.999": "At-Yogi (λ=0.999)",
+        "at_yogi_0.999": "At-Yogi λ=0.999",
     }
 )
 

@@ -38,7 +38,8 @@ import numpy as np
 PRESETS = ("quick", "paper")
 SCHEMA_VERSION = 1
 
-# Optimizer names used in configs, and how figures and tables call them.
+# Optimizer names used in configs, and how figures and tables call them: atmom.train.PAPER_LABELS,
+# spelled out here so that importing this module stays free of JAX (a test keeps the two equal).
 OPTIMIZER_LABELS = {
     "adam": "Adam",
     "t_adam": "t-Adam (k=1)",

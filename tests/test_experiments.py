@@ -327,6 +327,13 @@ def test_cpu_evaluator_caps_envs_per_step(monkeypatch):
     assert common.CPU_MAX_ENVS <= 512
 
 
+def test_paper_rows_labelled_as_in_atmom():
+    from atmom.train import PAPER_LABELS, PAPER_OPTIMIZERS
+
+    assert common.OPTIMIZER_LABELS == dict(PAPER_LABELS)
+    assert tuple(common.OPTIMIZER_LABELS) == tuple(PAPER_OPTIMIZERS)
+
+
 def test_tile_pairs():
     from atmom import data as atdata
 
