@@ -36,6 +36,7 @@ import types
 
 import jax
 import numpy as np
+import scaling  # benchmarks/scaling.py, beside this script
 
 from atmom.train import PAPER_OPTIMIZERS, paper_config, seed_keys
 
@@ -43,18 +44,8 @@ OBS_DIM, ACT_DIM = 12, 4
 
 
 def synthetic_data(n_train: int, n_val: int, seed: int = 0) -> types.SimpleNamespace:
-    """A noisy nonlinear map from 12-d states to 4-d actions (the qbchain task's dimensions)."""
-    rng = np.random.default_rng(seed)
-    w = rng.normal(size=(OBS_DIM, ACT_DIM)) / 3
-
-    def draw(n):
-        obs = rng.normal(size=(n, OBS_DIM))
-        actions = np.tanh(obs @ w) + 0.05 * rng.normal(size=(n, ACT_DIM))
-        return obs.astype(np.float32), actions.astype(np.float32)
-
-    obs, actions = draw(n_train)
-    val_obs, val_actions = draw(n_val)
-    return types.SimpleNamespace(obs=obs, actions=actions, val_obs=val_obs, val_actions=val_actions)
+    """The scaling benchmark's synthetic pairs at the qbchain task's dimensions (12 -> 4)."""
+    return scaling.synthetic_data(OBS_DIM, ACT_DIM, n_train, n_val, seed)
 
 
 def _time(fn, args, repeats: int) -> tuple[float, float, float]:
