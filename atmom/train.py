@@ -430,7 +430,6 @@ class _Program(NamedTuple):
     record: Callable  # TrainState -> dof pytree or None
     validate: Callable  # (_Arrays, TrainState, loss sums, dof) -> (TrainState, _Chunk)
     finish: Callable  # (TrainState, _Chunk over all blocks, _Arrays) -> TrainResult
-    has_dof: bool
 
     def run_blocks(self, state: TrainState, arr: _Arrays, n_blocks: int):
         (state,), (chunk,) = _run_blocks((self,), (state,), (arr,), n_blocks)
@@ -553,9 +552,7 @@ def _program(config: TrainConfig, data) -> _Program:
             dof=dof,
         )
 
-    return _Program(
-        config, policy, arrays, init, step, record, validate, finish, dof_fn is not None
-    )
+    return _Program(config, policy, arrays, init, step, record, validate, finish)
 
 
 def make_train(config: TrainConfig, data) -> Callable[[jax.Array], TrainResult]:

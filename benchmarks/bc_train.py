@@ -117,7 +117,8 @@ def bench_grid(args, data) -> list[dict]:
 
     n = args.grid_seeds
     keys = seed_keys(range(1, n + 1))
-    trains = [jax.vmap(make_train(_config(name, args), data)) for name in PAPER_OPTIMIZERS]
+    configs = [_config(name, args) for name in PAPER_OPTIMIZERS]
+    trains = [jax.vmap(make_train(c, data)) for c in configs]
     total_models = n * len(trains)
     rows = []
     compile_s, run_s, cores = 0.0, 0.0, []
@@ -138,7 +139,7 @@ def bench_grid(args, data) -> list[dict]:
         )
     )
     _print(rows[-1])
-    many = jax.vmap(make_train_many([_config(name, args) for name in PAPER_OPTIMIZERS], data))
+    many = jax.vmap(make_train_many(configs, data))
     for case, fn in (
         # Four scans in one program, run one after the other ...
         ("grid: 1 jit", jax.jit(lambda k: tuple(t(k) for t in trains))),
