@@ -16,6 +16,9 @@ On a multi-core CPU, XLA's parallel thunk runtime can park for good (no CPU use)
 ``--chunk 512`` steps the batch as a ``lax.map`` over chunks of 512 envs inside the same jit, and
 ``--jax-cpus 1`` pins the JAX child to one core, so XLA runs single-threaded; and
 ``--xla-flags=--xla_cpu_enable_concurrency_optimized_scheduler=false`` keeps one batch on all cores.
+
+``--impl warp`` steps the same envs with MuJoCo Warp (``envs.make(task, impl="warp")``; needs
+``warp-lang``), with a contact pool of ``--contacts-per-env`` times the envs of one vmapped step.
 """
 
 from __future__ import annotations
@@ -31,14 +34,18 @@ import time
 TASKS = ("qbchain_pick_drop", "dclaw_turn")
 
 
-def _load(task: str):
+def _load(task: str, impl: str = "jax", n_envs: int = 1, contacts_per_env: int = 16):
+    """The task's env; under Warp with a contact pool for ``n_envs`` envs stepped in one vmap."""
     import envs
 
-    return envs.make(task)
+    if impl == "jax":
+        return envs.make(task)
+    return envs.make(task, impl=impl, naconmax=contacts_per_env * n_envs)
 
 
 def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flags: str,
-                chunk: int = 0, cpus: int = 0) -> None:
+                chunk: int = 0, cpus: int = 0, impl: str = "jax",
+                contacts_per_env: int = 16) -> None:
     # Both before jax is imported in this fresh (spawned) process: XLA sizes its thread pool from
     # the CPUs this process may run on, and reads XLA_FLAGS once.
     if cpus:
@@ -48,14 +55,16 @@ def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flag
     import jax
     import jax.numpy as jnp
 
-    env = _load(task)
+    env = _load(task, impl, min(chunk or batch, batch), contacts_per_env)
     lo = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 0], jnp.float32)
     hi = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 1], jnp.float32)
     from atmom.evaluate import map_in_groups
 
     def step(s, a):
+        if not 0 < chunk < batch:
+            return jax.vmap(env.step)(s, a)
         # One XLA program still, but each vmapped step sees at most `chunk` envs (module doc).
-        return map_in_groups(lambda sa: jax.vmap(env.step)(*sa), (s, a), chunk or batch)
+        return map_in_groups(lambda sa: jax.vmap(env.step)(*sa), (s, a), chunk)
 
     def run(state, key):
         def body(s, k):
@@ -84,7 +93,7 @@ def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flag
                "env_steps_per_s": batch * steps / best,
                "physics_steps_per_s": batch * steps * n_sub / best, "finite": finite,
                "backend": jax.default_backend(), "chunk": chunk if 0 < chunk < batch else batch,
-               "cpus": len(os.sched_getaffinity(0))})
+               "cpus": len(os.sched_getaffinity(0)), "impl": impl})
 
 
 def _proc_usage(pid: int) -> tuple[float, float]:
@@ -101,14 +110,16 @@ def _proc_usage(pid: int) -> tuple[float, float]:
 
 
 def bench_jax(task: str, batch: int, steps: int, repeats: int, timeout: float,
-              xla_flags: str = "", chunk: int = 0, cpus: int = 0) -> dict:
+              xla_flags: str = "", chunk: int = 0, cpus: int = 0, impl: str = "jax",
+              contacts_per_env: int = 16) -> dict:
     """Run one batch size in a child; on a timeout, say which stage hung and how busy it was."""
     if chunk and batch > chunk and batch % chunk:
         raise ValueError(f"batch {batch} is not a multiple of --chunk {chunk}")
     ctx = mp.get_context("spawn")  # a fresh XLA runtime per size: compile caches don't leak
     queue = ctx.Queue()
     proc = ctx.Process(target=_jax_worker,
-                       args=(task, batch, steps, repeats, queue, xla_flags, chunk, cpus))
+                       args=(task, batch, steps, repeats, queue, xla_flags, chunk, cpus, impl,
+                             contacts_per_env))
     proc.start()
     stage, t_start, peak_rss, samples = "setup", time.perf_counter(), 0.0, []
     result = None
@@ -225,7 +236,16 @@ def main(argv=None) -> None:
     parser.add_argument("--jax-cpus", type=int, default=0,
                         help="pin the JAX child to this many cores (0: all); 1 also avoids the "
                         "CPU stall")
+    parser.add_argument("--impl", default="jax", choices=["jax", "warp"],
+                        help="MJX implementation of the JAX runs (warp: MuJoCo Warp)")
+    parser.add_argument("--contacts-per-env", type=int, default=16,
+                        help="with --impl warp: contact pool per env of one vmapped step")
     args = parser.parse_args(argv)
+    if args.contacts_per_env <= 0:
+        parser.error("--contacts-per-env must be positive")
+    if args.impl == "warp" and args.chunk:
+        # Warp's contact pool is shared by the envs of one vmap, so it cannot be split in chunks.
+        parser.error("--chunk works with --impl jax only")
     if args.steps <= 0 or args.repeats <= 0 or args.timeout <= 0 or args.nthread <= 0:
         parser.error("--steps, --repeats, --timeout and --nthread must be positive")
     if args.chunk < 0 or args.jax_cpus < 0:
@@ -250,11 +270,12 @@ def main(argv=None) -> None:
         except ImportError as err:
             print(f"{task}: skipped ({err})")
             continue
-        print(f"{task}: JAX (jit + vmap + scan of {args.steps} steps)")
+        print(f"{task}: MJX impl={args.impl} (jit + vmap + scan of {args.steps} steps)")
         rows = []
         for b in args.batch:
             rows.append(bench_jax(task, b, args.steps, args.repeats, args.timeout,
-                                  args.xla_flags, args.chunk, args.jax_cpus))
+                                  args.xla_flags, args.chunk, args.jax_cpus, args.impl,
+                                  args.contacts_per_env))
             print(_fmt(rows[-1]), flush=True)
         row_c = None
         if not args.no_c:
@@ -263,7 +284,7 @@ def main(argv=None) -> None:
             row_c = bench_mujoco_c(task, cb, args.steps, args.nthread, args.repeats)
             print(_fmt(row_c), flush=True)
         results[task] = {"jax": rows, "mujoco_c": row_c, "xla_flags": args.xla_flags,
-                         "chunk": args.chunk, "jax_cpus": args.jax_cpus}
+                         "chunk": args.chunk, "jax_cpus": args.jax_cpus, "impl": args.impl}
     if args.json:
         tmp = f"{args.json}.tmp{os.getpid()}"
         with open(tmp, "w") as f:

@@ -31,7 +31,7 @@ import mujoco
 from brax.envs.base import State
 from mujoco import mjx
 
-from envs.mjx_env import MjxTaskEnv
+from envs.mjx_env import MjxTaskEnv, check_impl
 
 XML_PATH = Path(__file__).with_name("dclaw.xml")
 
@@ -57,7 +57,9 @@ class DClawConfig:
       finger_noise: uniform noise on each finger joint's reset angle, +- rad.
       valve_noise: uniform noise on the valve's initial angle, +- rad.
       damping_noise: the valve's damping is scaled by U(1 - x, 1 + x), x < 1.
-      impl: MJX implementation passed to ``mjx.put_model`` ("jax" runs on any backend).
+      impl: MJX implementation, "jax" (any backend) or "warp" (MuJoCo Warp; see ``envs.mjx_env``).
+      naconmax: with "warp", contacts for the whole vmapped batch.
+      njmax: with "warp", constraint rows per env (None: as many as the JAX physics allocates).
     """
 
     episode_length: int = 200
@@ -69,6 +71,8 @@ class DClawConfig:
     valve_noise: float = 0.15
     damping_noise: float = 0.2
     impl: str = "jax"
+    naconmax: int | None = None
+    njmax: int | None = None
 
     def __post_init__(self):
         for name in ("episode_length", "n_substeps"):
@@ -88,8 +92,7 @@ class DClawConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0 <= self.damping_noise < 1:
             raise ValueError(f"damping_noise must be in [0, 1), got {self.damping_noise!r}")
-        if self.impl not in ("jax", "warp"):
-            raise ValueError(f"impl must be 'jax' or 'warp', got {self.impl!r}")
+        check_impl(self.impl, self.naconmax, self.njmax)
 
 
 def make_config(**kwargs) -> DClawConfig:
@@ -128,7 +131,7 @@ class DClawTurn(MjxTaskEnv):
     def __init__(self, **config):
         self._config = make_config(**config)
         self._mj_model = mujoco.MjModel.from_xml_path(str(XML_PATH))
-        self._mjx_model = mjx.put_model(self._mj_model, impl=self._config.impl)
+        self._put_model()
         m = self._mj_model
         if m.nu != N_JOINTS or m.nq != N_JOINTS + 1:
             raise ValueError(f"{XML_PATH.name} must have 9 finger actuators and a valve joint")
@@ -164,7 +167,7 @@ class DClawTurn(MjxTaskEnv):
                 k_d, (), minval=-1.0, maxval=1.0))
         qpos = jnp.zeros(N_JOINTS + 1, jnp.float32).at[:N_JOINTS].set(fingers)
         qpos = qpos.at[self._valve_qpos].set(valve)
-        data = mjx.make_data(self._mjx_model)
+        data = self._make_data()
         data = data.replace(qpos=qpos, ctrl=fingers)
         data = mjx.forward(self._mjx_model, data)
         info = {

@@ -1,8 +1,17 @@
 """What every task of this package shares as a Brax ``Env`` on ``mjx.Model``/``mjx.Data``.
 
 A task's constructor sets ``_config`` (its frozen config, with ``n_substeps`` physics steps per
-control step), ``_mj_model``, ``_mjx_model`` and ``_ctrl_lo``/``_ctrl_hi``; the properties below
-expose them alike for rendering, benchmarks and operators.
+control step and the MJX implementation fields checked by ``check_impl``), ``_mj_model`` and
+``_ctrl_lo``/``_ctrl_hi``, then calls ``_put_model``; the properties below expose them alike for
+rendering, benchmarks and operators.
+
+Two MJX implementations can step a task. ``"jax"`` (default) is MJX's own JAX physics: it runs on
+any backend and evaluates every contact pair at its worst case each step. ``"warp"`` hands the
+physics to MuJoCo Warp (``warp-lang`` must be installed): CUDA GPUs or, slowly, the CPU, with
+contacts allocated from one pool shared by all envs of a vmapped batch, ``naconmax`` of them, and
+``njmax`` constraint rows per env (default: the JAX physics' worst case, qbchain 180, D'Claw 45).
+Under ``"warp"`` the contact fields of ``mjx.Data`` are not batched, so merge states with
+``mjx.Data.where`` rather than a ``jax.tree.map`` of ``jnp.where``.
 """
 
 from __future__ import annotations
@@ -12,9 +21,59 @@ import mujoco
 from brax.envs.base import Env
 from mujoco import mjx
 
+IMPLS = ("jax", "warp")
+# MuJoCo Warp's OverflowType bits for "solver / line-search iteration limit reached".
+_WARN_ITERATIONS, _WARN_LS_ITERATIONS = 512, 1024
+
+
+def check_impl(impl, naconmax, njmax) -> None:
+    """One-line ``ValueError`` for a bad ``impl``/``naconmax``/``njmax`` combination."""
+    if impl not in IMPLS:
+        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+    for name, v in (("naconmax", naconmax), ("njmax", njmax)):
+        if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v <= 0):
+            raise ValueError(f"{name} must be a positive int or None, got {v!r}")
+    if impl == "jax" and (naconmax is not None or njmax is not None):
+        raise ValueError("naconmax and njmax size MuJoCo Warp's buffers; they need impl='warp'")
+    if impl == "warp" and naconmax is None:
+        # Warp drops contacts beyond the pool (with a printed warning), so a guessed size could
+        # change the physics of large batches.
+        raise ValueError("impl='warp' needs naconmax, the contact capacity of the whole vmapped "
+                         "batch (e.g. 16 * number of envs)")
+
 
 class MjxTaskEnv(Env):
     """A Brax environment stepped by MJX; subclasses implement ``reset``, ``step`` and sizes."""
+
+    def _put_model(self) -> None:
+        cfg = self._config
+        self._mjx_model = mjx.put_model(self._mj_model, impl=cfg.impl)
+        self._warp_data0 = None
+        if cfg.impl == "warp":
+            # The XMLs cap solver iterations on purpose (speed); keep Warp's warnings for real
+            # overflows (contacts, constraint rows) and drop the ones for reaching those caps.
+            opt = self._mjx_model.opt._impl
+            quiet = opt.warn_overflow & ~(_WARN_ITERATIONS | _WARN_LS_ITERATIONS)
+            self._mjx_model = self._mjx_model.tree_replace({"opt._impl.warn_overflow": quiet})
+            # Warp builds its Data from the MjModel on the host, once: reset starts from a copy.
+            njmax = cfg.njmax
+            if njmax is None:
+                # As many rows as MJX's JAX physics carries for every pair at its worst case;
+                # Warp's own default (64 here) is below what qbchain's grasps reach.
+                njmax = int(mjx.make_data(mjx.put_model(self._mj_model))._impl.efc_J.shape[0])
+            self._warp_data0 = mjx.make_data(self._mj_model, impl="warp",
+                                             naconmax=cfg.naconmax, njmax=njmax)
+
+    def _make_data(self) -> mjx.Data:
+        """A fresh ``mjx.Data`` at the model's defaults, for this env's implementation."""
+        if self._warp_data0 is not None:
+            return self._warp_data0
+        return mjx.make_data(self._mjx_model)
+
+    @property
+    def impl(self) -> str:
+        """The MJX implementation stepping this env, ``"jax"`` or ``"warp"``."""
+        return self._config.impl
 
     @property
     def config(self):

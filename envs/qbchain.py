@@ -26,7 +26,7 @@ import mujoco
 from brax.envs.base import State
 from mujoco import mjx
 
-from envs.mjx_env import MjxTaskEnv
+from envs.mjx_env import MjxTaskEnv, check_impl
 
 XML_PATH = Path(__file__).with_name("qbchain.xml")
 
@@ -52,6 +52,9 @@ class QbChainConfig:
       joint_noise: uniform noise on the arm's home angles at reset, rad.
       nominal_cube_xy: cube position without randomization, m.
       success_max_speed: the cube counts as resting below this speed, m/s.
+      impl: MJX implementation, "jax" (any backend) or "warp" (MuJoCo Warp; see ``envs.mjx_env``).
+      naconmax: with "warp", contacts for the whole vmapped batch (about 16 per env suffice).
+      njmax: with "warp", constraint rows per env (None: as many as the JAX physics allocates).
     """
 
     episode_length: int = 40
@@ -63,6 +66,9 @@ class QbChainConfig:
     joint_noise: float = 0.05
     nominal_cube_xy: tuple[float, float] = (0.215, 0.0)
     success_max_speed: float = 0.05
+    impl: str = "jax"
+    naconmax: int | None = None
+    njmax: int | None = None
 
     def __post_init__(self):
         if not isinstance(self.episode_length, int) or self.episode_length <= 0:
@@ -89,6 +95,7 @@ class QbChainConfig:
             raise ValueError("success_max_speed must be > 0")
         x, y = _pair("nominal_cube_xy", self.nominal_cube_xy, ordered=False)
         object.__setattr__(self, "nominal_cube_xy", (x, y))
+        check_impl(self.impl, self.naconmax, self.njmax)
 
 
 def _pair(name, value, ordered=True) -> tuple[float, float]:
@@ -132,7 +139,7 @@ class QbChainPickDrop(MjxTaskEnv):
     def __init__(self, **config):
         self._config = make_config(**config)
         self._mj_model = mujoco.MjModel.from_xml_path(str(XML_PATH))
-        self._mjx_model = mjx.put_model(self._mj_model)
+        self._put_model()
         m = self._mj_model
         self._obj_body = m.body("object").id
         self._grasp_site = m.site("grasp").id
@@ -174,7 +181,7 @@ class QbChainPickDrop(MjxTaskEnv):
         # Start a hair above the table so the first contact is a gentle settle, not a penetration.
         cube = jnp.concatenate([xy, jnp.array([CUBE_HALF + 0.0005]), quat])
         qpos = jnp.concatenate([arm, cube])
-        data = mjx.make_data(self._mjx_model)
+        data = self._make_data()
         data = data.replace(qpos=qpos, ctrl=arm)
         data = mjx.forward(self._mjx_model, data)
         info = {
