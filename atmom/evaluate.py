@@ -134,6 +134,10 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
     """
     if not isinstance(budget, int) or isinstance(budget, bool) or budget <= 0:
         raise ValueError(f"budget must be a positive int (steps per run), got {budget!r}")
+    if getattr(env, "impl", "jax") != "jax":
+        # Finished runs keep their state through a tree-wide jnp.where, which Warp's shared
+        # contact pool does not allow.
+        raise ValueError(f"make_evaluate needs an env with impl='jax', got impl={env.impl!r}")
     if max_envs is not None and (
         not isinstance(max_envs, int) or isinstance(max_envs, bool) or max_envs <= 0
     ):

@@ -61,3 +61,12 @@ def test_warp_matches_jax(task):
     # Same model, two engines: agreement to float32 solver noise, not bit-identity.
     np.testing.assert_allclose(obs_w, obs_j, atol=1e-3, rtol=1e-3)
     np.testing.assert_array_equal(succ_w, succ_j)
+
+
+def test_evaluate_rejects_warp_envs():
+    pytest.importorskip("warp")
+    from atmom.evaluate import make_evaluate
+
+    env = envs.make("qbchain", impl="warp", naconmax=16)
+    with pytest.raises(ValueError, match="impl='jax'"):
+        make_evaluate(env, lambda params, obs: obs[..., :4], budget=2)
