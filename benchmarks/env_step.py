@@ -55,7 +55,7 @@ def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flag
     import jax
     import jax.numpy as jnp
 
-    env = _load(task, impl, min(chunk or batch, batch), contacts_per_env)
+    env = _load(task, impl, batch, contacts_per_env)  # --chunk is for impl jax only
     lo = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 0], jnp.float32)
     hi = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 1], jnp.float32)
     from atmom.evaluate import map_in_groups

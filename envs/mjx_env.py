@@ -22,8 +22,6 @@ from brax.envs.base import Env
 from mujoco import mjx
 
 IMPLS = ("jax", "warp")
-# MuJoCo Warp's OverflowType bits for "solver / line-search iteration limit reached".
-_WARN_ITERATIONS, _WARN_LS_ITERATIONS = 512, 1024
 
 
 def check_impl(impl, naconmax, njmax) -> None:
@@ -52,15 +50,17 @@ class MjxTaskEnv(Env):
         if cfg.impl == "warp":
             # The XMLs cap solver iterations on purpose (speed); keep Warp's warnings for real
             # overflows (contacts, constraint rows) and drop the ones for reaching those caps.
-            opt = self._mjx_model.opt._impl
-            quiet = opt.warn_overflow & ~(_WARN_ITERATIONS | _WARN_LS_ITERATIONS)
+            from mujoco.mjx.warp import mjwp_types  # the MuJoCo Warp that MJX itself runs
+
+            caps = mjwp_types.OverflowType.ITERATIONS | mjwp_types.OverflowType.LS_ITERATIONS
+            quiet = self._mjx_model.opt._impl.warn_overflow & ~int(caps)
             self._mjx_model = self._mjx_model.tree_replace({"opt._impl.warn_overflow": quiet})
             # Warp builds its Data from the MjModel on the host, once: reset starts from a copy.
             njmax = cfg.njmax
             if njmax is None:
                 # As many rows as MJX's JAX physics carries for every pair at its worst case;
                 # Warp's own default (64 here) is below what qbchain's grasps reach.
-                njmax = int(mjx.make_data(mjx.put_model(self._mj_model))._impl.efc_J.shape[0])
+                njmax = int(mjx.make_data(self._mj_model, impl="jax")._impl.efc_J.shape[0])
             self._warp_data0 = mjx.make_data(self._mj_model, impl="warp",
                                              naconmax=cfg.naconmax, njmax=njmax)
 
