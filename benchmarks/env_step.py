@@ -18,7 +18,9 @@ On a multi-core CPU, XLA's parallel thunk runtime can park for good (no CPU use)
 ``--xla-flags=--xla_cpu_enable_concurrency_optimized_scheduler=false`` keeps one batch on all cores.
 
 ``--impl warp`` steps the same envs with MuJoCo Warp (``envs.make(task, impl="warp")``; needs
-``warp-lang``), with a contact pool of ``--contacts-per-env`` times the envs of one vmapped step.
+``warp-lang``), with a contact pool of ``--contacts-per-env`` times the envs of one vmapped step and
+``--njmax`` constraint rows per env; a run in which any env dropped contacts or rows (Warp's
+overflow flags) is marked ``OVERFLOW``.
 """
 
 from __future__ import annotations
@@ -34,18 +36,30 @@ import time
 TASKS = ("qbchain_pick_drop", "dclaw_turn")
 
 
-def _load(task: str, impl: str = "jax", n_envs: int = 1, contacts_per_env: int = 16):
+def _load(task: str, impl: str = "jax", n_envs: int = 1, contacts_per_env: int = 16,
+          njmax: int | None = None):
     """The task's env; under Warp with a contact pool for ``n_envs`` envs stepped in one vmap."""
     import envs
 
     if impl == "jax":
         return envs.make(task)
-    return envs.make(task, impl=impl, naconmax=contacts_per_env * n_envs)
+    return envs.make(task, impl=impl, naconmax=contacts_per_env * n_envs, njmax=njmax)
+
+
+def _overflow(data) -> str:
+    """Names of the Warp overflows any env of ``data`` flagged (contacts or rows dropped), or ''."""
+    import numpy as np
+    from mujoco.mjx.warp import mjwp_types
+
+    bits = int(np.bitwise_or.reduce(np.asarray(data._impl.overflow).ravel()))
+    bits &= ~int(mjwp_types.OverflowType.ITERATIONS | mjwp_types.OverflowType.LS_ITERATIONS)
+    return "|".join(f.name for f in mjwp_types.OverflowType if f.value and f.value & bits
+                    and f.name != "ALL")
 
 
 def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flags: str,
                 chunk: int = 0, cpus: int = 0, impl: str = "jax",
-                contacts_per_env: int = 16) -> None:
+                contacts_per_env: int = 16, njmax: int | None = None) -> None:
     # Both before jax is imported in this fresh (spawned) process: XLA sizes its thread pool from
     # the CPUs this process may run on, and reads XLA_FLAGS once.
     if cpus:
@@ -55,7 +69,7 @@ def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flag
     import jax
     import jax.numpy as jnp
 
-    env = _load(task, impl, batch, contacts_per_env)  # --chunk is for impl jax only
+    env = _load(task, impl, batch, contacts_per_env, njmax)  # --chunk is for impl jax only
     lo = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 0], jnp.float32)
     hi = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 1], jnp.float32)
     from atmom.evaluate import map_in_groups
@@ -93,7 +107,8 @@ def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flag
                "env_steps_per_s": batch * steps / best,
                "physics_steps_per_s": batch * steps * n_sub / best, "finite": finite,
                "backend": jax.default_backend(), "chunk": chunk if 0 < chunk < batch else batch,
-               "cpus": len(os.sched_getaffinity(0)), "impl": impl})
+               "cpus": len(os.sched_getaffinity(0)), "impl": impl,
+               "overflow": _overflow(out.pipeline_state) if impl == "warp" else ""})
 
 
 def _proc_usage(pid: int) -> tuple[float, float]:
@@ -111,7 +126,7 @@ def _proc_usage(pid: int) -> tuple[float, float]:
 
 def bench_jax(task: str, batch: int, steps: int, repeats: int, timeout: float,
               xla_flags: str = "", chunk: int = 0, cpus: int = 0, impl: str = "jax",
-              contacts_per_env: int = 16) -> dict:
+              contacts_per_env: int = 16, njmax: int | None = None) -> dict:
     """Run one batch size in a child; on a timeout, say which stage hung and how busy it was."""
     if chunk and batch > chunk and batch % chunk:
         raise ValueError(f"batch {batch} is not a multiple of --chunk {chunk}")
@@ -119,7 +134,7 @@ def bench_jax(task: str, batch: int, steps: int, repeats: int, timeout: float,
     queue = ctx.Queue()
     proc = ctx.Process(target=_jax_worker,
                        args=(task, batch, steps, repeats, queue, xla_flags, chunk, cpus, impl,
-                             contacts_per_env))
+                             contacts_per_env, njmax))
     proc.start()
     stage, t_start, peak_rss, samples = "setup", time.perf_counter(), 0.0, []
     result = None
@@ -202,7 +217,8 @@ def _fmt(r: dict) -> str:
         extra += f"rss {r['peak_rss_gib']:5.2f} GiB  "
     return (f"  batch {r['batch']:>6}: {extra}run {r['run_s']:7.3f} s  "
             f"{r['env_steps_per_s']:>12,.0f} env steps/s  "
-            f"{r['physics_steps_per_s']:>12,.0f} physics steps/s  finite={r['finite']}")
+            f"{r['physics_steps_per_s']:>12,.0f} physics steps/s  finite={r['finite']}"
+            + (f"  OVERFLOW {r['overflow']}" if r.get("overflow") else ""))
 
 
 def _positive_ints(text: str) -> list[int]:
@@ -240,9 +256,13 @@ def main(argv=None) -> None:
                         help="MJX implementation of the JAX runs (warp: MuJoCo Warp)")
     parser.add_argument("--contacts-per-env", type=int, default=16,
                         help="with --impl warp: contact pool per env of one vmapped step")
+    parser.add_argument("--njmax", type=int, default=None,
+                        help="with --impl warp: constraint rows per env (default: the env's)")
     args = parser.parse_args(argv)
     if args.contacts_per_env <= 0:
         parser.error("--contacts-per-env must be positive")
+    if args.njmax is not None and (args.impl != "warp" or args.njmax <= 0):
+        parser.error("--njmax takes a positive int and needs --impl warp")
     if args.impl == "warp" and args.chunk:
         # Warp's contact pool is shared by the envs of one vmap, so it cannot be split in chunks.
         parser.error("--chunk works with --impl jax only")
@@ -275,7 +295,7 @@ def main(argv=None) -> None:
         for b in args.batch:
             rows.append(bench_jax(task, b, args.steps, args.repeats, args.timeout,
                                   args.xla_flags, args.chunk, args.jax_cpus, args.impl,
-                                  args.contacts_per_env))
+                                  args.contacts_per_env, args.njmax))
             print(_fmt(rows[-1]), flush=True)
         row_c = None
         if not args.no_c:
@@ -284,7 +304,8 @@ def main(argv=None) -> None:
             row_c = bench_mujoco_c(task, cb, args.steps, args.nthread, args.repeats)
             print(_fmt(row_c), flush=True)
         results[task] = {"jax": rows, "mujoco_c": row_c, "xla_flags": args.xla_flags,
-                         "chunk": args.chunk, "jax_cpus": args.jax_cpus, "impl": args.impl}
+                         "chunk": args.chunk, "jax_cpus": args.jax_cpus, "impl": args.impl,
+                         "contacts_per_env": args.contacts_per_env, "njmax": args.njmax}
     if args.json:
         tmp = f"{args.json}.tmp{os.getpid()}"
         with open(tmp, "w") as f:
