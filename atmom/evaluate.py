@@ -118,6 +118,24 @@ def map_in_groups(batched_fn: Callable, xs, group: int):
     return jax.tree.map(lambda x: x.reshape(n * group, *x.shape[2:])[:m], out)
 
 
+def _keep_where(done: jax.Array, old, new):
+    """``old`` where ``done`` else ``new``, leaf by leaf, for one env's Brax state.
+
+    The physics state goes through ``mjx.Data.where``: under MuJoCo Warp some of its fields (the
+    contact pool) are shared by all envs of the vmap, not batched, and those are taken from
+    ``new``; under MJX's JAX physics it is the same leafwise ``jnp.where``."""
+    ps_old, ps_new = old.pipeline_state, new.pipeline_state
+    rest = jax.tree.map(lambda o, n: jnp.where(done, o, n),
+                        old.replace(pipeline_state=None), new.replace(pipeline_state=None))
+    if ps_new is None:
+        return rest
+    from mujoco import mjx
+
+    merged = (ps_new.where(done, ps_old) if isinstance(ps_new, mjx.Data)
+              else jax.tree.map(lambda o, n: jnp.where(done, o, n), ps_old, ps_new))
+    return rest.replace(pipeline_state=merged)
+
+
 def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
                   max_envs: int | None = None):
     """Build ``evaluate(stacked_params, keys) -> Rollouts``, jitted, for one env and policy form.
@@ -131,13 +149,13 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
     steps all ``M x R`` envs at once, which is fastest on a GPU. On a multi-core CPU, XLA can stall
     for good on a vmapped MJX step of 1 024 or more envs of a model with box-box contacts (the
     qbchain arm; ``docs/benchmarks.md``, "Env step"): use ``max_envs=512`` there.
+
+    Envs of either MJX implementation work. Under MuJoCo Warp (``impl="warp"``) the env's
+    ``naconmax`` is the contact pool of one vmapped env step, i.e. of ``M x R`` envs (of one
+    group with ``max_envs``): size it for that, e.g. 16 per env for qbchain.
     """
     if not isinstance(budget, int) or isinstance(budget, bool) or budget <= 0:
         raise ValueError(f"budget must be a positive int (steps per run), got {budget!r}")
-    if getattr(env, "impl", "jax") != "jax":
-        # Finished runs keep their state through a tree-wide jnp.where, which Warp's shared
-        # contact pool does not allow.
-        raise ValueError(f"make_evaluate needs an env with impl='jax', got impl={env.impl!r}")
     if max_envs is not None and (
         not isinstance(max_envs, int) or isinstance(max_envs, bool) or max_envs <= 0
     ):
@@ -148,8 +166,7 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
             action = act_fn(params, state.obs)
             nxt = env.step(state, action)
             # A terminated run keeps its terminal state, so its last real step decides success.
-            done = state.done > 0
-            nxt = jax.tree.map(lambda old, new: jnp.where(done, old, new), state, nxt)
+            nxt = _keep_where(state.done > 0, state, nxt)
             out = (nxt.metrics["success"] > 0.5, _qpos(nxt) if record_qpos else None)
             return nxt, out
 

@@ -63,10 +63,47 @@ def test_warp_matches_jax(task):
     np.testing.assert_array_equal(succ_w, succ_j)
 
 
-def test_evaluate_rejects_warp_envs():
+def test_keep_where_under_warp():
+    """Merging finished envs' states keeps them per env, and the merge can be stepped again."""
     pytest.importorskip("warp")
-    from atmom.evaluate import make_evaluate
+    from atmom.evaluate import _keep_where
 
-    env = envs.make("qbchain", impl="warp", naconmax=16)
-    with pytest.raises(ValueError, match="impl='jax'"):
-        make_evaluate(env, lambda params, obs: obs[..., :4], budget=2)
+    env = envs.make("qbchain", impl="warp", naconmax=16 * N_ENVS)
+    nu = env.action_size
+
+    @jax.jit
+    def run(keys):
+        s0 = jax.vmap(env.reset)(keys)
+        s1 = jax.vmap(env.step)(s0, s0.obs[:, :nu] + 0.05)
+        kept = jax.vmap(_keep_where)(jnp.array([True, False]), s0, s1)
+        return s0, s1, kept, jax.vmap(env.step)(kept, kept.obs[:, :nu])
+
+    s0, s1, kept, again = run(jax.random.split(jax.random.PRNGKey(3), N_ENVS))
+    assert not np.allclose(s0.pipeline_state.qpos, s1.pipeline_state.qpos)
+    np.testing.assert_array_equal(kept.pipeline_state.qpos[0], s0.pipeline_state.qpos[0])
+    np.testing.assert_array_equal(kept.pipeline_state.qpos[1], s1.pipeline_state.qpos[1])
+    np.testing.assert_array_equal(kept.obs[0], s0.obs[0])
+    np.testing.assert_array_equal(kept.obs[1], s1.obs[1])
+    assert np.all(np.isfinite(again.obs))
+
+
+def test_evaluate_warp_matches_jax():
+    """``make_evaluate`` on a Warp env: the same rollouts as the JAX physics, to solver noise."""
+    pytest.importorskip("warp")
+    from atmom.evaluate import eval_keys, make_evaluate
+
+    n_models, runs = 2, 2
+    env_jax = envs.make("qbchain")
+    env_warp = envs.make("qbchain", impl="warp", naconmax=16 * n_models * runs)
+    nu = env_jax.action_size
+
+    def act(params, obs):
+        return obs[:nu] + params["b"]  # small moves about the current angles
+
+    params = {"b": jnp.array([[0.02, -0.02, 0.01, 0.0], [-0.01, 0.02, 0.0, 0.01]])}
+    keys = eval_keys(range(1, runs + 1))
+    out_j = make_evaluate(env_jax, act, budget=N_STEPS, record_qpos=True)(params, keys)
+    out_w = make_evaluate(env_warp, act, budget=N_STEPS, record_qpos=True)(params, keys)
+    assert out_w.qpos.shape == (n_models, runs, N_STEPS + 1, env_jax.mj_model.nq)
+    np.testing.assert_allclose(out_w.qpos, out_j.qpos, atol=1e-3, rtol=1e-3)
+    np.testing.assert_array_equal(out_w.success_steps, out_j.success_steps)
