@@ -10,7 +10,9 @@ For each seed count N of ``--seeds``, with a mesh over all local devices (``atmo
 * **eval**: env-steps/s of evaluation, ``atmom.evaluate.make_evaluate`` through
   ``atmom.sharding.shard_evaluate``: N models x ``--runs`` runs x the task's budget, one MJX env
   step per (model, run, step). The policies are freshly initialised (throughput does not depend
-  on what they learned, except through the physics of the states they reach).
+  on what they learned, except through the physics of the states they reach). ``--impl warp``
+  evaluates in the same env stepped by MuJoCo Warp, with ``--contacts-per-env`` contacts per
+  evaluated env in its pool.
 
 Timings exclude compilation (reported separately) and are the best of ``--repeats`` runs. A seed
 count that is not a multiple of the device count is padded (the padded rows are computed and not
@@ -97,6 +99,13 @@ def bench_eval(args, mesh, env, n: int) -> dict:
     from atmom.evaluate import eval_keys, make_evaluate
     from atmom.train import TrainConfig
 
+    if args.impl == "warp":
+        import envs
+
+        # Warp's contact pool serves every env of one vmapped step: models (padded) x runs.
+        pool = args.contacts_per_env * shd.padded_size(n, mesh) * args.runs
+        env = envs.make(args.task, impl="warp", naconmax=pool)
+
     policy = TrainConfig().policy(env.observation_size, env.action_size)
     params = jax.vmap(policy.init)(seed_keys(range(1, n + 1)))
     evaluate = shd.shard_evaluate(make_evaluate(env, policy.act, budget=args.budget), mesh)
@@ -112,6 +121,7 @@ def bench_eval(args, mesh, env, n: int) -> dict:
         padded_to=shd.padded_size(n, mesh),
         runs=args.runs,
         budget=args.budget,
+        impl=args.impl,
         compile_s=max(first_s - run_s, 0.0),
         run_s=run_s,
         env_steps_per_s=env_steps / run_s,
@@ -150,10 +160,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--runs", type=int, default=10, help="evaluation runs per model")
     p.add_argument("--budget", type=int, default=None, help="steps per run (default: the task's)")
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--impl", default="jax", choices=("jax", "warp"),
+                   help="MJX implementation of the evaluation's env (warp: MuJoCo Warp)")
+    p.add_argument("--contacts-per-env", type=int, default=16,
+                   help="with --impl warp: contact pool per evaluated env")
     p.add_argument("--skip", choices=("train", "eval"), action="append", default=[])
     p.add_argument("--out", default=None, help="also write the rows as JSON here")
     args = p.parse_args(argv)
-    for name in ("steps", "pairs", "val_pairs", "runs", "repeats"):
+    for name in ("steps", "pairs", "val_pairs", "runs", "repeats", "contacts_per_env"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if any(n < 1 for n in args.seeds):
