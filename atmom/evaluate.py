@@ -121,19 +121,19 @@ def map_in_groups(batched_fn: Callable, xs, group: int):
 def _keep_where(done: jax.Array, old, new):
     """``old`` where ``done`` else ``new``, leaf by leaf, for one env's Brax state.
 
-    The physics state goes through ``mjx.Data.where``: under MuJoCo Warp some of its fields (the
-    contact pool) are shared by all envs of the vmap, not batched, and those are taken from
-    ``new``; under MJX's JAX physics it is the same leafwise ``jnp.where``."""
-    ps_old, ps_new = old.pipeline_state, new.pipeline_state
-    rest = jax.tree.map(lambda o, n: jnp.where(done, o, n),
-                        old.replace(pipeline_state=None), new.replace(pipeline_state=None))
-    if ps_new is None:
-        return rest
+    An ``mjx.Data`` physics state goes through ``mjx.Data.where``: under MuJoCo Warp some of its
+    fields (the contact pool) are shared by all envs of the vmap, not batched, and those are taken
+    from ``new``; under MJX's JAX physics it is the same leafwise ``jnp.where``."""
     from mujoco import mjx
 
-    merged = (ps_new.where(done, ps_old) if isinstance(ps_new, mjx.Data)
-              else jax.tree.map(lambda o, n: jnp.where(done, o, n), ps_old, ps_new))
-    return rest.replace(pipeline_state=merged)
+    def keep(o, n):
+        return jnp.where(done, o, n)
+
+    ps = new.pipeline_state
+    if not isinstance(ps, mjx.Data):
+        return jax.tree.map(keep, old, new)
+    rest = jax.tree.map(keep, old.replace(pipeline_state=None), new.replace(pipeline_state=None))
+    return rest.replace(pipeline_state=ps.where(done, old.pipeline_state))
 
 
 def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,

@@ -46,17 +46,6 @@ def _load(task: str, impl: str = "jax", n_envs: int = 1, contacts_per_env: int =
     return envs.make(task, impl=impl, naconmax=contacts_per_env * n_envs, njmax=njmax)
 
 
-def _overflow(data) -> str:
-    """Names of the Warp overflows any env of ``data`` flagged (contacts or rows dropped), or ''."""
-    import numpy as np
-    from mujoco.mjx.warp import mjwp_types
-
-    bits = int(np.bitwise_or.reduce(np.asarray(data._impl.overflow).ravel()))
-    bits &= ~int(mjwp_types.OverflowType.ITERATIONS | mjwp_types.OverflowType.LS_ITERATIONS)
-    return "|".join(f.name for f in mjwp_types.OverflowType if f.value and f.value & bits
-                    and f.name != "ALL")
-
-
 def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flags: str,
                 chunk: int = 0, cpus: int = 0, impl: str = "jax",
                 contacts_per_env: int = 16, njmax: int | None = None) -> None:
@@ -73,6 +62,7 @@ def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flag
     lo = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 0], jnp.float32)
     hi = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 1], jnp.float32)
     from atmom.evaluate import map_in_groups
+    from envs.mjx_env import warp_overflows
 
     def step(s, a):
         if not 0 < chunk < batch:
@@ -108,7 +98,7 @@ def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flag
                "physics_steps_per_s": batch * steps * n_sub / best, "finite": finite,
                "backend": jax.default_backend(), "chunk": chunk if 0 < chunk < batch else batch,
                "cpus": len(os.sched_getaffinity(0)), "impl": impl,
-               "overflow": _overflow(out.pipeline_state) if impl == "warp" else ""})
+               "overflow": warp_overflows(out.pipeline_state) if impl == "warp" else ""})
 
 
 def _proc_usage(pid: int) -> tuple[float, float]:

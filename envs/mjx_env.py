@@ -40,6 +40,25 @@ def check_impl(impl, naconmax, njmax) -> None:
                          "batch (e.g. 16 * number of envs)")
 
 
+def _iteration_caps() -> int:
+    """Warp's overflow bits for reaching the solver's iteration caps, which the XMLs set on purpose
+    (speed): not an overflow of any buffer."""
+    from mujoco.mjx.warp import mjwp_types  # the MuJoCo Warp that MJX itself runs
+
+    return int(mjwp_types.OverflowType.ITERATIONS | mjwp_types.OverflowType.LS_ITERATIONS)
+
+
+def warp_overflows(data: mjx.Data) -> str:
+    """Names of the buffer overflows (contacts or constraint rows dropped) that any env of a Warp
+    ``data`` flagged, joined by ``|``; ``""`` when the buffers held."""
+    import numpy as np
+    from mujoco.mjx.warp import mjwp_types
+
+    bits = int(np.bitwise_or.reduce(np.asarray(data._impl.overflow).ravel())) & ~_iteration_caps()
+    return "|".join(f.name for f in mjwp_types.OverflowType
+                    if f.value and f.value & bits and f.name != "ALL")
+
+
 class MjxTaskEnv(Env):
     """A Brax environment stepped by MJX; subclasses implement ``reset``, ``step`` and sizes."""
 
@@ -48,12 +67,9 @@ class MjxTaskEnv(Env):
         self._mjx_model = mjx.put_model(self._mj_model, impl=cfg.impl)
         self._warp_data0 = None
         if cfg.impl == "warp":
-            # The XMLs cap solver iterations on purpose (speed); keep Warp's warnings for real
-            # overflows (contacts, constraint rows) and drop the ones for reaching those caps.
-            from mujoco.mjx.warp import mjwp_types  # the MuJoCo Warp that MJX itself runs
-
-            caps = mjwp_types.OverflowType.ITERATIONS | mjwp_types.OverflowType.LS_ITERATIONS
-            quiet = self._mjx_model.opt._impl.warn_overflow & ~int(caps)
+            # Keep Warp's warnings for real overflows (contacts, constraint rows), not for
+            # reaching the solver's iteration caps.
+            quiet = self._mjx_model.opt._impl.warn_overflow & ~_iteration_caps()
             self._mjx_model = self._mjx_model.tree_replace({"opt._impl.warn_overflow": quiet})
             # Warp builds its Data from the MjModel on the host, once: reset starts from a copy.
             njmax = cfg.njmax

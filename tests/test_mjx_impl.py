@@ -63,6 +63,27 @@ def test_warp_matches_jax(task):
     np.testing.assert_array_equal(succ_w, succ_j)
 
 
+def test_warp_overflows_names_dropped_contacts():
+    pytest.importorskip("warp")
+    from envs.mjx_env import warp_overflows
+
+    keys = jax.random.split(jax.random.PRNGKey(0), N_ENVS)
+    roomy = envs.make("qbchain", impl="warp", naconmax=16 * N_ENVS)
+    tight = envs.make("qbchain", impl="warp", naconmax=1)  # the cube alone rests on 4 contacts
+
+    def settled(env):  # one control step holding the arm: the cube drops onto the table
+        @jax.jit
+        def run(keys):
+            s = jax.vmap(env.reset)(keys)
+            return jax.vmap(env.step)(s, s.obs[:, :env.action_size]).pipeline_state
+
+        return run(keys)
+
+    states = [settled(e) for e in (roomy, tight)]
+    assert warp_overflows(states[0]) == ""
+    assert "NARROWPHASE" in warp_overflows(states[1]).split("|")
+
+
 def test_keep_where_under_warp():
     """Merging finished envs' states keeps them per env, and the merge can be stepped again."""
     pytest.importorskip("warp")
