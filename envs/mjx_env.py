@@ -59,13 +59,33 @@ def warp_overflows(data: mjx.Data) -> str:
                     if f.value and f.value & bits and f.name != "ALL")
 
 
+def warp_usage(data: mjx.Data) -> dict[str, jax.Array]:
+    """How full a vmapped batch's Warp buffers are: a jittable dict of int32 scalars.
+
+    ``data`` is the batched ``mjx.Data`` of ``jax.vmap(env.step)``, taken outside the vmap.
+    ``contacts``: active contacts in the shared pool (compare with ``naconmax``);
+    ``contacts_max_env``: the most contacts of any one env; ``rows_max_env``: the most constraint
+    rows of any one env (compare with ``njmax``). Record it along an episode to size the buffers.
+    """
+    import jax.numpy as jnp
+
+    d = data._impl
+    n_envs = d.nefc.shape[0]
+    nacon = d.nacon.reshape(-1)[0]
+    # Pool slots past nacon hold stale contacts: count them in an overflow bin that is dropped.
+    world = jnp.where(jnp.arange(d.contact__worldid.shape[0]) < nacon, d.contact__worldid, n_envs)
+    per_env = jnp.zeros(n_envs + 1, jnp.int32).at[world].add(1)[:n_envs]
+    return {"contacts": nacon.astype(jnp.int32), "contacts_max_env": per_env.max(),
+            "rows_max_env": d.nefc.max().astype(jnp.int32)}
+
+
 class MjxTaskEnv(Env):
     """A Brax environment stepped by MJX; subclasses implement ``reset``, ``step`` and sizes."""
 
     def _put_model(self) -> None:
         cfg = self._config
         self._mjx_model = mjx.put_model(self._mj_model, impl=cfg.impl)
-        self._warp_data0 = None
+        self._warp_data0 = self._njmax = None
         if cfg.impl == "warp":
             # Keep Warp's warnings for real overflows (contacts, constraint rows), not for
             # reaching the solver's iteration caps.
@@ -77,6 +97,7 @@ class MjxTaskEnv(Env):
                 # As many rows as MJX's JAX physics carries for every pair at its worst case;
                 # Warp's own default (64 here) is below what qbchain's grasps reach.
                 njmax = int(mjx.make_data(self._mj_model, impl="jax")._impl.efc_J.shape[0])
+            self._njmax = njmax
             self._warp_data0 = mjx.make_data(self._mj_model, impl="warp",
                                              naconmax=cfg.naconmax, njmax=njmax)
 
@@ -90,6 +111,11 @@ class MjxTaskEnv(Env):
     def impl(self) -> str:
         """The MJX implementation stepping this env, ``"jax"`` or ``"warp"``."""
         return self._config.impl
+
+    @property
+    def njmax(self) -> int | None:
+        """Under Warp, the constraint rows per env (the config's, or the default); else None."""
+        return self._njmax
 
     @property
     def config(self):

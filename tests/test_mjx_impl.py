@@ -63,9 +63,9 @@ def test_warp_matches_jax(task):
     np.testing.assert_array_equal(succ_w, succ_j)
 
 
-def test_warp_overflows_names_dropped_contacts():
+def test_warp_overflows_and_usage():
     pytest.importorskip("warp")
-    from envs.mjx_env import warp_overflows
+    from envs.mjx_env import warp_overflows, warp_usage
 
     keys = jax.random.split(jax.random.PRNGKey(0), N_ENVS)
     roomy = envs.make("qbchain", impl="warp", naconmax=16 * N_ENVS)
@@ -82,6 +82,15 @@ def test_warp_overflows_names_dropped_contacts():
     states = [settled(e) for e in (roomy, tight)]
     assert warp_overflows(states[0]) == ""
     assert "NARROWPHASE" in warp_overflows(states[1]).split("|")
+
+    # The same states' buffer use: each cube rests on the table on 4 corner contacts, 4 pyramidal
+    # friction rows each; the 1-slot pool keeps one contact but counts all it was asked for.
+    roomy_use = jax.jit(warp_usage)(states[0])
+    assert {k: int(v) for k, v in roomy_use.items()} == {
+        "contacts": 4 * N_ENVS, "contacts_max_env": 4, "rows_max_env": 16}
+    assert all(v.dtype == jnp.int32 and v.shape == () for v in roomy_use.values())
+    tight_use = {k: int(v) for k, v in warp_usage(states[1]).items()}
+    assert tight_use["contacts_max_env"] == 1 and tight_use["contacts"] > 1
 
 
 def test_keep_where_under_warp():
