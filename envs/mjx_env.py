@@ -48,13 +48,23 @@ def _iteration_caps() -> int:
     return int(mjwp_types.OverflowType.ITERATIONS | mjwp_types.OverflowType.LS_ITERATIONS)
 
 
+def _warp_impl(data: mjx.Data, fn: str):
+    """``data``'s Warp fields, or a one-line error for data of MJX's JAX physics."""
+    impl = getattr(data, "_impl", None)
+    if not hasattr(impl, "nacon"):
+        raise ValueError(f"{fn} needs the mjx.Data of an impl='warp' env, got "
+                         f"{type(impl).__name__}")
+    return impl
+
+
 def warp_overflows(data: mjx.Data) -> str:
     """Names of the buffer overflows (contacts or constraint rows dropped) that any env of a Warp
     ``data`` flagged, joined by ``|``; ``""`` when the buffers held."""
     import numpy as np
     from mujoco.mjx.warp import mjwp_types
 
-    bits = int(np.bitwise_or.reduce(np.asarray(data._impl.overflow).ravel())) & ~_iteration_caps()
+    overflow = _warp_impl(data, "warp_overflows").overflow
+    bits = int(np.bitwise_or.reduce(np.asarray(overflow).ravel())) & ~_iteration_caps()
     return "|".join(f.name for f in mjwp_types.OverflowType
                     if f.value and f.value & bits and f.name != "ALL")
 
@@ -63,13 +73,14 @@ def warp_usage(data: mjx.Data) -> dict[str, jax.Array]:
     """How full a vmapped batch's Warp buffers are: a jittable dict of int32 scalars.
 
     ``data`` is the batched ``mjx.Data`` of ``jax.vmap(env.step)``, taken outside the vmap.
-    ``contacts``: active contacts in the shared pool (compare with ``naconmax``);
+    ``contacts``: contacts asked of the shared pool (compare with ``naconmax``; above it, the pool
+    overflowed and kept only ``naconmax``);
     ``contacts_max_env``: the most contacts of any one env; ``rows_max_env``: the most constraint
     rows of any one env (compare with ``njmax``). Record it along an episode to size the buffers.
     """
     import jax.numpy as jnp
 
-    d = data._impl
+    d = _warp_impl(data, "warp_usage")
     n_envs = d.nefc.shape[0]
     nacon = d.nacon.reshape(-1)[0]
     # Pool slots past nacon hold stale contacts: count them in an overflow bin that is dropped.

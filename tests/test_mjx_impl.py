@@ -92,6 +92,11 @@ def test_warp_overflows_and_usage():
     tight_use = {k: int(v) for k, v in warp_usage(states[1]).items()}
     assert tight_use["contacts_max_env"] == 1 and tight_use["contacts"] > 1
 
+    jax_data = jax.jit(jax.vmap(envs.make("qbchain").reset))(keys).pipeline_state
+    for fn in (warp_usage, warp_overflows):
+        with pytest.raises(ValueError, match="needs the mjx.Data of an impl='warp' env"):
+            fn(jax_data)
+
 
 def test_keep_where_under_warp():
     """Merging finished envs' states keeps them per env, and the merge can be stepped again."""
