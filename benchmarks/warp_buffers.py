@@ -21,7 +21,6 @@ import json
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import envs
@@ -36,8 +35,7 @@ OPERATORS = ("random", "expert", "amateur")
 def _operator(name: str, task: str, env, skill: float):
     """(init(key, state), act(op_state, state, key) -> (action, op_state)) of one env."""
     if name == "random":
-        lo = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 0], jnp.float32)
-        hi = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 1], jnp.float32)
+        lo, hi = env.ctrl_range
         return (lambda k, s: ()), (lambda o, s, k: (jax.random.uniform(k, lo.shape, minval=lo,
                                                                        maxval=hi), o))
     op = make_expert(task, env)
@@ -67,7 +65,7 @@ def measure(task: str, operator: str, batch: int, contacts_per_env: int, njmax: 
 
         (state, _), (usage, success) = jax.lax.scan(body, (state, op_state),
                                                     jax.random.split(k_run, budget))
-        # Overflow flags are sticky over an episode, so the last step's tell of all of them.
+        # Warp only ORs into the overflow flags after reset, so the last step's carry them all.
         return state.pipeline_state, usage, success
 
     t0 = time.perf_counter()
@@ -94,8 +92,8 @@ def _positive(text: str) -> int:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", default="qbchain", choices=sorted([*envs.ALIASES, "qbchain_pick_drop",
-                                                                "dclaw_turn"]))
+    p.add_argument("--task", default="qbchain",
+                   choices=sorted({*envs.ALIASES, *envs.ALIASES.values()}))
     p.add_argument("--operator", default="random,expert,amateur",
                    help=f"comma-separated, of {', '.join(OPERATORS)}")
     p.add_argument("--batch", type=_positive, default=256)
