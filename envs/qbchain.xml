@@ -17,9 +17,13 @@
 <mujoco model="qbchain_pick_drop">
   <compiler angle="radian" autolimits="true"/>
 
-  <!-- Few solver iterations keep MJX fast; implicitfast is stable with the joint damping below. -->
+  <!-- Few solver iterations keep MJX fast; implicitfast is stable with the joint damping below.
+       nativeccd="disable" only tells MuJoCo Warp to collide boxes with its box-box primitive, the
+       algorithm of MuJoCo C's mjc_BoxBox, rather than its general convex (GJK/EPA) path: MuJoCo C
+       and MJX's JAX physics step bit-identically with or without it (they ignore it for boxes),
+       and Warp then follows MuJoCo C to float32 round-off (tests/test_mjx_impl.py). -->
   <option timestep="0.005" iterations="5" ls_iterations="6" integrator="implicitfast" cone="pyramidal">
-    <flag eulerdamp="disable"/>
+    <flag eulerdamp="disable" nativeccd="disable"/>
   </option>
 
   <visual>

@@ -98,6 +98,45 @@ def test_warp_overflows_and_usage():
             fn(jax_data)
 
 
+def test_warp_box_box_is_mujoco_c():
+    """qbchain.xml disables native CCD so that MuJoCo Warp collides boxes with its box-box
+    primitive, the one of MuJoCo C (which, like MJX's JAX physics, ignores the flag for boxes):
+    a tilted cube dropped into the box then follows MuJoCo C to float32 round-off (Warp's
+    general convex path, the default, is 3e-3 off here)."""
+    pytest.importorskip("warp")
+    import mujoco
+    from mujoco import mjx
+
+    env = envs.make("qbchain")
+    m = env.mj_model
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_NATIVECCD
+    d = mujoco.MjData(m)
+    d.qpos[4:7] = [0.01, 0.22, 0.05]  # above the box's floor, whose centre is (0, 0.22)
+    d.qpos[7:11] = np.array([0.97, 0.1, 0.2, 0.05]) / np.linalg.norm([0.97, 0.1, 0.2, 0.05])
+    qpos0, n = d.qpos.copy(), 300
+    ref = []
+    for _ in range(n):
+        mujoco.mj_step(m, d)
+        ref.append(d.qpos.copy())
+    ref = np.array(ref)
+    assert ref[:, 6].min() < 0.03 and ref[-1, 6] > 0.02  # it landed on the floor and rests there
+
+    mw = mjx.put_model(m, impl="warp")
+    dw = mjx.make_data(m, impl="warp", naconmax=16, njmax=100)
+
+    @jax.jit
+    @jax.vmap
+    def rollout(qpos):
+        def body(dd, _):
+            dd = mjx.step(mw, dd)
+            return dd, dd.qpos
+
+        return jax.lax.scan(body, dw.replace(qpos=qpos), None, length=n)[1]
+
+    got = np.asarray(rollout(jnp.asarray(qpos0, jnp.float32)[None]))[0]
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+
+
 def test_keep_where_under_warp():
     """Merging finished envs' states keeps them per env, and the merge can be stepped again."""
     pytest.importorskip("warp")
