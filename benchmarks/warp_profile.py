@@ -12,7 +12,11 @@ step (as ``benchmarks/env_step.py``). It reports:
   ``env_step.py --impl warp`` at the same batch and buffers;
 - the event trace of ``--trace-steps`` control steps (MuJoCo Warp's ``event_scope`` timers, one
   pair of CUDA events around each of its stages): milliseconds per physics step of every stage,
-  nested, with its share of the step.
+  nested, with its share of the step. It runs outside a CUDA graph, which inflates the absolute
+  times (3-4x for qbchain on an H100), most for stages of many small launches: its shares say
+  where to look, and the graph's rate whether a change helped.
+
+On a CPU (Warp's CPU backend) only the rate is measured, from plain launches.
 
 ``--override "opt.broadphase_filter = plane | sphere | aabb | obb"`` (repeatable) changes
 MuJoCo Warp's model options in MuJoCo Warp's own notation, to try settings before putting them in
@@ -134,7 +138,8 @@ def profile(task: str, nworld: int, contacts_per_env: int, njmax: int | None, st
     return {
         "task": task, "nworld": nworld, "contacts_per_env": contacts_per_env, "njmax": njmax,
         "overrides": overrides, "device": str(wp.get_device()), "first_step_s": first_s,
-        "run_s": best, "physics_steps_per_s": nworld * steps * n_sub / best,
+        "timed_as": "one CUDA graph" if cuda else "plain launches", "run_s": best,
+        "physics_steps_per_s": nworld * steps * n_sub / best,
         "env_steps_per_s": nworld * steps / best, "contacts_per_env_now": nacon / nworld,
         "trace_ms_per_physics_step": [
             {"depth": depth, "stage": name, "ms": 1e3 * s, "share": s / total if total else 0.0}
@@ -145,9 +150,13 @@ def profile(task: str, nworld: int, contacts_per_env: int, njmax: int | None, st
 def _report(r: dict) -> None:
     print(f"{r['task']}: nworld {r['nworld']}, {r['contacts_per_env']} contacts/env, njmax "
           f"{r['njmax']}, overrides {r['overrides'] or 'none'} on {r['device']}")
-    print(f"  first step (kernel load/build) {r['first_step_s']:.1f} s; graph of control steps: "
-          f"{r['env_steps_per_s']:,.0f} env steps/s, {r['physics_steps_per_s']:,.0f} physics "
+    print(f"  first step (kernel load/build) {r['first_step_s']:.1f} s; control steps as "
+          f"{r['timed_as']}: {r['env_steps_per_s']:,.0f} env steps/s, "
+          f"{r['physics_steps_per_s']:,.0f} physics "
           f"steps/s; contacts/env at the end {r['contacts_per_env_now']:.2f}")
+    if not r["trace_ms_per_physics_step"]:
+        print("  no stage trace: its timers are CUDA events")
+        return
     print("  stage (ms per physics step, share of the step):")
     for row in r["trace_ms_per_physics_step"]:
         print(f"  {'  ' * row['depth']}{row['stage']:<{40 - 2 * row['depth']}} "
