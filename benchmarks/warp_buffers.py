@@ -27,7 +27,7 @@ import envs
 from envs.demos import make_expert
 from envs.mjx_env import warp_overflows, warp_usage
 from envs.operators.amateur import Amateur, AmateurConfig
-from experiments.common import atomic_write_bytes
+from experiments.common import atomic_write_bytes, positive_int
 
 OPERATORS = ("random", "expert", "amateur")
 
@@ -83,23 +83,16 @@ def measure(task: str, operator: str, batch: int, contacts_per_env: int, njmax: 
     }
 
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
-
-
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="qbchain",
                    choices=sorted({*envs.ALIASES, *envs.ALIASES.values()}))
     p.add_argument("--operator", default="random,expert,amateur",
                    help=f"comma-separated, of {', '.join(OPERATORS)}")
-    p.add_argument("--batch", type=_positive, default=256)
-    p.add_argument("--contacts-per-env", type=_positive, default=32,
+    p.add_argument("--batch", type=positive_int, default=256)
+    p.add_argument("--contacts-per-env", type=positive_int, default=32,
                    help="pool per env during the measurement (generous, so nothing drops)")
-    p.add_argument("--njmax", type=_positive, default=None,
+    p.add_argument("--njmax", type=positive_int, default=None,
                    help="rows per env during the measurement (default: the env's)")
     p.add_argument("--skill", type=float, default=1.0, help="amateur severity in [0, 1]")
     p.add_argument("--seed", type=int, default=0)

@@ -37,6 +37,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_ALLOCATOR", "platform")
 import numpy as np  # noqa: E402
 
 import envs  # noqa: E402
+from experiments.common import atomic_write_bytes, positive_int  # noqa: E402
 
 
 def reset_states(env, n: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -74,10 +75,9 @@ def profile(task: str, nworld: int, contacts_per_env: int, njmax: int | None, st
     env = envs.make(task, impl="warp", naconmax=16 * n_reset, njmax=njmax)
     mjm, n_sub, njmax = env.mj_model, env.config.n_substeps, env.njmax
     m = mjw.put_model(mjm)
-    # As the envs do (envs/mjx_env.py): reaching the XMLs' solver iteration caps is intended, and
-    # a printf per world would dominate the timing.
-    m.opt.warn_overflow = int(m.opt.warn_overflow) & ~int(
-        mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
+    # The env's warnings (envs/mjx_env.py: none for the XMLs' intended solver iteration caps, whose
+    # printf per world would dominate the timing), so that the kernels are the MJX path's.
+    m.opt.warn_overflow = int(env.mjx_model.opt._impl.warn_overflow)
     if overrides:  # first, so that a bad one fails fast
         override_model(m, overrides)
     states = reset_states(env, n_reset, seed)
@@ -163,28 +163,19 @@ def _report(r: dict) -> None:
               f"{row['ms']:8.3f} {100 * row['share']:5.1f} %")
 
 
-def _positive(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        v = 0
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {s!r}")
-    return v
-
-
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", choices=sorted(envs.ALIASES), default="qbchain")
-    p.add_argument("--nworld", type=_positive, default=262_144)
-    p.add_argument("--contacts-per-env", type=_positive, default=8)
-    p.add_argument("--njmax", type=_positive, default=None,
+    p.add_argument("--nworld", type=positive_int, default=262_144)
+    p.add_argument("--contacts-per-env", type=positive_int, default=8)
+    p.add_argument("--njmax", type=positive_int, default=None,
                    help="constraint rows per world (default: the env's Warp default)")
-    p.add_argument("--steps", type=_positive, default=10, help="control steps in the timed graph")
-    p.add_argument("--repeats", type=_positive, default=3)
-    p.add_argument("--trace-steps", type=_positive, default=2)
-    p.add_argument("--reset-batch", type=_positive, default=16_384)
+    p.add_argument("--steps", type=positive_int, default=10,
+                   help="control steps in the timed graph")
+    p.add_argument("--repeats", type=positive_int, default=3)
+    p.add_argument("--trace-steps", type=positive_int, default=2)
+    p.add_argument("--reset-batch", type=positive_int, default=16_384)
     p.add_argument("--override", action="append", default=[],
                    help='MuJoCo Warp model override, e.g. "opt.broadphase_filter = plane | obb"')
     p.add_argument("--json", help="also write the result here")
@@ -200,8 +191,6 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"bad --override or buffer size: {e}")
     _report(r)
     if args.json:
-        from experiments.common import atomic_write_bytes
-
         atomic_write_bytes(args.json, json.dumps(r, indent=1).encode())
 
 

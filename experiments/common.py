@@ -509,6 +509,17 @@ def line_figure(title: str, steps: Sequence[float], series: dict[str, Sequence[f
 # CLI
 
 
+def positive_int(text: str) -> int:
+    """argparse ``type=`` for a positive integer, with a one-line error naming the bad value."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
 def build_parser(name: str, description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m experiments.{name}", description=description)
     p.add_argument("--preset", default="quick", help="quick (minutes on a CPU) or paper")
