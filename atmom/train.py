@@ -37,6 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from atmom.fused_step import make_fused_step
+from atmom.fused_step import unsupported_reason as fused_unsupported
 from atmom.optimizers import OPTIMIZER_REGISTRY, dof_factors, optimizer_by_name
 from atmom.policy import Policy, gaussian_nll, normalization_stats
 
@@ -127,6 +129,11 @@ class TrainConfig:
       val_batch_size: validation samples per forward pass; bounds memory when many seeds are
         vmapped over a large validation set.
       hidden_sizes, log_std_min, log_std_max: the policy network (see ``atmom.policy``).
+      fused_step: run each optimizer step (forward, NLL, backward and update) as one Pallas
+        kernel per model (:mod:`atmom.fused_step`) instead of XLA's ops: on a GPU it moves about
+        half the bytes per step. Same state and results to float32 rounding; only for the named
+        optimizers ``"adam"``, ``"t_adam"`` and ``"at_adam"``. Off a GPU it runs in Pallas'
+        interpreter, correct but slow.
     """
 
     optimizer: str | optax.GradientTransformation = "adam"
@@ -142,6 +149,7 @@ class TrainConfig:
     hidden_sizes: tuple[int, ...] = (100,) * 5
     log_std_min: float = -5.0
     log_std_max: float = 2.0
+    fused_step: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
@@ -194,6 +202,12 @@ class TrainConfig:
             )
         if not (isinstance(self.obs_noise, int | float) and 0 <= self.obs_noise < math.inf):
             raise ValueError(f"obs_noise must be a finite number >= 0, got {self.obs_noise!r}")
+        if not isinstance(self.fused_step, bool):
+            raise ValueError(f"fused_step must be a bool, got {self.fused_step!r}")
+        if self.fused_step:
+            reason = fused_unsupported(self.optimizer, self.optimizer_kwargs)
+            if reason is not None:
+                raise ValueError(reason)
         # Policy validates the network fields; build one now so bad ones fail at config time.
         self.policy(1, 1)
         if isinstance(self.optimizer, str):
@@ -477,6 +491,10 @@ def _program(config: TrainConfig, data) -> _Program:
     net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
     dof_fn = _dof_fn(tx, net_shapes)
     batch, eta = config.batch_size, float(config.obs_noise)
+    fused = None
+    if config.fused_step:
+        fused = make_fused_step(policy, config.optimizer, config.optimizer_kwargs,
+                                config.learning_rate, batch)
 
     def full(net, arr: _Arrays) -> dict:
         return {"net": net, "obs_mean": arr.obs_mean, "obs_std": arr.obs_std}
@@ -514,9 +532,13 @@ def _program(config: TrainConfig, data) -> _Program:
         obs, actions = arr.obs[idx], arr.actions[idx]
         if eta > 0:
             obs = obs + eta * jax.random.normal(noise_key, obs.shape, obs.dtype)
-        loss, grads = jax.value_and_grad(loss_fn)(state.net, arr, obs, actions)
-        updates, opt_state = tx.update(grads, state.opt_state, state.net)
-        net = optax.apply_updates(state.net, updates)
+        if fused is not None:
+            obs = policy.normalize(full(state.net, arr), obs)
+            net, opt_state, loss = fused(state.net, state.opt_state, obs, actions)
+        else:
+            loss, grads = jax.value_and_grad(loss_fn)(state.net, arr, obs, actions)
+            updates, opt_state = tx.update(grads, state.opt_state, state.net)
+            net = optax.apply_updates(state.net, updates)
         return state._replace(net=net, opt_state=opt_state, step=state.step + 1), loss
 
     def record(state: TrainState):

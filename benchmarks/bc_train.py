@@ -74,6 +74,7 @@ def _config(name: str, args) -> object:
         log_dof_every=args.eval_every // 5,
         chunk_size=args.steps,
         obs_noise=0.03,
+        fused_step=args.fused_step,
     )
     if args.mu_dtype is None:
         return cfg
@@ -98,7 +99,7 @@ def bench_seeds(args, data) -> list[dict]:
                 jax.block_until_ready(fn(keys))
         rows.append(
             dict(
-                case="seeds",
+                case="seeds (fused step)" if args.fused_step else "seeds",
                 optimizer=args.scale_optimizer,
                 models=n,
                 steps=args.steps,
@@ -262,6 +263,8 @@ def parse_args(argv=None):
                    help="jax_default_matmul_precision (GPU: 'default' allows TF32)")
     p.add_argument("--mu-dtype", choices=["bfloat16", "float32"], default=None,
                    help="dtype of the first moment (default: that of the params, float32)")
+    p.add_argument("--fused-step", action="store_true",
+                   help="one Pallas kernel per model step (TrainConfig.fused_step; GPU)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="also trace one run of each seeds case into DIR (perfetto JSON)")
     p.add_argument("--out", default=None, help="write the results as JSON here")

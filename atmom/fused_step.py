@@ -1,0 +1,417 @@
+r"""One BC training step of the Gaussian MLP policy as a single Pallas kernel.
+
+:func:`make_fused_step` builds what ``atmom.train`` calls once per optimizer step of one model:
+the forward pass of the policy (:mod:`atmom.policy`), its Gaussian NLL, the backward pass and the
+Adam, t-Adam or At-Adam update of every leaf, in one kernel that keeps the activations and the
+gradients on chip. Under ``jax.vmap`` over seeds the kernel gains a grid axis, one program per
+model. The XLA step writes each gradient to memory and reads it back twice (for the Mahalanobis
+sums :math:`D` and for the update) and moves the activations of every LayerNorm and ReLU between
+kernels; the fused step reads each parameter, first and second moment once and writes them once,
+so on a GPU it moves a little over half the bytes per step (numbers in ``docs/benchmarks.md``).
+
+It computes the same mathematics as ``atmom.train``'s XLA step with the same optimizer, reading
+and writing the same ``net`` and optax state, so checkpoints, ``atmom.dof_factors`` and every
+other tool see no difference. Results agree to float32 rounding, not bit for bit: sums run in
+another order, and on a GPU the matmuls run on tensor cores in TF32 as XLA's default precision
+does. The optimizer's update is written out here, so only the optimizers below are supported:
+
+* ``"adam"`` (optax's), with ``b1``, ``b2``, ``eps``;
+* ``"t_adam"`` and ``"at_adam"`` (:mod:`atmom.optimizers`), with ``b1``, ``b2``, ``eps``,
+  ``k_dof`` / ``k_init``, ``dof_decay`` and ``weight_rule`` (``mu_dtype`` must stay ``None``).
+
+Per leaf the update is the one of :mod:`atmom.tmomentum` and ``optax.scale_by_adam``:
+
+.. math::
+
+    D = \sum_j (g_j - m_j)^2 / (v_j + \epsilon), \quad (k \text{ by Aeschliman's estimator}),
+    \quad m \leftarrow \tfrac{W}{W+w} m + \tfrac{w}{W+w} g, \quad
+    v \leftarrow (1-\beta_2) g^2 + \beta_2 v, \quad
+    \theta \leftarrow \theta - \alpha \frac{m / (1-\beta_1^t)}{\sqrt{v/(1-\beta_2^t)} + \epsilon}
+
+with Adam's :math:`w/(W+w) = 1-\beta_1`. Triton needs power-of-two tiles, so every dimension is
+padded on chip (100 units to 128) with masked loads and stores; the arrays in memory keep their
+natural shapes. Off a GPU the kernel runs in Pallas' interpreter: correct but slow, for tests.
+
+References: the update equations are those of Ilboudo, Kobayashi, Sugimoto (IROS 2021,
+Algorithm 1) and Kingma & Ba (2015); LayerNorm as in flax (``epsilon = 1e-6``, variance as
+:math:`E[h^2] - E[h]^2`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+from atmom import tmomentum
+from atmom.policy import Policy
+
+FUSED_OPTIMIZERS = ("adam", "t_adam", "at_adam")
+_ALLOWED_KWARGS = {
+    "adam": {"b1", "b2", "eps"},
+    "t_adam": {"b1", "b2", "eps", "k_dof", "weight_rule"},
+    "at_adam": {"b1", "b2", "eps", "k_init", "dof_decay", "weight_rule"},
+}
+_DEFAULTS = {"b1": 0.9, "b2": 0.999, "eps": 1e-8, "k_dof": 1.0, "k_init": 1.0,
+             "dof_decay": 0.999, "weight_rule": "paper"}
+# flax.linen.LayerNorm's default.
+_LN_EPS = 1e-6
+# Triton's dot needs every tile dimension >= 16.
+_MIN_TILE = 16
+_F32_MAX = float(np.finfo(np.float32).max)
+_F32_TINY = float(np.finfo(np.float32).tiny)
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+# Warps per program: one program is one model's whole step, with several 32x128 tiles live.
+NUM_WARPS = 4
+
+
+class _Hyper(NamedTuple):
+    name: str
+    lr: float
+    b1: float
+    b2: float
+    eps: float
+    k0: float
+    dof_decay: float | None
+    weight_rule: str
+
+
+def _pow2(n: int) -> int:
+    return max(_MIN_TILE, 1 << (int(n) - 1).bit_length())
+
+
+def unsupported_reason(optimizer: Any, optimizer_kwargs: Mapping[str, Any]) -> str | None:
+    """Why the fused step cannot run this optimizer, or ``None`` when it can."""
+    if not isinstance(optimizer, str) or optimizer not in FUSED_OPTIMIZERS:
+        name = optimizer if isinstance(optimizer, str) else type(optimizer).__name__
+        return f"the fused step supports the optimizers {FUSED_OPTIMIZERS}, not {name!r}"
+    extra = sorted(set(optimizer_kwargs) - _ALLOWED_KWARGS[optimizer])
+    if extra:
+        return (f"the fused step supports {optimizer} with {sorted(_ALLOWED_KWARGS[optimizer])}, "
+                f"not {extra}")
+    for key, value in optimizer_kwargs.items():
+        if key != "weight_rule" and not isinstance(value, int | float):
+            return f"the fused step needs {key} as a Python number, got {type(value).__name__}"
+    return None
+
+
+def _hyper(optimizer: str, optimizer_kwargs: Mapping[str, Any], lr: float) -> _Hyper:
+    kw = {**_DEFAULTS, **optimizer_kwargs}
+    adaptive = optimizer == "at_adam"
+    k0 = kw["k_init"] if adaptive else kw["k_dof"]
+    return _Hyper(optimizer, float(lr), float(kw["b1"]), float(kw["b2"]), float(kw["eps"]),
+                  float(k0), float(kw["dof_decay"]) if adaptive else None, kw["weight_rule"])
+
+
+def _leaf_index(net: dict) -> dict[tuple[str, str], int]:
+    paths = jax.tree_util.tree_flatten_with_path(net)[0]
+    return {(p[0].key, p[1].key): i for i, (p, _) in enumerate(paths)}
+
+
+def _grid_tile(shape, pad, part=None):
+    """``(indexer, mask)`` of a masked load of a whole leaf of natural ``shape`` (1-D or 2-D) as a
+    tile of the power-of-two shape ``pad``. With ``part = j`` the leaf is viewed as
+    ``(..., 2, n)`` (the head's mean and log-std halves) and the tile is half ``j``. Slices start
+    at 0 and run past the leaf's end, masked, the usual Pallas-on-Triton way to pad."""
+    if len(shape) == 1:
+        idx, mask = (pl.ds(0, pad[0]),), jnp.arange(pad[0]) < shape[-1]
+    else:
+        r = jnp.arange(pad[0])[:, None]
+        c = jnp.arange(pad[1])[None, :]
+        idx, mask = (pl.ds(0, pad[0]), pl.ds(0, pad[1])), (r < shape[0]) & (c < shape[1])
+    if part is not None:
+        idx = (*idx[:-1], jnp.int32(part), idx[-1])
+    return idx, mask
+
+
+def _load(ref, tile):
+    idx, mask = tile
+    return plgpu.load(ref.at[idx], mask=mask, other=0.0)
+
+
+def _store(ref, tile, value):
+    idx, mask = tile
+    plgpu.store(ref.at[idx], value, mask=mask)
+
+
+def _dense(layer: int, name: str) -> tuple[str, str]:
+    return (f"Dense_{layer}", name)
+
+
+def _norm(layer: int, name: str) -> tuple[str, str]:
+    return (f"LayerNorm_{layer}", name)
+
+
+def _pick(vec, i):
+    """Entry ``i`` of a small vector as a scalar (Triton has no dynamic scalar indexing of
+    tensors)."""
+    return jnp.sum(jnp.where(jnp.arange(vec.shape[0]) == i, vec, 0.0))
+
+
+def _put(vec, i, value):
+    return jnp.where(jnp.arange(vec.shape[0]) == i, value, vec)
+
+
+def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[str, Any],
+                    learning_rate: float, batch_size: int) -> Callable:
+    """``(net, opt_state, obs, actions) -> (net, opt_state, loss)``: one optimizer step of one
+    model on a batch of *normalised* observations ``(B, ds)`` and actions ``(B, da)``.
+
+    ``opt_state`` is the state of ``atmom.train``'s optimizer for the same name and kwargs (optax's
+    ``adam`` or ``atmom.t_adam`` / ``atmom.at_adam``, chained with the learning rate). Raises
+    ``ValueError`` when the optimizer is not one the kernel implements.
+    """
+    reason = unsupported_reason(optimizer, optimizer_kwargs)
+    if reason is not None:
+        raise ValueError(reason)
+    hp = _hyper(optimizer, optimizer_kwargs, learning_rate)
+    if hp.weight_rule not in tmomentum.WEIGHT_RULES:
+        raise ValueError(f"weight_rule must be one of {tmomentum.WEIGHT_RULES}, "
+                         f"got {hp.weight_rule!r}")
+    t_family = optimizer != "adam"
+    adaptive = hp.dof_decay is not None
+    hidden = tuple(policy.hidden_sizes)
+    n_hidden = len(hidden)
+    ds, da = policy.obs_dim, policy.action_dim
+    net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
+    where = _leaf_index(net_shapes)
+    n_leaves = len(where)
+    n_stats = _pow2(n_leaves)
+    sizes = tmomentum.leaf_sizes(jax.tree.leaves(net_shapes))
+    trigamma = tmomentum.trigamma_half(sizes)
+    bp = _pow2(batch_size)
+    dims = (ds, *hidden)
+    pads = tuple(_pow2(d) for d in dims)
+    ap = _pow2(da)
+    span = policy.log_std_max - policy.log_std_min
+    # Leaves in the kernel's order: per hidden layer kernel, bias, LN scale, LN bias; then the head.
+    order = []
+    for layer in range(n_hidden):
+        order += [_dense(layer, "kernel"), _dense(layer, "bias"),
+                  _norm(layer, "scale"), _norm(layer, "bias")]
+    order += [_dense(n_hidden, "kernel"), _dense(n_hidden, "bias")]
+    n_state = 4 if adaptive else (2 if t_family else 0)
+
+    def kernel(*refs):
+        x_ref, a_ref, bc_ref = refs[:3]
+        stat_in = refs[3:3 + n_state]
+        leaf_in = refs[3 + n_state:3 + n_state + 3 * len(order)]
+        outs = refs[3 + n_state + 3 * len(order):]
+        loss_ref, stat_out = outs[0], outs[1:1 + n_state]
+        leaf_out = outs[1 + n_state:]
+        p_in = {k: leaf_in[3 * i] for i, k in enumerate(order)}
+        m_in = {k: leaf_in[3 * i + 1] for i, k in enumerate(order)}
+        v_in = {k: leaf_in[3 * i + 2] for i, k in enumerate(order)}
+        p_out = {k: leaf_out[3 * i] for i, k in enumerate(order)}
+        m_out = {k: leaf_out[3 * i + 1] for i, k in enumerate(order)}
+        v_out = {k: leaf_out[3 * i + 2] for i, k in enumerate(order)}
+
+        bc_vec = plgpu.load(bc_ref.at[pl.ds(0, 2)])
+        bc1, bc2 = _pick(bc_vec, 0), _pick(bc_vec, 1)
+        stat_tile = _grid_tile((n_leaves,), (n_stats,))
+        stats = [_load(r, stat_tile) for r in stat_in]
+
+        def update(key, pieces, stats):
+            """Optimizer step of one leaf from its gradient tiles ``[(tile, g), ...]``."""
+            li = where[key]
+            if t_family:
+                dist = 0.0
+                for tile, g in pieces:
+                    diff = g - _load(m_in[key], tile)
+                    dist = dist + jnp.sum(diff * diff / (_load(v_in[key], tile) + hp.eps))
+                dist = jnp.minimum(dist, _F32_MAX)
+                weight_sum = _pick(stats[0], li)
+                if adaptive:
+                    z_mean, z_var = _pick(stats[1], li), _pick(stats[2], li)
+                    lam = hp.dof_decay
+                    z = jnp.log(dist + hp.eps)
+                    dz = z - z_mean
+                    z_var = lam * z_var + (1.0 - lam) * (dz * dz)
+                    z_mean = lam * z_mean + (1.0 - lam) * z
+                    b = jnp.maximum(hp.eps, z_var - float(trigamma[li]))
+                    k = (1.0 + jnp.sqrt(1.0 + 4.0 * b)) / b
+                else:
+                    k = _pick(stats[1], li)
+                d = float(sizes[li])
+                nu = k * d
+                is_inf = jnp.isinf(nu)
+                w = jnp.where(is_inf, 1.0, (nu + d) / (nu + dist))
+                total = weight_sum + w
+                k_inf = jnp.isinf(k)
+                beta = jnp.where(k_inf, hp.b1, weight_sum / total)
+                one_minus = jnp.where(k_inf, 1.0 - hp.b1, w / total)
+                if hp.weight_rule == "paper":
+                    grown = (2.0 * hp.b1 - 1.0) / hp.b1 * weight_sum + w
+                else:
+                    grown = hp.b1 * total
+                new_w = jnp.where(k_inf, weight_sum, jnp.maximum(grown, _F32_TINY))
+                stats = [_put(stats[0], li, new_w), *stats[1:]]
+                if adaptive:
+                    stats = [stats[0], _put(stats[1], li, z_mean), _put(stats[2], li, z_var),
+                             _put(stats[3], li, k)]
+            else:
+                beta, one_minus = hp.b1, 1.0 - hp.b1
+            # m and v are read again rather than kept from the sums above: fewer live tiles, and
+            # the second read comes from the cache.
+            for tile, g in pieces:
+                m = one_minus * g + beta * _load(m_in[key], tile)
+                v = jnp.minimum((1.0 - hp.b2) * (g * g) + hp.b2 * _load(v_in[key], tile), _F32_MAX)
+                step = (m / bc1) / (jnp.sqrt(v / bc2) + hp.eps)
+                p = _load(p_in[key], tile)
+                _store(p_out[key], tile, p - hp.lr * step)
+                _store(m_out[key], tile, m)
+                _store(v_out[key], tile, v)
+            return stats
+
+        def dense_tiles(layer):
+            key = _dense(layer, "kernel")
+            shape = (dims[layer], dims[layer + 1])
+            return (_grid_tile(shape, (pads[layer], pads[layer + 1])),
+                    _grid_tile((dims[layer + 1],), (pads[layer + 1],)), key)
+
+        # Forward: keep each layer's normalised pre-activation for the backward pass (its input
+        # is recomputed from the layer below, so fewer tiles stay live).
+        x_tile = _grid_tile((batch_size, ds), (bp, pads[0]))
+        x = _load(x_ref, x_tile)
+        xhats, rstds = [], []
+        for layer in range(n_hidden):
+            w_tile, b_tile, key = dense_tiles(layer)
+            width = float(dims[layer + 1])
+            cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
+            w = _load(p_in[key], w_tile)
+            b = _load(p_in[_dense(layer, "bias")], b_tile)
+            scale = _load(p_in[_norm(layer, "scale")], b_tile)
+            shift = _load(p_in[_norm(layer, "bias")], b_tile)
+            h = plgpu.dot(x, w) + b[None, :]
+            mean = jnp.sum(h, axis=1, keepdims=True) / width
+            var = jnp.maximum(jnp.sum(h * h, axis=1, keepdims=True) / width - mean * mean, 0.0)
+            rstd = jax.lax.rsqrt(var + _LN_EPS)
+            xhat = jnp.where(cols, (h - mean) * rstd, 0.0)
+            xhats.append(xhat)
+            rstds.append(rstd)
+            x = jnp.maximum(xhat * scale[None, :] + shift[None, :], 0.0)
+
+        # Head: mean and bounded log-std from two column windows of the last Dense.
+        head_k, head_b = _dense(n_hidden, "kernel"), _dense(n_hidden, "bias")
+        last, hpad = dims[-1], pads[-1]
+        km_tile = _grid_tile((last, da), (hpad, ap), part=0)
+        ks_tile = _grid_tile((last, da), (hpad, ap), part=1)
+        bm_tile = _grid_tile((da,), (ap,), part=0)
+        bs_tile = _grid_tile((da,), (ap,), part=1)
+        w_mean, w_ls = _load(p_in[head_k], km_tile), _load(p_in[head_k], ks_tile)
+        mean = plgpu.dot(x, w_mean) + _load(p_in[head_b], bm_tile)[None, :]
+        raw = plgpu.dot(x, w_ls) + _load(p_in[head_b], bs_tile)[None, :]
+        act_tile = _grid_tile((batch_size, da), (bp, ap))
+        actions = _load(a_ref, act_tile)
+        valid = act_tile[1]
+        t = jnp.tanh(raw)
+        log_std = policy.log_std_min + 0.5 * span * (t + 1.0)
+        inv_std = jnp.exp(-log_std)
+        z = (actions - mean) * inv_std
+        nll = jnp.where(valid, 0.5 * z * z + log_std + _HALF_LOG_2PI, 0.0)
+        loss = jnp.sum(nll) / batch_size
+        plgpu.store(loss_ref.at[pl.ds(0, 1)], jnp.full((1,), loss, jnp.float32))
+        d_mean = jnp.where(valid, -(z * inv_std) / batch_size, 0.0)
+        d_raw = jnp.where(valid, (1.0 - z * z) / batch_size * (0.5 * span) * (1.0 - t * t), 0.0)
+        dx = (plgpu.dot(d_mean, w_mean, trans_b=True)
+              + plgpu.dot(d_raw, w_ls, trans_b=True))
+        stats = update(head_k, [(km_tile, plgpu.dot(x, d_mean, trans_a=True)),
+                                (ks_tile, plgpu.dot(x, d_raw, trans_a=True))], stats)
+        stats = update(head_b, [(bm_tile, jnp.sum(d_mean, axis=0)),
+                                (bs_tile, jnp.sum(d_raw, axis=0))], stats)
+
+        # Backward, layer by layer; each leaf is updated as soon as its gradient is known (its
+        # old value has been used by then), so no gradient outlives its layer.
+        for layer in reversed(range(n_hidden)):
+            w_tile, b_tile, key = dense_tiles(layer)
+            width = float(dims[layer + 1])
+            cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
+            scale_key = _norm(layer, "scale")
+            shift_key = _norm(layer, "bias")
+            scale = _load(p_in[scale_key], b_tile)
+            shift = _load(p_in[shift_key], b_tile)
+            xhat, rstd = xhats[layer], rstds[layer]
+            y = xhat * scale[None, :] + shift[None, :]
+            dy = jnp.where(y > 0.0, dx, 0.0)
+            d_xhat = dy * scale[None, :]
+            d_h = rstd * (d_xhat - jnp.sum(d_xhat, axis=1, keepdims=True) / width
+                          - xhat * (jnp.sum(d_xhat * xhat, axis=1, keepdims=True) / width))
+            d_h = jnp.where(cols, d_h, 0.0)
+            if layer > 0:
+                dx = plgpu.dot(d_h, _load(p_in[key], w_tile), trans_b=True)
+            stats = update(scale_key, [(b_tile, jnp.sum(dy * xhat, axis=0))], stats)
+            stats = update(shift_key, [(b_tile, jnp.sum(dy, axis=0))], stats)
+            if layer > 0:
+                # The layer's input, from the LayerNorm below (not updated yet).
+                below = _grid_tile((dims[layer],), (pads[layer],))
+                scale_below = _load(p_in[_norm(layer - 1, "scale")], below)
+                shift_below = _load(p_in[_norm(layer - 1, "bias")], below)
+                x = jnp.maximum(xhats[layer - 1] * scale_below[None, :] + shift_below[None, :],
+                                0.0)
+            else:
+                x = _load(x_ref, x_tile)
+            stats = update(key, [(w_tile, plgpu.dot(x, d_h, trans_a=True))], stats)
+            stats = update(_dense(layer, "bias"), [(b_tile, jnp.sum(d_h, axis=0))], stats)
+
+        for ref, vec in zip(stat_out, stats, strict=True):
+            _store(ref, stat_tile, vec)
+
+    def stat_fields(inner):
+        if adaptive:
+            return [inner.weight_sum, inner.z_mean, inner.z_var, inner.k]
+        if t_family:
+            return [inner.weight_sum, jnp.full_like(inner.k, hp.k0)]
+        return []
+
+    head = {_dense(n_hidden, "kernel"), _dense(n_hidden, "bias")}
+
+    def view(key, x):
+        # The head's columns are [mean | log-std]; a (..., 2, da) view lets the kernel load each
+        # half as a tile that starts at 0.
+        return x.reshape(*x.shape[:-1], 2, da) if key in head else x
+
+    def step(net, opt_state, obs, actions):
+        inner = opt_state[0]
+        count = optax.safe_increment(inner.count)
+        bc = jnp.stack([1 - hp.b1 ** count, 1 - hp.b2 ** count]).astype(jnp.float32)
+        stat_args = stat_fields(inner)
+        leaf_args = []
+        for key in order:
+            leaf_args += [view(key, tree[key[0]][key[1]]) for tree in (net, inner.mu, inner.nu)]
+        args = [obs.astype(jnp.float32), actions.astype(jnp.float32), bc, *stat_args, *leaf_args]
+        out_shape = [jax.ShapeDtypeStruct((1,), jnp.float32)]
+        out_shape += [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in stat_args + leaf_args]
+        # Parameters, moments and statistics are updated in place.
+        aliases = {3 + i: 1 + i for i in range(len(stat_args) + len(leaf_args))}
+        on_gpu = jax.default_backend() == "gpu"
+        loss, *new = pl.pallas_call(
+            kernel,
+            out_shape=out_shape,
+            input_output_aliases=aliases,
+            interpret=not on_gpu,
+            compiler_params=plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=1),
+            name="bc_fused_step",
+        )(*args)
+        new_stats, new_leaves = new[:len(stat_args)], new[len(stat_args):]
+        new_net = jax.tree.map(lambda x: x, net)
+        mu = jax.tree.map(lambda x: x, inner.mu)
+        nu = jax.tree.map(lambda x: x, inner.nu)
+        for i, key in enumerate(order):
+            for j, tree in enumerate((new_net, mu, nu)):
+                tree[key[0]][key[1]] = new_leaves[3 * i + j].reshape(tree[key[0]][key[1]].shape)
+        fields = {"count": count, "mu": mu, "nu": nu}
+        if adaptive:
+            fields.update(weight_sum=new_stats[0], z_mean=new_stats[1], z_var=new_stats[2],
+                          k=new_stats[3])
+        elif t_family:
+            fields.update(weight_sum=new_stats[0], k=new_stats[1])
+        return new_net, (inner._replace(**fields), *opt_state[1:]), loss[0]
+
+    return step

@@ -1,0 +1,129 @@
+"""The fused Pallas BC step (atmom.fused_step): same state and numbers as the XLA step, through
+make_train too, and clear errors for what it does not implement. On CPU the kernel runs in
+Pallas' interpreter, which executes the same kernel code as the GPU's Triton lowering."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from atmom.fused_step import make_fused_step, unsupported_reason
+from atmom.policy import Policy
+from atmom.train import TrainConfig, make_train, paper_config, seed_keys
+from tests.test_train import synthetic
+
+
+def _xla_step(policy, tx):
+    zeros, ones = jnp.zeros(policy.obs_dim), jnp.ones(policy.obs_dim)
+
+    def step(net, opt_state, obs, actions):
+        def loss_fn(n):
+            return policy.nll({"net": n, "obs_mean": zeros, "obs_std": ones}, obs, actions)
+
+        loss, grads = jax.value_and_grad(loss_fn)(net)
+        updates, opt_state = tx.update(grads, opt_state, net)
+        return optax.apply_updates(net, updates), opt_state, loss
+
+    return jax.jit(step)
+
+
+def _rel_err(a, b):
+    """Largest difference per leaf, relative to the leaf's largest entry."""
+    errs = []
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        assert x.shape == y.shape and x.dtype == y.dtype
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            errs.append(float(jnp.max(jnp.abs(x - y)) / (jnp.max(jnp.abs(x)) + 1e-30)))
+        else:
+            np.testing.assert_array_equal(x, y)
+    return max(errs)
+
+
+CASES = [
+    # (optimizer, kwargs, obs_dim, action_dim, hidden, batch)
+    ("adam", {}, 12, 4, (100, 100), 32),
+    ("t_adam", {"k_dof": 1.0}, 12, 4, (100, 100), 32),
+    ("at_adam", {"dof_decay": 0.9}, 12, 4, (100, 100), 32),
+    # Nothing a power of two: D'Claw's dimensions, odd widths, a batch that needs row masking,
+    # the tmomentum package's W recursion.
+    ("at_adam", {"dof_decay": 0.999, "b1": 0.8, "weight_rule": "tmomentum"}, 27, 9, (24, 40), 20),
+]
+
+
+@pytest.mark.parametrize("name,kwargs,obs_dim,action_dim,hidden,batch", CASES)
+def test_fused_step_is_the_xla_step(name, kwargs, obs_dim, action_dim, hidden, batch):
+    policy = Policy(obs_dim, action_dim, hidden)
+    cfg = TrainConfig(optimizer=name, optimizer_kwargs=kwargs, learning_rate=3e-3)
+    tx = cfg.make_optimizer()
+    net = policy.init_net(jax.random.PRNGKey(1))
+    ref_state = fused_state = (net, tx.init(net))
+    ref = _xla_step(policy, tx)
+    fused = jax.jit(make_fused_step(policy, name, kwargs, cfg.learning_rate, batch))
+    for t in range(6):
+        key = jax.random.PRNGKey(100 + t)
+        obs = jax.random.normal(key, (batch, obs_dim))
+        actions = jnp.tanh(jax.random.normal(jax.random.fold_in(key, 1), (batch, action_dim)))
+        if t == 3:
+            actions = 30.0 * actions  # an outlier batch: t-momentum must down-weight it
+        *ref_state, ref_loss = ref(*ref_state, obs, actions)
+        *fused_state, fused_loss = fused(*fused_state, obs, actions)
+        np.testing.assert_allclose(fused_loss, ref_loss, rtol=1e-5)
+        assert _rel_err(ref_state, fused_state) < 1e-3, t
+    assert jax.tree.structure(fused_state) == jax.tree.structure(ref_state)
+
+
+def test_fused_step_vmaps_over_models():
+    policy = Policy(12, 4, (16, 16))
+    tx = TrainConfig(optimizer="at_adam").make_optimizer()
+    nets = jax.vmap(policy.init_net)(jax.random.split(jax.random.PRNGKey(0), 3))
+    states = jax.vmap(tx.init)(nets)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (3, 32, 12))
+    actions = jax.random.normal(jax.random.PRNGKey(2), (3, 32, 4))
+    step = make_fused_step(policy, "at_adam", {}, 1e-3, 32)
+    batched = jax.jit(jax.vmap(step))(nets, states, obs, actions)
+    for i in range(3):
+        one = jax.tree.map(lambda x, i=i: x[i], (nets, states, obs, actions))
+        looped = jax.jit(step)(*one)
+        assert _rel_err(looped, jax.tree.map(lambda x, i=i: x[i], batched)) == 0.0
+
+
+def test_make_train_fused_matches_xla(data):
+    cfg = paper_config("at_adam_0.9", num_steps=100, eval_every=50, log_dof_every=25,
+                       chunk_size=100, hidden_sizes=(16, 16), obs_noise=0.03)
+    keys = seed_keys([1, 2])
+    xla = jax.jit(jax.vmap(make_train(cfg, data)))(keys)
+    fused = jax.jit(jax.vmap(make_train(dataclasses.replace(cfg, fused_step=True), data)))(keys)
+    np.testing.assert_allclose(fused.metrics.val_nll, xla.metrics.val_nll, rtol=1e-4)
+    np.testing.assert_allclose(fused.metrics.train_loss, xla.metrics.train_loss, rtol=1e-4)
+    np.testing.assert_array_equal(fused.best_step, xla.best_step)
+    # The dof trace comes out of the fused step's optimizer state as it does out of optax's.
+    for a, b in zip(jax.tree.leaves(xla.dof), jax.tree.leaves(fused.dof), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic()
+
+
+@pytest.mark.parametrize("optimizer,kwargs,match", [
+    ("sgd", {}, "supports the optimizers"),
+    ("at_adam", {"mu_dtype": "bfloat16"}, "not \\['mu_dtype'\\]"),
+    ("adam", {"k_dof": 1.0}, "not arguments of adam|not \\['k_dof'\\]"),
+])
+def test_fused_step_rejects_what_it_does_not_implement(optimizer, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(optimizer=optimizer, optimizer_kwargs=kwargs, fused_step=True)
+
+
+def test_fused_step_config_checks():
+    with pytest.raises(ValueError, match="fused_step must be a bool"):
+        TrainConfig(fused_step=1)
+    with pytest.raises(ValueError, match="supports the optimizers"):
+        TrainConfig(optimizer=optax.adam(1e-3), fused_step=True)
+    assert unsupported_reason("at_adam", {"dof_decay": 0.9}) is None
+    with pytest.raises(ValueError, match="supports the optimizers"):
+        make_fused_step(Policy(12, 4), "radam", {}, 1e-3, 32)
