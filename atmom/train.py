@@ -661,6 +661,16 @@ def fingerprint(config: TrainConfig, data) -> str:
     return h.hexdigest()
 
 
+def _fused_mesh_problem(config: TrainConfig, platforms: Sequence[str]) -> str | None:
+    """Why ``config`` cannot be split over devices of these platforms, or None. On a GPU the
+    fused step is a Triton custom call that XLA's partitioner cannot split by rows."""
+    on_gpu = any(p.lower() in ("gpu", "cuda", "rocm") for p in platforms)
+    if config.fused_step and len(platforms) > 1 and on_gpu:
+        return ("fused_step=True does not split over a mesh of several GPUs (XLA cannot partition "
+                "its Pallas kernel); run one fit per device, or set fused_step=False")
+    return None
+
+
 def fit(
     config: TrainConfig,
     data,
@@ -694,6 +704,10 @@ def fit(
         raise ValueError(f"max_chunks must be a positive int or None, got {max_chunks!r}")
     if resume and checkpoint_dir is None:
         raise ValueError("resume=True needs a checkpoint_dir")
+    if mesh is not None:
+        problem = _fused_mesh_problem(config, [d.platform for d in np.ravel(mesh.devices)])
+        if problem:
+            raise ValueError(problem)
     prog = _program(config, data)
     arrays = prog.arrays
     n_seeds = len(seeds)

@@ -127,3 +127,13 @@ def test_fused_step_config_checks():
     assert unsupported_reason("at_adam", {"dof_decay": 0.9}) is None
     with pytest.raises(ValueError, match="supports the optimizers"):
         make_fused_step(Policy(12, 4), "radam", {}, 1e-3, 32)
+
+
+def test_fit_refuses_to_split_the_fused_step_over_gpus():
+    from atmom.train import _fused_mesh_problem
+
+    fused = TrainConfig(fused_step=True)
+    assert "several GPUs" in _fused_mesh_problem(fused, ["gpu", "gpu"])
+    assert _fused_mesh_problem(fused, ["gpu"]) is None  # one device: nothing to split
+    assert _fused_mesh_problem(fused, ["cpu"] * 4) is None  # the interpreter partitions like XLA
+    assert _fused_mesh_problem(TrainConfig(), ["gpu", "gpu"]) is None
