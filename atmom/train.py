@@ -650,7 +650,12 @@ def fingerprint(config: TrainConfig, data) -> str:
     """SHA-256 of the config, the data and the optimizer-state layout: a checkpoint of one run is
     only resumed by the same run."""
     h = hashlib.sha256()
-    h.update(json.dumps(config.to_dict(), sort_keys=True, default=str).encode())
+    described = config.to_dict()
+    if not described["fused_step"]:
+        # Runs from before the fused step existed keep their fingerprint, so their checkpoints
+        # still resume; a fused run is its own run (the same numbers only to rounding).
+        del described["fused_step"]
+    h.update(json.dumps(described, sort_keys=True, default=str).encode())
     h.update(data_fingerprint(data).encode())
     obs_dim, action_dim = check_data(data)
     net = jax.eval_shape(config.policy(obs_dim, action_dim).init_net, jax.random.PRNGKey(0))

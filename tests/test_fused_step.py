@@ -137,3 +137,10 @@ def test_fit_refuses_to_split_the_fused_step_over_gpus():
     assert _fused_mesh_problem(fused, ["gpu"]) is None  # one device: nothing to split
     assert _fused_mesh_problem(fused, ["cpu"] * 4) is None  # the interpreter partitions like XLA
     assert _fused_mesh_problem(TrainConfig(), ["gpu", "gpu"]) is None
+
+
+def test_a_fused_run_has_its_own_fingerprint(data):
+    from atmom.train import fingerprint
+
+    cfg = paper_config("at_adam_0.9", hidden_sizes=(16, 16))
+    assert fingerprint(cfg, data) != fingerprint(dataclasses.replace(cfg, fused_step=True), data)
