@@ -7,7 +7,7 @@ gradients on chip. Under ``jax.vmap`` over seeds the kernel gains a grid axis, o
 model. The XLA step writes each gradient to memory and reads it back twice (for the Mahalanobis
 sums :math:`D` and for the update) and moves the activations of every LayerNorm and ReLU between
 kernels; the fused step reads each parameter, first and second moment once and writes them once,
-so on a GPU it moves a little over half the bytes per step (numbers in ``docs/benchmarks.md``).
+so on a GPU it should move about half the bytes per step (``docs/benchmarks.md``).
 
 It computes the same mathematics as ``atmom.train``'s XLA step with the same optimizer, reading
 and writing the same ``net`` and optax state, so checkpoints, ``atmom.dof_factors`` and every
