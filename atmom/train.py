@@ -709,16 +709,16 @@ def fit(
         raise ValueError(f"max_chunks must be a positive int or None, got {max_chunks!r}")
     if resume and checkpoint_dir is None:
         raise ValueError("resume=True needs a checkpoint_dir")
-    if mesh is not None:
-        problem = _fused_mesh_problem(config, [d.platform for d in np.ravel(mesh.devices)])
-        if problem:
-            raise ValueError(problem)
     prog = _program(config, data)
     arrays = prog.arrays
     n_seeds = len(seeds)
     total_blocks = config.num_steps // config.eval_every
     blocks_per_chunk = config.chunk_size // config.eval_every
     place = _Placement(mesh, n_seeds)
+    if mesh is not None:
+        problem = _fused_mesh_problem(config, [d.platform for d in np.ravel(mesh.devices)])
+        if problem:
+            raise ValueError(problem)
     arrays = place.shared(arrays)
 
     keys = seed_keys(seeds)
