@@ -39,6 +39,7 @@ Algorithm 1) and Kingma & Ba (2015); LayerNorm as in flax (``epsilon = 1e-6``, v
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
@@ -51,6 +52,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from atmom import tmomentum
+from atmom.optimizers import optimizer_by_name
 from atmom.policy import Policy
 
 FUSED_OPTIMIZERS = ("adam", "t_adam", "at_adam")
@@ -59,8 +61,6 @@ _ALLOWED_KWARGS = {
     "t_adam": {"b1", "b2", "eps", "k_dof", "weight_rule"},
     "at_adam": {"b1", "b2", "eps", "k_init", "dof_decay", "weight_rule"},
 }
-_DEFAULTS = {"b1": 0.9, "b2": 0.999, "eps": 1e-8, "k_dof": 1.0, "k_init": 1.0,
-             "dof_decay": 0.999, "weight_rule": "paper"}
 # flax.linen.LayerNorm's default.
 _LN_EPS = 1e-6
 # Triton's dot needs every tile dimension >= 16.
@@ -78,7 +78,6 @@ class _Hyper(NamedTuple):
     b1: float
     b2: float
     eps: float
-    k0: float
     dof_decay: float | None
     weight_rule: str
 
@@ -103,11 +102,14 @@ def unsupported_reason(optimizer: Any, optimizer_kwargs: Mapping[str, Any]) -> s
 
 
 def _hyper(optimizer: str, optimizer_kwargs: Mapping[str, Any], lr: float) -> _Hyper:
-    kw = {**_DEFAULTS, **optimizer_kwargs}
+    # The factory's own defaults, so the kernel cannot drift from the optimizer it stands for.
+    params = inspect.signature(optimizer_by_name(optimizer)).parameters
+    kw = {name: params[name].default for name in _ALLOWED_KWARGS[optimizer]}
+    kw.update(optimizer_kwargs)
     adaptive = optimizer == "at_adam"
-    k0 = kw["k_init"] if adaptive else kw["k_dof"]
     return _Hyper(optimizer, float(lr), float(kw["b1"]), float(kw["b2"]), float(kw["eps"]),
-                  float(k0), float(kw["dof_decay"]) if adaptive else None, kw["weight_rule"])
+                  float(kw["dof_decay"]) if adaptive else None,
+                  kw.get("weight_rule", "paper"))
 
 
 def _leaf_index(net: dict) -> dict[tuple[str, str], int]:
@@ -367,7 +369,7 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         if adaptive:
             return [inner.weight_sum, inner.z_mean, inner.z_var, inner.k]
         if t_family:
-            return [inner.weight_sum, jnp.full_like(inner.k, hp.k0)]
+            return [inner.weight_sum, inner.k]  # fixed k, read from the state as optax does
         return []
 
     head = {_dense(n_hidden, "kernel"), _dense(n_hidden, "bias")}
