@@ -39,6 +39,7 @@ Algorithm 1) and Kingma & Ba (2015); LayerNorm as in flax (``epsilon = 1e-6``, v
 
 from __future__ import annotations
 
+import functools
 import inspect
 import math
 from collections.abc import Callable, Mapping
@@ -68,8 +69,10 @@ _MIN_TILE = 16
 _F32_MAX = float(np.finfo(np.float32).max)
 _F32_TINY = float(np.finfo(np.float32).tiny)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+# Rows of a weight's gradient built and applied at a time in the backward pass.
+_ROW_CHUNK = 32
 # Warps per program: one program is one model's whole step, with several 32x128 tiles live.
-NUM_WARPS = 4
+NUM_WARPS = 8
 
 
 class _Hyper(NamedTuple):
@@ -117,17 +120,30 @@ def _leaf_index(net: dict) -> dict[tuple[str, str], int]:
     return {(p[0].key, p[1].key): i for i, (p, _) in enumerate(paths)}
 
 
-def _grid_tile(shape, pad, part=None):
-    """``(indexer, mask)`` of a masked load of a whole leaf of natural ``shape`` (1-D or 2-D) as a
-    tile of the power-of-two shape ``pad``. With ``part = j`` the leaf is viewed as
-    ``(..., 2, n)`` (the head's mean and log-std halves) and the tile is half ``j``. Slices start
-    at 0 and run past the leaf's end, masked, the usual Pallas-on-Triton way to pad."""
+def _first_row(start: int, size: int, dim: int) -> int:
+    """Where a ``size``-row window that covers rows ``start:`` of ``dim`` begins. A window that
+    would run past the end is moved back to end at ``dim`` (Pallas rejects out-of-bounds slices
+    that do not start at 0); rows before ``start`` are then masked."""
+    if start == 0 or start + size <= dim:
+        return start
+    return dim - size
+
+
+def _grid_tile(shape, pad, part=None, start=0):
+    """``(indexer, mask)`` of a masked load of a leaf of natural ``shape`` (1-D or 2-D) as a
+    tile of the power-of-two shape ``pad`` covering the rows (entries) from ``start`` on: a row
+    chunk of a matrix, a window of a vector (see :func:`_first_row`). With ``part = j`` the leaf
+    is viewed as ``(..., 2, n)`` (the head's mean and log-std halves) and the tile is half
+    ``j``. Tiles starting at 0 run past the leaf's end, masked, the usual Pallas-on-Triton way to
+    pad."""
+    first = _first_row(start, pad[0], shape[0])
+    r = first + jnp.arange(pad[0])
+    rows = (r >= start) & (r < shape[0])
     if len(shape) == 1:
-        idx, mask = (pl.ds(0, pad[0]),), jnp.arange(pad[0]) < shape[-1]
+        idx, mask = (pl.ds(first, pad[0]),), rows
     else:
-        r = jnp.arange(pad[0])[:, None]
         c = jnp.arange(pad[1])[None, :]
-        idx, mask = (pl.ds(0, pad[0]), pl.ds(0, pad[1])), (r < shape[0]) & (c < shape[1])
+        idx, mask = (pl.ds(first, pad[0]), pl.ds(0, pad[1])), rows[:, None] & (c < shape[1])
     if part is not None:
         idx = (*idx[:-1], jnp.int32(part), idx[-1])
     return idx, mask
@@ -162,9 +178,13 @@ def _put(vec, i, value):
 
 
 def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[str, Any],
-                    learning_rate: float, batch_size: int) -> Callable:
+                    learning_rate: float, batch_size: int, *,
+                    interpret: bool | None = None) -> Callable:
     """``(net, opt_state, obs, actions) -> (net, opt_state, loss)``: one optimizer step of one
     model on a batch of *normalised* observations ``(B, ds)`` and actions ``(B, da)``.
+
+    ``interpret=None`` runs the Triton kernel on a GPU and Pallas' interpreter elsewhere; ``False``
+    forces the kernel, e.g. to lower it for a GPU on a machine without one.
 
     ``opt_state`` is the state of ``atmom.train``'s optimizer for the same name and kwargs (optax's
     ``adam`` or ``atmom.t_adam`` / ``atmom.at_adam``, chained with the learning rate). Raises
@@ -201,13 +221,15 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
     order += [_dense(n_hidden, "kernel"), _dense(n_hidden, "bias")]
     n_state = 4 if adaptive else (2 if t_family else 0)
 
-    def kernel(*refs):
+    scratch_width = max(pads[1:])
+
+    def kernel(*refs, barrier):
         x_ref, a_ref, bc_ref = refs[:3]
         stat_in = refs[3:3 + n_state]
         leaf_in = refs[3 + n_state:3 + n_state + 3 * len(order)]
         outs = refs[3 + n_state + 3 * len(order):]
         loss_ref, stat_out = outs[0], outs[1:1 + n_state]
-        leaf_out = outs[1 + n_state:]
+        leaf_out, acts_ref = outs[1 + n_state:-1], outs[-1]
         p_in = {k: leaf_in[3 * i] for i, k in enumerate(order)}
         m_in = {k: leaf_in[3 * i + 1] for i, k in enumerate(order)}
         v_in = {k: leaf_in[3 * i + 2] for i, k in enumerate(order)}
@@ -221,11 +243,14 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         stats = [_load(r, stat_tile) for r in stat_in]
 
         def update(key, pieces, stats):
-            """Optimizer step of one leaf from its gradient tiles ``[(tile, g), ...]``."""
+            """Optimizer step of one leaf from its gradient tiles ``[(tile, grad), ...]``, each
+            ``grad()`` computing its tile: t-momentum's ``D`` needs the whole leaf before any
+            tile can move, and recomputing a tile is cheaper than keeping them all live."""
             li = where[key]
             if t_family:
                 dist = 0.0
-                for tile, g in pieces:
+                for tile, grad in pieces:
+                    g = grad()
                     diff = g - _load(m_in[key], tile)
                     dist = dist + jnp.sum(diff * diff / (_load(v_in[key], tile) + hp.eps))
                 dist = jnp.minimum(dist, _F32_MAX)
@@ -262,7 +287,8 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
                 beta, one_minus = hp.b1, 1.0 - hp.b1
             # m and v are read again rather than kept from the sums above: fewer live tiles, and
             # the second read comes from the cache.
-            for tile, g in pieces:
+            for tile, grad in pieces:
+                g = grad()
                 m = one_minus * g + beta * _load(m_in[key], tile)
                 v = jnp.minimum((1.0 - hp.b2) * (g * g) + hp.b2 * _load(v_in[key], tile), _F32_MAX)
                 step = (m / bc1) / (jnp.sqrt(v / bc2) + hp.eps)
@@ -278,11 +304,37 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
             return (_grid_tile(shape, (pads[layer], pads[layer + 1])),
                     _grid_tile((dims[layer + 1],), (pads[layer + 1],)), key)
 
-        # Forward: keep each layer's normalised pre-activation for the backward pass (its input
-        # is recomputed from the layer below, so fewer tiles stay live).
+        def const(g):
+            return lambda: g
+
+        def scratch_tile(layer):
+            return jnp.int32(layer), pl.ds(0, bp), pl.ds(0, pads[layer + 1])
+
+        def layer_input(layer, start, width):
+            """Columns ``start:`` of layer ``layer``'s input in a window of ``width`` (as the
+            rows of its weight's tile from :func:`_grid_tile`, masked alike): the observations,
+            or the ReLU of the LayerNorm below (parameters not yet updated) from the stored
+            normalised activations."""
+            first = _first_row(start, width, dims[layer])
+            if layer == 0:
+                r = jnp.arange(bp)[:, None]
+                c = first + jnp.arange(width)[None, :]
+                return _load(x_ref, ((pl.ds(0, bp), pl.ds(first, width)),
+                                     (r < batch_size) & (c >= start) & (c < ds)))
+            # Masked entries of the LayerNorm's scale and shift zero the columns outside.
+            window = _grid_tile((dims[layer],), (width,), start=start)
+            scale = _load(p_in[_norm(layer - 1, "scale")], window)
+            shift = _load(p_in[_norm(layer - 1, "bias")], window)
+            xhat = plgpu.load(acts_ref.at[jnp.int32(layer - 1), pl.ds(0, bp),
+                                          pl.ds(first, width)])
+            return jnp.maximum(xhat * scale[None, :] + shift[None, :], 0.0)
+
+        # Forward. Each layer's normalised pre-activation goes to the scratch output for the
+        # backward pass rather than staying in registers: five 32x128 tiles held across the
+        # whole step make ptxas spill (benchmarks/fused_step_registers.py).
         x_tile = _grid_tile((batch_size, ds), (bp, pads[0]))
         x = _load(x_ref, x_tile)
-        xhats, rstds = [], []
+        rstds = []
         for layer in range(n_hidden):
             w_tile, b_tile, key = dense_tiles(layer)
             width = float(dims[layer + 1])
@@ -296,7 +348,7 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
             var = jnp.maximum(jnp.sum(h * h, axis=1, keepdims=True) / width - mean * mean, 0.0)
             rstd = jax.lax.rsqrt(var + _LN_EPS)
             xhat = jnp.where(cols, (h - mean) * rstd, 0.0)
-            xhats.append(xhat)
+            plgpu.store(acts_ref.at[scratch_tile(layer)], xhat)
             rstds.append(rstd)
             x = jnp.maximum(xhat * scale[None, :] + shift[None, :], 0.0)
 
@@ -324,13 +376,20 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         d_raw = jnp.where(valid, (1.0 - z * z) / batch_size * (0.5 * span) * (1.0 - t * t), 0.0)
         dx = (plgpu.dot(d_mean, w_mean, trans_b=True)
               + plgpu.dot(d_raw, w_ls, trans_b=True))
-        stats = update(head_k, [(km_tile, plgpu.dot(x, d_mean, trans_a=True)),
-                                (ks_tile, plgpu.dot(x, d_raw, trans_a=True))], stats)
-        stats = update(head_b, [(bm_tile, jnp.sum(d_mean, axis=0)),
-                                (bs_tile, jnp.sum(d_raw, axis=0))], stats)
+        head_grads = [plgpu.dot(x, d_mean, trans_a=True), plgpu.dot(x, d_raw, trans_a=True)]
+        stats = update(head_k, [(km_tile, const(head_grads[0])),
+                                (ks_tile, const(head_grads[1]))], stats)
+        stats = update(head_b, [(bm_tile, const(jnp.sum(d_mean, axis=0))),
+                                (bs_tile, const(jnp.sum(d_raw, axis=0)))], stats)
+        if barrier:
+            # The scratch tiles were stored in the forward pass's layout and are read below in
+            # others: every thread's stores must be visible first.
+            plgpu.debug_barrier()
 
         # Backward, layer by layer; each leaf is updated as soon as its gradient is known (its
-        # old value has been used by then), so no gradient outlives its layer.
+        # old value has been used by then), so no gradient outlives its layer. A weight's
+        # gradient is built and applied in chunks of _ROW_CHUNK input rows, from its input's
+        # columns, so no whole 128x128 gradient, m, v and p tile is live at once.
         for layer in reversed(range(n_hidden)):
             w_tile, b_tile, key = dense_tiles(layer)
             width = float(dims[layer + 1])
@@ -339,7 +398,8 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
             shift_key = _norm(layer, "bias")
             scale = _load(p_in[scale_key], b_tile)
             shift = _load(p_in[shift_key], b_tile)
-            xhat, rstd = xhats[layer], rstds[layer]
+            xhat = plgpu.load(acts_ref.at[scratch_tile(layer)])
+            rstd = rstds[layer]
             y = xhat * scale[None, :] + shift[None, :]
             dy = jnp.where(y > 0.0, dx, 0.0)
             d_xhat = dy * scale[None, :]
@@ -348,19 +408,17 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
             d_h = jnp.where(cols, d_h, 0.0)
             if layer > 0:
                 dx = plgpu.dot(d_h, _load(p_in[key], w_tile), trans_b=True)
-            stats = update(scale_key, [(b_tile, jnp.sum(dy * xhat, axis=0))], stats)
-            stats = update(shift_key, [(b_tile, jnp.sum(dy, axis=0))], stats)
-            if layer > 0:
-                # The layer's input, from the LayerNorm below (not updated yet).
-                below = _grid_tile((dims[layer],), (pads[layer],))
-                scale_below = _load(p_in[_norm(layer - 1, "scale")], below)
-                shift_below = _load(p_in[_norm(layer - 1, "bias")], below)
-                x = jnp.maximum(xhats[layer - 1] * scale_below[None, :] + shift_below[None, :],
-                                0.0)
-            else:
-                x = _load(x_ref, x_tile)
-            stats = update(key, [(w_tile, plgpu.dot(x, d_h, trans_a=True))], stats)
-            stats = update(_dense(layer, "bias"), [(b_tile, jnp.sum(d_h, axis=0))], stats)
+            stats = update(scale_key, [(b_tile, const(jnp.sum(dy * xhat, axis=0)))], stats)
+            stats = update(shift_key, [(b_tile, const(jnp.sum(dy, axis=0)))], stats)
+            rows = min(_ROW_CHUNK, pads[layer])
+            chunks = []
+            for start in range(0, dims[layer], rows):
+                tile = _grid_tile((dims[layer], dims[layer + 1]), (rows, pads[layer + 1]),
+                                  start=start)
+                chunks.append((tile, lambda layer=layer, start=start, rows=rows, d_h=d_h:
+                               plgpu.dot(layer_input(layer, start, rows), d_h, trans_a=True)))
+            stats = update(key, chunks, stats)
+            stats = update(_dense(layer, "bias"), [(b_tile, const(jnp.sum(d_h, axis=0)))], stats)
 
         for ref, vec in zip(stat_out, stats, strict=True):
             _store(ref, stat_tile, vec)
@@ -390,14 +448,16 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         args = [obs.astype(jnp.float32), actions.astype(jnp.float32), bc, *stat_args, *leaf_args]
         out_shape = [jax.ShapeDtypeStruct((1,), jnp.float32)]
         out_shape += [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in stat_args + leaf_args]
+        # Scratch for the normalised activations (Pallas on Triton has no scratch buffers).
+        out_shape.append(jax.ShapeDtypeStruct((n_hidden, bp, scratch_width), jnp.float32))
         # Parameters, moments and statistics are updated in place.
         aliases = {3 + i: 1 + i for i in range(len(stat_args) + len(leaf_args))}
-        on_gpu = jax.default_backend() == "gpu"
-        loss, *new = pl.pallas_call(
-            kernel,
+        interpreted = jax.default_backend() != "gpu" if interpret is None else interpret
+        loss, *new, _ = pl.pallas_call(
+            functools.partial(kernel, barrier=not interpreted),
             out_shape=out_shape,
             input_output_aliases=aliases,
-            interpret=not on_gpu,
+            interpret=interpreted,
             compiler_params=plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=1),
             name="bc_fused_step",
         )(*args)
