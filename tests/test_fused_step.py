@@ -53,8 +53,29 @@ CASES = [
 ]
 
 
+def _err_to(exact, state):
+    """Largest difference of ``state``'s float leaves from the float64 ``exact`` one, relative to
+    the leaf's largest entry."""
+    errs = []
+    for x, y in zip(jax.tree.leaves(exact), jax.tree.leaves(state), strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape
+        if y.dtype.kind == "f":
+            errs.append(float(np.max(np.abs(x - y)) / (np.max(np.abs(x)) + 1e-30)))
+    return max(errs)
+
+
+def _to64(tree):
+    return jax.tree.map(lambda a: a.astype(jnp.float64) if a.dtype.kind == "f" else a, tree)
+
+
 @pytest.mark.parametrize("name,kwargs,obs_dim,action_dim,hidden,batch", CASES)
 def test_fused_step_is_the_xla_step(name, kwargs, obs_dim, action_dim, hidden, batch):
+    # Both steps are float32 and differ in the order of their sums. An early t-momentum step
+    # amplifies rounding (the Mahalanobis D divides by v + eps with v still tiny: the float32
+    # XLA step is 1.4e-3 off a float64 run at step 1 of the t_adam case), so the fused step is
+    # held to the XLA step's own float32 accuracy against a float64 run, within a factor 4 or
+    # 1e-4 of each leaf's scale; a wrong gradient or update is off by far more.
     policy = Policy(obs_dim, action_dim, hidden)
     cfg = TrainConfig(optimizer=name, optimizer_kwargs=kwargs, learning_rate=3e-3)
     tx = cfg.make_optimizer()
@@ -62,17 +83,23 @@ def test_fused_step_is_the_xla_step(name, kwargs, obs_dim, action_dim, hidden, b
     ref_state = fused_state = (net, tx.init(net))
     ref = _xla_step(policy, tx)
     fused = jax.jit(make_fused_step(policy, name, kwargs, cfg.learning_rate, batch))
+    with jax.enable_x64(True):
+        exact_state = _to64(ref_state)
     for t in range(6):
         key = jax.random.PRNGKey(100 + t)
         obs = jax.random.normal(key, (batch, obs_dim))
         actions = jnp.tanh(jax.random.normal(jax.random.fold_in(key, 1), (batch, action_dim)))
         if t == 3:
             actions = 30.0 * actions  # an outlier batch: t-momentum must down-weight it
+        with jax.enable_x64(True):
+            *exact_state, _ = ref(*exact_state, *_to64((obs, actions)))
         *ref_state, ref_loss = ref(*ref_state, obs, actions)
         *fused_state, fused_loss = fused(*fused_state, obs, actions)
         np.testing.assert_allclose(fused_loss, ref_loss, rtol=1e-5)
-        assert _rel_err(ref_state, fused_state) < 1e-3, t
+        xla_err, fused_err = _err_to(exact_state, ref_state), _err_to(exact_state, fused_state)
+        assert fused_err <= max(4.0 * xla_err, 1e-4), (t, fused_err, xla_err)
     assert jax.tree.structure(fused_state) == jax.tree.structure(ref_state)
+    _rel_err(ref_state, fused_state)  # same shapes and dtypes, leaf by leaf
 
 
 def test_fused_step_vmaps_over_models():
