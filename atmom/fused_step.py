@@ -5,10 +5,11 @@ the forward pass of the policy (:mod:`atmom.policy`), its Gaussian NLL, the back
 Adam, t-Adam or At-Adam update of every leaf, in one kernel that keeps the gradients on chip and
 passes the LayerNorms' normalised activations through a small per-model scratch output (held in
 registers they made ptxas spill). Under ``jax.vmap`` over seeds the kernel gains a grid axis, one
-program per model. The XLA step writes each gradient to memory and reads it back twice (for the Mahalanobis
-sums :math:`D` and for the update) and moves the activations of every LayerNorm and ReLU between
-kernels; the fused step reads each parameter, first and second moment once and writes them once,
-so on a GPU it should move about half the bytes per step (``docs/benchmarks.md``).
+program per model. The XLA step writes each gradient to memory and reads it back twice (for the
+Mahalanobis sums :math:`D` and for the update) and moves the activations of every LayerNorm and
+ReLU between kernels; the fused step reads each parameter, first and second moment once and
+writes them once, so on a GPU it should move about half the bytes per step
+(``docs/benchmarks.md``).
 
 It computes the same mathematics as ``atmom.train``'s XLA step with the same optimizer, reading
 and writing the same ``net`` and optax state, so checkpoints, ``atmom.dof_factors`` and every
