@@ -117,6 +117,21 @@ def test_fused_step_vmaps_over_models():
         assert _rel_err(looped, jax.tree.map(lambda x, i=i: x[i], batched)) == 0.0
 
 
+def test_fused_step_lowers_for_cuda_as_one_triton_kernel():
+    # The interpreter runs the kernel's jaxpr, not Pallas' Triton lowering rules: lowering for
+    # CUDA (no GPU needed) catches an op the Triton backend cannot lower.
+    policy = Policy(12, 4, (100, 100))
+    tx = TrainConfig(optimizer="at_adam").make_optimizer()
+    nets = jax.vmap(policy.init_net)(jax.random.split(jax.random.PRNGKey(0), 2))
+    states = jax.vmap(tx.init)(nets)
+    obs, actions = jnp.zeros((2, 32, 12)), jnp.zeros((2, 32, 4))
+    step = make_fused_step(policy, "at_adam", {}, 1e-3, 32, interpret=False)
+    lowered = jax.jit(jax.vmap(step)).trace(nets, states, obs, actions).lower(
+        lowering_platforms=("cuda",))
+    text = lowered.as_text()
+    assert text.count("__gpu$xla.gpu.triton") + text.count("triton_kernel_call") == 1
+
+
 def test_make_train_fused_matches_xla(data):
     cfg = paper_config("at_adam_0.9", num_steps=100, eval_every=50, log_dof_every=25,
                        chunk_size=100, hidden_sizes=(16, 16), obs_noise=0.03)
