@@ -73,7 +73,8 @@ _F32_TINY = float(np.finfo(np.float32).tiny)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # Rows of a weight's gradient built and applied at a time in the backward pass.
 _ROW_CHUNK = 32
-# Warps per program: one program is one model's whole step, with several 32x128 tiles live.
+# Warps per program (one model's whole step): 8 spill least, 4 spill 10x more and 16 are capped at
+# 128 registers (benchmarks/fused_step_registers.py, docs/benchmarks.md).
 NUM_WARPS = 8
 
 
