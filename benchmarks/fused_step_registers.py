@@ -33,6 +33,7 @@ import tempfile
 import jax
 import jax.numpy as jnp
 
+from atmom.fused_step import make_fused_step
 from atmom.train import paper_config
 from experiments.common import atomic_write_bytes, positive_int
 
@@ -49,8 +50,6 @@ def kernel_ir(name: str, obs_dim: int, action_dim: int) -> str:
     """The fused step's Triton IR (MLIR text) for one model of the paper's network."""
     # Private hook: Pallas does not expose the Triton module it builds, only its bytecode.
     from jax._src.pallas.triton import pallas_call_registration as registration
-
-    from atmom.fused_step import make_fused_step
 
     cfg = paper_config(name)
     policy = cfg.policy(obs_dim, action_dim)

@@ -31,12 +31,14 @@ def _xla_step(policy, tx):
 
 
 def _rel_err(a, b):
-    """Largest difference per leaf, relative to the leaf's largest entry."""
+    """Largest difference per leaf, relative to the leaf's largest entry (in NumPy, so float64
+    leaves keep their precision outside ``jax.enable_x64``)."""
     errs = []
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        x, y = np.asarray(x), np.asarray(y)
         assert x.shape == y.shape and x.dtype == y.dtype
-        if jnp.issubdtype(x.dtype, jnp.floating):
-            errs.append(float(jnp.max(jnp.abs(x - y)) / (jnp.max(jnp.abs(x)) + 1e-30)))
+        if x.dtype.kind == "f":
+            errs.append(float(np.max(np.abs(x - y)) / (np.max(np.abs(x)) + 1e-30)))
         else:
             np.testing.assert_array_equal(x, y)
     return max(errs)
@@ -53,20 +55,9 @@ CASES = [
 ]
 
 
-def _err_to(exact, state):
-    """Largest difference of ``state``'s float leaves from the float64 ``exact`` one, relative to
-    the leaf's largest entry."""
-    errs = []
-    for x, y in zip(jax.tree.leaves(exact), jax.tree.leaves(state), strict=True):
-        x, y = np.asarray(x), np.asarray(y)
-        assert x.shape == y.shape
-        if y.dtype.kind == "f":
-            errs.append(float(np.max(np.abs(x - y)) / (np.max(np.abs(x)) + 1e-30)))
-    return max(errs)
-
-
 def _to64(tree):
-    return jax.tree.map(lambda a: a.astype(jnp.float64) if a.dtype.kind == "f" else a, tree)
+    # NumPy, so the cast also holds outside jax.enable_x64.
+    return jax.tree.map(lambda a: np.asarray(a, np.float64) if a.dtype.kind == "f" else a, tree)
 
 
 @pytest.mark.parametrize("name,kwargs,obs_dim,action_dim,hidden,batch", CASES)
@@ -96,10 +87,11 @@ def test_fused_step_is_the_xla_step(name, kwargs, obs_dim, action_dim, hidden, b
         *ref_state, ref_loss = ref(*ref_state, obs, actions)
         *fused_state, fused_loss = fused(*fused_state, obs, actions)
         np.testing.assert_allclose(fused_loss, ref_loss, rtol=1e-5)
-        xla_err, fused_err = _err_to(exact_state, ref_state), _err_to(exact_state, fused_state)
+        xla_err = _rel_err(exact_state, _to64(ref_state))
+        fused_err = _rel_err(exact_state, _to64(fused_state))
         assert fused_err <= max(4.0 * xla_err, 1e-4), (t, fused_err, xla_err)
-    assert jax.tree.structure(fused_state) == jax.tree.structure(ref_state)
-    _rel_err(ref_state, fused_state)  # same shapes and dtypes, leaf by leaf
+    # Same tree, shapes and dtypes as the XLA step's state.
+    assert jax.eval_shape(lambda s: s, fused_state) == jax.eval_shape(lambda s: s, ref_state)
 
 
 def test_fused_step_vmaps_over_models():
