@@ -88,6 +88,26 @@ class _Hyper(NamedTuple):
     weight_rule: str
 
 
+class _Chunks(NamedTuple):
+    """``count`` tiles of one leaf, the ``c``-th given by ``piece(c) -> (tile, grad)`` for a
+    traced ``c``: walked by a loop in the kernel rather than unrolled."""
+    count: int
+    piece: Callable
+
+
+def _fold(pieces, body, carry):
+    """``body(carry, tile, grad) -> carry`` over a leaf's gradient tiles: unrolled for a list of
+    ``(tile, grad_fn)``, a ``fori_loop`` for :class:`_Chunks`. Triton's coalescing pass grows
+    much faster than linearly with the number of loads and stores in a straight-line kernel
+    (it walks the dependence slice of each one), so the weights' row chunks stay a loop."""
+    if isinstance(pieces, _Chunks):
+        return jax.lax.fori_loop(0, pieces.count,
+                                 lambda c, acc: body(acc, *pieces.piece(c)), carry)
+    for tile, grad in pieces:
+        carry = body(carry, tile, grad())
+    return carry
+
+
 def _pow2(n: int) -> int:
     return max(_MIN_TILE, 1 << (int(n) - 1).bit_length())
 
@@ -123,10 +143,13 @@ def _leaf_index(net: dict) -> dict[tuple[str, str], int]:
     return {(p[0].key, p[1].key): i for i, (p, _) in enumerate(paths)}
 
 
-def _first_row(start: int, size: int, dim: int) -> int:
+def _first_row(start, size: int, dim: int):
     """Where a ``size``-row window that covers rows ``start:`` of ``dim`` begins. A window that
     would run past the end is moved back to end at ``dim`` (Pallas rejects out-of-bounds slices
-    that do not start at 0); rows before ``start`` are then masked."""
+    that do not start at 0, and its interpreter clamps dynamic ones); rows before ``start`` are
+    then masked. ``start`` is a Python int or, inside a chunk loop, a traced one."""
+    if not isinstance(start, int):
+        return jnp.minimum(start, max(dim - size, 0))
     if start == 0 or start + size <= dim:
         return start
     return dim - size
@@ -246,16 +269,16 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         stats = [_load(r, stat_tile) for r in stat_in]
 
         def update(key, pieces, stats):
-            """Optimizer step of one leaf from its gradient tiles ``[(tile, grad), ...]``, each
-            ``grad()`` computing its tile: t-momentum's ``D`` needs the whole leaf before any
-            tile can move, and recomputing a tile is cheaper than keeping them all live."""
+            """Optimizer step of one leaf from its gradient tiles (``[(tile, grad_fn), ...]`` or
+            :class:`_Chunks`): t-momentum's ``D`` needs the whole leaf before any tile can move,
+            and recomputing a tile is cheaper than keeping them all live."""
             li = where[key]
             if t_family:
-                dist = 0.0
-                for tile, grad in pieces:
-                    g = grad()
+                def add_dist(dist, tile, g):
                     diff = g - _load(m_in[key], tile)
-                    dist = dist + jnp.sum(diff * diff / (_load(v_in[key], tile) + hp.eps))
+                    return dist + jnp.sum(diff * diff / (_load(v_in[key], tile) + hp.eps))
+
+                dist = _fold(pieces, add_dist, jnp.float32(0.0))
                 dist = jnp.minimum(dist, _F32_MAX)
                 weight_sum = _pick(stats[0], li)
                 if adaptive:
@@ -290,8 +313,7 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
                 beta, one_minus = hp.b1, 1.0 - hp.b1
             # m and v are read again rather than kept from the sums above: fewer live tiles, and
             # the second read comes from the cache.
-            for tile, grad in pieces:
-                g = grad()
+            def apply(carry, tile, g):
                 m = one_minus * g + beta * _load(m_in[key], tile)
                 v = jnp.minimum((1.0 - hp.b2) * (g * g) + hp.b2 * _load(v_in[key], tile), _F32_MAX)
                 step = (m / bc1) / (jnp.sqrt(v / bc2) + hp.eps)
@@ -299,6 +321,9 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
                 _store(p_out[key], tile, p - hp.lr * step)
                 _store(m_out[key], tile, m)
                 _store(v_out[key], tile, v)
+                return carry
+
+            _fold(pieces, apply, jnp.int32(0))
             return stats
 
         def dense_tiles(layer):
@@ -414,12 +439,14 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
             stats = update(scale_key, [(b_tile, const(jnp.sum(dy * xhat, axis=0)))], stats)
             stats = update(shift_key, [(b_tile, const(jnp.sum(dy, axis=0)))], stats)
             rows = min(_ROW_CHUNK, pads[layer])
-            chunks = []
-            for start in range(0, dims[layer], rows):
+
+            def chunk(c, layer=layer, rows=rows, d_h=d_h):
+                start = c * rows
                 tile = _grid_tile((dims[layer], dims[layer + 1]), (rows, pads[layer + 1]),
                                   start=start)
-                chunks.append((tile, lambda layer=layer, start=start, rows=rows, d_h=d_h:
-                               plgpu.dot(layer_input(layer, start, rows), d_h, trans_a=True)))
+                return tile, plgpu.dot(layer_input(layer, start, rows), d_h, trans_a=True)
+
+            chunks = _Chunks(-(-dims[layer] // rows), chunk)
             stats = update(key, chunks, stats)
             stats = update(_dense(layer, "bias"), [(b_tile, const(jnp.sum(d_h, axis=0)))], stats)
 
