@@ -1,15 +1,20 @@
-r"""One BC training step of the Gaussian MLP policy as a single Pallas kernel.
+r"""One BC training step of the Gaussian MLP policy as a few Pallas kernels.
 
 :func:`make_fused_step` builds what ``atmom.train`` calls once per optimizer step of one model:
 the forward pass of the policy (:mod:`atmom.policy`), its Gaussian NLL, the backward pass and the
-Adam, t-Adam or At-Adam update of every leaf, in one kernel that keeps the gradients on chip and
-passes the LayerNorms' normalised activations through a small per-model scratch output (held in
-registers they made ptxas spill). Under ``jax.vmap`` over seeds the kernel gains a grid axis, one
-program per model. The XLA step writes each gradient to memory and reads it back twice (for the
-Mahalanobis sums :math:`D` and for the update) and moves the activations of every LayerNorm and
-ReLU between kernels; the fused step reads each parameter, first and second moment once and
-writes them once, so on a GPU it should move about half the bytes per step
-(``docs/benchmarks.md``).
+Adam, t-Adam or At-Adam update of every leaf. One kernel runs the forward pass, the NLL and the
+head's gradient and update; then one kernel per hidden layer, from the last down, runs that
+layer's backward pass and updates its four leaves. Between them only small per-model arrays go
+through memory: each LayerNorm's normalised activations and inverse std, and the gradient at a
+layer's output. Every gradient stays on chip. Under ``jax.vmap`` over seeds each kernel gains a
+grid axis, one program per model. The XLA step writes each gradient to memory and reads it back
+twice (for the Mahalanobis sums :math:`D` and for the update) and moves the activations of
+every LayerNorm and ReLU between kernels; the fused step reads each parameter, first and second
+moment once and writes them once, so on a GPU it should move about half the bytes per step
+(``docs/benchmarks.md``). One kernel per layer rather than one for the whole step: Triton's
+coalescing pass grows much faster than linearly with a kernel's loads and stores: the whole step
+as one kernel took 14 minutes to compile (Triton 3.9, one core of a 2-core CPU), the per-layer
+kernels take about 30 s in all, and they fit in registers without spilling.
 
 It computes the same mathematics as ``atmom.train``'s XLA step with the same optimizer, reading
 and writing the same ``net`` and optax state, so checkpoints, ``atmom.dof_factors`` and every
@@ -32,7 +37,7 @@ Per leaf the update is the one of :mod:`atmom.tmomentum` and ``optax.scale_by_ad
 
 with Adam's :math:`w/(W+w) = 1-\beta_1`. Triton needs power-of-two tiles, so every dimension is
 padded on chip (100 units to 128) with masked loads and stores; the arrays in memory keep their
-natural shapes. Off a GPU the kernel runs in Pallas' interpreter: correct but slow, for tests.
+natural shapes. Off a GPU the kernels run in Pallas' interpreter: correct but slow, for tests.
 
 References: the update equations are those of Ilboudo, Kobayashi, Sugimoto (IROS 2021,
 Algorithm 1) and Kingma & Ba (2015); LayerNorm as in flax (``epsilon = 1e-6``, variance as
@@ -73,9 +78,12 @@ _F32_TINY = float(np.finfo(np.float32).tiny)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # Rows of a weight's gradient built and applied at a time in the backward pass.
 _ROW_CHUNK = 32
-# Warps per program (one model's whole step): 8 spill least, 4 spill 10x more and 16 are capped at
-# 128 registers (benchmarks/fused_step_registers.py, docs/benchmarks.md).
-NUM_WARPS = 8
+# Warps per program of the forward kernel and of the per-layer backward kernels: the most that
+# ptxas fits in registers without spilling for sm_90 (8: 248 registers; 16 would cap it at 128
+# and spill; the layers need 124 at 16 warps, 173 at 8), measured with
+# benchmarks/fused_step_registers.py (docs/benchmarks.md).
+FORWARD_WARPS = 8
+LAYER_WARPS = 16
 
 
 class _Hyper(NamedTuple):
@@ -247,39 +255,56 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
     order += [_dense(n_hidden, "kernel"), _dense(n_hidden, "bias")]
     n_state = 4 if adaptive else (2 if t_family else 0)
 
-    scratch_width = max(pads[1:])
+    head_k, head_b = _dense(n_hidden, "kernel"), _dense(n_hidden, "bias")
+    head = (head_k, head_b)
+    acts_width = max(pads[1:])
 
-    def kernel(*refs, barrier):
-        x_ref, a_ref, bc_ref = refs[:3]
-        stat_in = refs[3:3 + n_state]
-        leaf_in = refs[3 + n_state:3 + n_state + 3 * len(order)]
-        outs = refs[3 + n_state + 3 * len(order):]
-        loss_ref, stat_out = outs[0], outs[1:1 + n_state]
-        leaf_out, acts_ref = outs[1 + n_state:-1], outs[-1]
-        p_in = {k: leaf_in[3 * i] for i, k in enumerate(order)}
-        m_in = {k: leaf_in[3 * i + 1] for i, k in enumerate(order)}
-        v_in = {k: leaf_in[3 * i + 2] for i, k in enumerate(order)}
-        p_out = {k: leaf_out[3 * i] for i, k in enumerate(order)}
-        m_out = {k: leaf_out[3 * i + 1] for i, k in enumerate(order)}
-        v_out = {k: leaf_out[3 * i + 2] for i, k in enumerate(order)}
+    def layer_keys(layer):
+        return (_dense(layer, "kernel"), _dense(layer, "bias"),
+                _norm(layer, "scale"), _norm(layer, "bias"))
 
-        bc_vec = plgpu.load(bc_ref.at[pl.ds(0, 2)])
-        bc1, bc2 = _pick(bc_vec, 0), _pick(bc_vec, 1)
-        stat_tile = _grid_tile((n_leaves,), (n_stats,))
-        stats = [_load(r, stat_tile) for r in stat_in]
+    def dense_tiles(layer):
+        shape = (dims[layer], dims[layer + 1])
+        return (_grid_tile(shape, (pads[layer], pads[layer + 1])),
+                _grid_tile((dims[layer + 1],), (pads[layer + 1],)))
 
-        def update(key, pieces, stats):
-            """Optimizer step of one leaf from its gradient tiles (``[(tile, grad_fn), ...]`` or
-            :class:`_Chunks`): t-momentum's ``D`` needs the whole leaf before any tile can move,
-            and recomputing a tile is cheaper than keeping them all live."""
+    def const(g):
+        return lambda: g
+
+    def begin(ins):
+        """The bias corrections and the per-leaf statistics, as every kernel starts."""
+        bc_vec = plgpu.load(ins["bc"].at[pl.ds(0, 2)])
+        stats = [_load(ins[f"stat{i}"], stat_tile()) for i in range(n_state)]
+        return _pick(bc_vec, 0), _pick(bc_vec, 1), stats
+
+    def stat_tile():
+        return _grid_tile((n_leaves,), (n_stats,))
+
+    def finish(outs, stats):
+        for i, vec in enumerate(stats):
+            _store(outs[f"stat{i}"], stat_tile(), vec)
+
+    def updater(ins, outs, bc1, bc2):
+        def update(key, pieces, stats, p=None):
+            """Optimizer step of one leaf from its gradient tiles (``[(tile, grad_fn), ...]``
+            or :class:`_Chunks`): t-momentum's ``D`` needs the whole leaf before any tile can
+            move, and recomputing a tile is cheaper than keeping them all live. A leaf of one
+            tile keeps its gradient and moments from the first pass, and its parameter ``p``
+            when the caller has it loaded."""
             li = where[key]
+            m_ref, v_ref, p_ref = ins[("m", key)], ins[("v", key)], ins[("p", key)]
+            single = isinstance(pieces, list) and len(pieces) == 1
+            if single:
+                tile, grad = pieces[0]
+                g, m_old, v_old = grad(), _load(m_ref, tile), _load(v_ref, tile)
+                pieces = [(tile, const(g))]
             if t_family:
                 def add_dist(dist, tile, g):
-                    diff = g - _load(m_in[key], tile)
-                    return dist + jnp.sum(diff * diff / (_load(v_in[key], tile) + hp.eps))
+                    m, v = (m_old, v_old) if single else (_load(m_ref, tile), _load(v_ref, tile))
+                    diff = g - m
+                    return dist + jnp.sum(diff * diff / (v + hp.eps))
 
-                dist = _fold(pieces, add_dist, jnp.float32(0.0))
-                dist = jnp.minimum(dist, _F32_MAX)
+                dist = jnp.minimum(_fold(pieces, add_dist, jnp.float32(0.0)), _F32_MAX)
                 weight_sum = _pick(stats[0], li)
                 if adaptive:
                     z_mean, z_var = _pick(stats[1], li), _pick(stats[2], li)
@@ -311,87 +336,65 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
                              _put(stats[3], li, k)]
             else:
                 beta, one_minus = hp.b1, 1.0 - hp.b1
-            # m and v are read again rather than kept from the sums above: fewer live tiles, and
-            # the second read comes from the cache.
+
+            # A chunk's m and v are read again rather than kept from the sums above: fewer
+            # live tiles, and the second read comes from the cache.
             def apply(carry, tile, g):
-                m = one_minus * g + beta * _load(m_in[key], tile)
-                v = jnp.minimum((1.0 - hp.b2) * (g * g) + hp.b2 * _load(v_in[key], tile), _F32_MAX)
+                if single:
+                    m_prev, v_prev, p_prev = m_old, v_old, p
+                else:
+                    m_prev, v_prev, p_prev = _load(m_ref, tile), _load(v_ref, tile), None
+                if p_prev is None:
+                    p_prev = _load(p_ref, tile)
+                m = one_minus * g + beta * m_prev
+                v = jnp.minimum((1.0 - hp.b2) * (g * g) + hp.b2 * v_prev, _F32_MAX)
                 step = (m / bc1) / (jnp.sqrt(v / bc2) + hp.eps)
-                p = _load(p_in[key], tile)
-                _store(p_out[key], tile, p - hp.lr * step)
-                _store(m_out[key], tile, m)
-                _store(v_out[key], tile, v)
+                _store(outs[("p", key)], tile, p_prev - hp.lr * step)
+                _store(outs[("m", key)], tile, m)
+                _store(outs[("v", key)], tile, v)
                 return carry
 
             _fold(pieces, apply, jnp.int32(0))
             return stats
 
-        def dense_tiles(layer):
-            key = _dense(layer, "kernel")
-            shape = (dims[layer], dims[layer + 1])
-            return (_grid_tile(shape, (pads[layer], pads[layer + 1])),
-                    _grid_tile((dims[layer + 1],), (pads[layer + 1],)), key)
+        return update
 
-        def const(g):
-            return lambda: g
-
-        def scratch_tile(layer):
-            return jnp.int32(layer), pl.ds(0, bp), pl.ds(0, pads[layer + 1])
-
-        def layer_input(layer, start, width):
-            """Columns ``start:`` of layer ``layer``'s input in a window of ``width`` (as the
-            rows of its weight's tile from :func:`_grid_tile`, masked alike): the observations,
-            or the ReLU of the LayerNorm below (parameters not yet updated) from the stored
-            normalised activations."""
-            first = _first_row(start, width, dims[layer])
-            if layer == 0:
-                r = jnp.arange(bp)[:, None]
-                c = first + jnp.arange(width)[None, :]
-                return _load(x_ref, ((pl.ds(0, bp), pl.ds(first, width)),
-                                     (r < batch_size) & (c >= start) & (c < ds)))
-            # Masked entries of the LayerNorm's scale and shift zero the columns outside.
-            window = _grid_tile((dims[layer],), (width,), start=start)
-            scale = _load(p_in[_norm(layer - 1, "scale")], window)
-            shift = _load(p_in[_norm(layer - 1, "bias")], window)
-            xhat = plgpu.load(acts_ref.at[jnp.int32(layer - 1), pl.ds(0, bp),
-                                          pl.ds(first, width)])
-            return jnp.maximum(xhat * scale[None, :] + shift[None, :], 0.0)
-
-        # Forward. Each layer's normalised pre-activation goes to the scratch output for the
-        # backward pass rather than staying in registers: five 32x128 tiles held across the
-        # whole step make ptxas spill (benchmarks/fused_step_registers.py).
-        x_tile = _grid_tile((batch_size, ds), (bp, pads[0]))
-        x = _load(x_ref, x_tile)
-        rstds = []
+    def forward_kernel(ins, outs):
+        """The forward pass, the NLL, the head's gradients and update, and the gradient that
+        reaches the last hidden layer. Each layer's normalised pre-activation and inverse std go
+        to memory for the backward kernels."""
+        bc1, bc2, stats = begin(ins)
+        update = updater(ins, outs, bc1, bc2)
+        x = _load(ins["x"], _grid_tile((batch_size, ds), (bp, pads[0])))
         for layer in range(n_hidden):
-            w_tile, b_tile, key = dense_tiles(layer)
+            w_tile, b_tile = dense_tiles(layer)
+            kernel_k, bias_k, scale_k, shift_k = layer_keys(layer)
             width = float(dims[layer + 1])
             cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
-            w = _load(p_in[key], w_tile)
-            b = _load(p_in[_dense(layer, "bias")], b_tile)
-            scale = _load(p_in[_norm(layer, "scale")], b_tile)
-            shift = _load(p_in[_norm(layer, "bias")], b_tile)
-            h = plgpu.dot(x, w) + b[None, :]
-            mean = jnp.sum(h, axis=1, keepdims=True) / width
-            var = jnp.maximum(jnp.sum(h * h, axis=1, keepdims=True) / width - mean * mean, 0.0)
+            h = plgpu.dot(x, _load(ins[("p", kernel_k)], w_tile))
+            h = h + _load(ins[("p", bias_k)], b_tile)[None, :]
+            mean = jnp.sum(h, axis=1) / width
+            var = jnp.maximum(jnp.sum(h * h, axis=1) / width - mean * mean, 0.0)
             rstd = jax.lax.rsqrt(var + _LN_EPS)
-            xhat = jnp.where(cols, (h - mean) * rstd, 0.0)
-            plgpu.store(acts_ref.at[scratch_tile(layer)], xhat)
-            rstds.append(rstd)
+            xhat = jnp.where(cols, (h - mean[:, None]) * rstd[:, None], 0.0)
+            plgpu.store(outs["acts"].at[jnp.int32(layer), pl.ds(0, bp), pl.ds(0, pads[layer + 1])],
+                        xhat)
+            plgpu.store(outs["rstd"].at[jnp.int32(layer), pl.ds(0, bp)], rstd)
+            scale = _load(ins[("p", scale_k)], b_tile)
+            shift = _load(ins[("p", shift_k)], b_tile)
             x = jnp.maximum(xhat * scale[None, :] + shift[None, :], 0.0)
 
         # Head: mean and bounded log-std from two column windows of the last Dense.
-        head_k, head_b = _dense(n_hidden, "kernel"), _dense(n_hidden, "bias")
-        last, hpad = dims[-1], pads[-1]
-        km_tile = _grid_tile((last, da), (hpad, ap), part=0)
-        ks_tile = _grid_tile((last, da), (hpad, ap), part=1)
+        hpad = pads[-1]
+        km_tile = _grid_tile((dims[-1], da), (hpad, ap), part=0)
+        ks_tile = _grid_tile((dims[-1], da), (hpad, ap), part=1)
         bm_tile = _grid_tile((da,), (ap,), part=0)
         bs_tile = _grid_tile((da,), (ap,), part=1)
-        w_mean, w_ls = _load(p_in[head_k], km_tile), _load(p_in[head_k], ks_tile)
-        mean = plgpu.dot(x, w_mean) + _load(p_in[head_b], bm_tile)[None, :]
-        raw = plgpu.dot(x, w_ls) + _load(p_in[head_b], bs_tile)[None, :]
+        w_mean, w_ls = _load(ins[("p", head_k)], km_tile), _load(ins[("p", head_k)], ks_tile)
+        mean = plgpu.dot(x, w_mean) + _load(ins[("p", head_b)], bm_tile)[None, :]
+        raw = plgpu.dot(x, w_ls) + _load(ins[("p", head_b)], bs_tile)[None, :]
         act_tile = _grid_tile((batch_size, da), (bp, ap))
-        actions = _load(a_ref, act_tile)
+        actions = _load(ins["a"], act_tile)
         valid = act_tile[1]
         t = jnp.tanh(raw)
         log_std = policy.log_std_min + 0.5 * span * (t + 1.0)
@@ -399,59 +402,74 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         z = (actions - mean) * inv_std
         nll = jnp.where(valid, 0.5 * z * z + log_std + _HALF_LOG_2PI, 0.0)
         loss = jnp.sum(nll) / batch_size
-        plgpu.store(loss_ref.at[pl.ds(0, 1)], jnp.full((1,), loss, jnp.float32))
+        plgpu.store(outs["loss"].at[pl.ds(0, 1)], jnp.full((1,), loss, jnp.float32))
         d_mean = jnp.where(valid, -(z * inv_std) / batch_size, 0.0)
         d_raw = jnp.where(valid, (1.0 - z * z) / batch_size * (0.5 * span) * (1.0 - t * t), 0.0)
         dx = (plgpu.dot(d_mean, w_mean, trans_b=True)
               + plgpu.dot(d_raw, w_ls, trans_b=True))
-        head_grads = [plgpu.dot(x, d_mean, trans_a=True), plgpu.dot(x, d_raw, trans_a=True)]
-        stats = update(head_k, [(km_tile, const(head_grads[0])),
-                                (ks_tile, const(head_grads[1]))], stats)
+        plgpu.store(outs["dx"].at[pl.ds(0, bp), pl.ds(0, hpad)], dx)
+        stats = update(head_k, [(km_tile, const(plgpu.dot(x, d_mean, trans_a=True))),
+                                (ks_tile, const(plgpu.dot(x, d_raw, trans_a=True)))], stats)
         stats = update(head_b, [(bm_tile, const(jnp.sum(d_mean, axis=0))),
                                 (bs_tile, const(jnp.sum(d_raw, axis=0)))], stats)
-        if barrier:
-            # The scratch tiles were stored in the forward pass's layout and are read below in
-            # others: every thread's stores must be visible first.
-            plgpu.debug_barrier()
+        finish(outs, stats)
 
-        # Backward, layer by layer; each leaf is updated as soon as its gradient is known (its
-        # old value has been used by then), so no gradient outlives its layer. A weight's
-        # gradient is built and applied in chunks of _ROW_CHUNK input rows, from its input's
-        # columns, so no whole 128x128 gradient, m, v and p tile is live at once.
-        for layer in reversed(range(n_hidden)):
-            w_tile, b_tile, key = dense_tiles(layer)
-            width = float(dims[layer + 1])
-            cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
-            scale_key = _norm(layer, "scale")
-            shift_key = _norm(layer, "bias")
-            scale = _load(p_in[scale_key], b_tile)
-            shift = _load(p_in[shift_key], b_tile)
-            xhat = plgpu.load(acts_ref.at[scratch_tile(layer)])
-            rstd = rstds[layer]
-            y = xhat * scale[None, :] + shift[None, :]
-            dy = jnp.where(y > 0.0, dx, 0.0)
-            d_xhat = dy * scale[None, :]
-            d_h = rstd * (d_xhat - jnp.sum(d_xhat, axis=1, keepdims=True) / width
-                          - xhat * (jnp.sum(d_xhat * xhat, axis=1, keepdims=True) / width))
-            d_h = jnp.where(cols, d_h, 0.0)
-            if layer > 0:
-                dx = plgpu.dot(d_h, _load(p_in[key], w_tile), trans_b=True)
-            stats = update(scale_key, [(b_tile, const(jnp.sum(dy * xhat, axis=0)))], stats)
-            stats = update(shift_key, [(b_tile, const(jnp.sum(dy, axis=0)))], stats)
-            rows = min(_ROW_CHUNK, pads[layer])
+    def layer_kernel(layer, ins, outs):
+        """Backward through hidden layer ``layer`` (its ReLU, LayerNorm and Dense) from the
+        gradient at its output, the update of its four leaves, and the gradient at its input."""
+        bc1, bc2, stats = begin(ins)
+        update = updater(ins, outs, bc1, bc2)
+        w_tile, b_tile = dense_tiles(layer)
+        kernel_k, bias_k, scale_k, shift_k = layer_keys(layer)
+        width = float(dims[layer + 1])
+        cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
+        scale = _load(ins[("p", scale_k)], b_tile)
+        shift = _load(ins[("p", shift_k)], b_tile)
+        here = (jnp.int32(layer), pl.ds(0, bp))
+        xhat = plgpu.load(ins["acts"].at[(*here, pl.ds(0, pads[layer + 1]))])
+        rstd = plgpu.load(ins["rstd"].at[here])[:, None]
+        dx = plgpu.load(ins["dx"].at[pl.ds(0, bp), pl.ds(0, pads[layer + 1])])
+        y = xhat * scale[None, :] + shift[None, :]
+        dy = jnp.where(y > 0.0, dx, 0.0)
+        d_xhat = dy * scale[None, :]
+        d_h = rstd * (d_xhat - jnp.sum(d_xhat, axis=1, keepdims=True) / width
+                      - xhat * (jnp.sum(d_xhat * xhat, axis=1, keepdims=True) / width))
+        d_h = jnp.where(cols, d_h, 0.0)
+        if layer > 0:
+            plgpu.store(outs["dx_below"].at[pl.ds(0, bp), pl.ds(0, pads[layer])],
+                        plgpu.dot(d_h, _load(ins[("p", kernel_k)], w_tile), trans_b=True))
+        stats = update(scale_k, [(b_tile, const(jnp.sum(dy * xhat, axis=0)))], stats, p=scale)
+        stats = update(shift_k, [(b_tile, const(jnp.sum(dy, axis=0)))], stats, p=shift)
 
-            def chunk(c, layer=layer, rows=rows, d_h=d_h):
-                start = c * rows
-                tile = _grid_tile((dims[layer], dims[layer + 1]), (rows, pads[layer + 1]),
-                                  start=start)
-                return tile, plgpu.dot(layer_input(layer, start, rows), d_h, trans_a=True)
+        def layer_input(start, rows):
+            """Columns ``start:`` of the layer's input in a window of ``rows`` (as the rows of
+            its weight's tile from :func:`_grid_tile`, masked alike): the observations, or the
+            ReLU of the LayerNorm below (its parameters not yet updated) from the stored
+            normalised activations."""
+            first = _first_row(start, rows, dims[layer])
+            if layer == 0:
+                r = jnp.arange(bp)[:, None]
+                c = first + jnp.arange(rows)[None, :]
+                return _load(ins["x"], ((pl.ds(0, bp), pl.ds(first, rows)),
+                                        (r < batch_size) & (c >= start) & (c < ds)))
+            # Masked entries of the LayerNorm's scale and shift zero the columns outside.
+            window = _grid_tile((dims[layer],), (rows,), start=start)
+            below_scale = _load(ins[("below", _norm(layer - 1, "scale"))], window)
+            below_shift = _load(ins[("below", _norm(layer - 1, "bias"))], window)
+            below = plgpu.load(ins["acts"].at[jnp.int32(layer - 1), pl.ds(0, bp),
+                                              pl.ds(first, rows)])
+            return jnp.maximum(below * below_scale[None, :] + below_shift[None, :], 0.0)
 
-            chunks = _Chunks(-(-dims[layer] // rows), chunk)
-            stats = update(key, chunks, stats)
-            stats = update(_dense(layer, "bias"), [(b_tile, const(jnp.sum(d_h, axis=0)))], stats)
+        rows = min(_ROW_CHUNK, pads[layer])
 
-        for ref, vec in zip(stat_out, stats, strict=True):
-            _store(ref, stat_tile, vec)
+        def chunk(c):
+            start = c * rows
+            tile = _grid_tile((dims[layer], dims[layer + 1]), (rows, pads[layer + 1]), start=start)
+            return tile, plgpu.dot(layer_input(start, rows), d_h, trans_a=True)
+
+        stats = update(kernel_k, _Chunks(-(-dims[layer] // rows), chunk), stats)
+        stats = update(bias_k, [(b_tile, const(jnp.sum(d_h, axis=0)))], stats)
+        finish(outs, stats)
 
     def stat_fields(inner):
         if adaptive:
@@ -460,50 +478,86 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
             return [inner.weight_sum, inner.k]  # fixed k, read from the state as optax does
         return []
 
-    head = {_dense(n_hidden, "kernel"), _dense(n_hidden, "bias")}
-
     def view(key, x):
         # The head's columns are [mean | log-std]; a (..., 2, da) view lets the kernel load each
         # half as a tile that starts at 0.
         return x.reshape(*x.shape[:-1], 2, da) if key in head else x
 
+    def call(body, name, inputs, outputs, interpreted, warps):
+        """One ``pallas_call`` of ``body(ins, outs)`` over dicts of named refs; outputs named
+        like an input update it in place."""
+        in_names, out_names = list(inputs), list(outputs)
+
+        def kernel(*refs):
+            body(dict(zip(in_names, refs[:len(in_names)], strict=True)),
+                 dict(zip(out_names, refs[len(in_names):], strict=True)))
+
+        aliases = {in_names.index(n): i for i, n in enumerate(out_names) if n in inputs}
+        results = pl.pallas_call(
+            kernel,
+            out_shape=[outputs[n] for n in out_names],
+            input_output_aliases=aliases,
+            interpret=interpreted,
+            compiler_params=plgpu.CompilerParams(num_warps=warps, num_stages=1),
+            name=name,
+        )(*[inputs[n] for n in in_names])
+        return dict(zip(out_names, results, strict=True))
+
+    def like(a):
+        return jax.ShapeDtypeStruct(a.shape, a.dtype)
+
     def step(net, opt_state, obs, actions):
         inner = opt_state[0]
         count = optax.safe_increment(inner.count)
         bc = jnp.stack([1 - hp.b1 ** count, 1 - hp.b2 ** count]).astype(jnp.float32)
-        stat_args = stat_fields(inner)
-        leaf_args = []
-        for key in order:
-            leaf_args += [view(key, tree[key[0]][key[1]]) for tree in (net, inner.mu, inner.nu)]
-        args = [obs.astype(jnp.float32), actions.astype(jnp.float32), bc, *stat_args, *leaf_args]
-        out_shape = [jax.ShapeDtypeStruct((1,), jnp.float32)]
-        out_shape += [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in stat_args + leaf_args]
-        # Scratch for the normalised activations (Pallas on Triton has no scratch buffers).
-        out_shape.append(jax.ShapeDtypeStruct((n_hidden, bp, scratch_width), jnp.float32))
-        # Parameters, moments and statistics are updated in place.
-        aliases = {3 + i: 1 + i for i in range(len(stat_args) + len(leaf_args))}
+        stats = {f"stat{i}": s for i, s in enumerate(stat_fields(inner))}
+        trees = zip("pmv", (net, inner.mu, inner.nu), strict=True)
+        leaves = {(kind, key): view(key, tree[key[0]][key[1]])
+                  for kind, tree in trees for key in order}
+        obs = obs.astype(jnp.float32)
         interpreted = jax.default_backend() != "gpu" if interpret is None else interpret
-        loss, *new, _ = pl.pallas_call(
-            functools.partial(kernel, barrier=not interpreted),
-            out_shape=out_shape,
-            input_output_aliases=aliases,
-            interpret=interpreted,
-            compiler_params=plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=1),
-            name="bc_fused_step",
-        )(*args)
-        new_stats, new_leaves = new[:len(stat_args)], new[len(stat_args):]
+        f32 = functools.partial(jax.ShapeDtypeStruct, dtype=jnp.float32)
+
+        own = {(kind, key): leaves[(kind, key)] for key in head for kind in "pmv"}
+        inputs = {"x": obs, "a": actions.astype(jnp.float32), "bc": bc, **stats,
+                  **{("p", key): leaves[("p", key)] for key in order if key not in head}, **own}
+        out = call(forward_kernel, "bc_step_forward", inputs,
+                   {"loss": f32((1,)), **{n: like(a) for n, a in stats.items()},
+                    **{n: like(a) for n, a in own.items()},
+                    "acts": f32((n_hidden, bp, acts_width)), "rstd": f32((n_hidden, bp)),
+                    "dx": f32((bp, pads[-1]))}, interpreted, FORWARD_WARPS)
+        loss, acts, rstd, dx = out["loss"][0], out["acts"], out["rstd"], out["dx"]
+        for layer in reversed(range(n_hidden)):
+            leaves.update({n: out[n] for n in own})
+            stats = {n: out[n] for n in stats}
+            own = {(kind, key): leaves[(kind, key)] for key in layer_keys(layer) for kind in "pmv"}
+            inputs = {"bc": bc, **stats, "dx": dx, "acts": acts, "rstd": rstd, **own}
+            outputs = {**{n: like(a) for n, a in stats.items()},
+                       **{n: like(a) for n, a in own.items()}}
+            if layer > 0:
+                inputs.update({("below", key): leaves[("p", key)]
+                               for key in layer_keys(layer - 1)[2:]})
+                outputs["dx_below"] = f32((bp, pads[layer]))
+            else:
+                inputs["x"] = obs
+            out = call(functools.partial(layer_kernel, layer), f"bc_step_layer{layer}", inputs,
+                       outputs, interpreted, LAYER_WARPS)
+            dx = out.get("dx_below")
+        leaves.update({n: out[n] for n in own})
+        new_stats = [out[n] for n in stats]
+
         new_net = jax.tree.map(lambda x: x, net)
         mu = jax.tree.map(lambda x: x, inner.mu)
         nu = jax.tree.map(lambda x: x, inner.nu)
-        for i, key in enumerate(order):
-            for j, tree in enumerate((new_net, mu, nu)):
-                tree[key[0]][key[1]] = new_leaves[3 * i + j].reshape(tree[key[0]][key[1]].shape)
+        for key in order:
+            for kind, tree in zip("pmv", (new_net, mu, nu), strict=True):
+                tree[key[0]][key[1]] = leaves[(kind, key)].reshape(tree[key[0]][key[1]].shape)
         fields = {"count": count, "mu": mu, "nu": nu}
         if adaptive:
             fields.update(weight_sum=new_stats[0], z_mean=new_stats[1], z_var=new_stats[2],
                           k=new_stats[3])
         elif t_family:
             fields.update(weight_sum=new_stats[0], k=new_stats[1])
-        return new_net, (inner._replace(**fields), *opt_state[1:]), loss[0]
+        return new_net, (inner._replace(**fields), *opt_state[1:]), loss
 
     return step

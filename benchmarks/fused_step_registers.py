@@ -29,6 +29,7 @@ import re
 import subprocess
 import sys
 import tempfile
+import time
 
 import jax
 import jax.numpy as jnp
@@ -46,8 +47,9 @@ _BLOCK_SHARED_RESERVED = 1024
 _REG_ALLOC_UNIT = 256  # registers are given to a warp in units of 256
 
 
-def kernel_ir(name: str, obs_dim: int, action_dim: int) -> str:
-    """The fused step's Triton IR (MLIR text) for one model of the paper's network."""
+def kernel_irs(name: str, obs_dim: int, action_dim: int) -> list[tuple[str, str]]:
+    """``(kernel name, Triton IR as MLIR text)`` of each of the fused step's kernels, for one
+    model of the paper's network."""
     # Private hook: Pallas does not expose the Triton module it builds, only its bytecode.
     from jax._src.pallas.triton import pallas_call_registration as registration
 
@@ -72,20 +74,25 @@ def kernel_ir(name: str, obs_dim: int, action_dim: int) -> str:
         jax.jit(step).trace(net, opt_state, obs, actions).lower(lowering_platforms=("cuda",))
     finally:
         registration.lowering.lower_jaxpr_to_triton_module = lower
-    if len(captured) != 1:
-        raise RuntimeError(f"expected one Triton kernel in the fused step, found {len(captured)}")
-    return captured[0]
+    if not captured:
+        raise RuntimeError("the fused step lowered to no Triton kernel")
+    names = [re.search(r"tt\.func (?:public )?@([\w$.]+)", ir) for ir in captured]
+    return [(m.group(1) if m else f"kernel{i}", ir)
+            for i, (m, ir) in enumerate(zip(names, captured, strict=True))]
 
 
 def compile_and_count(ir_path: str, warps: int, arch: int) -> dict:
-    """Compile the IR with Triton for ``sm_<arch>`` and parse ``ptxas -v``."""
+    """Compile the IR with Triton for ``sm_<arch>`` and parse ``ptxas -v``; ``compile_s`` is
+    Triton's compile (its passes and ptxas) on this machine."""
     import triton
     from triton.backends.compiler import GPUTarget
     from triton.backends.nvidia.compiler import get_ptxas
 
     os.environ.setdefault("TRITON_DEFAULT_FP_FUSION", "1")  # Triton's and XLA's default
+    start = time.perf_counter()
     kernel = triton.compile(ir_path, target=GPUTarget("cuda", arch, 32),
                             options={"num_warps": warps, "num_stages": 1})
+    compile_s = time.perf_counter() - start
     with tempfile.TemporaryDirectory() as tmp:
         ptx = os.path.join(tmp, "kernel.ptx")
         with open(ptx, "w") as f:
@@ -105,7 +112,8 @@ def compile_and_count(ir_path: str, warps: int, arch: int) -> dict:
     per_warp = math.ceil(n_regs * 32 / _REG_ALLOC_UNIT) * _REG_ALLOC_UNIT
     by_regs = _SM_REGISTERS // (per_warp * warps)
     by_shared = _SM_SHARED // (shared + _BLOCK_SHARED_RESERVED)
-    return dict(warps=warps, registers=n_regs, stack_bytes=int(spill.group(1)),
+    return dict(warps=warps, compile_s=round(compile_s, 1), registers=n_regs,
+                stack_bytes=int(spill.group(1)),
                 spill_store_bytes=int(spill.group(2)), spill_load_bytes=int(spill.group(3)),
                 shared_bytes=shared,
                 programs_per_sm=min(by_regs, by_shared, _SM_WARPS // warps))
@@ -130,27 +138,33 @@ def main(argv=None) -> None:
     except ImportError:
         p.error("this script needs the triton package (pip install triton)")
 
-    ir = kernel_ir(args.optimizer, args.obs_dim, args.action_dim)
+    irs = kernel_irs(args.optimizer, args.obs_dim, args.action_dim)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        ir_path = os.path.join(tmp, "bc_fused_step.ttir")
-        with open(ir_path, "w") as f:
-            f.write(ir)
-        print(f"{args.optimizer}: Triton IR of {len(ir):,} characters; compiling for "
-              f"sm_{args.arch} with {args.warps} warps", flush=True)
+        paths = {}
+        for kernel, ir in irs:
+            paths[kernel] = os.path.join(tmp, f"{kernel}.ttir")
+            with open(paths[kernel], "w") as f:
+                f.write(ir)
+        print(f"{args.optimizer}: {len(irs)} Triton kernels ("
+              + ", ".join(f"{k}: {len(ir):,} characters of IR" for k, ir in irs)
+              + f"); compiling for sm_{args.arch} with {args.warps} warps", flush=True)
         # Processes, not threads: Triton's compiler holds the GIL. Spawned, since this process
         # runs JAX's threads.
         spawn = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(min(args.jobs, len(args.warps)),
+        jobs = [(k, w) for k, _ in irs for w in args.warps]
+        with concurrent.futures.ProcessPoolExecutor(min(args.jobs, len(jobs)),
                                                     mp_context=spawn) as pool:
-            futures = [pool.submit(compile_and_count, ir_path, w, args.arch) for w in args.warps]
-            for future in futures:
-                row = dict(optimizer=args.optimizer, arch=args.arch, **future.result())
+            futures = [pool.submit(compile_and_count, paths[k], w, args.arch) for k, w in jobs]
+            for (kernel, _), future in zip(jobs, futures, strict=True):
+                row = dict(optimizer=args.optimizer, kernel=kernel, arch=args.arch,
+                           **future.result())
                 rows.append(row)
-                print(f"  {row['warps']:2d} warps: {row['registers']} registers, "
+                print(f"  {kernel} {row['warps']:2d} warps: {row['registers']} registers, "
                       f"{row['stack_bytes']} B stack, {row['spill_store_bytes']} B spill stores, "
                       f"{row['spill_load_bytes']} B spill loads, {row['shared_bytes']} B shared, "
-                      f"{row['programs_per_sm']} program(s) per SM", flush=True)
+                      f"{row['programs_per_sm']} program(s) per SM, compiled in "
+                      f"{row['compile_s']} s", flush=True)
     if args.out:
         atomic_write_bytes(args.out, (json.dumps(rows, indent=1) + "\n").encode())
 
