@@ -264,7 +264,7 @@ def parse_args(argv=None):
     p.add_argument("--mu-dtype", choices=["bfloat16", "float32"], default=None,
                    help="dtype of the first moment (default: that of the params, float32)")
     p.add_argument("--fused-step", action="store_true",
-                   help="one Pallas kernel per model step (TrainConfig.fused_step; GPU)")
+                   help="the step as Pallas kernels (TrainConfig.fused_step; GPU)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="also trace one run of each seeds case into DIR (perfetto JSON)")
     p.add_argument("--out", default=None, help="write the results as JSON here")

@@ -1,16 +1,17 @@
-"""Registers, spills and occupancy of the fused step's Triton kernel, measured without a GPU.
+"""Registers, spills, occupancy and compile time of the fused step's Triton kernels, without a GPU.
 
-The fused step (``atmom.fused_step``) holds one model's whole BC step in one Triton program, so
-how many registers that program needs, how much ptxas spills to local memory and how many
-programs fit on one SM decide its speed. This script lowers the kernel for CUDA on any machine,
-compiles the Triton IR for an NVIDIA architecture with the ``triton`` package (``pip install
-triton``; not a dependency of atmom, it bundles ``ptxas``) and reports what ``ptxas -v`` says for
-each number of warps:
+The fused step (``atmom.fused_step``) runs one model's BC step as a forward kernel and one
+backward kernel per hidden layer, one Triton program per model each, so how many registers a
+program needs, how much ptxas spills to local memory and how many programs fit on one SM decide
+its speed. This script lowers the step for CUDA on any machine, compiles each kernel's Triton IR
+for an NVIDIA architecture with the ``triton`` package (``pip install triton``; not a dependency
+of atmom, it bundles ``ptxas``) and reports, per kernel and number of warps, what ``ptxas -v``
+says and how long Triton took to compile it:
 
     python benchmarks/fused_step_registers.py --warps 4 8 16
     python benchmarks/fused_step_registers.py --optimizer adam --warps 8 --out regs.json
 
-Each compile takes a few minutes on one CPU core; ``--jobs`` runs that many at once. The IR comes
+Each compile takes a few seconds on one CPU core; ``--jobs`` runs that many at once. The IR comes
 from the JAX installed here, the Triton passes and ptxas from the ``triton`` package, so the
 numbers describe the kernel XLA builds on a GPU closely but not exactly (XLA carries its own
 Triton). The occupancy column uses the register and shared-memory limits of compute capability
