@@ -131,10 +131,9 @@ class TrainConfig:
       hidden_sizes, log_std_min, log_std_max: the policy network (see ``atmom.policy``).
       fused_step: run each optimizer step (forward, NLL, backward and update) as Pallas kernels
         that keep the gradients on chip (:mod:`atmom.fused_step`) instead of XLA's ops: on a
-        GPU it moves about
-        half the bytes per step. Same state and results to float32 rounding; only for the named
-        optimizers ``"adam"``, ``"t_adam"`` and ``"at_adam"``. Off a GPU it runs in Pallas'
-        interpreter, correct but slow.
+        GPU it moves about half the bytes per step. Same state and results to float32
+        rounding; only for the named optimizers ``"adam"``, ``"t_adam"`` and ``"at_adam"``. Off
+        a GPU it runs in Pallas' interpreter, correct but slow.
     """
 
     optimizer: str | optax.GradientTransformation = "adam"
