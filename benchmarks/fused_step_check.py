@@ -1,6 +1,6 @@
 """Does the fused step (``TrainConfig(fused_step=True)``) train like the XLA step on this machine?
 
-On a GPU the fused step is a Triton kernel, which the CPU tests (Pallas' interpreter) do not
+On a GPU the fused step runs as Triton kernels, which the CPU tests (Pallas' interpreter) do not
 compile; this script is the check to run there before timing it with ``bc_train.py
 --fused-step``. For each optimizer the fused step implements it trains the same seeds twice with
 ``make_train``, once per step, on ``bc_train.py``'s synthetic 12 -> 4 data and the paper's network,
