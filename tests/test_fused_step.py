@@ -3,6 +3,8 @@ make_train too, and clear errors for what it does not implement. On CPU the kern
 Pallas' interpreter, which executes the same kernel code as the GPU's Triton lowering."""
 
 import dataclasses
+import importlib.util
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -125,6 +127,19 @@ def test_fused_step_lowers_for_cuda_as_one_triton_kernel_per_layer():
     text = lowered.as_text()
     # The forward pass with the head, then one backward kernel per hidden layer.
     assert text.count("__gpu$xla.gpu.triton") + text.count("triton_kernel_call") == 1 + 2
+
+
+def test_registers_benchmark_reads_every_kernel():
+    # benchmarks/fused_step_registers.py takes the Triton IR from a private Pallas hook: a JAX
+    # upgrade that moves it should fail here rather than on the next GPU machine.
+    path = pathlib.Path(__file__).parents[1] / "benchmarks" / "fused_step_registers.py"
+    spec = importlib.util.spec_from_file_location("fused_step_registers", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    irs = tool.kernel_irs("at_adam_0.999", 12, 4)
+    assert [name for name, _ in irs] == ["bc_step_forward",
+                                         *(f"bc_step_layer{i}" for i in reversed(range(5)))]
+    assert all("tt.dot" in ir for _, ir in irs)
 
 
 def test_make_train_fused_matches_xla(data):
