@@ -14,7 +14,7 @@ moment once and writes them once, so on a GPU it should move about half the byte
 (``docs/benchmarks.md``). One kernel per layer rather than one for the whole step: Triton's
 coalescing pass grows much faster than linearly with a kernel's loads and stores: the whole step
 as one kernel took 14 minutes to compile (Triton 3.9, one core of a 2-core CPU), the per-layer
-kernels take about 30 s in all, and they fit in registers without spilling.
+kernels about 22 s in all, and they fit in registers without spilling.
 
 It computes the same mathematics as ``atmom.train``'s XLA step with the same optimizer, reading
 and writing the same ``net`` and optax state, so checkpoints, ``atmom.dof_factors`` and every
@@ -340,12 +340,9 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
             # A chunk's m and v are read again rather than kept from the sums above: fewer
             # live tiles, and the second read comes from the cache.
             def apply(carry, tile, g):
-                if single:
-                    m_prev, v_prev, p_prev = m_old, v_old, p
-                else:
-                    m_prev, v_prev, p_prev = _load(m_ref, tile), _load(v_ref, tile), None
-                if p_prev is None:
-                    p_prev = _load(p_ref, tile)
+                m_prev = m_old if single else _load(m_ref, tile)
+                v_prev = v_old if single else _load(v_ref, tile)
+                p_prev = _load(p_ref, tile) if p is None else p
                 m = one_minus * g + beta * m_prev
                 v = jnp.minimum((1.0 - hp.b2) * (g * g) + hp.b2 * v_prev, _F32_MAX)
                 step = (m / bc1) / (jnp.sqrt(v / bc2) + hp.eps)
@@ -527,9 +524,9 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
                     "acts": f32((n_hidden, bp, acts_width)), "rstd": f32((n_hidden, bp)),
                     "dx": f32((bp, pads[-1]))}, interpreted, FORWARD_WARPS)
         loss, acts, rstd, dx = out["loss"][0], out["acts"], out["rstd"], out["dx"]
+        leaves.update({n: out[n] for n in own})
+        stats = {n: out[n] for n in stats}
         for layer in reversed(range(n_hidden)):
-            leaves.update({n: out[n] for n in own})
-            stats = {n: out[n] for n in stats}
             own = {(kind, key): leaves[(kind, key)] for key in layer_keys(layer) for kind in "pmv"}
             inputs = {"bc": bc, **stats, "dx": dx, "acts": acts, "rstd": rstd, **own}
             outputs = {**{n: like(a) for n, a in stats.items()},
@@ -543,8 +540,9 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
             out = call(functools.partial(layer_kernel, layer), f"bc_step_layer{layer}", inputs,
                        outputs, interpreted, LAYER_WARPS)
             dx = out.get("dx_below")
-        leaves.update({n: out[n] for n in own})
-        new_stats = [out[n] for n in stats]
+            leaves.update({n: out[n] for n in own})
+            stats = {n: out[n] for n in stats}
+        new_stats = list(stats.values())
 
         new_net = jax.tree.map(lambda x: x, net)
         mu = jax.tree.map(lambda x: x, inner.mu)
