@@ -247,14 +247,6 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
     pads = tuple(_pow2(d) for d in dims)
     ap = _pow2(da)
     span = policy.log_std_max - policy.log_std_min
-    # Leaves in the kernel's order: per hidden layer kernel, bias, LN scale, LN bias; then the head.
-    order = []
-    for layer in range(n_hidden):
-        order += [_dense(layer, "kernel"), _dense(layer, "bias"),
-                  _norm(layer, "scale"), _norm(layer, "bias")]
-    order += [_dense(n_hidden, "kernel"), _dense(n_hidden, "bias")]
-    n_state = 4 if adaptive else (2 if t_family else 0)
-
     head_k, head_b = _dense(n_hidden, "kernel"), _dense(n_hidden, "bias")
     head = (head_k, head_b)
     acts_width = max(pads[1:])
@@ -262,6 +254,13 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
     def layer_keys(layer):
         return (_dense(layer, "kernel"), _dense(layer, "bias"),
                 _norm(layer, "scale"), _norm(layer, "bias"))
+
+    # Leaves in the kernels' order: per hidden layer kernel, bias, LN scale, LN bias; then the head.
+    order = [key for layer in range(n_hidden) for key in layer_keys(layer)] + list(head)
+    # The per-leaf vectors of the optimizer's state that the kernels carry, by field name (t-Adam's
+    # fixed k is read from the state as optax does).
+    stat_names = (("weight_sum", "z_mean", "z_var", "k") if adaptive
+                  else ("weight_sum", "k") if t_family else ())
 
     def dense_tiles(layer):
         shape = (dims[layer], dims[layer + 1])
@@ -274,15 +273,15 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
     def begin(ins):
         """The bias corrections and the per-leaf statistics, as every kernel starts."""
         bc_vec = plgpu.load(ins["bc"].at[pl.ds(0, 2)])
-        stats = [_load(ins[f"stat{i}"], stat_tile()) for i in range(n_state)]
+        stats = {name: _load(ins[name], stat_tile()) for name in stat_names}
         return _pick(bc_vec, 0), _pick(bc_vec, 1), stats
 
     def stat_tile():
         return _grid_tile((n_leaves,), (n_stats,))
 
     def finish(outs, stats):
-        for i, vec in enumerate(stats):
-            _store(outs[f"stat{i}"], stat_tile(), vec)
+        for name, vec in stats.items():
+            _store(outs[name], stat_tile(), vec)
 
     def updater(ins, outs, bc1, bc2):
         def update(key, pieces, stats, p=None):
@@ -305,9 +304,9 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
                     return dist + jnp.sum(diff * diff / (v + hp.eps))
 
                 dist = jnp.minimum(_fold(pieces, add_dist, jnp.float32(0.0)), _F32_MAX)
-                weight_sum = _pick(stats[0], li)
+                weight_sum = _pick(stats["weight_sum"], li)
                 if adaptive:
-                    z_mean, z_var = _pick(stats[1], li), _pick(stats[2], li)
+                    z_mean, z_var = _pick(stats["z_mean"], li), _pick(stats["z_var"], li)
                     lam = hp.dof_decay
                     z = jnp.log(dist + hp.eps)
                     dz = z - z_mean
@@ -316,7 +315,7 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
                     b = jnp.maximum(hp.eps, z_var - float(trigamma[li]))
                     k = (1.0 + jnp.sqrt(1.0 + 4.0 * b)) / b
                 else:
-                    k = _pick(stats[1], li)
+                    k = _pick(stats["k"], li)
                 d = float(sizes[li])
                 nu = k * d
                 is_inf = jnp.isinf(nu)
@@ -330,10 +329,11 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
                 else:
                     grown = hp.b1 * total
                 new_w = jnp.where(k_inf, weight_sum, jnp.maximum(grown, _F32_TINY))
-                stats = [_put(stats[0], li, new_w), *stats[1:]]
+                new = {"weight_sum": new_w}
                 if adaptive:
-                    stats = [stats[0], _put(stats[1], li, z_mean), _put(stats[2], li, z_var),
-                             _put(stats[3], li, k)]
+                    new.update(z_mean=z_mean, z_var=z_var, k=k)
+                stats = {**stats, **{name: _put(stats[name], li, value)
+                                     for name, value in new.items()}}
             else:
                 beta, one_minus = hp.b1, 1.0 - hp.b1
 
@@ -468,13 +468,6 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         stats = update(bias_k, [(b_tile, const(jnp.sum(d_h, axis=0)))], stats)
         finish(outs, stats)
 
-    def stat_fields(inner):
-        if adaptive:
-            return [inner.weight_sum, inner.z_mean, inner.z_var, inner.k]
-        if t_family:
-            return [inner.weight_sum, inner.k]  # fixed k, read from the state as optax does
-        return []
-
     def view(key, x):
         # The head's columns are [mean | log-std]; a (..., 2, da) view lets the kernel load each
         # half as a tile that starts at 0.
@@ -507,7 +500,7 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         inner = opt_state[0]
         count = optax.safe_increment(inner.count)
         bc = jnp.stack([1 - hp.b1 ** count, 1 - hp.b2 ** count]).astype(jnp.float32)
-        stats = {f"stat{i}": s for i, s in enumerate(stat_fields(inner))}
+        stats = {name: getattr(inner, name) for name in stat_names}
         trees = zip("pmv", (net, inner.mu, inner.nu), strict=True)
         leaves = {(kind, key): view(key, tree[key[0]][key[1]])
                   for kind, tree in trees for key in order}
@@ -515,7 +508,10 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         interpreted = jax.default_backend() != "gpu" if interpret is None else interpret
         f32 = functools.partial(jax.ShapeDtypeStruct, dtype=jnp.float32)
 
-        own = {(kind, key): leaves[(kind, key)] for key in head for kind in "pmv"}
+        def own_leaves(keys):
+            return {(kind, key): leaves[(kind, key)] for key in keys for kind in "pmv"}
+
+        own = own_leaves(head)
         inputs = {"x": obs, "a": actions.astype(jnp.float32), "bc": bc, **stats,
                   **{("p", key): leaves[("p", key)] for key in order if key not in head}, **own}
         out = call(forward_kernel, "bc_step_forward", inputs,
@@ -527,7 +523,7 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         leaves.update({n: out[n] for n in own})
         stats = {n: out[n] for n in stats}
         for layer in reversed(range(n_hidden)):
-            own = {(kind, key): leaves[(kind, key)] for key in layer_keys(layer) for kind in "pmv"}
+            own = own_leaves(layer_keys(layer))
             inputs = {"bc": bc, **stats, "dx": dx, "acts": acts, "rstd": rstd, **own}
             outputs = {**{n: like(a) for n, a in stats.items()},
                        **{n: like(a) for n, a in own.items()}}
@@ -542,7 +538,6 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
             dx = out.get("dx_below")
             leaves.update({n: out[n] for n in own})
             stats = {n: out[n] for n in stats}
-        new_stats = list(stats.values())
 
         new_net = jax.tree.map(lambda x: x, net)
         mu = jax.tree.map(lambda x: x, inner.mu)
@@ -550,12 +545,6 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
         for key in order:
             for kind, tree in zip("pmv", (new_net, mu, nu), strict=True):
                 tree[key[0]][key[1]] = leaves[(kind, key)].reshape(tree[key[0]][key[1]].shape)
-        fields = {"count": count, "mu": mu, "nu": nu}
-        if adaptive:
-            fields.update(weight_sum=new_stats[0], z_mean=new_stats[1], z_var=new_stats[2],
-                          k=new_stats[3])
-        elif t_family:
-            fields.update(weight_sum=new_stats[0], k=new_stats[1])
-        return new_net, (inner._replace(**fields), *opt_state[1:]), loss
+        return new_net, (inner._replace(count=count, mu=mu, nu=nu, **stats), *opt_state[1:]), loss
 
     return step
