@@ -28,6 +28,7 @@ import hashlib
 import inspect
 import json
 import math
+import os
 from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
 from typing import Any, NamedTuple
@@ -646,24 +647,93 @@ def make_train_many(
 # --------------------------------------------------------------------------- chunked driver
 
 
-def fingerprint(config: TrainConfig, data) -> str:
-    """SHA-256 of the config, the data and the optimizer-state layout: a checkpoint of one run is
-    only resumed by the same run."""
-    h = hashlib.sha256()
+# Fields of TrainConfig that change how fit splits the work but not its numbers: a run resumed with
+# another chunk_size gives the same result, so they are not part of a run's identity.
+_NOT_IDENTITY = ("chunk_size",)
+
+
+def run_description(config: TrainConfig, data) -> dict[str, Any]:
+    """What identifies a run: the config (less :data:`_NOT_IDENTITY`), the data's SHA-256 and the
+    optimizer-state layout's. Stored in checkpoints, so a mismatch can name what changed."""
     described = config.to_dict()
     if not described["fused_step"]:
         # Runs from before the fused step existed keep their fingerprint, so their checkpoints
         # still resume; a fused run is its own run (the same numbers only to rounding).
         del described["fused_step"]
-    h.update(json.dumps(described, sort_keys=True, default=str).encode())
-    h.update(data_fingerprint(data).encode())
+    for name in _NOT_IDENTITY:
+        del described[name]
+    return {
+        "config": json.loads(json.dumps(described, sort_keys=True, default=str)),
+        "data": data_fingerprint(data),
+        "state_layout": hashlib.sha256(_state_layout(config, data).encode()).hexdigest(),
+    }
+
+
+def _state_layout(config: TrainConfig, data) -> str:
     obs_dim, action_dim = check_data(data)
     net = jax.eval_shape(config.policy(obs_dim, action_dim).init_net, jax.random.PRNGKey(0))
     state = jax.eval_shape(config.make_optimizer().init, net)
     # A custom transformation is known only by type: its state layout tells more of it apart.
-    h.update(str(jax.tree.structure(state)).encode())
-    h.update(str([(x.shape, str(x.dtype)) for x in jax.tree.leaves(state)]).encode())
+    return str(jax.tree.structure(state)) + str(
+        [(x.shape, str(x.dtype)) for x in jax.tree.leaves(state)]
+    )
+
+
+def fingerprint(config: TrainConfig, data) -> str:
+    """SHA-256 of :func:`run_description`: a checkpoint of one run is only resumed by the same run
+    (whatever its ``chunk_size``)."""
+    return hashlib.sha256(
+        json.dumps(run_description(config, data), sort_keys=True).encode()
+    ).hexdigest()
+
+
+def _legacy_fingerprint(config: TrainConfig, data) -> str:
+    """The fingerprint of checkpoints written before :func:`run_description` (chunk_size
+    included), so those checkpoints still resume under the config that wrote them."""
+    h = hashlib.sha256()
+    described = config.to_dict()
+    if not described["fused_step"]:
+        del described["fused_step"]
+    h.update(json.dumps(described, sort_keys=True, default=str).encode())
+    h.update(data_fingerprint(data).encode())
+    h.update(_state_layout(config, data).encode())
     return h.hexdigest()
+
+
+def _run_mismatch(meta: Mapping[str, Any], fingerprints: Sequence[str],
+                  run: Mapping[str, Any]) -> str | None:
+    """Why checkpoint metadata ``meta`` is not of the run described by ``run``, or None."""
+    if meta.get("fingerprint") in fingerprints:
+        return None
+    stored = meta.get("run")
+    if not isinstance(stored, Mapping):
+        return "its fingerprint differs (it predates recording which fields make it up)"
+    parts = []
+    old, new = stored.get("config") or {}, run["config"]
+    for key in sorted(set(old) | set(new)):
+        if old.get(key) != new.get(key):
+            parts.append(f"config.{key} {old.get(key)!r} -> {new.get(key)!r}")
+    if stored.get("data") != run["data"]:
+        parts.append("the data arrays differ")
+    if stored.get("state_layout") != run["state_layout"] and not parts:
+        parts.append("the optimizer-state layout differs")
+    return "its fingerprint differs: " + ("; ".join(parts) or "unknown field")
+
+
+def check_checkpoint_dir(checkpoint_dir, *, create: bool = True) -> None:
+    """Raise a one-line ``ValueError`` unless ``checkpoint_dir`` is (or, with ``create``, can be
+    made) a writable folder, so fit fails before any compute rather than after its first chunk."""
+    path = os.fspath(checkpoint_dir)
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"checkpoint_dir {path} exists and is not a directory")
+    if not create and not os.path.exists(path):
+        return
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"cannot create checkpoint_dir {path}: {e.strerror}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"checkpoint_dir {path} is not writable")
 
 
 def _fused_mesh_problem(config: TrainConfig, platforms: Sequence[str]) -> str | None:
@@ -686,6 +756,7 @@ def fit(
     resume: bool = False,
     max_chunks: int | None = None,
     mesh: jax.sharding.Mesh | None = None,
+    fallback: bool = False,
 ) -> TrainResult | None:
     """Train one model per seed, vmapped, in chunks of ``config.chunk_size`` steps.
 
@@ -709,6 +780,11 @@ def fit(
         raise ValueError(f"max_chunks must be a positive int or None, got {max_chunks!r}")
     if resume and checkpoint_dir is None:
         raise ValueError("resume=True needs a checkpoint_dir")
+    if not isinstance(fallback, bool) or (fallback and not resume):
+        raise ValueError(f"fallback must be a bool and needs resume=True, got {fallback!r}")
+    if checkpoint_dir is not None:
+        # A resumed run's folder must exist already (a missing one is reported below).
+        check_checkpoint_dir(checkpoint_dir, create=not resume)
     prog = _program(config, data)
     arrays = prog.arrays
     n_seeds = len(seeds)
@@ -732,23 +808,35 @@ def fit(
     done_blocks = 0
     state = None
 
+    run = run_description(config, data)
     meta = {
         "fingerprint": fingerprint(config, data),
+        "run": run,
         "seeds": seeds,
         "num_steps": config.num_steps,
         "eval_every": config.eval_every,
     }
+    accepted = (meta["fingerprint"], _legacy_fingerprint(config, data))
     if checkpoint_dir is not None:
         existing = ckpt.latest_step(checkpoint_dir)
         if resume:
             if existing is None:
                 raise FileNotFoundError(f"resume=True but {checkpoint_dir} holds no checkpoint")
-            restored, _ = ckpt.restore(
+            restored, stored = ckpt.restore(
                 checkpoint_dir,
                 {"state": state_shape, "history": history},
-                expect={k: meta[k] for k in ("fingerprint", "seeds")},
+                expect={"seeds": seeds},
+                check=lambda m: _run_mismatch(m, accepted, run),
                 step=existing,
+                fallback=fallback,
             )
+            if stored["step"] != existing:
+                # Resumed from an older intact step: the damaged newer ones move aside, so the
+                # run can write their step numbers again.
+                for newer in ckpt.all_steps(checkpoint_dir):
+                    if newer > stored["step"]:
+                        ckpt.quarantine(checkpoint_dir, newer)
+                existing = stored["step"]
             if existing % config.eval_every:
                 raise ValueError(
                     f"checkpoint step {existing} is not a multiple of eval_every "

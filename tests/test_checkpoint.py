@@ -106,7 +106,9 @@ def _overwrite_files(root, data=b"\x00garbage\xff" * 8):
     assert n > 0
 
 
-@pytest.mark.parametrize("part, match", [("arrays", "unreadable"), ("meta", "unreadable")])
+@pytest.mark.parametrize(
+    "part, match", [("arrays", "is damaged: file arrays"), ("meta", "is damaged: file meta")]
+)
 def test_corrupt_checkpoints_give_clear_errors(tmp_path, part, match):
     ckpt.save(tmp_path, 10, _tree(), {"fingerprint": "abc"})
     _overwrite_files(tmp_path / "10" / part)
@@ -174,12 +176,12 @@ def test_resume_refuses_checkpoints_of_other_runs(config, data, interrupted_dir)
     with pytest.raises(ValueError, match="already holds checkpoints"):
         fit(config, data, SEEDS, progress=False, checkpoint_dir=d)
     other = TrainConfig(**{**TINY, "optimizer": "at_adam", "learning_rate": 1e-3})
-    with pytest.raises(ckpt.CheckpointError, match="its fingerprint is"):
+    with pytest.raises(ckpt.CheckpointError, match="config.learning_rate 0.003 -> 0.001"):
         fit(other, data, SEEDS, progress=False, checkpoint_dir=d, resume=True)
     with pytest.raises(ckpt.CheckpointError, match=r"its seeds is \[1, 2\]"):
         fit(config, data, [1, 3], progress=False, checkpoint_dir=d, resume=True)
     changed = types.SimpleNamespace(**{**vars(data), "actions": data.actions + 1.0})
-    with pytest.raises(ckpt.CheckpointError, match="its fingerprint is"):
+    with pytest.raises(ckpt.CheckpointError, match="its fingerprint differs: the data arrays"):
         fit(config, changed, SEEDS, progress=False, checkpoint_dir=d, resume=True)
     meta_file = interrupted_dir / "100" / "meta" / "metadata"
     meta = json.loads(meta_file.read_text())
