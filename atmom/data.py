@@ -43,6 +43,14 @@ _LIBVER = ("v110", "v110")
 # Fletcher-32 checksums on every array, so a damaged file fails to read instead of loading noise
 # (the v110 format already checksums its metadata); no timestamps, so bytes are reproducible.
 _DSET = {"track_times": False, "fletcher32": True}
+# (observation, action) dims of the project's tasks (envs' observation_size, action_size; a test
+# keeps them equal), so that a file is checked against its task without importing the physics.
+TASK_DIMS = {"qbchain_pick_drop": (12, 4), "dclaw_turn": (27, 9)}
+# The CLIs' short task names (envs.ALIASES).
+TASK_ALIASES = {"qbchain": "qbchain_pick_drop", "dclaw": "dclaw_turn"}
+# Larger magnitudes square to inf in float32 (sqrt of its max, 1.8e19), so normalisation statistics
+# and the network's LayerNorm would overflow on them.
+MAX_ABS_VALUE = float(np.sqrt(np.finfo(np.float32).max))
 
 
 class DatasetError(ValueError):
@@ -82,6 +90,13 @@ class Episode:
             )
         if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(actions))):
             raise DatasetError("episode has non-finite observations or actions")
+        for name, x in (("obs", obs), ("actions", actions)):
+            big = float(np.max(np.abs(x)))
+            if big > MAX_ABS_VALUE:
+                raise DatasetError(
+                    f"episode {name} reach magnitude {big:.3g}, beyond {MAX_ABS_VALUE:.3g} "
+                    "(float32 squares overflow)"
+                )
         if self.operator not in OPERATORS:
             raise DatasetError(f"operator must be one of {OPERATORS}, got {self.operator!r}")
         object.__setattr__(self, "obs", obs)
@@ -138,16 +153,27 @@ def make_masks(episodes: Sequence[Episode], n_valid_expert: int) -> dict[str, tu
     }
 
 
-def _check_shapes(episodes: Sequence[Episode]) -> None:
+def canonical_task(task: str) -> str:
+    """The full task name of ``task`` (the CLIs' short names are accepted)."""
+    return TASK_ALIASES.get(task, task)
+
+
+def _check_shapes(episodes: Sequence[Episode], where: str = "", task: str | None = None) -> None:
+    prefix = f"{where}: " if where else ""
     if not episodes:
-        raise DatasetError("a dataset needs at least one episode")
+        raise DatasetError(f"{prefix}a dataset needs at least one episode")
     ds, da = episodes[0].obs.shape[1], episodes[0].actions.shape[1]
     for i, e in enumerate(episodes):
         if e.obs.shape[1] != ds or e.actions.shape[1] != da:
             raise DatasetError(
-                f"episode {i} has obs/action dims {e.obs.shape[1]}/{e.actions.shape[1]}, "
+                f"{prefix}episode {i} has obs/action dims {e.obs.shape[1]}/{e.actions.shape[1]}, "
                 f"episode 0 has {ds}/{da}"
             )
+    want = TASK_DIMS.get(canonical_task(task)) if task is not None else None
+    if want is not None and (ds, da) != want:
+        raise DatasetError(
+            f"{prefix}episodes have obs/action dims {ds}/{da}, task {task} has {want[0]}/{want[1]}"
+        )
 
 
 def write(
@@ -167,9 +193,9 @@ def write(
       n_valid_expert: how many expert episodes (the last ones) form the validation split.
     """
     episodes = tuple(episodes)
-    _check_shapes(episodes)
     if "task" not in metadata or not isinstance(metadata["task"], str):
         raise DatasetError("metadata must contain 'task' (a string)")
+    _check_shapes(episodes, task=metadata["task"])
     try:
         meta_json = json.dumps(dict(metadata), sort_keys=True)
     except TypeError as err:
@@ -253,6 +279,30 @@ def read(path: str | os.PathLike, task: str | None = None) -> Dataset:
         raise DatasetError(f"{path}: corrupt dataset: {err}") from None
 
 
+def _is_flag(x) -> bool:
+    """A bool, or 0/1 stored as integers (what other HDF5 writers make of booleans)."""
+    x = np.asarray(x)
+    if x.dtype == np.bool_:
+        return True
+    return np.issubdtype(x.dtype, np.integer) and bool(np.all((x == 0) | (x == 1)))
+
+
+def _check_raw(arrays: Mapping[str, np.ndarray], success, operator) -> None:
+    """What Episode's conversions would hide: strings or complex numbers parsed as floats, a 0.3
+    flag becoming True."""
+    for name in ("obs", "actions", "states"):
+        if name in arrays and not np.issubdtype(np.asarray(arrays[name]).dtype, np.floating):
+            raise DatasetError(f"{name} must be floating point, got dtype {arrays[name].dtype}")
+    if not _is_flag(arrays["deviation"]):
+        raise DatasetError(
+            f"deviation must be booleans, got dtype {np.asarray(arrays['deviation']).dtype}"
+        )
+    if np.ndim(success) != 0 or not _is_flag(success):
+        raise DatasetError(f"attribute success must be a boolean, got {success!r}")
+    if not isinstance(operator, str):
+        raise DatasetError(f"attribute operator must be a string, got {operator!r}")
+
+
 def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
     version = _attr(f, "schema_version", path)
     if int(version) != SCHEMA_VERSION:
@@ -260,7 +310,7 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
             f"{path}: schema version {int(version)} not supported (this reader: {SCHEMA_VERSION})"
         )
     file_task = str(_attr(f, "task", path))
-    if task is not None and task != file_task:
+    if task is not None and canonical_task(task) != file_task:
         raise DatasetError(f"{path}: dataset is for task {file_task!r}, expected {task!r}")
     meta_json = _attr(f, "metadata", path)
     if hashlib.sha256(meta_json.encode()).hexdigest() != _attr(f, "metadata_sha256", path):
@@ -276,22 +326,27 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
     episodes = []
     for i in range(n):
         g = _get(data, _demo_name(i), path)
-        states = g["states"][()] if "states" in g else None
+        # Fetched outside the try below: their errors already name the file.
+        arrays = {k: _get(g, k, path)[()] for k in ("obs", "actions", "deviation")}
+        if "states" in g:
+            arrays["states"] = g["states"][()]
+        success, operator = _attr(g, "success", path), _attr(g, "operator", path)
         try:
+            _check_raw(arrays, success, operator)
             e = Episode(
-                obs=_get(g, "obs", path)[()],
-                actions=_get(g, "actions", path)[()],
-                deviation=_get(g, "deviation", path)[()],
-                success=bool(_attr(g, "success", path)),
-                operator=str(_attr(g, "operator", path)),
-                states=states,
+                obs=arrays["obs"],
+                actions=arrays["actions"],
+                deviation=arrays["deviation"],
+                success=bool(success),
+                operator=operator,
+                states=arrays.get("states"),
             )
         except DatasetError as err:
             raise DatasetError(f"{path}: {g.name}: {err}") from None
         if int(_attr(g, "num_samples", path)) != e.num_samples:
             raise DatasetError(f"{path}: {g.name} num_samples disagrees with its arrays")
         episodes.append(e)
-    _check_shapes(episodes)
+    _check_shapes(episodes, path, file_task)
     if int(_attr(data, "total", path)) != sum(e.num_samples for e in episodes):
         raise DatasetError(f"{path}: /data total disagrees with the episodes")
     mask_group = _get(f, "mask", path)
@@ -408,6 +463,14 @@ def mix(
     )
     perm = np.random.default_rng(seed).permutation(obs.shape[0])
     val_obs, val_actions = _flatten(valid[:n_valid], dims)
+    # In float64: float32 sums of squares overflow long before the values do.
+    stats = {}
+    for name, x in (("obs", obs), ("act", actions)):
+        x64 = x.astype(np.float64)
+        stats[name] = (x64.mean(0).astype(np.float32),
+                       np.maximum(x64.std(0), 1e-6).astype(np.float32))
+        if not all(np.all(np.isfinite(v)) for v in stats[name]):
+            raise DatasetError(f"the mix's {name} statistics are not finite in float32")
     return TrainingMix(
         task=dataset.task,
         obs=obs[perm],
@@ -421,20 +484,23 @@ def mix(
         n_expert=n_expert,
         n_amateur=n_amateur,
         n_valid=n_valid,
-        obs_mean=obs.mean(0),
-        obs_std=np.maximum(obs.std(0), 1e-6).astype(np.float32),
-        act_mean=actions.mean(0),
-        act_std=np.maximum(actions.std(0), 1e-6).astype(np.float32),
+        obs_mean=stats["obs"][0],
+        obs_std=stats["obs"][1],
+        act_mean=stats["act"][0],
+        act_std=stats["act"][1],
     )
 
 
 __all__ = [
     "MASK_KEYS",
     "SCHEMA_VERSION",
+    "TASK_ALIASES",
+    "TASK_DIMS",
     "Dataset",
     "DatasetError",
     "Episode",
     "TrainingMix",
+    "canonical_task",
     "make_masks",
     "mix",
     "read",

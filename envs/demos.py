@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from atmom import data as atdata
+from atmom.cli import check_seed, check_writable_folder, guarded
 
 from . import ALIASES, make
 from .operators.amateur import Amateur, AmateurConfig
@@ -114,6 +115,8 @@ class GeneratorConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        # PRNG keys hold 32 bits: a larger seed would silently alias a smaller one's episodes.
+        check_seed(self.seed)
         if self.n_expert + self.n_amateur == 0:
             raise ValueError("nothing to generate: n_expert + n_amateur is 0")
         if self.batch_size == 0 or self.max_attempts_factor == 0:
@@ -462,17 +465,29 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--keep-failed", action="store_true", help="keep unsuccessful episodes too (default: drop)"
     )
+    p.add_argument("--force", action="store_true", help="replace --out if it exists")
     return p
 
 
 def main(argv=None) -> int:
+    return guarded("envs.demos", lambda: _main(argv))
+
+
+def _main(argv) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     out = os.path.abspath(args.out)
+    # Everything about --out is checked before the generation, which takes minutes.
     if os.path.isdir(out):
         parser.error(f"--out {args.out} is a directory; give a file name")
     if not os.path.isdir(os.path.dirname(out)):
         parser.error(f"--out folder {os.path.dirname(args.out) or '.'} does not exist")
+    if os.path.lexists(out) and not args.force:
+        parser.error(f"--out {args.out} exists; pass --force to replace it")
+    try:
+        check_writable_folder(os.path.dirname(out), "--out folder")
+    except ValueError as err:
+        parser.error(str(err))
     try:
         config = GeneratorConfig(
             args.task,

@@ -1,0 +1,73 @@
+"""What the project's command lines share: output paths checked before any work, and a one-line
+exit on Ctrl-C or SIGTERM.
+
+Every file the project writes lands by a rename from a temporary file that is removed when the
+write is interrupted (``atmom.data.write``, ``experiments.common.atomic_write_bytes``). SIGTERM's
+default action kills the process without unwinding, which would leave that temporary file behind;
+:func:`guarded` turns it into an exception, so the cleanup runs, and then reports the interruption
+in one line instead of a traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import tempfile
+import threading
+from collections.abc import Callable
+
+# Shell convention: 128 + the signal's number.
+EXIT_SIGINT = 128 + signal.SIGINT
+EXIT_SIGTERM = 128 + signal.SIGTERM
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived; a BaseException (as KeyboardInterrupt is), so that no ``except Exception``
+    swallows it."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def guarded(prog: str, fn: Callable[[], int]) -> int:
+    """Run ``fn()`` with SIGTERM raising :class:`Terminated`; an interruption prints one line on
+    stderr and returns 130 (Ctrl-C) or 143 (SIGTERM)."""
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    try:
+        return fn()
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted (Ctrl-C); no partial file was left", file=sys.stderr)
+        return EXIT_SIGINT
+    except Terminated:
+        print(f"{prog}: terminated (SIGTERM); no partial file was left", file=sys.stderr)
+        return EXIT_SIGTERM
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def check_writable_folder(folder: str, what: str) -> None:
+    """Raise a one-line ``ValueError`` unless a file can be created in ``folder``.
+
+    Creates and removes a probe file: permission bits do not tell (root writes anywhere, a
+    read-only mount refuses everyone).
+    """
+    if not os.path.isdir(folder):
+        raise ValueError(f"{what} {folder} is not a directory")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".tmp-write-check-", dir=folder)
+    except OSError as err:
+        raise ValueError(f"{what} {folder} is not writable: {err.strerror}") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def check_seed(seed, name: str = "seed") -> int:
+    """``seed`` as an int in [0, 2**32) (the PRNG keys' range; a larger seed would alias a smaller
+    one), else a one-line ``ValueError``."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise ValueError(f"{name} must be an integer in [0, 2**32), got {seed!r}")
+    return int(seed)
