@@ -507,6 +507,10 @@ def _main(argv) -> int:
     except GenerationError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except OSError as err:
+        # The folder was writable when checked; it may have filled up or changed since.
+        print(f"error: cannot write {args.out}: {err.strerror or err}", file=sys.stderr)
+        return 1
     print(summary.line())
     return 0
 

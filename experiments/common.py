@@ -398,8 +398,9 @@ def check_out_dir(out: str) -> None:
         os.makedirs(out, exist_ok=True)
     except OSError as err:
         raise ValueError(f"cannot create output folder {out!r}: {err.strerror}") from None
-    if not os.path.isdir(out) or not os.access(out, os.W_OK | os.X_OK):
-        raise ValueError(f"output folder {out!r} is not writable")
+    from atmom.cli import check_writable_folder
+
+    check_writable_folder(out, "output folder")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -591,6 +592,20 @@ def row_overrides(args: argparse.Namespace, base: ExperimentConfig) -> dict:
     return out
 
 
+def unused_row_flags(args: argparse.Namespace, configs: Sequence[ExperimentConfig]) -> str | None:
+    """Why a row flag would change none of ``configs`` (an ``--optimizers`` name that is each
+    one's own row, ``--bcnd-rounds`` without a BCND row), or None: such a flag is an error, not a
+    silent no-op."""
+    for name in args.optimizers or ():
+        if not any(name in c.extra_optimizers for c in configs):
+            owners = ", ".join(c.name for c in configs)
+            return (f"--optimizers {name}: already one of the own optimizers of {owners}; "
+                    "it would add no row")
+    if args.bcnd_rounds is not None and not any("bcnd" in c.methods for c in configs):
+        return "--bcnd-rounds needs a BCND row: add --methods bc bcnd"
+    return None
+
+
 def parse_config(parser: argparse.ArgumentParser, argv: Sequence[str] | None,
                  presets: Callable[[str], ExperimentConfig]) -> tuple[ExperimentConfig, bool]:
     """Parse flags into a validated config; bad flags end in ``parser.error`` (one line, exit 2)."""
@@ -602,10 +617,6 @@ def parse_config(parser: argparse.ArgumentParser, argv: Sequence[str] | None,
         if v is not None and v <= 0:
             parser.error(f"--{flag.replace('_', '-')} must be positive, got {v}")
     check_row_flags(parser, args)
-    try:
-        check_out_dir(args.out)
-    except ValueError as err:
-        parser.error(str(err))
     overrides = {"out": args.out, "video": args.video}
     for flag in ("seeds", "runs", "steps", "batch_size", "params"):
         if getattr(args, flag) is not None:
@@ -613,6 +624,14 @@ def parse_config(parser: argparse.ArgumentParser, argv: Sequence[str] | None,
     try:
         base = presets(args.preset)
         cfg = dataclasses.replace(base, **overrides, **row_overrides(args, base))
+    except ValueError as err:
+        parser.error(str(err))
+    problem = unused_row_flags(args, [cfg])
+    if problem:
+        parser.error(problem)
+    # Last, so that a rejected command line creates no folder.
+    try:
+        check_out_dir(args.out)
     except ValueError as err:
         parser.error(str(err))
     return cfg, not args.quiet
@@ -1039,8 +1058,14 @@ def main(name: str, description: str, config_fn: Callable[..., ExperimentConfig]
          claims_fn: Callable[[ExperimentConfig], Sequence[Claim]], title: str,
          argv: Sequence[str] | None = None) -> int:
     """The CLI of one experiment module."""
+    from atmom.cli import guarded
+
     parser = build_parser(name, description)
-    cfg, progress = parse_config(parser, argv, config_fn)
-    enable_compilation_cache(os.path.join(cfg.out, ".cache", "jax"))
-    run(cfg, claims_fn(cfg), title=title, progress=progress)
-    return 0
+
+    def go() -> int:
+        cfg, progress = parse_config(parser, argv, config_fn)
+        enable_compilation_cache(os.path.join(cfg.out, ".cache", "jax"))
+        run(cfg, claims_fn(cfg), title=title, progress=progress)
+        return 0
+
+    return guarded(f"experiments.{name}", go)

@@ -112,6 +112,19 @@ def load_results(out: str, names: Sequence[str] = NAMES) -> dict[str, dict]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from atmom.cli import guarded
+
+    return guarded("experiments.reproduce", lambda: _main(argv))
+
+
+# Flags that only matter when experiments run, so an error with --summary-only.
+_RUN_FLAGS = ("seeds", "runs", "steps", "params", "optimizers", "methods", "bcnd_rounds",
+              "devices")
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    from atmom.cli import check_writable_folder
+
     p = argparse.ArgumentParser(prog="python -m experiments.reproduce", description=__doc__)
     p.add_argument("--preset", default="quick", help="quick or paper")
     p.add_argument("--out", default="results", help="result folder (default: results/)")
@@ -136,16 +149,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     unknown = [n for n in names if n not in NAMES]
     if unknown:
         p.error(f"unknown experiment(s) {', '.join(unknown)}; known: {', '.join(NAMES)}")
-    try:
-        common.check_out_dir(args.out)
-    except ValueError as err:
-        p.error(str(err))
+    if args.summary_only:
+        given = [f"--{f.replace('_', '-')}" for f in _RUN_FLAGS if getattr(args, f) is not None]
+        if given:
+            p.error(f"{', '.join(given)} only apply when experiments run, not with --summary-only")
+        # Summarising reads results already there: never create the folder for it.
+        if not os.path.isdir(args.out):
+            p.error(f"--out {args.out} does not exist (--summary-only summarises results there)")
+        try:
+            check_writable_folder(args.out, "output folder")
+        except ValueError as err:
+            p.error(str(err))
     overrides = {k: getattr(args, k) for k in ("seeds", "runs", "steps", "params")
                  if getattr(args, k) is not None}
     t0 = time.perf_counter()
     if not args.summary_only:
-        common.enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
-        cache = common.Cache()
         configs = []
         for name in names:
             mod = _module(name)
@@ -155,6 +173,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                     base, out=args.out, **overrides, **common.row_overrides(args, base))))
             except ValueError as err:
                 p.error(f"{name}: {err}")
+        problem = common.unused_row_flags(args, [cfg for _, cfg in configs])
+        if problem:
+            p.error(problem)
+        try:
+            common.check_out_dir(args.out)
+        except ValueError as err:
+            p.error(str(err))
+        common.enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
+        cache = common.Cache()
         for mod, cfg in configs:
             common.run(cfg, mod.claims(cfg), title=mod.TITLE, progress=not args.quiet,
                        cache=cache)
