@@ -56,12 +56,16 @@ class Rollouts(NamedTuple):
       success_steps: bool ``[M, R, T]``, success after each step.
       qpos: float ``[M, R, T + 1, nq]`` joint positions from the reset state on, or ``None`` when
         not recorded; feed one ``qpos[m, r]`` to the renderer to watch a rollout.
+      nonfinite: bool ``[M, R]``, the run's physics (``metrics["nonfinite"]``, else the
+        observation) went NaN or infinite at some step. Such a run counts as a failure, whatever
+        its success flag says (a NaN state can pass a comparison).
     """
 
     success: jax.Array
     ever_success: jax.Array
     success_steps: jax.Array
     qpos: jax.Array | None
+    nonfinite: jax.Array | None = None
 
 
 def eval_keys(eval_seeds: Sequence[int]) -> jax.Array:
@@ -80,6 +84,13 @@ def _qpos(state) -> jax.Array:
     # mjx.Data calls it qpos, Brax's generalized State calls it q.
     q = getattr(ps, "qpos", None)
     return q if q is not None else ps.q
+
+
+def _nonfinite(state) -> jax.Array:
+    metrics = getattr(state, "metrics", None) or {}
+    if "nonfinite" in metrics:
+        return metrics["nonfinite"] > 0.5
+    return ~jnp.all(jnp.isfinite(state.obs))
 
 
 def _num_models(policy_params) -> int:
@@ -167,13 +178,16 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
             nxt = env.step(state, action)
             # A terminated run keeps its terminal state, so its last real step decides success.
             nxt = _keep_where(state.done > 0, state, nxt)
-            out = (nxt.metrics["success"] > 0.5, _qpos(nxt) if record_qpos else None)
+            out = (nxt.metrics["success"] > 0.5, _nonfinite(nxt),
+                   _qpos(nxt) if record_qpos else None)
             return nxt, out
 
-        _, (succ, qpos) = jax.lax.scan(step, state0, None, length=budget)
+        _, (succ, bad, qpos) = jax.lax.scan(step, state0, None, length=budget)
+        # Non-finite physics persists, so once bad, a run has failed from that step on.
+        succ = succ & ~(jnp.cumsum(bad) > 0)
         if record_qpos:
             qpos = jnp.concatenate([_qpos(state0)[None], qpos], axis=0)
-        return succ, qpos
+        return succ, bad.any(), qpos
 
     # Inner vmap: runs (one start each); outer vmap: models, all sharing the runs' starts.
     batched = jax.vmap(jax.vmap(rollout, in_axes=(None, 0)), in_axes=(0, None))
@@ -186,9 +200,10 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
     @jax.jit
     def evaluate(stacked_params, keys):
         starts = jax.vmap(env.reset)(keys)
-        succ, qpos = grouped(stacked_params, starts)
+        succ, bad, qpos = grouped(stacked_params, starts)
         return Rollouts(
-            success=succ[..., -1], ever_success=succ.any(-1), success_steps=succ, qpos=qpos
+            success=succ[..., -1], ever_success=succ.any(-1), success_steps=succ, qpos=qpos,
+            nonfinite=bad,
         )
 
     return evaluate

@@ -31,7 +31,7 @@ import mujoco
 from brax.envs.base import State
 from mujoco import mjx
 
-from envs.mjx_env import MjxTaskEnv, check_impl
+from envs.mjx_env import MjxTaskEnv, check_impl, check_number, nonfinite
 
 XML_PATH = Path(__file__).with_name("dclaw.xml")
 
@@ -85,6 +85,11 @@ class DClawConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ValueError(f"{name} must be a finite number, got {v!r}")
+        # One turn either way is every distinct target; reset noise beyond these bounds is no
+        # perturbation of the reset pose any more (fingers into the valve, the valve half a turn).
+        check_number("target", self.target, -2 * math.pi, 2 * math.pi)
+        check_number("finger_noise", self.finger_noise, 0.0, 0.5)
+        check_number("valve_noise", self.valve_noise, 0.0, math.pi)
         if not 0 < self.success_tol < math.pi:
             raise ValueError(f"success_tol must be in (0, pi), got {self.success_tol!r}")
         for name in ("finger_noise", "valve_noise"):
@@ -125,7 +130,8 @@ class DClawTurn(MjxTaskEnv):
     ``state.info``: ``valve_angle``, ``valve_vel``, ``target`` (rad), ``tip_pos`` (3, 3: the
     fingertips' cap centres, world frame), ``valve_damping`` (this episode's), ``step`` (int32
     control steps taken) and ``rng``. ``state.metrics``: ``success``, ``valve_angle``,
-    ``angle_error`` (signed), ``abs_angle_error``, ``valve_vel``.
+    ``angle_error`` (signed), ``abs_angle_error``, ``valve_vel``, ``nonfinite`` (1.0 once the
+    physics holds a NaN or infinity, e.g. after a NaN action).
     """
 
     def __init__(self, **config):
@@ -229,6 +235,7 @@ class DClawTurn(MjxTaskEnv):
             "angle_error": err,
             "abs_angle_error": jnp.abs(err),
             "valve_vel": data.qvel[self._valve_dof],
+            "nonfinite": nonfinite(data),
         }
 
     def _reward(self, metrics: dict[str, jax.Array]) -> jax.Array:

@@ -16,7 +16,10 @@ Under ``"warp"`` the contact fields of ``mjx.Data`` are not batched, so merge st
 
 from __future__ import annotations
 
+import math
+
 import jax
+import jax.numpy as jnp
 import mujoco
 from brax.envs.base import Env
 from mujoco import mjx
@@ -153,3 +156,28 @@ class MjxTaskEnv(Env):
     @property
     def ctrl_range(self) -> tuple[jax.Array, jax.Array]:
         return self._ctrl_lo, self._ctrl_hi
+
+
+def nonfinite(data: mjx.Data) -> jax.Array:
+    """1.0 where the physics state holds a NaN or an infinity (e.g. after a NaN action), else 0.0.
+
+    MJX does not stop on it and every later state stays non-finite, so tasks report it in
+    ``state.metrics["nonfinite"]`` and the evaluator counts such runs as failures.
+    """
+    finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+    return (~finite).astype(jnp.float32)
+
+
+def check_number(name: str, value, lo: float, hi: float) -> float:
+    """``value`` as a float in ``[lo, hi]`` (bools refused), else a one-line ``ValueError``."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if not lo <= value <= hi:
+        raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {value!r}")
+    return float(value)
+
+
+def check_positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return value

@@ -26,12 +26,14 @@ import mujoco
 from brax.envs.base import State
 from mujoco import mjx
 
-from envs.mjx_env import MjxTaskEnv, check_impl
+from envs.mjx_env import MjxTaskEnv, check_impl, check_number, check_positive_int, nonfinite
 
 XML_PATH = Path(__file__).with_name("qbchain.xml")
 
 # Arm pose at reset: fingers open, hand above the table away from the cube region.
 HOME_QPOS = (0.0, -1.7, 1.75, -0.45)
+# Reset noise is a perturbation of the home pose; larger angles start the arm in the table.
+MAX_JOINT_NOISE = 0.5
 # The box is static in the XML; these mirror its geometry (inner half-width, rim height).
 BOX_INNER_HALF = 0.05
 BOX_RIM = 0.05
@@ -71,10 +73,9 @@ class QbChainConfig:
     njmax: int | None = None
 
     def __post_init__(self):
-        if not isinstance(self.episode_length, int) or self.episode_length <= 0:
-            raise ValueError(f"episode_length must be a positive int, got {self.episode_length!r}")
-        if not isinstance(self.n_substeps, int) or self.n_substeps <= 0:
-            raise ValueError(f"n_substeps must be a positive int, got {self.n_substeps!r}")
+        # bool is an int to Python: True steps would pass for 1.
+        check_positive_int("episode_length", self.episode_length)
+        check_positive_int("n_substeps", self.n_substeps)
         if not isinstance(self.randomize, bool):
             raise ValueError(f"randomize must be a bool, got {self.randomize!r}")
         for name in ("cube_radius_range", "cube_angle_range"):
@@ -87,18 +88,27 @@ class QbChainConfig:
         lo, hi = self.cube_angle_range
         if not -1.0 <= lo <= hi <= 1.0:
             raise ValueError(f"cube_angle_range must lie within [-1, 1] rad, got {(lo, hi)}")
-        for name in ("cube_yaw_range", "joint_noise", "success_max_speed"):
-            v = getattr(self, name)
-            if not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        check_number("cube_yaw_range", self.cube_yaw_range, 0.0, math.pi)
+        check_number("joint_noise", self.joint_noise, 0.0, MAX_JOINT_NOISE)
+        check_number("success_max_speed", self.success_max_speed, 0.0, 10.0)
         if self.success_max_speed == 0:
             raise ValueError("success_max_speed must be > 0")
         x, y = _pair("nominal_cube_xy", self.nominal_cube_xy, ordered=False)
+        # The same band as the randomized placement: elsewhere the cube is off the table or out
+        # of the arm's reach.
+        radius, angle = math.hypot(x, y), math.atan2(y, x)
+        if not (0.12 <= radius <= 0.28 and -1.0 <= angle <= 1.0):
+            raise ValueError(
+                f"nominal_cube_xy must lie 0.12-0.28 m from the yaw axis within +-1 rad of +x, "
+                f"got {(x, y)}"
+            )
         object.__setattr__(self, "nominal_cube_xy", (x, y))
         check_impl(self.impl, self.naconmax, self.njmax)
 
 
 def _pair(name, value, ordered=True) -> tuple[float, float]:
+    if isinstance(value, str | bytes) or any(isinstance(v, bool) for v in _iter_or_empty(value)):
+        raise ValueError(f"{name} must be a pair of numbers, got {value!r}")
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):
@@ -106,6 +116,13 @@ def _pair(name, value, ordered=True) -> tuple[float, float]:
     if not (math.isfinite(lo) and math.isfinite(hi)) or (ordered and lo > hi):
         raise ValueError(f"{name} must be a finite (low, high) pair, got {value!r}")
     return lo, hi
+
+
+def _iter_or_empty(value):
+    try:
+        return list(value)
+    except TypeError:
+        return []
 
 
 def make_config(**kwargs) -> QbChainConfig:
@@ -133,7 +150,8 @@ class QbChainPickDrop(MjxTaskEnv):
     ``state.info``: ``cube_pos`` (3), ``cube_vel`` (3, linear), ``box_pos`` (3), ``grasp_pos``
     (3, the point between the fingers), ``step`` (int32 control steps taken) and ``rng``.
     ``state.metrics``: ``success``, ``cube_height``, ``cube_box_dist`` (horizontal),
-    ``cube_grasp_dist``, ``gripper_opening`` (finger angle; larger = more closed).
+    ``cube_grasp_dist``, ``gripper_opening`` (finger angle; larger = more closed), ``nonfinite``
+    (1.0 once the physics holds a NaN or infinity, e.g. after a NaN action).
     """
 
     def __init__(self, **config):
@@ -228,4 +246,5 @@ class QbChainPickDrop(MjxTaskEnv):
             "cube_box_dist": jnp.linalg.norm(cube[:2] - self._box_pos[:2]),
             "cube_grasp_dist": jnp.linalg.norm(cube - grasp),
             "gripper_opening": data.qpos[3],
+            "nonfinite": nonfinite(data),
         }

@@ -961,6 +961,8 @@ def run(cfg: ExperimentConfig, claims: Sequence[Claim] = (), *, title: str = "",
                 "success": summary,
                 "success_per_run": np.asarray(rollouts.success, int).tolist(),
                 "ever_success_rate": float(np.mean(rollouts.ever_success)),
+                # Runs whose physics went NaN/inf: counted as failures in "success".
+                "nonfinite_runs": int(np.sum(rollouts.nonfinite)),
                 "val_nll": result.val_nll,
                 "timings": {"train_s": train_s, "eval_s": eval_s},
                 **result.extra,
@@ -981,8 +983,11 @@ def run(cfg: ExperimentConfig, claims: Sequence[Claim] = (), *, title: str = "",
                 }
                 dof = dof or (key, entry["dof"])
             conditions.append(entry)
+            bad = entry["nonfinite_runs"]
             log(progress, f"[{cfg.name}] {key:28s} {fmt_rate(summary)}  "
-                          f"train {train_s:.1f}s eval {eval_s:.1f}s")
+                          f"train {train_s:.1f}s eval {eval_s:.1f}s"
+                          + (f"  ({bad} runs with non-finite physics, counted as failures)"
+                             if bad else ""))
             if cfg.video is not None:
                 entry["video"] = render_video(cfg, cache, env, policy, params, budget, key)
 
