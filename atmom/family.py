@@ -195,7 +195,7 @@ def scale_by_t_sgd(
     k_dof: float | jax.Array = 1.0,
     accumulator_dtype: Any | None = None,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     r"""The momentum trace of SGD with a Student-t weighted average (fixed dof factor).
 
@@ -208,7 +208,7 @@ def scale_by_t_sgd(
         eps: added to that variance in :math:`D`.
         k_dof: dof factor :math:`k > 0` (inf allowed).
         accumulator_dtype: dtype of the trace, as in ``optax.trace``.
-        weight_rule: ``"paper"`` or ``"tmomentum"`` (see :mod:`atmom.tmomentum`).
+        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"`` (see :mod:`atmom.tmomentum`).
 
     Returns:
         An ``optax.GradientTransformation`` with state :class:`TMomentumState`.
@@ -224,7 +224,7 @@ def scale_by_at_sgd(
     dof_decay: float | jax.Array = 0.999,
     accumulator_dtype: Any | None = None,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     """:func:`scale_by_t_sgd` with the dof factor estimated online (``k_init``, ``dof_decay`` as
     in :func:`atmom.scale_by_at_adam`); state :class:`AtMomentumState`."""
@@ -246,7 +246,7 @@ def scale_by_t_adabelief(
     eps_root: float | jax.Array = 1e-16,
     k_dof: float | jax.Array = 1.0,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     r"""AdaBelief with a Student-t weighted first moment of fixed dof.
 
@@ -256,7 +256,7 @@ def scale_by_t_adabelief(
     Args:
         b1, b2, eps, eps_root: as in ``optax.scale_by_belief``.
         k_dof: dof factor :math:`k > 0` (inf allowed).
-        weight_rule: ``"paper"`` or ``"tmomentum"``.
+        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``.
     """
     return _adabelief(b1, b2, eps, eps_root, k_dof, None, None, weight_rule, False)
 
@@ -269,7 +269,7 @@ def scale_by_at_adabelief(
     k_init: float | jax.Array = 1.0,
     dof_decay: float | jax.Array = 0.999,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     """:func:`scale_by_t_adabelief` with the dof factor estimated online."""
     return _adabelief(b1, b2, eps, eps_root, None, k_init, dof_decay, weight_rule, True)
@@ -293,7 +293,7 @@ def scale_by_t_yogi(
     initial_accumulator_value: float | jax.Array = 1e-6,
     k_dof: float | jax.Array = 1.0,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     r"""Yogi with a Student-t weighted first moment of fixed dof.
 
@@ -303,7 +303,7 @@ def scale_by_t_yogi(
     Args:
         b1, b2, eps, eps_root, initial_accumulator_value: as in ``optax.scale_by_yogi``.
         k_dof: dof factor :math:`k > 0` (inf allowed).
-        weight_rule: ``"paper"`` or ``"tmomentum"``.
+        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``.
     """
     return _yogi(b1, b2, eps, eps_root, initial_accumulator_value, k_dof, None, None,
                  weight_rule, False)
@@ -318,7 +318,7 @@ def scale_by_at_yogi(
     k_init: float | jax.Array = 1.0,
     dof_decay: float | jax.Array = 0.999,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     """:func:`scale_by_t_yogi` with the dof factor estimated online."""
     return _yogi(b1, b2, eps, eps_root, initial_accumulator_value, None, k_init, dof_decay,
@@ -341,7 +341,7 @@ def scale_by_t_radam(
     threshold: float | jax.Array = 5.0,
     k_dof: float | jax.Array = 1.0,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     r"""RAdam with a Student-t weighted first moment of fixed dof.
 
@@ -351,7 +351,7 @@ def scale_by_t_radam(
     Args:
         b1, b2, eps, eps_root, threshold: as in ``optax.scale_by_radam``.
         k_dof: dof factor :math:`k > 0` (inf allowed).
-        weight_rule: ``"paper"`` or ``"tmomentum"``.
+        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``.
     """
     return _radam(b1, b2, eps, eps_root, threshold, k_dof, None, None, weight_rule, False)
 
@@ -365,7 +365,7 @@ def scale_by_at_radam(
     k_init: float | jax.Array = 1.0,
     dof_decay: float | jax.Array = 0.999,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     """:func:`scale_by_t_radam` with the dof factor estimated online."""
     return _radam(b1, b2, eps, eps_root, threshold, None, k_init, dof_decay, weight_rule, True)
@@ -377,7 +377,7 @@ def scale_by_at_radam(
 def t_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
           b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
           k_dof: float | jax.Array = 1.0, accumulator_dtype: Any | None = None, *,
-          weight_rule: WeightRule = "paper") -> optax.GradientTransformationExtraArgs:
+          weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-SGD: ``chain(scale_by_t_sgd(...), scale_by_learning_rate(lr))``; with ``k_dof=inf``
     exactly ``optax.sgd(lr, momentum)``.
 
@@ -394,7 +394,7 @@ def at_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
            b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
            k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999,
            accumulator_dtype: Any | None = None, *,
-           weight_rule: WeightRule = "paper") -> optax.GradientTransformationExtraArgs:
+           weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-SGD: ``chain(scale_by_at_sgd(...), scale_by_learning_rate(lr))``."""
     return _with_lr(scale_by_at_sgd(momentum, b2, eps, k_init, dof_decay, accumulator_dtype,
                                     weight_rule=weight_rule), learning_rate)
@@ -403,7 +403,7 @@ def at_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
 def t_adabelief(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
                 b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-16,
                 eps_root: float | jax.Array = 1e-16, k_dof: float | jax.Array = 1.0, *,
-                weight_rule: WeightRule = "paper") -> optax.GradientTransformationExtraArgs:
+                weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-AdaBelief; with ``k_dof=inf`` exactly ``optax.adabelief``."""
     return _with_lr(scale_by_t_adabelief(b1, b2, eps, eps_root, k_dof, weight_rule=weight_rule),
                     learning_rate)
@@ -413,7 +413,7 @@ def at_adabelief(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
                  b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-16,
                  eps_root: float | jax.Array = 1e-16, k_init: float | jax.Array = 1.0,
                  dof_decay: float | jax.Array = 0.999, *,
-                 weight_rule: WeightRule = "paper") -> optax.GradientTransformationExtraArgs:
+                 weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-AdaBelief: AdaBelief with an online-estimated t-momentum."""
     return _with_lr(scale_by_at_adabelief(b1, b2, eps, eps_root, k_init, dof_decay,
                                           weight_rule=weight_rule), learning_rate)
@@ -422,7 +422,7 @@ def at_adabelief(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
 def t_yogi(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
            b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-3,
            k_dof: float | jax.Array = 1.0, *,
-           weight_rule: WeightRule = "paper") -> optax.GradientTransformationExtraArgs:
+           weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-Yogi; with ``k_dof=inf`` exactly ``optax.yogi`` (which fixes ``eps_root=0`` and
     ``initial_accumulator_value=1e-6``; use :func:`scale_by_t_yogi` to change them)."""
     return _with_lr(scale_by_t_yogi(b1, b2, eps, k_dof=k_dof, weight_rule=weight_rule),
@@ -432,7 +432,7 @@ def t_yogi(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
 def at_yogi(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
             b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-3,
             k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999, *,
-            weight_rule: WeightRule = "paper") -> optax.GradientTransformationExtraArgs:
+            weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-Yogi: Yogi with an online-estimated t-momentum."""
     return _with_lr(scale_by_at_yogi(b1, b2, eps, k_init=k_init, dof_decay=dof_decay,
                                      weight_rule=weight_rule), learning_rate)
@@ -442,7 +442,7 @@ def t_radam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
             b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
             eps_root: float | jax.Array = 0.0, threshold: float | jax.Array = 5.0,
             k_dof: float | jax.Array = 1.0, *,
-            weight_rule: WeightRule = "paper") -> optax.GradientTransformationExtraArgs:
+            weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-RAdam; with ``k_dof=inf`` exactly ``optax.radam``."""
     return _with_lr(scale_by_t_radam(b1, b2, eps, eps_root, threshold, k_dof,
                                      weight_rule=weight_rule), learning_rate)
@@ -452,7 +452,7 @@ def at_radam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
              b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
              eps_root: float | jax.Array = 0.0, threshold: float | jax.Array = 5.0,
              k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999, *,
-             weight_rule: WeightRule = "paper") -> optax.GradientTransformationExtraArgs:
+             weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-RAdam: RAdam with an online-estimated t-momentum."""
     return _with_lr(scale_by_at_radam(b1, b2, eps, eps_root, threshold, k_init, dof_decay,
                                       weight_rule=weight_rule), learning_rate)

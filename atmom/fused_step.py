@@ -74,7 +74,6 @@ _LN_EPS = 1e-6
 # Triton's dot needs every tile dimension >= 16.
 _MIN_TILE = 16
 _F32_MAX = float(np.finfo(np.float32).max)
-_F32_TINY = float(np.finfo(np.float32).tiny)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # Rows of a weight's gradient built and applied at a time in the backward pass.
 _ROW_CHUNK = 32
@@ -143,7 +142,8 @@ def _hyper(optimizer: str, optimizer_kwargs: Mapping[str, Any], lr: float) -> _H
     adaptive = optimizer == "at_adam"
     return _Hyper(optimizer, float(lr), float(kw["b1"]), float(kw["b2"]), float(kw["eps"]),
                   float(kw["dof_decay"]) if adaptive else None,
-                  kw.get("weight_rule", "paper"))
+                  # Adam has no weight rule; any valid one keeps the type simple.
+                  kw.get("weight_rule", tmomentum.WEIGHT_RULES[0]))
 
 
 def _leaf_index(net: dict) -> dict[tuple[str, str], int]:
@@ -228,9 +228,7 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
     if reason is not None:
         raise ValueError(reason)
     hp = _hyper(optimizer, optimizer_kwargs, learning_rate)
-    if hp.weight_rule not in tmomentum.WEIGHT_RULES:
-        raise ValueError(f"weight_rule must be one of {tmomentum.WEIGHT_RULES}, "
-                         f"got {hp.weight_rule!r}")
+    tmomentum.check_weight_rule(hp.weight_rule)
     t_family = optimizer != "adam"
     adaptive = hp.dof_decay is not None
     hidden = tuple(policy.hidden_sizes)
@@ -300,35 +298,21 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
             if t_family:
                 def add_dist(dist, tile, g):
                     m, v = (m_old, v_old) if single else (_load(m_ref, tile), _load(v_ref, tile))
-                    diff = g - m
-                    return dist + jnp.sum(diff * diff / (v + hp.eps))
+                    return dist + jnp.sum(tmomentum.mahalanobis_terms(g, m, v, hp.eps))
 
                 dist = jnp.minimum(_fold(pieces, add_dist, jnp.float32(0.0)), _F32_MAX)
                 weight_sum = _pick(stats["weight_sum"], li)
+                # The elementwise maths of atmom.tmomentum on this leaf's scalars, so the two
+                # backends cannot drift apart.
                 if adaptive:
                     z_mean, z_var = _pick(stats["z_mean"], li), _pick(stats["z_var"], li)
-                    lam = hp.dof_decay
-                    z = jnp.log(dist + hp.eps)
-                    dz = z - z_mean
-                    z_var = lam * z_var + (1.0 - lam) * (dz * dz)
-                    z_mean = lam * z_mean + (1.0 - lam) * z
-                    b = jnp.maximum(hp.eps, z_var - float(trigamma[li]))
-                    k = (1.0 + jnp.sqrt(1.0 + 4.0 * b)) / b
+                    z_mean, z_var, k = tmomentum.aeschliman_step(
+                        z_mean, z_var, dist, float(trigamma[li]), hp.dof_decay, hp.eps)
                 else:
                     k = _pick(stats["k"], li)
-                d = float(sizes[li])
-                nu = k * d
-                is_inf = jnp.isinf(nu)
-                w = jnp.where(is_inf, 1.0, (nu + d) / (nu + dist))
-                total = weight_sum + w
-                k_inf = jnp.isinf(k)
-                beta = jnp.where(k_inf, hp.b1, weight_sum / total)
-                one_minus = jnp.where(k_inf, 1.0 - hp.b1, w / total)
-                if hp.weight_rule == "paper":
-                    grown = (2.0 * hp.b1 - 1.0) / hp.b1 * weight_sum + w
-                else:
-                    grown = hp.b1 * total
-                new_w = jnp.where(k_inf, weight_sum, jnp.maximum(grown, _F32_TINY))
+                w = tmomentum.student_t_weight(dist, k, float(sizes[li]))
+                beta, one_minus, new_w = tmomentum.momentum_coefficients(
+                    weight_sum, w, k, hp.b1, hp.weight_rule)
                 new = {"weight_sum": new_w}
                 if adaptive:
                     new.update(z_mean=z_mean, z_var=z_var, k=k)

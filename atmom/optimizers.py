@@ -98,13 +98,13 @@ def _check(name: str, value: Any, ok: Callable[[float], bool], rule: str) -> Non
 
 
 def _check_common(b1: Any, b2: Any, eps: Any, weight_rule: str) -> None:
+    tmomentum.check_weight_rule(weight_rule)
     _check("b1", b1, lambda v: 0.0 < v < 1.0, "in (0, 1)")
+    if weight_rule == "tnnls2020":
+        # (2 b1 - 1) / b1 <= 0 would drive W to its floor at the first step.
+        _check("b1", b1, lambda v: v > 0.5, 'in (0.5, 1) with weight_rule="tnnls2020"')
     _check("b2", b2, lambda v: 0.0 <= v < 1.0, "in [0, 1)")
     _check("eps", eps, lambda v: v > 0.0 and math.isfinite(v), "finite and > 0")
-    if weight_rule not in tmomentum.WEIGHT_RULES:
-        raise ValueError(
-            f"weight_rule must be one of {tmomentum.WEIGHT_RULES}, got {weight_rule!r}"
-        )
 
 
 def _dof_args(k_dof: Any, k_init: Any, dof_decay: Any, adaptive: bool) -> tuple[Any, Any]:
@@ -261,7 +261,7 @@ def scale_by_t_adam(
     k_dof: float | jax.Array = 1.0,
     mu_dtype: Any | None = None,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
     reduction: tmomentum.Reduction = "auto",
 ) -> optax.GradientTransformation:
     r"""Rescale updates by t-Adam: Adam with a Student-t weighted first moment of fixed dof.
@@ -276,8 +276,9 @@ def scale_by_t_adam(
         eps: added to :math:`\sqrt{\hat v}` in the update and to :math:`v` in :math:`D`.
         k_dof: dof factor :math:`k > 0`; ``float('inf')`` gives ``optax.scale_by_adam`` exactly.
         mu_dtype: dtype of the first moment (``None``: that of the params), as in optax.
-        weight_rule: ``"paper"`` (default) or ``"tmomentum"`` (the recursion of the authors'
-            PyTorch package), see :mod:`atmom.tmomentum`.
+        weight_rule: ``"iros2021"`` (default: :math:`W \leftarrow \beta_1 (W + w)`, as in
+            Algorithm 1 of the 2021 paper and the authors' PyTorch ``TAdam``) or
+            ``"tnnls2020"`` (the original rule), see :mod:`atmom.tmomentum`.
         reduction: how the per-leaf :math:`D` are summed: ``"auto"`` (default; one reduction
             per leaf below 64 leaves, one fused reduction from 64 on), ``"per_leaf"`` or
             ``"fused"`` (:func:`atmom.tmomentum.t_momentum`); the same arithmetic, to float32
@@ -301,7 +302,7 @@ def scale_by_at_adam(
     dof_decay: float | jax.Array = 0.999,
     mu_dtype: Any | None = None,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
     reduction: tmomentum.Reduction = "auto",
 ) -> optax.GradientTransformation:
     r"""Rescale updates by At-Adam: t-Adam whose dof factor is estimated online per leaf.
@@ -320,7 +321,7 @@ def scale_by_at_adam(
         k_init: initial dof factor :math:`k_0 > 0` (finite).
         dof_decay: :math:`\lambda \in (0, 1)`, decay of the estimator's running moments.
         mu_dtype: dtype of the first moment (``None``: that of the params), as in optax.
-        weight_rule: ``"paper"`` (default) or ``"tmomentum"``, see :mod:`atmom.tmomentum`.
+        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``, see :mod:`atmom.tmomentum`.
         reduction: how the per-leaf :math:`D` are summed (see :func:`scale_by_t_adam`).
 
     Returns:
@@ -342,7 +343,7 @@ def t_adam(
     k_dof: float | jax.Array = 1.0,
     mu_dtype: Any | None = None,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformationExtraArgs:
     """t-Adam: ``chain(scale_by_t_adam(...), scale_by_learning_rate(learning_rate))``.
 
@@ -371,7 +372,7 @@ def at_adam(
     dof_decay: float | jax.Array = 0.999,
     mu_dtype: Any | None = None,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformationExtraArgs:
     """At-Adam: ``chain(scale_by_at_adam(...), scale_by_learning_rate(learning_rate))``.
 
@@ -393,7 +394,7 @@ def t_adamw(
     weight_decay: float | jax.Array = 1e-4,
     mask: Any | Callable[[optax.Params], Any] | None = None,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformationExtraArgs:
     """t-Adam with decoupled weight decay, with ``optax.adamw``'s semantics.
 
@@ -415,7 +416,7 @@ def at_adamw(
     weight_decay: float | jax.Array = 1e-4,
     mask: Any | Callable[[optax.Params], Any] | None = None,
     *,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformationExtraArgs:
     """At-Adam with decoupled weight decay, with ``optax.adamw``'s semantics (see
     :func:`t_adamw`)."""

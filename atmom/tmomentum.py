@@ -7,38 +7,49 @@ At-Adam, and a t-AdaBelief or t-Yogi would reuse it unchanged.
 Per parameter tensor (leaf) of size :math:`d` the t-momentum keeps a scalar weight sum :math:`W`
 and, for the adaptive variant, two scalar statistics :math:`\bar z, \tilde z` of the log
 Mahalanobis distance. One step, given the gradient :math:`g`, the previous first moment :math:`m`
-and a previous variance estimate :math:`\sigma^2` (Adam's :math:`v`, not bias corrected), is
+and a previous variance estimate :math:`\sigma^2` (Adam's :math:`v`, not bias corrected), is, as in
+Ilboudo et al. (2021), Eqs. (tadam_m)-(tadam_mahalan_dist) and (tadam_modW):
 
 .. math::
 
     D &= \sum_{j=1}^{d} \frac{(g_j - m_j)^2}{\sigma^2_j + \epsilon} \\
     w &= \frac{\nu + d}{\nu + D}, \qquad \nu = k d \\
     m &\leftarrow \frac{W}{W + w} m + \frac{w}{W + w} g \\
-    W &\leftarrow \frac{2\beta_1 - 1}{\beta_1} W + w, \qquad W_0 = \frac{\beta_1}{1 - \beta_1}
+    W &\leftarrow \beta_1 (W + w), \qquad W_0 = \frac{\beta_1}{1 - \beta_1}
 
 For :math:`\nu \to \infty` the weight is :math:`w = 1`, :math:`W` stays at its initial value and
 :math:`W/(W+w) = \beta_1`: the update is exactly Adam's first moment.
 
 The adaptive variant (At-momentum) re-estimates :math:`k` every step with Aeschliman's estimator of
-the Student-t degrees of freedom applied to :math:`z = \log(D + \epsilon)`:
+the Student-t degrees of freedom applied to :math:`z = \log(D + \epsilon)`, with the exponential
+moving mean and variance of Eqs. (ema_z_var)-(ema_z_mean) of the 2021 paper:
 
 .. math::
 
-    \tilde z &\leftarrow \lambda \tilde z + (1 - \lambda)(z - \bar z)^2
+    \tilde z &\leftarrow \lambda \tilde z + \lambda (1 - \lambda)(z - \bar z)^2
         \quad\text{(with the previous } \bar z\text{)} \\
     \bar z &\leftarrow \lambda \bar z + (1 - \lambda) z \\
     b &= \max\left(\epsilon, \tilde z - \psi_1(d / 2)\right) \\
     k &= \frac{1 + \sqrt{1 + 4 b}}{b}
 
-with :math:`\bar z_0 = 0` and :math:`\tilde z_0 = 2(k_0 + 2)/k_0^2 + \psi_1(d/2)`, which makes the
-estimate before any data exactly :math:`k_0`. The order follows Algorithm 1 of Ilboudo et al.
-(2021): compute :math:`D`, update :math:`\tilde z` then :math:`\bar z`, compute :math:`k`, and
-weight *this* step's gradient with the *new* :math:`\nu = k d`.
+The order is that of Algorithm 1 (its lines 2-11): compute :math:`D`, update :math:`\tilde z` then
+:math:`\bar z`, compute :math:`k`, and weight *this* step's gradient with the *new*
+:math:`\nu = k d`. The paper leaves the initial statistics open; as the authors' code does,
+:math:`\bar z_0 = 0` and :math:`\tilde z_0 = 2(k_0 + 2)/k_0^2 + \psi_1(d/2)`, which makes the
+estimate before any data exactly :math:`k_0`. With :math:`\bar z_0 = 0` far below the typical
+:math:`z`, :math:`(z - \bar z)^2` is large until :math:`\bar z` has caught up (about
+:math:`1/(1-\lambda)` steps), so :math:`k` starts low (near 0.5 for the first few thousand steps
+at :math:`\lambda = 0.999`, see ``docs/optimizers.md``).
 
-Two recursions for :math:`W` exist. The papers write :math:`W \leftarrow (2\beta_1 - 1)/\beta_1 \,
-W + w` (``weight_rule="paper"``, the default); the authors' PyTorch package ``tmomentum`` 1.0.1
-implements :math:`W \leftarrow \beta_1 (W + w)` (``weight_rule="tmomentum"``). Both keep
-:math:`W = \beta_1/(1-\beta_1)` when :math:`w \equiv 1`, and differ after an outlier.
+Two recursions for :math:`W` exist (``weight_rule``):
+
+- ``"iros2021"`` (default): :math:`W \leftarrow \beta_1 (W + w)`, Eq. (tadam_modW) and line 11 of
+  Algorithm 1 of the 2021 paper, which adopts it from Kobayashi et al. (2021, t-soft update) in
+  place of the original rule; the authors' PyTorch package ``tmomentum`` 1.0.1 implements it.
+- ``"tnnls2020"``: :math:`W \leftarrow (2\beta_1 - 1)/\beta_1 \, W + w`, the original t-momentum
+  rule of the TNNLS 2020 paper (Eq. (tadam_W) of the 2021 paper). It needs :math:`\beta_1 > 1/2`.
+
+Both keep :math:`W = \beta_1/(1-\beta_1)` when :math:`w \equiv 1`, and differ after an outlier.
 
 Every per-leaf statistic lives in a float32 vector with one entry per leaf (in
 ``jax.tree.leaves`` order) rather than in a params-shaped tree of scalars: the vector is one small
@@ -60,6 +71,8 @@ References:
     based first-order momentum", IEEE TNNLS 2020 (t-momentum).
     Ilboudo, Kobayashi, Sugimoto, "Adaptive t-momentum-based optimization for unknown ratio of
     outliers in amateur data in imitation learning", IROS 2021 (At-momentum, Algorithm 1).
+    Kobayashi, Ilboudo, "t-soft update of target network for deep reinforcement learning",
+    Neural Networks 2021 (the decayed weight sum).
     Aeschliman, Park, Kak, "A novel parameter estimation algorithm for the multivariate
     t-distribution and its application to computer vision", ECCV 2010.
 """
@@ -74,8 +87,11 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.special
 
-WeightRule = Literal["paper", "tmomentum"]
-WEIGHT_RULES = ("paper", "tmomentum")
+WeightRule = Literal["iros2021", "tnnls2020"]
+WEIGHT_RULES = ("iros2021", "tnnls2020")
+# Names of earlier releases, refused with a pointer to the new ones: "paper" was the TNNLS 2020
+# rule, which the 2021 paper replaces, and "tmomentum" the rule that is now the default.
+_RENAMED_RULES = {"paper": "tnnls2020", "tmomentum": "iros2021"}
 Reduction = Literal["auto", "per_leaf", "fused"]
 REDUCTIONS = ("auto", "per_leaf", "fused")
 
@@ -287,6 +303,52 @@ def leaf_mahalanobis_sq(
     return jnp.stack([mahalanobis_sq(g, m, s, eps) for g, m, s in triples])
 
 
+def check_weight_rule(weight_rule: str) -> None:
+    """Raise a one-line ``ValueError`` unless ``weight_rule`` is one of :data:`WEIGHT_RULES`."""
+    if weight_rule in _RENAMED_RULES:
+        raise ValueError(
+            f"weight_rule={weight_rule!r} was renamed: use {_RENAMED_RULES[weight_rule]!r} "
+            f"(one of {WEIGHT_RULES}; see atmom.tmomentum)"
+        )
+    if weight_rule not in WEIGHT_RULES:
+        raise ValueError(f"weight_rule must be one of {WEIGHT_RULES}, got {weight_rule!r}")
+
+
+def aeschliman_step(
+    z_mean: jax.Array,
+    z_var: jax.Array,
+    mahalanobis: jax.Array,
+    trigamma: jax.typing.ArrayLike,
+    decay: jax.typing.ArrayLike,
+    eps: jax.typing.ArrayLike,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    r"""One step of Aeschliman's dof estimator on :math:`z = \log(D + \epsilon)`, elementwise.
+
+    Lines 3-7 of Algorithm 1 (Ilboudo et al., 2021) with :math:`\nu = k d`:
+
+    .. math::
+
+        \tilde z \leftarrow \lambda \tilde z + \lambda(1-\lambda)(z - \bar z)^2, \quad
+        \bar z \leftarrow \lambda \bar z + (1-\lambda) z, \quad
+        b = \max(\epsilon, \tilde z - \psi_1(d/2)), \quad k = (1 + \sqrt{1 + 4b}) / b
+
+    ``trigamma`` is :math:`\psi_1(d/2)` (:func:`trigamma_half`). Every argument may be a scalar
+    (one leaf, as the fused training step calls it) or a vector (all leaves).
+
+    Returns:
+        ``(z_mean, z_var, k)`` after this step; ``z_var`` uses the previous ``z_mean``.
+    """
+    decay = jnp.asarray(decay, _F32)
+    eps = jnp.asarray(eps, _F32)
+    z = jnp.log(mahalanobis + eps)
+    dz = z - z_mean
+    new_var = decay * z_var + decay * (1.0 - decay) * (dz * dz)
+    new_mean = decay * z_mean + (1.0 - decay) * z
+    b = jnp.maximum(eps, new_var - jnp.asarray(trigamma, _F32))
+    k = (1.0 + jnp.sqrt(1.0 + 4.0 * b)) / b
+    return new_mean, new_var, k
+
+
 def aeschliman_dof(
     z_mean: jax.Array,
     z_var: jax.Array,
@@ -295,28 +357,20 @@ def aeschliman_dof(
     decay: jax.typing.ArrayLike,
     eps: jax.typing.ArrayLike,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """One step of Aeschliman's dof estimator on :math:`z = \\log(D + \\epsilon)`.
-
-    Works elementwise, so the arguments may be scalars (one leaf) or vectors (all leaves).
+    """:func:`aeschliman_step` for leaves of the given sizes (:math:`\\psi_1(d/2)` from ``sizes``).
 
     Returns:
-        ``(z_mean, z_var, k)`` after this step; ``z_var`` uses the previous ``z_mean`` as in
-        Algorithm 1.
+        ``(z_mean, z_var, k)`` after this step.
     """
-    decay = jnp.asarray(decay, _F32)
-    eps = jnp.asarray(eps, _F32)
-    z = jnp.log(mahalanobis + eps)
-    dz = z - z_mean
-    new_var = decay * z_var + (1.0 - decay) * (dz * dz)
-    new_mean = decay * z_mean + (1.0 - decay) * z
-    b = jnp.maximum(eps, new_var - jnp.asarray(trigamma_half(sizes), _F32))
-    k = (1.0 + jnp.sqrt(1.0 + 4.0 * b)) / b
-    return new_mean, new_var, k
+    return aeschliman_step(z_mean, z_var, mahalanobis, trigamma_half(sizes), decay, eps)
 
 
-def student_t_weight(mahalanobis: jax.Array, k: jax.Array, sizes: np.ndarray) -> jax.Array:
+def student_t_weight(
+    mahalanobis: jax.Array, k: jax.Array, sizes: np.ndarray | float
+) -> jax.Array:
     """:math:`w = (\\nu + d)/(\\nu + D)` with :math:`\\nu = k d`; exactly 1 when :math:`\\nu` is
-    infinite (``k = inf``, or so large that it overflows)."""
+    infinite (``k = inf``, or so large that it overflows). ``sizes`` is :math:`d`, per leaf or a
+    scalar."""
     d = jnp.asarray(sizes, _F32)
     nu = k * d
     finite_w = (nu + d) / (nu + mahalanobis)
@@ -328,22 +382,23 @@ def momentum_coefficients(
     w: jax.Array,
     k: jax.Array,
     b1: jax.typing.ArrayLike,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Mixing coefficients ``(beta, one_minus_beta, new_weight_sum)`` of the t-momentum.
 
-    The new moment is ``one_minus_beta * g + beta * m``. Where ``k`` is infinite the coefficients
-    are ``b1`` and ``1 - b1`` computed exactly as ``optax.scale_by_adam`` computes them (and
-    :math:`W` is left as it is), so the result is bit-identical to Adam's first moment.
+    The new moment is ``one_minus_beta * g + beta * m`` (lines 9-10 of Algorithm 1) and the new
+    weight sum follows ``weight_rule`` (line 11 for ``"iros2021"``). Works elementwise. Where
+    ``k`` is infinite the coefficients are ``b1`` and ``1 - b1`` computed exactly as
+    ``optax.scale_by_adam`` computes them (and :math:`W` is left as it is), so the result is
+    bit-identical to Adam's first moment.
     """
-    if weight_rule not in WEIGHT_RULES:
-        raise ValueError(f"weight_rule must be one of {WEIGHT_RULES}, got {weight_rule!r}")
+    check_weight_rule(weight_rule)
     is_inf = jnp.isinf(k)
     total = weight_sum + w
     beta = jnp.where(is_inf, b1, weight_sum / total).astype(_F32)
     one_minus = jnp.where(is_inf, 1 - b1, w / total).astype(_F32)
     b1_32 = jnp.asarray(b1, _F32)
-    if weight_rule == "paper":
+    if weight_rule == "tnnls2020":
         grown = (2.0 * b1_32 - 1.0) / b1_32 * weight_sum + w
     else:
         grown = b1_32 * total
@@ -362,7 +417,7 @@ def t_momentum(
     b1: jax.typing.ArrayLike,
     eps: jax.typing.ArrayLike,
     dof_decay: jax.typing.ArrayLike | None = None,
-    weight_rule: WeightRule = "paper",
+    weight_rule: WeightRule = "iros2021",
     reduction: Reduction = "auto",
 ) -> TMomentumOutput:
     r"""One t-momentum step for a list of leaves (the shared core of all t-momentum optimizers).
@@ -378,7 +433,8 @@ def t_momentum(
             :math:`b`.
         dof_decay: :math:`\lambda` of Aeschliman's estimator; ``None`` keeps ``stats.k`` fixed
             (t-momentum), a value re-estimates it (At-momentum). This is the only static switch.
-        weight_rule: ``"paper"`` or ``"tmomentum"``, the :math:`W` recursion (module docstring).
+        weight_rule: ``"iros2021"`` (default, Algorithm 1) or ``"tnnls2020"``, the :math:`W`
+            recursion (module docstring).
         reduction: how the per-leaf :math:`D` are summed. ``"per_leaf"``: one reduction per leaf
             (:func:`mahalanobis_sq`). ``"fused"``: one reduction over all leaves at once
             (:func:`fused_mahalanobis_sq`); on a GPU one kernel per leaf is launch-bound when
@@ -390,6 +446,7 @@ def t_momentum(
         A :class:`TMomentumOutput`.
     """
     sizes = leaf_sizes(grads)
+    check_weight_rule(weight_rule)
     if reduction not in REDUCTIONS:
         raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
     if len(grads) == 0:

@@ -33,7 +33,11 @@ class Case(NamedTuple):
     hparams: keyword arguments (besides the learning rate) as ``(name, value)`` pairs, numbers
         only, so ``optax.inject_hyperparams(factory)`` can inject all of them (pairs, not a dict,
         so that a case is hashable and its compiled functions can be cached).
-    converge_lr: learning rate for the convergence problems.
+    converge_lr: peak learning rate for the convergence problems, cosine-decayed to 0 over
+        their steps: at a constant rate Adam-type methods only hover near the optimum, and a
+        late spike (a step whose v has decayed under tiny gradients) can throw them far out of
+        it, as seen for At-Adam (Algorithm 1, lambda = 0.99) on Rosenbrock at step ~9 000 of
+        10 000 after it had been within 1e-2 of the optimum from step 349.
     converge_steps: steps allowed for them.
     converge_hparams: hyperparameters for them instead of ``hparams`` (e.g. no weight decay,
         which moves the optimum), or ``None`` for ``hparams``.
@@ -50,7 +54,8 @@ class Case(NamedTuple):
 
     def make_for_convergence(self) -> optax.GradientTransformation:
         hparams = self.hparams if self.converge_hparams is None else self.converge_hparams
-        return self.factory(learning_rate=self.converge_lr, **dict(hparams))
+        schedule = optax.cosine_decay_schedule(self.converge_lr, self.converge_steps)
+        return self.factory(learning_rate=schedule, **dict(hparams))
 
 
 def params(dtype=jnp.float32) -> dict:

@@ -22,10 +22,10 @@ CASES = {
     "at_adabelief": Case(atmom.at_adabelief, (("dof_decay", 0.99),)),
     "t_yogi": Case(atmom.t_yogi),
     "at_yogi": Case(atmom.at_yogi, (("dof_decay", 0.99),)),
-    # Measured on Rosenbrock at lr 1e-2: t-RAdam is at (0.984, 0.969) after 10k steps (optax's
-    # RAdam at (0.9994, 1.0002)) and at 1 to 1e-6 after 20k.
+    # Measured on Rosenbrock from a peak lr 1e-2, cosine-decayed: after 20k steps t-RAdam ends
+    # 1.8e-3 from the optimum and at-RAdam 1.2e-7 (at-RAdam 6.1e-2 after 10k).
     "t_radam": Case(atmom.t_radam, converge_steps=20_000),
-    "at_radam": Case(atmom.at_radam, (("dof_decay", 0.99),)),
+    "at_radam": Case(atmom.at_radam, (("dof_decay", 0.99),), converge_steps=20_000),
 }
 
 # Defines test_battery_* here, each parametrized over CASES (see optimizer_battery.py).

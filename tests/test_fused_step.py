@@ -52,8 +52,8 @@ CASES = [
     ("t_adam", {"k_dof": 1.0}, 12, 4, (100, 100), 32),
     ("at_adam", {"dof_decay": 0.9}, 12, 4, (100, 100), 32),
     # Nothing a power of two: D'Claw's dimensions, odd widths, a batch that needs row masking,
-    # the tmomentum package's W recursion.
-    ("at_adam", {"dof_decay": 0.999, "b1": 0.8, "weight_rule": "tmomentum"}, 27, 9, (24, 40), 20),
+    # the TNNLS 2020 W recursion.
+    ("at_adam", {"dof_decay": 0.999, "b1": 0.8, "weight_rule": "tnnls2020"}, 27, 9, (24, 40), 20),
 ]
 
 

@@ -1,5 +1,5 @@
 """t-Adam against the authors' PyTorch TAdam (golden file) and At-Adam against an independent
-float64 NumPy transcription of Algorithm 1 of Ilboudo et al. (2021)."""
+float64 NumPy transcription of Algorithm 1 of Ilboudo et al. (2021) (``tests/algorithm1.py``)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-import scipy.special
+from algorithm1 import assert_matches, heavy_stream, run_with_stats
+from algorithm1 import at_adam as reference_at_adam
 
 import atmom
 from atmom import tmomentum
@@ -51,119 +52,83 @@ def _golden_case(golden, case):
 
 
 @pytest.mark.parametrize("case", ["k1", "k5", "k1_b08"])
-def test_t_adam_matches_authors_tadam(golden, case):
-    # The authors' TAdam updates W <- b1 (W + w); weight_rule="tmomentum" selects that recursion.
-    # Everything else (eps inside D and outside sqrt(v_hat), previous v in D, W0 = b1/(1-b1),
-    # bias corrections) is our default. Tolerance: 0.1 % of one step lr, i.e. a few float32 ulps
-    # of parameters of order 1 after 300 steps of differently ordered float32 arithmetic.
+def test_default_t_adam_matches_authors_tadam(golden, case):
+    # No options: the default W <- b1 (W + w) (Algorithm 1 line 11, Eq. tadam_modW) is the
+    # authors' TAdam recursion, and so is everything else (eps inside D and outside sqrt(v_hat),
+    # previous v in D, W0 = b1/(1-b1), bias corrections). Tolerance: 0.1 % of one step lr, i.e. a
+    # few float32 ulps of parameters of order 1 after 300 steps of differently ordered float32
+    # arithmetic.
     k, lr, b1, b2, grads, init, refs = _golden_case(golden, case)
-    tx = atmom.t_adam(lr, b1=b1, b2=b2, k_dof=k, weight_rule="tmomentum")
+    tx = atmom.t_adam(lr, b1=b1, b2=b2, k_dof=k)
     sub = int(golden["subsample"])
     for ours, ref in zip(_replay(tx, init, grads), refs, strict=True):
         np.testing.assert_allclose(ours[sub - 1 :: sub], ref, rtol=1e-6, atol=1e-3 * lr)
 
 
-def test_paper_weight_rule_differs_from_authors_code(golden):
-    # The papers' W <- (2 b1 - 1)/b1 W + w is a different algorithm after outliers: the default
-    # must differ from TAdam by far more than rounding (else the option above would be pointless).
+def test_tnnls2020_weight_rule_differs_from_authors_code(golden):
+    # The original W <- (2 b1 - 1)/b1 W + w is a different algorithm after outliers: it must
+    # differ from TAdam by far more than rounding on this stream (else the option would be
+    # pointless, and the test above could not tell the two rules apart).
     k, lr, b1, b2, grads, init, refs = _golden_case(golden, "k5")
-    ours = _replay(atmom.t_adam(lr, b1=b1, b2=b2, k_dof=k), init, grads)
+    ours = _replay(atmom.t_adam(lr, b1=b1, b2=b2, k_dof=k, weight_rule="tnnls2020"), init, grads)
     sub = int(golden["subsample"])
     gap = max(float(np.max(np.abs(o[sub - 1 :: sub] - r))) for o, r in zip(ours, refs, strict=True))
     assert gap > 0.1 * lr
 
 
-# ---------------------------------------------------------------- float64 Algorithm 1 in NumPy
+def test_renamed_weight_rules_say_what_to_use():
+    with pytest.raises(ValueError, match="renamed: use 'tnnls2020'"):
+        atmom.t_adam(1e-3, weight_rule="paper")
+    with pytest.raises(ValueError, match="renamed: use 'iros2021'"):
+        atmom.at_adam(1e-3, weight_rule="tmomentum")
 
 
-def _reference_at_adam(grads, lr, b1, b2, eps, k0, lam, rule="paper"):
-    """Algorithm 1 (At-Adam) in float64, one leaf at a time, written from the equations."""
-    n_steps = grads[0].shape[0]
-    out = {"params": [], "W": [], "z_mean": [], "z_var": [], "k": []}
-    for g_all in grads:
-        shape = g_all.shape[1:]
-        d = float(np.prod(shape))
-        psi = float(scipy.special.polygamma(1, d / 2.0))
-        m = np.zeros(shape)
-        v = np.zeros(shape)
-        p = np.zeros(shape)
-        W = b1 / (1.0 - b1)
-        zbar = 0.0
-        ztil = 2.0 * (k0 + 2.0) / k0**2 + psi
-        rec = {key: [] for key in out}
-        for t in range(1, n_steps + 1):
-            g = g_all[t - 1].astype(np.float64)
-            D = float(np.sum((g - m) ** 2 / (v + eps)))
-            z = math.log(D + eps)
-            ztil = lam * ztil + (1.0 - lam) * (z - zbar) ** 2
-            zbar = lam * zbar + (1.0 - lam) * z
-            b = max(eps, ztil - psi)
-            k = (1.0 + math.sqrt(1.0 + 4.0 * b)) / b
-            nu = k * d
-            w = (nu + d) / (nu + D)
-            m = W / (W + w) * m + w / (W + w) * g
-            W = (2.0 * b1 - 1.0) / b1 * W + w if rule == "paper" else b1 * (W + w)
-            v = b2 * v + (1.0 - b2) * g * g
-            mhat = m / (1.0 - b1**t)
-            vhat = v / (1.0 - b2**t)
-            p = p - lr * mhat / (np.sqrt(vhat) + eps)
-            for key, val in (("params", p), ("W", W), ("z_mean", zbar), ("z_var", ztil), ("k", k)):
-                rec[key].append(np.copy(val))
-        for key in out:
-            out[key].append(np.stack(rec[key]))
-    return out
+def test_tnnls2020_rule_needs_b1_above_one_half():
+    # (2 b1 - 1) / b1 <= 0 for b1 <= 0.5 would send W to its floor at once.
+    with pytest.raises(ValueError, match=r"b1 must be in \(0.5, 1\)"):
+        atmom.t_adam(1e-3, b1=0.5, weight_rule="tnnls2020")
+    atmom.t_adam(1e-3, b1=0.5)  # the default rule has no such limit
 
 
-def _heavy_stream(seed, shapes, steps):
-    """Student-t(2) noise with 3 % gross spikes (x1e3) around a per-leaf offset."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for s in shapes:
-        offset = rng.normal(size=s)
-        noise = rng.standard_t(2.0, size=(steps, *s))
-        spikes = np.where(rng.random((steps, *s)) < 0.03, 1e3, 1.0)
-        out.append((offset + noise * spikes).astype(np.float32))
-    return out
-
-
-def _run_at_adam_with_stats(tx, grads):
-    def step(carry, g):
-        p, s = carry
-        u, s = tx.update(list(g), s, p)
-        p = optax.apply_updates(p, u)
-        inner = s[0]
-        return (p, s), (p, inner.weight_sum, inner.z_mean, inner.z_var, inner.k)
-
-    p0 = [jnp.zeros(g.shape[1:], jnp.float32) for g in grads]
-    _, hist = jax.jit(lambda p, gs: jax.lax.scan(step, (p, tx.init(p)), gs))(
-        p0, [jnp.asarray(g) for g in grads]
-    )
-    return [np.asarray(x) if i else [np.asarray(y) for y in x] for i, x in enumerate(hist)]
+# ------------------------------------------------------------- float64 Algorithm 1 (algorithm1.py)
 
 
 @pytest.mark.parametrize("lam", [0.9, 0.999])
-@pytest.mark.parametrize("rule", ["paper", "tmomentum"])
+@pytest.mark.parametrize("rule", ["iros2021", "tnnls2020"])
 def test_at_adam_matches_float64_algorithm_1(lam, rule):
+    # Leaves of d = 1 (where trigamma(1/2) = pi^2/2 is largest), 3, 30 and 12.
     shapes = [(1,), (3,), (6, 5), (2, 2, 3)]
     steps = 150
     lr, b1, b2, eps, k0 = 1e-2, 0.9, 0.999, 1e-8, 1.0
-    grads = _heavy_stream(11 if lam == 0.9 else 12, shapes, steps)
-    tx = atmom.at_adam(lr, b1=b1, b2=b2, eps=eps, k_init=k0, dof_decay=lam, weight_rule=rule)
-    got = _run_at_adam_with_stats(tx, grads)
-    assert_matches_reference(got, _reference_at_adam(grads, lr, b1, b2, eps, k0, lam, rule))
+    grads = heavy_stream(11 if lam == 0.9 else 12, shapes, steps)
+    kwargs = {} if rule == "iros2021" else {"weight_rule": rule}  # the default is Algorithm 1
+    tx = atmom.at_adam(lr, b1=b1, b2=b2, eps=eps, k_init=k0, dof_decay=lam, **kwargs)
+    ref = reference_at_adam(grads, lr, b1, b2, eps, k0, lam, rule)
+    assert_matches(run_with_stats(tx, grads), ref)
 
 
-def assert_matches_reference(got, ref, k_rtol=1e-3):
-    """float32 trajectories (params, W, z_mean, z_var, k) against the float64 reference: the
-    statistics are smooth functions of D, so relative errors stay near 1e-5 (k, through
-    b = z_var - psi_1(d/2), up to ``k_rtol``); params move by ~lr per step."""
-    params, W, zbar, ztil, k = got
-    for i in range(len(params)):
-        np.testing.assert_allclose(W[:, i], ref["W"][i], rtol=1e-4)
-        np.testing.assert_allclose(zbar[:, i], ref["z_mean"][i], rtol=1e-4, atol=1e-4)
-        np.testing.assert_allclose(ztil[:, i], ref["z_var"][i], rtol=1e-4)
-        np.testing.assert_allclose(k[:, i], ref["k"][i], rtol=k_rtol)
-        np.testing.assert_allclose(params[i], ref["params"][i], rtol=1e-4, atol=3e-5)
+def test_weight_rules_differ_on_the_at_adam_stream():
+    # The stream above separates the two W rules (else one test could pass for both).
+    grads = heavy_stream(11, [(1,), (3,), (6, 5), (2, 2, 3)], 150)
+    a = reference_at_adam(grads, 1e-2, 0.9, 0.999, 1e-8, 1.0, 0.9, "iros2021")
+    b = reference_at_adam(grads, 1e-2, 0.9, 0.999, 1e-8, 1.0, 0.9, "tnnls2020")
+    assert max(float(np.max(np.abs(x - y))) for x, y in zip(a["W"], b["W"], strict=True)) > 1.0
+
+
+def test_dof_estimator_step_by_hand():
+    # Algorithm 1 lines 3-7 worked by hand for one leaf of d = 4: previous z_mean = 0.5,
+    # z_var = 2, D = e^3 (so z = 3 up to eps), lambda = 0.9:
+    #   z_var = 0.9 * 2 + 0.9 * 0.1 * (3 - 0.5)^2 = 1.8 + 0.5625 = 2.3625   (line 4)
+    #   z_mean = 0.9 * 0.5 + 0.1 * 3 = 0.75                                  (line 5)
+    #   b = 2.3625 - trigamma(2) = 2.3625 - (pi^2/6 - 1)                     (line 6)
+    #   k = (1 + sqrt(1 + 4 b)) / b                                          (line 7)
+    z_mean, z_var, k = tmomentum.aeschliman_step(
+        jnp.float32(0.5), jnp.float32(2.0), jnp.float32(math.exp(3.0)),
+        tmomentum.trigamma_half(np.asarray([4.0]))[0], 0.9, 1e-8)
+    b = 2.3625 - (math.pi**2 / 6.0 - 1.0)
+    np.testing.assert_allclose(float(z_var), 2.3625, rtol=1e-6)
+    np.testing.assert_allclose(float(z_mean), 0.75, rtol=1e-6)
+    np.testing.assert_allclose(float(k), (1.0 + math.sqrt(1.0 + 4.0 * b)) / b, rtol=1e-6)
 
 
 # ------------------------------------------------------------------------------ core pieces
@@ -194,5 +159,5 @@ def test_mahalanobis_saturates_instead_of_overflowing():
 
 
 def test_core_rejects_unknown_weight_rule():
-    with pytest.raises(ValueError, match="weight_rule"):
+    with pytest.raises(ValueError, match="weight_rule must be one of"):
         tmomentum.momentum_coefficients(jnp.ones(1), jnp.ones(1), jnp.ones(1), 0.9, "bogus")

@@ -7,12 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_tmomentum import (
-    _heavy_stream,
-    _reference_at_adam,
-    _run_at_adam_with_stats,
-    assert_matches_reference,
-)
+from algorithm1 import assert_matches, heavy_stream, run_with_stats
+from algorithm1 import at_adam as reference_at_adam
 
 import atmom
 from atmom import tmomentum
@@ -151,7 +147,7 @@ def test_fused_and_per_leaf_cores_follow_the_same_trajectory():
     # 80 steps of the adaptive core with each reduction on the same heavy-tailed stream: the
     # float32 rounding differences of D must not grow into different trajectories.
     shapes = [(1,), (), (50,), (1500,)] * 20
-    grads = [jnp.asarray(x) for x in _heavy_stream(31, shapes, 80)]
+    grads = [jnp.asarray(x) for x in heavy_stream(31, shapes, 80)]
     sigma2 = [jnp.ones(s, jnp.float32) for s in shapes]
     stats0 = tmomentum.init_stats(tmomentum.leaf_sizes(sigma2), 0.9, 1.0, adaptive=True)
 
@@ -205,10 +201,10 @@ def test_at_adam_on_many_leaves_matches_float64_algorithm_1():
     shapes = [(1,), (3,), (6, 5), (2, 2, 3), (1200,)] * 14
     assert len(shapes) >= tmomentum.FUSED_MIN_LEAVES
     steps, lr, b1, b2, eps, k0, lam = 60, 1e-2, 0.9, 0.999, 1e-8, 1.0, 0.9
-    grads = _heavy_stream(21, shapes, steps)
+    grads = heavy_stream(21, shapes, steps)
     tx = atmom.at_adam(lr, b1=b1, b2=b2, eps=eps, k_init=k0, dof_decay=lam)
-    got = _run_at_adam_with_stats(tx, grads)
+    got = run_with_stats(tx, grads)
     # k to 2e-3: b = z_var - psi_1(d/2) cancels for some d = 1 leaves and amplifies float32
     # rounding; the per-leaf reduction gives the same worst error here (1.08e-3, measured), so it
     # is not the fused sums'.
-    assert_matches_reference(got, _reference_at_adam(grads, lr, b1, b2, eps, k0, lam), k_rtol=2e-3)
+    assert_matches(got, reference_at_adam(grads, lr, b1, b2, eps, k0, lam), k_rtol=2e-3)
