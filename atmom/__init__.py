@@ -37,7 +37,7 @@ from atmom.optimizers import (
 )
 from atmom.tmomentum import TMomentumStats, t_momentum
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "OPTIMIZER_REGISTRY",

@@ -27,6 +27,7 @@ import json
 import math
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -370,20 +371,44 @@ def write_result(out: str, name: str, payload: dict, figure_png: bytes) -> tuple
     return json_path, png_path
 
 
+def code_revision() -> dict:
+    """The git commit of the code that runs, and whether its tracked files differ from it.
+
+    From ``git`` where the package sits in a checkout; else from ``ATMOM_GIT_COMMIT`` (a copy of
+    the tree without its ``.git``, e.g. on a remote machine); else ``None``s.
+    """
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        commit = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True,
+                                text=True, check=True, timeout=10).stdout.strip()
+        status = subprocess.run(["git", "-C", root, "status", "--porcelain",
+                                 "--untracked-files=no"], capture_output=True, text=True,
+                                check=True, timeout=10).stdout
+        return {"commit": commit, "dirty": bool(status.strip())}
+    except (OSError, subprocess.SubprocessError):
+        commit = os.environ.get("ATMOM_GIT_COMMIT") or None
+        return {"commit": commit, "dirty": None}
+
+
 def environment_info() -> dict:
-    """Package versions, Python, platform and JAX device of this run."""
+    """Package versions, the code's git revision, Python, platform and JAX device of this run."""
     import jax
 
+    import atmom
+
     versions = {}
-    for pkg in ("atmom", "jax", "jaxlib", "optax", "flax", "mujoco", "mujoco-mjx", "brax",
+    for pkg in ("jax", "jaxlib", "optax", "flax", "mujoco", "mujoco-mjx", "brax",
                 "numpy", "h5py", "matplotlib"):
         try:
             versions[pkg] = importlib.metadata.version(pkg)
         except importlib.metadata.PackageNotFoundError:
             versions[pkg] = None
+    # The module's own version: the package need not be installed to run (PYTHONPATH).
+    versions = {"atmom": atmom.__version__, **versions}
     devices = jax.devices()
     return {
         "versions": versions,
+        "code": code_revision(),
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "jax_backend": jax.default_backend(),
