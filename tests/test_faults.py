@@ -1,0 +1,387 @@
+"""Fault injection: damaged checkpoints, unwritable and existing outputs, out-of-range seeds, bad
+dataset content, bad env configs, signals on the CLIs. Each fault must end in one clear line (or a
+failure the caller can see), with nothing lost: earlier files intact, no temporary file left.
+docs/reliability.md lists these faults with what the project does about each."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import h5py
+import jax
+import numpy as np
+import pytest
+
+from atmom import checkpoint as ckpt
+from atmom import data as atdata
+from atmom.train import fit, paper_config
+
+ROOT = Path(__file__).resolve().parents[1]
+# Writable by nobody, root included (a probe file gets EACCES there on Linux).
+UNWRITABLE = Path("/sys")
+needs_unwritable = pytest.mark.skipif(not UNWRITABLE.is_dir(), reason="needs Linux /sys")
+
+
+def _one_line(text: str) -> str:
+    lines = [ln for ln in str(text).strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, lines
+    assert len(lines[0]) < 400, lines[0]
+    return lines[0]
+
+
+def _xor_largest(step_dir: Path, n: int = 64) -> Path:
+    files = [p for p in step_dir.rglob("*") if p.is_file() and p.name != ckpt.MANIFEST]
+    big = max(files, key=lambda p: p.stat().st_size)
+    b = bytearray(big.read_bytes())
+    mid = len(b) // 2
+    for i in range(n):
+        b[mid + i] ^= 0xFF
+    big.write_bytes(bytes(b))
+    return big
+
+
+# ---------------------------------------------------------------------------------- checkpoints
+
+
+def _tree(scale=1.0):
+    return {"w": scale * np.arange(20000, dtype=np.float32), "b": np.ones(3, np.float32)}
+
+
+@pytest.mark.parametrize("damage", ["xor", "xor_no_manifest", "truncate", "remove"])
+def test_damaged_checkpoint_is_refused_naming_the_intact_step(tmp_path, capfd, damage):
+    ckpt.save(tmp_path, 10, _tree(1.0), {})
+    ckpt.save(tmp_path, 20, _tree(2.0), {})
+    step = tmp_path / "20"
+    if damage == "xor_no_manifest":
+        # A step finished by orbax but killed before its manifest: the array digests still hold.
+        (step / ckpt.MANIFEST).unlink()
+    if damage.startswith("xor"):
+        _xor_largest(step)
+    else:
+        files = [p for p in step.rglob("*") if p.is_file() and p.name != ckpt.MANIFEST]
+        big = max(files, key=lambda p: p.stat().st_size)
+        if damage == "truncate":
+            os.truncate(big, big.stat().st_size // 2)
+        else:
+            big.unlink()
+    with pytest.raises(ckpt.DamagedCheckpointError) as exc:
+        ckpt.restore(tmp_path, _tree())
+    line = _one_line(exc.value)
+    assert "step 20 is damaged" in line and "newest intact step: 10" in line
+    assert exc.value.intact_step == 10
+    assert "Event loop" not in capfd.readouterr().err
+    # Only when asked: the intact step, exactly as written.
+    tree, meta = ckpt.restore(tmp_path, _tree(), fallback=True)
+    assert meta["step"] == 10
+    np.testing.assert_array_equal(tree["w"], _tree(1.0)["w"])
+
+
+def test_damaged_only_step_has_no_fallback(tmp_path):
+    ckpt.save(tmp_path, 10, _tree(), {})
+    _xor_largest(tmp_path / "10")
+    with pytest.raises(ckpt.DamagedCheckpointError, match="no older step is intact"):
+        ckpt.restore(tmp_path, _tree(), fallback=True)
+
+
+TINY = dict(learning_rate=3e-3, num_steps=300, eval_every=50, log_dof_every=25, chunk_size=100,
+            hidden_sizes=(16, 16), obs_noise=0.03)
+
+
+@pytest.fixture(scope="module")
+def tiny_run():
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(200, 12)).astype(np.float32)
+    actions = np.tanh(obs[:, :4]).astype(np.float32)
+    data = types.SimpleNamespace(obs=obs, actions=actions, val_obs=obs[:40],
+                                 val_actions=actions[:40])
+    config = paper_config("adam", **TINY)
+    return config, data, fit(config, data, [1, 2], progress=False)
+
+
+def _equal_trees(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_fit_refuses_a_damaged_checkpoint_and_falls_back_when_asked(tiny_run, tmp_path, capfd):
+    config, data, reference = tiny_run
+    d = tmp_path / "run"
+    assert fit(config, data, [1, 2], progress=False, checkpoint_dir=str(d), max_chunks=2) is None
+    _xor_largest(d / "200")
+    with pytest.raises(ckpt.CheckpointError) as exc:
+        fit(config, data, [1, 2], progress=False, checkpoint_dir=str(d), resume=True)
+    assert "newest intact step: 100" in _one_line(exc.value)
+    assert "Event loop" not in capfd.readouterr().err
+    resumed = fit(config, data, [1, 2], progress=False, checkpoint_dir=str(d), resume=True,
+                  fallback=True)
+    _equal_trees(resumed, reference)
+    # The damaged step was moved aside, not deleted.
+    assert (d / "damaged-200").is_dir() and ckpt.latest_step(d) == 300
+
+
+def test_resume_with_another_chunk_size_is_bit_identical(tiny_run, tmp_path):
+    config, data, reference = tiny_run
+    d = str(tmp_path / "run")
+    fit(config, data, [1, 2], progress=False, checkpoint_dir=d, max_chunks=1)
+    other = paper_config("adam", **{**TINY, "chunk_size": 50})
+    _equal_trees(fit(other, data, [1, 2], progress=False, checkpoint_dir=d, resume=True),
+                 reference)
+
+
+def test_fit_checks_checkpoint_dir_before_any_compute(tiny_run, tmp_path):
+    config, data, _ = tiny_run
+    blocker = tmp_path / "file"
+    blocker.write_text("keep me")
+    with pytest.raises(ValueError) as exc:
+        fit(config, data, [1], progress=False, checkpoint_dir=str(blocker))
+    assert "exists and is not a directory" in _one_line(exc.value)
+    assert blocker.read_text() == "keep me"
+    if UNWRITABLE.is_dir():
+        with pytest.raises(ValueError, match="cannot create checkpoint_dir"):
+            fit(config, data, [1], progress=False, checkpoint_dir=str(UNWRITABLE / "ckpt"))
+
+
+# --------------------------------------------------------------------------- demos CLI: --out
+
+
+def _demos_error(argv, capsys) -> str:
+    from envs import demos
+
+    with pytest.raises(SystemExit) as exc:
+        demos.main(argv)
+    assert exc.value.code == 2
+    return _one_line(capsys.readouterr().err.strip().splitlines()[-1])
+
+
+def test_demos_refuses_an_existing_out_without_force(tmp_path, capsys):
+    out = tmp_path / "precious.hdf5"
+    out.write_bytes(b"not ours")
+    line = _demos_error(["--task", "qbchain", "--out", str(out)], capsys)
+    assert "exists; pass --force" in line
+    assert out.read_bytes() == b"not ours"
+
+
+@needs_unwritable
+def test_demos_checks_an_unwritable_out_before_generating(capsys):
+    line = _demos_error(["--task", "qbchain", "--out", str(UNWRITABLE / "x.hdf5")], capsys)
+    assert "is not writable" in line
+
+
+@pytest.mark.parametrize("seed, message", [
+    (2**32, "seed must be an integer in [0, 2**32)"),
+    (2**64, "seed must be an integer in [0, 2**32)"),
+    (-1, "seed must be a non-negative integer"),
+])
+def test_demos_rejects_seeds_outside_32_bits(tmp_path, capsys, seed, message):
+    line = _demos_error(["--task", "dclaw", "--out", str(tmp_path / "x.hdf5"), "--seed",
+                         str(seed)], capsys)
+    assert message in line
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- dataset content
+
+
+def _dataset(path, n=3, dims=(12, 4)):
+    rng = np.random.default_rng(0)
+    eps = [atdata.Episode(obs=rng.normal(size=(5, dims[0])), actions=rng.normal(size=(5, dims[1])),
+                          deviation=np.zeros(5, bool), success=True,
+                          operator="expert" if i < n - 1 else "amateur") for i in range(n)]
+    atdata.write(path, eps, {"task": "qbchain_pick_drop"}, n_valid_expert=1)
+    return path
+
+
+def _replace(path, key, make):
+    with h5py.File(path, "r+") as f:
+        for name in f["data"]:
+            g = f["data"][name]
+            new = make(g[key][()])
+            del g[key]
+            g.create_dataset(key, data=new)
+
+
+@pytest.mark.parametrize(
+    "key, make, message",
+    [
+        ("obs", lambda x: x[:, :11], "obs/action dims 11/4, task qbchain_pick_drop has 12/4"),
+        ("obs", lambda x: np.char.mod(b"%.3f", x), "obs must be floating point"),
+        ("obs", lambda x: x.astype(np.complex64) * 1j, "obs must be floating point"),
+        ("deviation", lambda x: np.full(x.shape, 0.3), "deviation must be booleans"),
+        ("actions", lambda x: np.where(np.arange(len(x))[:, None] == 2, 3e38, x),
+         "actions reach magnitude 3e+38"),
+    ],
+)
+def test_bad_dataset_content_is_one_line(tmp_path, key, make, message):
+    path = _dataset(tmp_path / "d.hdf5")
+    _replace(path, key, make)
+    with pytest.raises(atdata.DatasetError) as exc:
+        atdata.read(path, task="qbchain")
+    line = _one_line(exc.value)
+    assert message in line and str(path) in line and line.count(str(path)) == 1
+
+
+def test_dataset_flags_and_missing_arrays(tmp_path):
+    path = _dataset(tmp_path / "d.hdf5")
+    assert atdata.read(path, task="qbchain").task == "qbchain_pick_drop"
+    with h5py.File(path, "r+") as f:
+        f["data/demo_0"].attrs["success"] = 0.3
+    with pytest.raises(atdata.DatasetError, match="attribute success must be a boolean"):
+        atdata.read(path)
+    path = _dataset(tmp_path / "e.hdf5")
+    with h5py.File(path, "r+") as f:
+        del f["data/demo_1/actions"]
+    with pytest.raises(atdata.DatasetError) as exc:
+        atdata.read(path)
+    assert _one_line(exc.value).count(str(path)) == 1 and "missing /data/demo_1/actions" in str(
+        exc.value)
+
+
+def test_writer_refuses_dims_of_another_task(tmp_path):
+    with pytest.raises(atdata.DatasetError, match="task qbchain_pick_drop has 12/4"):
+        _dataset(tmp_path / "d.hdf5", dims=(11, 4))
+    assert list(tmp_path.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------- env config
+
+
+@pytest.mark.parametrize(
+    "task, kwargs, message",
+    [
+        ("qbchain", {"episode_length": True}, "episode_length must be a positive int"),
+        ("qbchain", {"n_substeps": True}, "n_substeps must be a positive int"),
+        ("qbchain", {"joint_noise": 1e6}, "joint_noise must be in [0, 0.5]"),
+        ("qbchain", {"nominal_cube_xy": (50, -50)}, "nominal_cube_xy must lie"),
+        ("qbchain", {"cube_yaw_range": True}, "cube_yaw_range must be a finite number"),
+        ("dclaw", {"finger_noise": 1e6}, "finger_noise must be in [0, 0.5]"),
+        ("dclaw", {"target": 1e3}, "target must be in"),
+        ("dclaw", {"episode_length": True}, "episode_length must be a positive int"),
+    ],
+)
+def test_bad_env_config_is_one_line(task, kwargs, message):
+    from envs import dclaw, qbchain
+
+    module = qbchain if task == "qbchain" else dclaw
+    with pytest.raises(ValueError) as exc:
+        module.make_config(**kwargs)
+    assert message in _one_line(exc.value)
+
+
+@pytest.mark.slow
+def test_nan_action_is_flagged_and_counted_as_failure():
+    import jax.numpy as jnp
+
+    import envs
+    from atmom import evaluate as ev
+
+    env = envs.make("dclaw", episode_length=3, n_substeps=2)
+    state = env.reset(jax.random.key(0))
+    assert float(state.metrics["nonfinite"]) == 0.0
+    bad = jax.jit(env.step)(state, jnp.full(9, jnp.nan))
+    assert float(bad.metrics["nonfinite"]) == 1.0
+
+    def act(p, obs):  # model 0 acts NaN, model 1 holds zeros
+        return jnp.where(p["nan"] > 0, jnp.nan, 0.0) * jnp.ones(9)
+
+    stacked = {"nan": jnp.array([1.0, 0.0])}
+    out = ev.evaluate(env, stacked, act, [1, 2], budget=3)
+    np.testing.assert_array_equal(np.asarray(out.nonfinite), [[True, True], [False, False]])
+    assert not np.asarray(out.success)[0].any()
+
+
+# ------------------------------------------------------------------------- experiment CLI flags
+
+
+def test_unused_optimizer_flag_is_an_error(tmp_path, capsys):
+    from experiments import qbchain_mix
+
+    with pytest.raises(SystemExit) as exc:
+        qbchain_mix.main(["--optimizers", "adam", "--out", str(tmp_path / "r")])
+    assert exc.value.code == 2
+    # argparse prints its usage, then the error on one line.
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--optimizers adam: already one of" in _one_line(err)
+    assert not (tmp_path / "r").exists()
+
+
+def test_summary_only_does_not_create_out(tmp_path, capsys):
+    from experiments import reproduce
+
+    out = tmp_path / "nothing_here"
+    with pytest.raises(SystemExit):
+        reproduce.main(["--summary-only", "--out", str(out)])
+    assert "does not exist" in _one_line(capsys.readouterr().err.strip().splitlines()[-1])
+    assert not out.exists()
+
+
+# ----------------------------------------------------------------------------------- signals
+
+SIGTERM_WRITER = """
+import sys, numpy as np
+from atmom import data as atdata
+from atmom.cli import guarded
+rng = np.random.default_rng(0)
+eps = [atdata.Episode(obs=rng.normal(size=(20000, 12)), actions=rng.normal(size=(20000, 4)),
+                      deviation=np.zeros(20000, bool), success=True, operator="expert")
+       for _ in range(60)]
+print("ready", flush=True)
+sys.exit(guarded("writer", lambda: atdata.write(sys.argv[1], eps, {"task": "qbchain_pick_drop"})
+                 or 0))
+"""
+
+
+def test_sigterm_during_a_dataset_write_leaves_no_temp_file(tmp_path):
+    out = tmp_path / "d.hdf5"
+    out.write_bytes(b"previous dataset")
+    proc = subprocess.Popen([sys.executable, "-c", SIGTERM_WRITER, str(out)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".tmp-*")) and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert "terminated (SIGTERM)" in _one_line(err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.hdf5"]
+    assert out.read_bytes() == b"previous dataset"
+
+
+def _interrupt(cmd, cwd, after_s: float) -> subprocess.CompletedProcess:
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    time.sleep(after_s)
+    assert proc.poll() is None, "finished before the interrupt"
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=300)
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_demos_is_one_line(tmp_path):
+    out = tmp_path / "d.hdf5"
+    cmd = [sys.executable, "-m", "envs.demos", "--task", "qbchain", "--out", str(out),
+           "--expert", "4", "--amateur", "4", "--batch-size", "4"]
+    res = _interrupt(cmd, ROOT, 15)
+    assert res.returncode == 130, res.stderr[-2000:]
+    last = res.stderr.strip().splitlines()[-1]
+    assert "interrupted (Ctrl-C)" in last and "Traceback" not in res.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_an_experiment_is_one_line(tmp_path):
+    out = tmp_path / "r"
+    cmd = [sys.executable, "-m", "experiments.qbchain_clean", "--out", str(out), "--seeds", "1",
+           "--runs", "1", "--steps", "100", "--quiet"]
+    res = _interrupt(cmd, ROOT, 15)
+    assert res.returncode == 130, res.stderr[-2000:]
+    assert "interrupted (Ctrl-C)" in res.stderr and "Traceback" not in res.stderr
+    assert not list(out.rglob(".tmp-*")) and not list(out.glob("*.json"))
