@@ -27,8 +27,21 @@ class Terminated(BaseException):
     swallows it."""
 
 
+# Signals received and not yet acted on. Python drops an exception raised while it runs a weakref
+# or GC callback ("Exception ignored in ..."), so a raise from the handler alone can be lost; long
+# writes also call check_terminated() at safe points.
+_pending: list[int] = []
+
+
 def _raise_terminated(signum, frame):
+    _pending.append(signum)
     raise Terminated()
+
+
+def check_terminated() -> None:
+    """Raise :class:`Terminated` if SIGTERM arrived under :func:`guarded` and was not acted on."""
+    if _pending:
+        raise Terminated()
 
 
 def guarded(prog: str, fn: Callable[[], int]) -> int:
@@ -36,17 +49,31 @@ def guarded(prog: str, fn: Callable[[], int]) -> int:
     stderr and returns 130 (Ctrl-C) or 143 (SIGTERM)."""
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    previous_hook = sys.unraisablehook
+
+    def quiet_terminated(unraisable):
+        # A dropped Terminated stays pending in _pending; its traceback would be noise.
+        if not issubclass(unraisable.exc_type, Terminated):
+            previous_hook(unraisable)
+
+    sys.unraisablehook = quiet_terminated
+    _pending.clear()
     try:
-        return fn()
+        rc = fn()
+        if not _pending:
+            return rc
     except KeyboardInterrupt:
         print(f"{prog}: interrupted (Ctrl-C); no partial file was left", file=sys.stderr)
         return EXIT_SIGINT
     except Terminated:
-        print(f"{prog}: terminated (SIGTERM); no partial file was left", file=sys.stderr)
-        return EXIT_SIGTERM
+        pass
     finally:
+        sys.unraisablehook = previous_hook
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
+    _pending.clear()
+    print(f"{prog}: terminated (SIGTERM); no partial file was left", file=sys.stderr)
+    return EXIT_SIGTERM
 
 
 def check_writable_folder(folder: str, what: str) -> None:

@@ -35,6 +35,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from atmom.cli import check_terminated
+
 SCHEMA_VERSION = 1
 OPERATORS = ("expert", "amateur")
 MASK_KEYS = ("expert", "amateur", "train_expert", "valid_expert")
@@ -219,6 +221,8 @@ def write(
             data.attrs["total"] = np.int64(sum(e.num_samples for e in episodes))
             data.attrs["num_episodes"] = np.int64(len(episodes))
             for i, e in enumerate(episodes):
+                # A SIGTERM whose exception Python dropped (see atmom.cli) still stops the write.
+                check_terminated()
                 g = data.create_group(_demo_name(i))
                 g.create_dataset("obs", data=e.obs, **_DSET)
                 g.create_dataset("actions", data=e.actions, **_DSET)
@@ -232,6 +236,7 @@ def write(
             for key in MASK_KEYS:
                 names = np.array([_demo_name(i).encode() for i in masks[key]], dtype="S16")
                 mask.create_dataset(key, data=names, **_DSET)
+        check_terminated()
         os.replace(tmp, path)
     except BaseException:
         # Never leave a half-written file behind, whatever interrupted us.

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from atmom import data as atdata
-from atmom.cli import check_seed, check_writable_folder, guarded
+from atmom.cli import check_seed, check_terminated, check_writable_folder, guarded
 
 from . import ALIASES, make
 from .operators.amateur import Amateur, AmateurConfig
@@ -261,6 +261,7 @@ def _collect(rollout, config: GeneratorConfig, progress) -> tuple[dict, dict]:
     attempts = {k: 0 for k in KINDS}
     next_index = {k: 0 for k in KINDS}
     while True:
+        check_terminated()  # a SIGTERM Python dropped mid-batch (see atmom.cli)
         need = {k: wanted[k] - len(kept[k]) for k in KINDS}
         if not any(need.values()):
             return kept, attempts
