@@ -82,7 +82,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from atmom.optimizers import ScalarOrSchedule, _check
+from atmom.optimizers import ScalarOrSchedule, _check, _check_eps_dtype, _concrete
 
 _F32 = jnp.float32
 _F32_MAX = float(np.finfo(np.float32).max)
@@ -188,6 +188,10 @@ def scale_by_adaterm(
         )
 
     def init_fn(params):
+        # eps^2 is the floor s, stored in the params' dtype: 0 in float16 for the default eps.
+        eps_value = _concrete(eps)
+        if eps_value is not None:
+            _check_eps_dtype("eps**2", eps_value * eps_value, params)
         n = len(jax.tree.leaves(params))
         eps2 = jnp.asarray(eps, _F32) ** 2
         floor = jax.tree.map(lambda p: jnp.full(p.shape, eps2, p.dtype), params)

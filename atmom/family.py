@@ -140,7 +140,7 @@ def _adabelief_rule(b1, b2, eps, eps_root) -> _Rule:
         mu_hat, s_hat = _bias_corrected(mu, s, b1, b2, count_inc)
         return jax.tree.map(lambda m, v: m / (jnp.sqrt(v) + eps), mu_hat, s_hat), s, count_inc
 
-    return _Rule(optax.tree.zeros_like, finish)
+    return _Rule(optax.tree.zeros_like, finish, eps_terms=(("eps", eps), ("eps_root", eps_root)))
 
 
 def _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value) -> _Rule:
@@ -152,7 +152,8 @@ def _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value) -> _Rule:
         out = jax.tree.map(lambda m, v: m / (jnp.sqrt(v + eps_root) + eps), mu_hat, v_hat)
         return out, v, count_inc
 
-    return _Rule(lambda p: optax.tree.full_like(p, initial_accumulator_value), finish)
+    return _Rule(lambda p: optax.tree.full_like(p, initial_accumulator_value), finish,
+                 eps_terms=(("eps", eps), ("eps_root", eps_root)))
 
 
 def _radam_rule(b1, b2, eps, eps_root, threshold) -> _Rule:
@@ -171,7 +172,7 @@ def _radam_rule(b1, b2, eps, eps_root, threshold) -> _Rule:
         out = jax.tree.map(lambda t, f: jnp.where(ro >= threshold, t, f), rectified, mu_hat)
         return out, v, count_inc
 
-    return _Rule(optax.tree.zeros_like, finish)
+    return _Rule(optax.tree.zeros_like, finish, eps_terms=(("eps", eps), ("eps_root", eps_root)))
 
 
 # ------------------------------------------------------------------------- public transforms

@@ -107,6 +107,27 @@ def _check_common(b1: Any, b2: Any, eps: Any, weight_rule: str) -> None:
     _check("eps", eps, lambda v: v > 0.0 and math.isfinite(v), "finite and > 0")
 
 
+def _check_eps_dtype(name: str, value: Any, tree: Any) -> None:
+    """Refuse a positive ``value`` that the dtype of a float leaf of ``tree`` flushes to zero.
+
+    Such a term (Adam's eps in ``sqrt(v_hat) + eps``, say) is added in the params' dtype, so with
+    float16 params the default 1e-8 is 0 and a zero gradient gives 0 / 0 = NaN; ``optax.adam``
+    refuses the same setup. Traced values (e.g. under ``inject_hyperparams``) are not checked.
+    """
+    v = _concrete(value)
+    if v is None or v <= 0.0:
+        return
+    for leaf in jax.tree.leaves(tree):
+        dtype = jnp.result_type(leaf)
+        if jnp.issubdtype(dtype, jnp.floating) and v < float(jnp.finfo(dtype).tiny):
+            tiny = float(jnp.finfo(dtype).tiny)
+            raise ValueError(
+                f"{name}={v:g} is below the smallest normal {dtype} number ({tiny:g}) and would "
+                f"be flushed to zero in the {dtype} optimizer state: use {name} >= {tiny:g} or "
+                "float32 params"
+            )
+
+
 def _dof_args(k_dof: Any, k_init: Any, dof_decay: Any, adaptive: bool) -> tuple[Any, Any]:
     """Validated ``(k0, dof_decay)``; ``dof_decay=None`` selects the fixed-dof version."""
     if adaptive:
@@ -125,11 +146,14 @@ class _Rule(NamedTuple):
         optimizer's own second moment and update (as optax writes them), given the new first
         moment.
     trace_form: the stored first moment is optax's trace ``m / (1 - b1)`` (SGD) rather than m.
+    eps_terms: ``(name, value)`` of the stabilising constants that ``finish`` adds in the params'
+        dtype, checked at init against that dtype (:func:`_check_eps_dtype`).
     """
 
     init_nu: Callable[[Any], Any]
     finish: Callable[..., tuple[Any, Any, jax.Array]]
     trace_form: bool = False
+    eps_terms: tuple[tuple[str, Any], ...] = ()
 
 
 def _saturate(tree: Any) -> Any:
@@ -189,6 +213,8 @@ def _t_momentum_transform(
         return fixed_state(count, mu, nu, stats.weight_sum, stats.k)
 
     def init_fn(params):
+        for name, value in rule.eps_terms:
+            _check_eps_dtype(name, value, params)
         mu = optax.tree.zeros_like(params, dtype=mu_dtype)
         nu = rule.init_nu(params)
         sizes = tmomentum.leaf_sizes(jax.tree.leaves(params))
@@ -243,7 +269,7 @@ def _adam_rule(b1: Any, b2: Any, eps: Any) -> _Rule:
         out = jax.tree.map(lambda m, v: m / (jnp.sqrt(v) + eps), mu_hat, nu_hat)
         return out, nu, count_inc
 
-    return _Rule(optax.tree.zeros_like, finish)
+    return _Rule(optax.tree.zeros_like, finish, eps_terms=(("eps", eps),))
 
 
 def _scale_by_t_adam_family(b1, b2, eps, k_dof, k_init, dof_decay, mu_dtype, weight_rule,

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import h5py
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -385,3 +386,58 @@ def test_ctrl_c_on_an_experiment_is_one_line(tmp_path):
     assert res.returncode == 130, res.stderr[-2000:]
     assert "interrupted (Ctrl-C)" in res.stderr and "Traceback" not in res.stderr
     assert not list(out.rglob(".tmp-*")) and not list(out.glob("*.json"))
+
+
+# ------------------------------------------------------------------ float16 / bfloat16 optimizers
+
+
+def _family():
+    import atmom
+
+    names = ("t_adam", "at_adam", "t_adamw", "at_adamw", "adaterm", "t_sgd", "at_sgd",
+             "t_adabelief", "at_adabelief", "t_yogi", "at_yogi", "t_radam", "at_radam")
+    return {name: getattr(atmom, name) for name in names}
+
+
+def _low_precision_params(dtype):
+    return {"w": jnp.ones((3, 4), dtype), "b": jnp.zeros((4,), dtype)}
+
+
+def _final_params(tx, params, scales, steps=20):
+    """Params after ``steps`` updates with constant gradients ``scale * 1``, one run per scale."""
+    import optax
+
+    def run(scale):
+        def step(carry, _):
+            p, s = carry
+            g = jax.tree.map(lambda x: jnp.full_like(x, scale), p)
+            u, s = tx.update(g, s, p)
+            return (optax.apply_updates(p, u), s), None
+
+        return jax.lax.scan(step, (params, tx.init(params)), None, length=steps)[0][0]
+
+    return jax.jit(jax.vmap(run))(jnp.asarray(scales, jnp.float32))
+
+
+@pytest.mark.parametrize("dtype", ["float16", "bfloat16"])
+@pytest.mark.parametrize("name", list(_family()))
+def test_low_precision_params_never_give_silent_nan(name, dtype):
+    # A stabilising eps below the dtype's smallest normal number is flushed to zero, so a zero
+    # gradient gave 0/0 = NaN params with no error (as optax.adam refuses it). Every optimizer of
+    # the family either refuses its default eps for these params in one line, or stays finite on
+    # zero, tiny and normal gradients; with an eps the dtype can hold it always stays finite.
+    dtype = getattr(jnp, dtype)
+    factory = _family()[name]
+    params = _low_precision_params(dtype)
+    scales = [0.0, 1e-4, 1.0, 6e4]
+    try:
+        out = _final_params(factory(1e-3), params, scales)
+    except ValueError as err:
+        assert "smallest normal" in _one_line(err) and dtype == jnp.float16
+    else:
+        assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(out)), name
+    safe = {"eps": 1e-2} if name == "adaterm" else {"eps": 1e-3}
+    if "adabelief" in name:
+        safe["eps_root"] = 0.0  # its default 1e-16 is flushed too
+    out = _final_params(factory(1e-3, **safe), params, scales)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(out)), name
