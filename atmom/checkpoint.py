@@ -26,7 +26,11 @@ from typing import Any
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
+
+from atmom._extras import needs_extra
+
+with needs_extra("bc", __name__):
+    import orbax.checkpoint as ocp
 
 # 2: per-array SHA-256 in the metadata. Format 1 steps (no digests) are still read.
 FORMAT_VERSION = 2

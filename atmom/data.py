@@ -32,10 +32,13 @@ import tempfile
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import h5py
 import numpy as np
 
+from atmom._extras import needs_extra
 from atmom.cli import check_terminated
+
+with needs_extra("bc", __name__):
+    import h5py
 
 SCHEMA_VERSION = 1
 OPERATORS = ("expert", "amateur")

@@ -25,10 +25,14 @@ import dataclasses
 import math
 from collections.abc import Sequence
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from atmom._extras import needs_extra
+
+with needs_extra("bc", __name__):
+    import flax.linen as nn
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # A state dimension whose training spread is below this is (nearly) constant: dividing by its tiny

@@ -15,7 +15,10 @@ if not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from brax import envs as _brax_envs
+from atmom._extras import needs_extra
+
+with needs_extra("envs", "envs (the MJX environments)"):
+    from brax import envs as _brax_envs
 
 # name -> (module, class); modules are imported on first use so that `import envs` stays cheap.
 _TASKS = {

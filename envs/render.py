@@ -125,7 +125,10 @@ def write_video(frames, path, fps: float = 10.0) -> Path:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{suffix}")
     try:
         if suffix == ".gif":
-            from PIL import Image
+            from atmom._extras import needs_extra
+
+            with needs_extra("experiments", "write_video's GIF"):
+                from PIL import Image
 
             images = [Image.fromarray(f) for f in frames]
             images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
@@ -135,8 +138,9 @@ def write_video(frames, path, fps: float = 10.0) -> Path:
                 import imageio.v2 as imageio
                 import imageio_ffmpeg  # noqa: F401  (imageio's MP4 backend)
             except ImportError as err:
-                raise RuntimeError("write_video: MP4 needs the imageio-ffmpeg package "
-                                   "(pip install imageio-ffmpeg); GIF works without it") from err
+                raise RuntimeError("write_video: MP4 needs imageio and imageio-ffmpeg "
+                                   '(pip install "atmom[experiments]"); GIF works without them'
+                                   ) from err
             imageio.mimwrite(tmp, list(frames), fps=fps, format="FFMPEG", codec="libx264",
                              macro_block_size=1)
         os.replace(tmp, path)

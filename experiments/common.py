@@ -1094,6 +1094,12 @@ def main(name: str, description: str, config_fn: Callable[..., ExperimentConfig]
 
     def go() -> int:
         cfg, progress = parse_config(parser, argv, config_fn)
+        from atmom._extras import MissingExtraError, require
+
+        try:  # before minutes of work, not after them
+            require("experiments", f"experiments.{name}")
+        except MissingExtraError as err:
+            parser.error(str(err))
         enable_compilation_cache(os.path.join(cfg.out, ".cache", "jax"))
         run(cfg, claims_fn(cfg), title=title, progress=progress)
         return 0

@@ -162,6 +162,13 @@ def _main(argv: Sequence[str] | None) -> int:
             p.error(str(err))
     overrides = {k: getattr(args, k) for k in ("seeds", "runs", "steps", "params")
                  if getattr(args, k) is not None}
+    if not args.summary_only:
+        from atmom._extras import MissingExtraError, require
+
+        try:  # before minutes of work, not after them
+            require("experiments", "experiments.reproduce")
+        except MissingExtraError as err:
+            p.error(str(err))
     t0 = time.perf_counter()
     if not args.summary_only:
         configs = []

@@ -1,0 +1,110 @@
+"""Which optional extra provides which import, and a one-line error when one is missing.
+
+``pip install atmom`` installs the optimizers only (jax, optax, numpy, scipy). The rest of the
+project needs an extra: the BC stack ``[bc]``, the environments ``[envs]``, the reproduction
+``[experiments]``, MuJoCo Warp ``[warp]``. A module that needs one imports it inside
+:func:`needs_extra`::
+
+    with needs_extra("bc"):
+        import flax.linen as nn
+
+so that, without the extra, the import fails with one line naming it instead of a bare
+``No module named 'flax'``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+from collections.abc import Iterator
+
+# Top-level import name -> the extra that installs it (and the distribution's name, for messages).
+PROVIDED_BY: dict[str, tuple[str, str]] = {
+    "flax": ("bc", "flax"),
+    "orbax": ("bc", "orbax-checkpoint"),
+    "h5py": ("bc", "h5py"),
+    "tqdm": ("bc", "tqdm"),
+    "mujoco": ("envs", "mujoco"),
+    "brax": ("envs", "brax"),
+    "matplotlib": ("experiments", "matplotlib"),
+    "PIL": ("experiments", "Pillow"),
+    "imageio": ("experiments", "imageio"),
+    "imageio_ffmpeg": ("experiments", "imageio-ffmpeg"),
+    "warp": ("warp", "warp-lang"),
+}
+
+# Each extra and the extras it includes (pyproject.toml's `atmom[...]` self-references).
+INCLUDES: dict[str, tuple[str, ...]] = {
+    "bc": ("bc",),
+    "envs": ("bc", "envs"),
+    "experiments": ("bc", "envs", "experiments"),
+    "warp": ("bc", "envs", "warp"),
+}
+EXTRAS = tuple(INCLUDES)
+
+
+def install_hint(extra: str) -> str:
+    """The command installing ``extra``, e.g. ``pip install "atmom[bc]"``."""
+    if extra not in EXTRAS:
+        raise ValueError(f"unknown extra {extra!r}; known: {', '.join(EXTRAS)}")
+    return f'pip install "atmom[{extra}]"'
+
+
+class MissingExtraError(ModuleNotFoundError):
+    """An import of an optional extra's package failed because the package is not installed."""
+
+
+@contextlib.contextmanager
+def needs_extra(extra: str, what: str | None = None) -> Iterator[None]:
+    """Turn a missing package of the extras (see :data:`PROVIDED_BY`) into a one-line error.
+
+    ``extra`` is the extra the importing module belongs to, named in the message (it installs
+    everything the module needs, also what its own imports need); ``what`` names the importing
+    module (default: the extra). A package that is installed but fails to import for another
+    reason raises its own error unchanged.
+    """
+    hint = install_hint(extra)
+    try:
+        yield
+    except ModuleNotFoundError as err:
+        top = (err.name or "").partition(".")[0]
+        if top not in PROVIDED_BY or isinstance(err, MissingExtraError):
+            raise
+        who = what or f"atmom[{extra}]"
+        dist = PROVIDED_BY[top][1]
+        raise MissingExtraError(
+            f"{who} needs {dist}, which is not installed: {hint}", name=err.name
+        ) from None
+
+
+def missing(extra: str) -> list[str]:
+    """The distributions of ``extra`` (and the extras it includes) that cannot be imported.
+
+    Only looks the packages up; nothing is imported.
+    """
+    install_hint(extra)  # checks the name
+    out = []
+    for top, (provider, dist) in PROVIDED_BY.items():
+        if provider not in INCLUDES[extra]:
+            continue
+        try:
+            found = importlib.util.find_spec(top) is not None
+        except ImportError:
+            found = False
+        if not found:
+            out.append(dist)
+    return out
+
+
+def require(extra: str, what: str | None = None) -> None:
+    """Raise :class:`MissingExtraError` in one line if a package of ``extra`` is not installed.
+
+    For the entry points of long runs, so that they stop before the work and not after it.
+    """
+    absent = missing(extra)
+    if absent:
+        who = what or f"atmom[{extra}]"
+        raise MissingExtraError(
+            f"{who} needs {', '.join(absent)}, which {'is' if len(absent) == 1 else 'are'} "
+            f"not installed: {install_hint(extra)}"
+        )

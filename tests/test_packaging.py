@@ -1,0 +1,270 @@
+"""Packaging: the core install is the optimizers alone, each extra names itself when missing, and
+every import of the project is declared in pyproject.toml."""
+
+from __future__ import annotations
+
+import ast
+import functools
+import importlib.metadata
+import json
+import os
+import re
+import subprocess
+import sys
+import textwrap
+import tomllib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
+PROJECT = PYPROJECT["project"]
+OWN = {"atmom", "envs", "experiments"}
+
+# A Python run in which the named top-level packages cannot be imported, as if not installed.
+_BLOCK = """
+import sys
+BLOCKED = {blocked!r}
+already = sorted(m for m in sys.modules if m.partition(".")[0] in BLOCKED)
+assert not already, f"imported before the block: {{already}}"
+
+class _NotInstalled:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in BLOCKED:
+            raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
+        return None
+
+sys.meta_path.insert(0, _NotInstalled())
+"""
+
+HEAVY = ("flax", "orbax", "h5py", "tqdm", "mujoco", "brax", "matplotlib", "PIL", "imageio",
+         "imageio_ffmpeg", "warp")
+BC = ("flax", "orbax", "h5py", "tqdm")
+
+
+def run_without(blocked, code: str, *args: str) -> subprocess.CompletedProcess:
+    script = _BLOCK.format(blocked=set(blocked)) + textwrap.dedent(code)
+    return subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=300, env=_env())
+
+
+def _env():
+    env = dict(os.environ)
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    return env
+
+
+def last_line(stderr: str) -> str:
+    return stderr.strip().splitlines()[-1]
+
+
+def test_optimizers_need_only_the_core_dependencies():
+    proc = run_without(HEAVY, """
+        import json
+        import jax
+        import jax.numpy as jnp
+        import optax
+
+        import atmom
+
+        missing = [n for n in atmom.__all__ if not hasattr(atmom, n)]
+        params = {"w": jnp.zeros(3), "b": jnp.zeros(())}
+        grads = {"w": jnp.array([1.0, -2.0, 3.0]), "b": jnp.array(0.5)}
+        tx = optax.chain(optax.clip_by_global_norm(10.0), atmom.at_adam(1e-2))
+        state = tx.init(params)
+
+        @jax.jit
+        def step(p, s):
+            u, s = tx.update(grads, s, p)
+            return optax.apply_updates(p, u), s
+
+        for _ in range(3):
+            params, state = step(params, state)
+        k = atmom.dof_factors(state, like=params)
+        made = {name: type(atmom.optimizer_by_name(name)(1e-3).init(params)).__name__
+                for name in atmom.OPTIMIZER_REGISTRY}
+        print(json.dumps({"missing": missing, "w": [float(x) for x in params["w"]],
+                          "k": float(k["w"]), "made": sorted(made),
+                          "heavy": sorted(m for m in sys.modules
+                                          if m.partition(".")[0] in BLOCKED)}))
+    """)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["missing"] == []
+    # Three steps against a constant gradient move every weight against its sign.
+    assert all(w != 0 and (w < 0) == (g > 0) for w, g in zip(out["w"], (1.0, -2.0, 3.0),
+                                                              strict=True))
+    assert out["k"] > 0
+    assert {"adam", "t_adam", "at_adam"} <= set(out["made"])
+    assert out["heavy"] == []
+
+
+@pytest.mark.parametrize("module", ["atmom.policy", "atmom.data", "atmom.checkpoint",
+                                    "atmom.train", "atmom.bcnd", "atmom.fused_step"])
+def test_bc_stack_without_its_extra_names_the_extra(module):
+    proc = run_without(BC, f"import {module}")
+    assert proc.returncode == 1
+    line = last_line(proc.stderr)
+    assert line.startswith("atmom._extras.MissingExtraError: atmom.")
+    assert line.endswith('which is not installed: pip install "atmom[bc]"'), line
+    # One line: the message, with no chained "During handling ..." traceback above it.
+    assert "During handling" not in proc.stderr
+    assert proc.stderr.count("Traceback") == 1
+
+
+def test_each_missing_bc_package_is_named():
+    proc = run_without(("h5py",), """
+        try:
+            import atmom.data
+        except ImportError as err:
+            print(err)
+        import atmom.policy  # flax is there: only the data module needs h5py
+    """)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == ('atmom.data needs h5py, which is not installed: '
+                                   'pip install "atmom[bc]"')
+
+
+@pytest.mark.parametrize("blocked", [("brax",), ("mujoco",), ("mujoco", "brax")])
+def test_envs_without_their_extra_names_the_extra(blocked):
+    proc = run_without(blocked, "import envs.qbchain")
+    assert proc.returncode == 1
+    line = last_line(proc.stderr)
+    assert line.startswith("atmom._extras.MissingExtraError: envs (the MJX environments) needs ")
+    assert line.endswith('which is not installed: pip install "atmom[envs]"'), line
+
+
+def test_reproduce_without_its_extra_stops_before_any_work(tmp_path):
+    out = tmp_path / "results"
+    proc = run_without(("matplotlib",), """
+        import sys
+        from experiments import reproduce
+        sys.exit(reproduce.main(["--out", sys.argv[1], "--only", "qbchain_clean"]))
+    """, str(out))
+    assert proc.returncode == 2
+    assert last_line(proc.stderr).endswith(
+        "error: experiments.reproduce needs matplotlib, which is not installed: "
+        'pip install "atmom[experiments]"')
+    assert not out.exists()
+
+
+def test_a_broken_installed_package_keeps_its_own_error():
+    # Not a missing extra (the package exists but fails inside): the real error is not hidden.
+    from atmom._extras import MissingExtraError, needs_extra
+
+    with pytest.raises(ModuleNotFoundError) as info, needs_extra("bc"):
+        raise ModuleNotFoundError("No module named 'flax_internal_helper'",
+                                  name="flax_internal_helper")
+    assert not isinstance(info.value, MissingExtraError)
+    with pytest.raises(MissingExtraError, match=r'pip install "atmom\[bc\]"'), needs_extra("bc"):
+        raise ModuleNotFoundError("No module named 'orbax.checkpoint'", name="orbax.checkpoint")
+    with pytest.raises(ValueError, match="unknown extra"), needs_extra("gpu"):
+        pass
+
+
+def test_missing_lists_what_an_extra_lacks():
+    from atmom import _extras
+
+    for extra in _extras.EXTRAS:
+        assert _extras.missing(extra) == [], extra  # the dev install has every extra
+    proc = run_without(("PIL", "tqdm"), """
+        from atmom import _extras
+        print(_extras.missing("bc"), _extras.missing("envs"), _extras.missing("experiments"))
+    """)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["['tqdm']", "['tqdm']", "['tqdm',", "'Pillow']"]
+
+
+# --- pyproject.toml declares every import -------------------------------------------------
+
+
+def _canonical(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def _requirement_names(reqs) -> set[str]:
+    return {_canonical(re.match(r"[A-Za-z0-9._-]+", r).group(0)) for r in reqs}
+
+
+def _extra_closure(extra: str) -> set[str]:
+    """Distributions an extra installs, following its ``atmom[...]`` self-references."""
+    names, todo, seen = set(), [extra], set()
+    while todo:
+        e = todo.pop()
+        if e in seen:
+            continue
+        seen.add(e)
+        for req in PROJECT["optional-dependencies"][e]:
+            m = re.match(r"atmom\[([^\]]+)\]", req)
+            if m:
+                todo.extend(x.strip() for x in m.group(1).split(","))
+            else:
+                names |= _requirement_names([req])
+    return names
+
+
+def _third_party_imports(path: Path) -> set[str]:
+    tops = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            tops |= {a.name.partition(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            tops.add(node.module.partition(".")[0])
+    return {t for t in tops if t not in sys.stdlib_module_names and t not in OWN}
+
+
+@functools.cache
+def _installed() -> dict[str, list[str]]:
+    return importlib.metadata.packages_distributions()
+
+
+def _distributions(top: str) -> set[str]:
+    dists = _installed().get(top)
+    assert dists, f"{top} is imported but no installed distribution provides it"
+    return {_canonical(d) for d in dists}
+
+
+def test_every_import_is_declared():
+    core = _requirement_names(PROJECT["dependencies"])
+    declared = core.union(*(_extra_closure(e) for e in PROJECT["optional-dependencies"]
+                            if e != "reference"))
+    undeclared = {}
+    for folder in sorted(OWN):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            for top in _third_party_imports(path):
+                if not _distributions(top) & declared:
+                    undeclared.setdefault(top, []).append(str(path.relative_to(ROOT)))
+    assert undeclared == {}
+
+
+def test_the_core_modules_import_only_core_dependencies():
+    core = _requirement_names(PROJECT["dependencies"])
+    # The modules `import atmom` loads, read from a fresh interpreter.
+    proc = subprocess.run([sys.executable, "-c", "import sys, atmom; print('\\n'.join(sorted("
+                           "m.__file__ for n, m in sys.modules.items() if n.startswith('atmom')"
+                           " and getattr(m, '__file__', None))))"],
+                          capture_output=True, text=True, cwd=ROOT, env=_env(), timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    files = [Path(f) for f in proc.stdout.split()]
+    assert {f.name for f in files} >= {"__init__.py", "tmomentum.py", "optimizers.py"}
+    for f in files:
+        for top in _third_party_imports(f):
+            assert _distributions(top) & core, f"{f.name} imports {top}, not a core dependency"
+
+
+def test_extras_layout():
+    extras = PROJECT["optional-dependencies"]
+    assert _requirement_names(PROJECT["dependencies"]) == {"jax", "optax", "numpy", "scipy"}
+    assert {"flax", "orbax-checkpoint", "h5py", "tqdm"} <= _extra_closure("bc")
+    assert {"mujoco", "mujoco-mjx", "brax", "h5py"} <= _extra_closure("envs")
+    assert _extra_closure("bc") | _extra_closure("envs") <= _extra_closure("experiments")
+    assert {"matplotlib", "pillow", "imageio", "imageio-ffmpeg"} <= _extra_closure("experiments")
+    # The README's test command installs [dev]: it must bring everything the tests import.
+    assert _extra_closure("experiments") | _extra_closure("warp") <= _extra_closure("dev")
+    assert "pdoc" in _extra_closure("dev")
+    # No requirement may force a JAX newer than the one the project is tested on.
+    for req in [*PROJECT["dependencies"], *(r for e in extras.values() for r in e)]:
+        m = re.match(r"jax(lib)?\s*>=\s*([\d.]+)", req)
+        if m:
+            assert tuple(int(x) for x in m.group(2).split(".")) <= (0, 10, 2), req
