@@ -268,3 +268,45 @@ def test_extras_layout():
         m = re.match(r"jax(lib)?\s*>=\s*([\d.]+)", req)
         if m:
             assert tuple(int(x) for x in m.group(2).split(".")) <= (0, 10, 2), req
+
+
+# --- metadata: license, citation, typing marker, console scripts ----------------------------
+
+
+def test_license_and_citation_match_the_project():
+    import yaml
+
+    import atmom
+
+    assert PROJECT["license"] == "Apache-2.0" and PROJECT["license-files"] == ["LICENSE"]
+    text = (ROOT / "LICENSE").read_text()
+    assert text.split()[:4] == ["Apache", "License", "Version", "2.0,"]
+    assert "TERMS AND CONDITIONS FOR USE, REPRODUCTION, AND DISTRIBUTION" in text
+    assert "END OF TERMS AND CONDITIONS" in text
+    cff = yaml.safe_load((ROOT / "CITATION.cff").read_text())
+    assert cff["cff-version"] == "1.2.0" and cff["type"] == "software"
+    assert str(cff["version"]) == PROJECT["version"] == atmom.__version__
+    assert cff["license"] == PROJECT["license"]
+    paper = cff["preferred-citation"]
+    assert paper["title"].startswith("Adaptive t-momentum-based optimization for unknown ratio")
+    assert [a["family-names"] for a in paper["authors"]] == ["Ilboudo", "Kobayashi", "Sugimoto"]
+    assert paper["year"] == 2021 and "IROS" in paper["conference"]["name"]
+
+
+def test_typing_marker_ships():
+    assert (ROOT / "atmom" / "py.typed").is_file()
+    assert "py.typed" in PYPROJECT["tool"]["setuptools"]["package-data"]["atmom"]
+    assert "Typing :: Typed" in PROJECT["classifiers"]
+
+
+@pytest.mark.parametrize(("script", "target"), [("atmom-reproduce", "experiments.reproduce:main"),
+                                                ("atmom-demos", "envs.demos:main")])
+def test_console_scripts(script, target, capsys):
+    assert PROJECT["scripts"][script] == target
+    (ep,) = [e for e in importlib.metadata.entry_points(group="console_scripts")
+             if e.name == script]  # the installed metadata, as pip wrote the script from it
+    assert ep.value == target
+    with pytest.raises(SystemExit) as info:
+        ep.load()(["--help"])
+    assert info.value.code == 0
+    assert "usage:" in capsys.readouterr().out
