@@ -310,3 +310,41 @@ def test_console_scripts(script, target, capsys):
         ep.load()(["--help"])
     assert info.value.code == 0
     assert "usage:" in capsys.readouterr().out
+
+
+# --- the API reference ---------------------------------------------------------------------
+
+
+def test_api_reference_builds_without_warnings(tmp_path):
+    # The README's command, as a user runs it; any pdoc warning makes it exit 1.
+    proc = subprocess.run([sys.executable, "docs/make_api_docs.py", "--out", str(tmp_path)],
+                          capture_output=True, text=True, cwd=ROOT, env=_env(), timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    index = (tmp_path / "atmom.html").read_text()
+    for name in ("at_adam", "t_adam", "dof_factors", "scale_by_at_adam"):
+        assert f'id="{name}"' in index, name
+    for module in ("optimizers", "tmomentum", "family", "adaterm", "train", "policy", "data",
+                   "checkpoint", "evaluate", "bcnd", "sharding"):
+        assert (tmp_path / "atmom" / f"{module}.html").is_file(), module
+    assert not (tmp_path / "atmom" / "_extras.html").exists()
+
+
+def test_api_reference_fails_on_a_warning(tmp_path):
+    sys.path.insert(0, str(ROOT / "docs"))
+    try:
+        import make_api_docs
+    finally:
+        sys.path.remove(str(ROOT / "docs"))
+    pkg = tmp_path / "badpkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text('"""A package whose annotation pdoc cannot resolve."""\n'
+                                     "from __future__ import annotations\n\n\n"
+                                     "def f(x: NoSuchType) -> int:  # noqa: F821\n"
+                                     '    """Doc."""\n    return 0\n')
+    sys.path.insert(0, str(tmp_path))
+    try:
+        problems = make_api_docs.build(tmp_path / "out", ["badpkg"])
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("badpkg", None)
+    assert len(problems) == 1 and "NoSuchType" in problems[0]
