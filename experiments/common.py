@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import importlib.metadata
 import io
 import json
@@ -371,11 +372,14 @@ def write_result(out: str, name: str, payload: dict, figure_png: bytes) -> tuple
     return json_path, png_path
 
 
+@functools.cache
 def code_revision() -> dict:
     """The git commit of the code that runs, and whether its tracked files differ from it.
 
     From ``git`` where the package sits in a checkout; else from ``ATMOM_GIT_COMMIT`` (a copy of
-    the tree without its ``.git``, e.g. on a remote machine); else ``None``s.
+    the tree without its ``.git``, e.g. on a remote machine); else ``None``s. Read once per
+    process (:func:`run` asks at its start): the checkout may move on while a long run goes on,
+    but the code in memory does not.
     """
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     try:
@@ -930,6 +934,7 @@ def run(cfg: ExperimentConfig, claims: Sequence[Claim] = (), *, title: str = "",
     from atmom import data as atdata
     from atmom import evaluate as ev
 
+    code_revision()  # now, before the checkout can move on (cached for the payload)
     cache = Cache() if cache is None else cache
     total = timer()
     check_out_dir(cfg.out)
