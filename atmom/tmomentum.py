@@ -87,6 +87,11 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.special
 
+# Which equations this module implements, recorded with checkpoints and results: "iros2021-alg1"
+# is Algorithm 1 of the IROS 2021 paper (atmom >= 0.2.0); atmom 0.1.0 computed another z_var
+# update and defaulted to the TNNLS 2020 weight rule.
+MATHS = "iros2021-alg1"
+
 WeightRule = Literal["iros2021", "tnnls2020"]
 WEIGHT_RULES = ("iros2021", "tnnls2020")
 # Names of earlier releases, refused with a pointer to the new ones: "paper" was the TNNLS 2020

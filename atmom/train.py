@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from atmom import tmomentum
 from atmom.fused_step import make_fused_step
 from atmom.fused_step import unsupported_reason as fused_unsupported
 from atmom.optimizers import OPTIMIZER_REGISTRY, dof_factors, optimizer_by_name
@@ -653,16 +654,16 @@ _NOT_IDENTITY = ("chunk_size",)
 
 
 def run_description(config: TrainConfig, data) -> dict[str, Any]:
-    """What identifies a run: the config (less :data:`_NOT_IDENTITY`), the data's SHA-256 and the
-    optimizer-state layout's. Stored in checkpoints, so a mismatch can name what changed."""
+    """What identifies a run: the optimizers' maths (:data:`atmom.tmomentum.MATHS`), the config
+    (less :data:`_NOT_IDENTITY`), the data's SHA-256 and the optimizer-state layout's. Stored in
+    checkpoints, so a mismatch can name what changed."""
     described = config.to_dict()
-    if not described["fused_step"]:
-        # Runs from before the fused step existed keep their fingerprint, so their checkpoints
-        # still resume; a fused run is its own run (the same numbers only to rounding).
-        del described["fused_step"]
     for name in _NOT_IDENTITY:
         del described[name]
     return {
+        # Which equations the named optimizers follow: a checkpoint written under other maths
+        # (atmom 0.1.0's t-momentum) must not resume under these.
+        "optimizer_maths": tmomentum.MATHS,
         "config": json.loads(json.dumps(described, sort_keys=True, default=str)),
         "data": data_fingerprint(data),
         "state_layout": hashlib.sha256(_state_layout(config, data).encode()).hexdigest(),
@@ -687,19 +688,6 @@ def fingerprint(config: TrainConfig, data) -> str:
     ).hexdigest()
 
 
-def _legacy_fingerprint(config: TrainConfig, data) -> str:
-    """The fingerprint of checkpoints written before :func:`run_description` (chunk_size
-    included), so those checkpoints still resume under the config that wrote them."""
-    h = hashlib.sha256()
-    described = config.to_dict()
-    if not described["fused_step"]:
-        del described["fused_step"]
-    h.update(json.dumps(described, sort_keys=True, default=str).encode())
-    h.update(data_fingerprint(data).encode())
-    h.update(_state_layout(config, data).encode())
-    return h.hexdigest()
-
-
 def _run_mismatch(meta: Mapping[str, Any], fingerprints: Sequence[str],
                   run: Mapping[str, Any]) -> str | None:
     """Why checkpoint metadata ``meta`` is not of the run described by ``run``, or None."""
@@ -709,6 +697,10 @@ def _run_mismatch(meta: Mapping[str, Any], fingerprints: Sequence[str],
     if not isinstance(stored, Mapping):
         return "its fingerprint differs (it predates recording which fields make it up)"
     parts = []
+    if stored.get("optimizer_maths") != run["optimizer_maths"]:
+        parts.append(f"it was written by other optimizer maths "
+                     f"({stored.get('optimizer_maths') or 'atmom 0.1.0'}, not "
+                     f"{run['optimizer_maths']}); start a new run")
     old, new = stored.get("config") or {}, run["config"]
     for key in sorted(set(old) | set(new)):
         if old.get(key) != new.get(key):
@@ -816,7 +808,7 @@ def fit(
         "num_steps": config.num_steps,
         "eval_every": config.eval_every,
     }
-    accepted = (meta["fingerprint"], _legacy_fingerprint(config, data))
+    accepted = (meta["fingerprint"],)
     if checkpoint_dir is not None:
         existing = ckpt.latest_step(checkpoint_dir)
         if resume:

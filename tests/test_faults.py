@@ -135,6 +135,21 @@ def test_resume_with_another_chunk_size_is_bit_identical(tiny_run, tmp_path):
                  reference)
 
 
+def test_checkpoint_of_other_optimizer_maths_is_refused(tiny_run, tmp_path, monkeypatch):
+    # atmom 0.2.0 changed the t-momentum equations: a run checkpointed under other maths must not
+    # resume under these (a run would switch algorithms half way).
+    from atmom import tmomentum
+
+    config, data, _ = tiny_run
+    d = str(tmp_path / "run")
+    with monkeypatch.context() as m:
+        m.setattr(tmomentum, "MATHS", "other-maths")
+        fit(config, data, [1, 2], progress=False, checkpoint_dir=d, max_chunks=1)
+    with pytest.raises(ckpt.CheckpointError) as exc:
+        fit(config, data, [1, 2], progress=False, checkpoint_dir=d, resume=True)
+    assert f"other optimizer maths (other-maths, not {tmomentum.MATHS})" in _one_line(exc.value)
+
+
 def test_fit_checks_checkpoint_dir_before_any_compute(tiny_run, tmp_path):
     config, data, _ = tiny_run
     blocker = tmp_path / "file"
