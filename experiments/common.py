@@ -12,8 +12,9 @@ the rest:
    split over ``devices`` devices when more than one;
 3. all ``N`` models x ``R`` runs are rolled out in one batched jit (:mod:`atmom.evaluate`) with the
    evaluation seeds ``1..R``, the same for every optimizer and mix;
-4. success rates get a pooled Wilson interval and a bootstrap-over-models interval (the figures show
-   the bootstrap one), each claim is checked with a bootstrap interval of the rate difference, and
+4. success rates get a pooled Wilson interval and a BCa bootstrap-over-models interval (the figures
+   show the bootstrap one), each claim is checked with a BCa bootstrap interval of the rate
+   difference, paired over training seeds (every condition trains seeds ``1..N``), and
    ``<out>/<name>.json`` plus ``<out>/figures/<name>.png`` are written, both only once complete.
 """
 
@@ -39,6 +40,10 @@ import numpy as np
 
 PRESETS = ("quick", "paper")
 SCHEMA_VERSION = 1
+# The intervals a result file's figure and claims use, recorded in its "evaluation" section
+# (docs/results_schema.md).
+CI_IN_FIGURE = "BCa bootstrap over models (95 %)"
+CI_CLAIMS = "BCa bootstrap of the difference, paired over training seeds (95 %)"
 
 # Optimizer names used in configs, and how figures and tables call them: atmom.train.PAPER_LABELS,
 # spelled out here so that importing this module stays free of JAX (a test keeps the two equal).
@@ -438,7 +443,11 @@ def check_out_dir(out: str) -> None:
 
 def check_claim(claim: Claim, mixes: Sequence[Mix], per_model: dict[str, Sequence[float]], *,
                 seed: int = 0) -> dict:
-    """Judge ``claim`` on per-model success rates keyed by :func:`condition_key`."""
+    """Judge ``claim`` on per-model success rates keyed by :func:`condition_key`.
+
+    ``per_model[key][i]`` is the model of training seed ``i + 1`` in every condition (each trains
+    seeds ``1..N`` from the same initialisations and is evaluated from the same starts), so the
+    interval of the difference resamples seeds, each with its pair (``paired=True``)."""
     from atmom.evaluate import bootstrap_difference
 
     keys = []
@@ -450,7 +459,7 @@ def check_claim(claim: Claim, mixes: Sequence[Mix], per_model: dict[str, Sequenc
     for k in (a, b):
         if k not in per_model:
             raise ValueError(f"claim {claim.text!r} refers to {k!r}, not a condition of this run")
-    diff, lo, hi = bootstrap_difference(per_model[a], per_model[b], seed=seed)
+    diff, lo, hi = bootstrap_difference(per_model[a], per_model[b], seed=seed, paired=True)
     verdict = "reproduced" if lo > 0 else ("contradicted" if hi < 0 else "inconclusive")
     return {
         "text": claim.text,
@@ -1029,7 +1038,7 @@ def run(cfg: ExperimentConfig, claims: Sequence[Claim] = (), *, title: str = "",
                       f"{100 * j['difference_bootstrap_95'][1]:+.0f})")
     title = title or cfg.name
     caption = (f"{title}\n{cfg.seeds} models x {cfg.runs} runs, {cfg.steps} steps; "
-               "bars: 95% bootstrap CI over models")
+               "bars: 95% BCa bootstrap CI over models")
     if cfg.record_dof:
         if dof is None:
             raise ValueError(f"{cfg.name}: record_dof but no optimizer of this run has a dof")
@@ -1057,7 +1066,8 @@ def run(cfg: ExperimentConfig, claims: Sequence[Claim] = (), *, title: str = "",
             "success": "metrics['success'] at the end of the budget",
             "policy": "deterministic (mean action)",
             "params": cfg.params,
-            "ci_in_figure": "percentile bootstrap over models (95 %)",
+            "ci_in_figure": CI_IN_FIGURE,
+            "ci_claims": CI_CLAIMS,
         },
         "conditions": conditions,
         "claims": judged,
