@@ -167,7 +167,14 @@ def test_same_eval_seeds_same_result(results, out_dir, cache):
 def test_summary(results, out_dir):
     md = reproduce.summary_markdown(results, wall_s=12.0)
     assert "| qbchain_mix |" in md and "| dclaw_amateur_only |" in md
-    assert any(v in md for v in common.VERDICTS)
+    # Every judged claim is a row of the claims table, ending in its own verdict (the intro names
+    # all the verdicts, so looking for any of them in the text would prove nothing).
+    rows = [ln for ln in md.splitlines() if ln.startswith("| ") and ln.endswith("** |")]
+    judged = [(name, j) for name, r in results.items() for j in r["claims"]]
+    assert judged and len(rows) == len(judged)
+    for (name, j), row in zip(judged, rows, strict=True):
+        assert row.startswith(f"| {name} | {j['text']} |")
+        assert row.endswith(f"| **{j['verdict']}** |") and j["verdict"] in common.VERDICTS
     assert "At-Adam's degrees of freedom" in md
     assert reproduce.main(["--out", out_dir, "--summary-only", "--quiet"]) == 0
     with open(os.path.join(out_dir, "summary.md")) as f:
