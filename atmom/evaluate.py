@@ -23,16 +23,19 @@ Confidence intervals
 --------------------
 * :func:`wilson_interval`: Wilson score interval for the pooled runs (all models' runs treated as
   Bernoulli trials; E. B. Wilson, "Probable inference, the law of succession, and statistical
-  inference", JASA 22(158), 1927).
-* :func:`bootstrap_interval`: percentile bootstrap over models (resample the per-model success rates
-  with replacement, take the mean). It keeps the between-model (training seed) variability that the
-  pooled Wilson interval ignores, so it is the one the experiment figures show.
+  inference", JASA 22(158), 1927; ``scipy.stats.binomtest``).
+* :func:`bootstrap_interval`: BCa bootstrap over models (resample the per-model success rates with
+  replacement, take the mean; ``scipy.stats.bootstrap``). It keeps the between-model (training
+  seed) variability that the pooled Wilson interval ignores, so it is the one the experiment
+  figures show.
+* :func:`bootstrap_difference`: the same for a difference of two conditions' mean rates, paired over
+  training seeds where both conditions trained the same seeds.
 """
 
 from __future__ import annotations
 
 import math
-import statistics
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -243,14 +246,17 @@ def evaluate(
 # Statistics
 
 
-def _z(confidence: float) -> float:
+BOOTSTRAP_METHODS = ("BCa", "percentile", "basic")
+
+
+def _check_confidence(confidence: float) -> None:
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-    return statistics.NormalDist().inv_cdf(0.5 + confidence / 2.0)
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    r"""Wilson score interval for a binomial proportion.
+    r"""Wilson score interval for a binomial proportion
+    (``scipy.stats.binomtest(k, n).proportion_ci(method="wilson")``).
 
     .. math::
       \frac{\hat p + z^2/2n \pm z\sqrt{\hat p(1-\hat p)/n + z^2/4n^2}}{1 + z^2/n},
@@ -258,19 +264,63 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
 
     Unlike the normal (Wald) interval it stays inside [0, 1] and is not degenerate at 0/n or n/n.
     """
+    from scipy import stats
+
     if n <= 0:
         raise ValueError(f"n must be positive, got {n}")
     if not 0 <= successes <= n:
         raise ValueError(f"successes must be in [0, n={n}], got {successes}")
-    z = _z(confidence)
-    p = successes / n
-    z2n = z * z / n
-    centre = (p + z2n / 2.0) / (1.0 + z2n)
-    half = z * math.sqrt(p * (1.0 - p) / n + z2n / (4.0 * n)) / (1.0 + z2n)
-    # The exact endpoints at k = 0 or k = n are 0 and 1; clamp the float round-off.
-    lo = 0.0 if successes == 0 else max(0.0, centre - half)
-    hi = 1.0 if successes == n else min(1.0, centre + half)
+    _check_confidence(confidence)
+    ci = stats.binomtest(int(successes), int(n)).proportion_ci(
+        confidence_level=confidence, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def _rates(x, what: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim != 1 or a.size == 0:
+        raise ValueError(f"{what} must be a non-empty 1-D array, got shape {a.shape}")
+    return a
+
+
+def _bootstrap(samples: tuple[np.ndarray, ...], statistic: Callable, point: float,
+               confidence: float, n_boot: int, seed: int, method: str) -> tuple[float, float]:
+    """``scipy.stats.bootstrap`` of ``statistic`` with the fallbacks of
+    :func:`bootstrap_interval`: the point interval when every sample is constant, the percentile
+    interval of the same resamples when BCa is not finite."""
+    from scipy import stats
+
+    _check_confidence(confidence)
+    if not isinstance(n_boot, int) or isinstance(n_boot, bool) or n_boot <= 0:
+        raise ValueError(f"n_boot must be a positive int, got {n_boot!r}")
+    if method not in BOOTSTRAP_METHODS:
+        raise ValueError(f"method must be one of {BOOTSTRAP_METHODS}, got {method!r}")
+    if all(np.ptp(s) == 0 for s in samples):
+        return point, point
+
+    def run(m: str):
+        with warnings.catch_warnings():
+            # A NaN interval is replaced below, so the warnings scipy and numpy give on the way to
+            # it (degenerate data, invalid values) would only alarm.
+            warnings.simplefilter("ignore", stats.DegenerateDataWarning)
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ci = stats.bootstrap(samples, statistic, n_resamples=n_boot,
+                                 confidence_level=confidence, method=m, vectorized=True,
+                                 rng=np.random.default_rng(seed)).confidence_interval
+        return float(ci.low), float(ci.high)
+
+    lo, hi = run(method)
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        lo, hi = run("percentile")
     return lo, hi
+
+
+def _mean(x, axis=-1):
+    return np.mean(x, axis=axis)
+
+
+def _mean_difference(a, b, axis=-1):
+    return np.mean(a, axis=axis) - np.mean(b, axis=axis)
 
 
 def bootstrap_interval(
@@ -279,23 +329,25 @@ def bootstrap_interval(
     *,
     n_boot: int = 10_000,
     seed: int = 0,
+    method: str = "BCa",
 ) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean over models.
+    """Bootstrap interval of the mean over models (``scipy.stats.bootstrap``).
 
-    Resamples the ``M`` per-model success rates with replacement ``n_boot`` times and returns the
-    ``(1 - c)/2`` and ``(1 + c)/2`` quantiles of the resampled means (B. Efron and R. Tibshirani,
-    "An Introduction to the Bootstrap", 1993, ch. 13). Deterministic given ``seed``.
+    Resamples the ``M`` per-model success rates with replacement ``n_boot`` times. ``method``
+    ``"BCa"`` (bias-corrected and accelerated, the default) corrects the percentile interval for
+    the skew of rates near 0 or 1; ``"percentile"`` takes the ``(1 - c)/2`` and ``(1 + c)/2``
+    quantiles of the resampled means (B. Efron and R. Tibshirani, "An Introduction to the
+    Bootstrap", 1993, ch. 13 and 14). Deterministic given ``seed``.
+
+    Fallbacks, so that no input gives NaN: a constant sample (e.g. every model at 100 %) gives the
+    point interval ``(mean, mean)``, since every resample has that mean and BCa is undefined there
+    (its acceleration divides by the jackknife's zero spread); a BCa interval that still comes out
+    NaN (its bias correction is infinite when no or every resampled mean falls below the sample
+    mean, which only a tiny ``n_boot`` makes likely) is replaced by the percentile interval of the
+    same resamples.
     """
-    x = np.asarray(per_model, dtype=np.float64)
-    if x.ndim != 1 or x.size == 0:
-        raise ValueError(f"per_model must be a non-empty 1-D array, got shape {x.shape}")
-    if n_boot <= 0:
-        raise ValueError(f"n_boot must be positive, got {n_boot}")
-    _z(confidence)
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
-    lo, hi = np.quantile(means, [(1.0 - confidence) / 2.0, (1.0 + confidence) / 2.0])
-    return float(lo), float(hi)
+    x = _rates(per_model, "per_model")
+    return _bootstrap((x,), _mean, float(x.mean()), confidence, n_boot, seed, method)
 
 
 def bootstrap_difference(
@@ -305,21 +357,29 @@ def bootstrap_difference(
     *,
     n_boot: int = 10_000,
     seed: int = 0,
+    paired: bool = False,
+    method: str = "BCa",
 ) -> tuple[float, float, float]:
-    """Mean difference ``a - b`` of per-model rates and its percentile bootstrap interval.
+    """Mean difference ``a - b`` of per-model rates and its bootstrap interval.
 
-    The two groups are resampled independently (their models were trained separately).
+    ``paired=True``: ``a[i]`` and ``b[i]`` come from the same training seed (the same
+    initialisation and evaluation starts), so seeds are resampled, each taking
+    its pair along (the bootstrap of the per-seed differences); both need the same length.
+    ``paired=False``: the two groups are resampled independently (models trained apart).
+    ``method``, the fallbacks and determinism as in :func:`bootstrap_interval`.
     """
-    a = np.asarray(per_model_a, dtype=np.float64)
-    b = np.asarray(per_model_b, dtype=np.float64)
-    if a.ndim != 1 or b.ndim != 1 or a.size == 0 or b.size == 0:
-        raise ValueError(f"per-model rates must be non-empty 1-D, got {a.shape} and {b.shape}")
-    _z(confidence)
-    rng = np.random.default_rng(seed)
-    da = a[rng.integers(0, a.size, size=(n_boot, a.size))].mean(axis=1)
-    db = b[rng.integers(0, b.size, size=(n_boot, b.size))].mean(axis=1)
-    lo, hi = np.quantile(da - db, [(1.0 - confidence) / 2.0, (1.0 + confidence) / 2.0])
-    return float(a.mean() - b.mean()), float(lo), float(hi)
+    a = _rates(per_model_a, "per_model_a")
+    b = _rates(per_model_b, "per_model_b")
+    diff = float(a.mean() - b.mean())
+    if paired:
+        if a.size != b.size:
+            raise ValueError(f"paired rates need the same number of models, got {a.size} and "
+                             f"{b.size}")
+        d = a - b
+        lo, hi = _bootstrap((d,), _mean, float(d.mean()), confidence, n_boot, seed, method)
+    else:
+        lo, hi = _bootstrap((a, b), _mean_difference, diff, confidence, n_boot, seed, method)
+    return diff, lo, hi
 
 
 class SuccessSummary(NamedTuple):

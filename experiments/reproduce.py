@@ -41,16 +41,21 @@ def summary_markdown(results: dict[str, dict], wall_s: float | None = None) -> s
     any_result = next(iter(results.values()), None)
     if any_result is not None:
         env = any_result["environment"]
+        evaluation = any_result["evaluation"]
+        # Files written before the claims' method was recorded used the independent percentile
+        # bootstrap (docs/results_schema.md).
+        claim_ci = evaluation.get("ci_claims", "percentile bootstrap, groups resampled apart")
         lines += [
             f"Preset `{any_result['config']['preset']}`; JAX {env['versions']['jax']} on "
             f"{', '.join(env['devices'])} ({env['cpu_count']} CPUs)."
             + (f" Wall time of this run: {wall_s / 60:.1f} min." if wall_s is not None else ""),
             "",
             "Success = the task's success flag at the end of the evaluation budget, deterministic "
-            "policy (mean action). Rates in %; `boot` = 95 % percentile bootstrap over models "
+            f"policy (mean action). Rates in %; `boot` = {evaluation['ci_in_figure']} "
             "(shown in the figures), `Wilson` = 95 % Wilson score interval over all runs pooled. "
             "A claim `A > B` is *reproduced* when the 95 % bootstrap interval of the difference of "
-            "mean per-model rates lies above 0, *contradicted* when below 0, else *inconclusive*.",
+            f"mean per-model rates ({claim_ci}) lies above 0, *contradicted* when below 0, else "
+            "*inconclusive*.",
             "",
         ]
     lines += ["## Success rates", "",

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import statistics
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -215,25 +218,27 @@ def test_wilson_known_values(k, n, lo, hi):
     np.testing.assert_allclose(got, (lo, hi), rtol=1e-9, atol=1e-12)
 
 
-def test_wilson_hand_computed_8_of_10():
-    # z = 1.959964, p = 0.8: centre = (0.8 + z^2/20) / (1 + z^2/10),
-    # half = z sqrt(0.016 + z^2/400) / (1 + z^2/10).
-    z = 1.959963984540054
-    c = (0.8 + z * z / 20) / (1 + z * z / 10)
-    h = z * np.sqrt(0.8 * 0.2 / 10 + z * z / 400) / (1 + z * z / 10)
-    np.testing.assert_allclose(ev.wilson_interval(8, 10), (c - h, c + h), rtol=1e-12)
+def _wilson_formula(k: int, n: int, conf: float) -> tuple[float, float]:
+    """The closed form the project computed by hand before it used scipy's."""
+    z = statistics.NormalDist().inv_cdf(0.5 + conf / 2.0)
+    p, z2n = k / n, z * z / n
+    centre = (p + z2n / 2.0) / (1.0 + z2n)
+    half = z * math.sqrt(p * (1.0 - p) / n + z2n / (4.0 * n)) / (1.0 + z2n)
+    lo = 0.0 if k == 0 else max(0.0, centre - half)
+    hi = 1.0 if k == n else min(1.0, centre + half)
+    return lo, hi
 
 
-def test_wilson_against_scipy_if_present():
-    stats = pytest.importorskip("scipy.stats")
+def test_wilson_equals_the_closed_form():
     rng = np.random.default_rng(0)
-    for _ in range(20):
-        n = int(rng.integers(1, 200))
-        k = int(rng.integers(0, n + 1))
-        for conf in (0.9, 0.95, 0.99):
-            ci = stats.binomtest(k, n).proportion_ci(confidence_level=conf, method="wilson")
-            np.testing.assert_allclose(ev.wilson_interval(k, n, conf), (ci.low, ci.high),
-                                       rtol=1e-9, atol=1e-12)
+    cases = [(0, 1), (1, 1), (0, 10), (10, 10), (8, 10)]
+    cases += [(int(k), int(n)) for n in rng.integers(1, 500, 30) for k in [rng.integers(0, n + 1)]]
+    for k, n in cases:
+        for conf in (0.8, 0.9, 0.95, 0.99):
+            np.testing.assert_allclose(ev.wilson_interval(k, n, conf), _wilson_formula(k, n, conf),
+                                       rtol=0, atol=1e-12)
+    # The exact endpoints at 0/n and n/n, not a round-off away from them.
+    assert ev.wilson_interval(0, 7)[0] == 0.0 and ev.wilson_interval(7, 7)[1] == 1.0
 
 
 def test_wilson_bad_input():
@@ -245,20 +250,97 @@ def test_wilson_bad_input():
         ev.wilson_interval(1, 10, 1.5)
 
 
-def test_bootstrap_interval():
-    # Constant rates: no spread at all.
-    assert ev.bootstrap_interval([0.4] * 5) == pytest.approx((0.4, 0.4))
-    # Two-point data {0, 1} x 5 each: the resampled mean is Binomial(10, 1/2)/10, whose 2.5 % and
-    # 97.5 % quantiles are 0.2 and 0.8.
-    lo, hi = ev.bootstrap_interval([0.0] * 5 + [1.0] * 5, n_boot=20_000)
-    assert lo == pytest.approx(0.2) and hi == pytest.approx(0.8)
-    # Deterministic given the seed; contains the mean.
-    x = [0.1, 0.5, 0.9, 0.3, 0.7]
-    assert ev.bootstrap_interval(x, seed=3) == ev.bootstrap_interval(x, seed=3)
+def _old_percentile(x, conf=0.95, n_boot=10_000, seed=0) -> tuple[float, float]:
+    """The percentile bootstrap the project computed by hand before it used scipy's."""
+    x = np.asarray(x, np.float64)
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
+    lo, hi = np.quantile(means, [(1.0 - conf) / 2.0, (1.0 + conf) / 2.0])
+    return float(lo), float(hi)
+
+
+PER_MODEL_CASES = [
+    [0.1, 0.5, 0.9, 0.3, 0.7],
+    [0.0, 0.0, 0.2, 1.0],
+    [0.95, 1.0, 1.0, 0.85, 1.0, 0.9, 1.0, 1.0, 0.7, 1.0],
+    [0.0, 1.0],
+]
+
+
+@pytest.mark.parametrize("x", PER_MODEL_CASES)
+def test_bootstrap_percentile_matches_the_old_method(x):
+    for seed in (0, 3):
+        got = ev.bootstrap_interval(x, n_boot=5_000, seed=seed, method="percentile")
+        np.testing.assert_allclose(got, _old_percentile(x, n_boot=5_000, seed=seed), atol=1e-12)
+
+
+@pytest.mark.parametrize("x", PER_MODEL_CASES)
+def test_bootstrap_bca_properties(x):
     lo, hi = ev.bootstrap_interval(x)
-    assert lo < np.mean(x) < hi
+    m = float(np.mean(x))
+    assert 0.0 <= lo <= m <= hi <= 1.0
+    assert (lo, hi) == ev.bootstrap_interval(x)  # deterministic given the seed
+    # A wider level gives a wider interval (same resamples).
+    lo99, hi99 = ev.bootstrap_interval(x, 0.99)
+    assert lo99 <= lo and hi <= hi99
+    # BCa is not the percentile interval, but they estimate the same quantity: on these samples
+    # they differ by less than a third of the percentile interval's width.
+    plo, phi = ev.bootstrap_interval(x, method="percentile")
+    assert abs(lo - plo) < (phi - plo) / 3 and abs(hi - phi) < (phi - plo) / 3
+
+
+def test_bootstrap_interval_known_values():
+    # Two-point data {0, 1} x 5 each: the resampled mean is Binomial(10, 1/2)/10, whose 2.5 % and
+    # 97.5 % quantiles are 0.2 and 0.8; the sample is symmetric, so BCa corrects nothing there.
+    for method in ("percentile", "BCa"):
+        lo, hi = ev.bootstrap_interval([0.0] * 5 + [1.0] * 5, n_boot=20_000, method=method)
+        assert lo == pytest.approx(0.2) and hi == pytest.approx(0.8)
+    # Right-skewed rates: BCa shifts the interval towards the long (upper) tail.
+    x = [0.0] * 8 + [0.5, 1.0]
+    lo, hi = ev.bootstrap_interval(x)
+    plo, phi = ev.bootstrap_interval(x, method="percentile")
+    assert lo >= plo and hi > phi
     with pytest.raises(ValueError, match="non-empty"):
         ev.bootstrap_interval([])
+    with pytest.raises(ValueError, match="method"):
+        ev.bootstrap_interval(x, method="bc")
+    with pytest.raises(ValueError, match="n_boot"):
+        ev.bootstrap_interval(x, n_boot=0)
+    with pytest.raises(ValueError, match="confidence"):
+        ev.bootstrap_interval(x, 1.0)
+
+
+@pytest.mark.parametrize("value", [0.0, 0.4, 1.0])
+def test_bootstrap_constant_sample_gives_the_point(value):
+    # Every model at the same rate (e.g. all at 100 %): BCa is undefined there; the documented
+    # fallback is the point interval, never NaN or a crash, whatever the method.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for method in ev.BOOTSTRAP_METHODS:
+            assert ev.bootstrap_interval([value] * 5, method=method) == (value, value)
+        assert ev.bootstrap_interval([value], method="BCa") == (value, value)
+        assert ev.bootstrap_difference([value] * 3, [0.5] * 3) == pytest.approx((value - 0.5,) * 3)
+        assert ev.bootstrap_difference([1.0, 0.5], [0.8, 0.3], paired=True) == \
+            pytest.approx((0.2, 0.2, 0.2))
+
+
+def test_bootstrap_bca_nan_falls_back_to_percentile():
+    # One resample: BCa's bias correction is infinite (the resampled mean is on one side of the
+    # sample mean), so scipy's BCa is NaN; the documented fallback is the percentile interval of
+    # the same resample.
+    from scipy import stats
+
+    x = np.array([0.0, 1.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        raw = stats.bootstrap((x,), np.mean, n_resamples=1, method="BCa",
+                              rng=np.random.default_rng(0)).confidence_interval
+    assert np.isnan(raw.low)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the replaced NaN leaves no warning behind
+        got = ev.bootstrap_interval(x, n_boot=1, seed=0)
+    assert got == ev.bootstrap_interval(x, n_boot=1, seed=0, method="percentile")
+    assert all(np.isfinite(got))
 
 
 def test_bootstrap_difference():
@@ -267,6 +349,34 @@ def test_bootstrap_difference():
     assert 0.5 < lo <= d <= hi
     d, lo, hi = ev.bootstrap_difference([0.2, 0.8, 0.5], [0.3, 0.7, 0.5])
     assert lo < 0 < hi
+    # Unpaired percentile against the old hand-written method (a's indices, then b's, one stream).
+    a, b = np.array([0.9, 0.6, 1.0, 0.8]), np.array([0.2, 0.5, 0.1])
+    rng = np.random.default_rng(0)
+    da = a[rng.integers(0, a.size, size=(10_000, a.size))].mean(axis=1)
+    db = b[rng.integers(0, b.size, size=(10_000, b.size))].mean(axis=1)
+    old = np.quantile(da - db, [0.025, 0.975])
+    _, lo, hi = ev.bootstrap_difference(a, b, method="percentile")
+    # scipy draws each sample's indices in its own order, so the resamples are not the old ones:
+    # the two estimates of the same quantiles agree to Monte Carlo error.
+    np.testing.assert_allclose((lo, hi), old, atol=0.02)
+    with pytest.raises(ValueError, match="same number of models"):
+        ev.bootstrap_difference(a, b, paired=True)
+
+
+def test_bootstrap_difference_paired():
+    # Two conditions sharing seeds: seed-to-seed spread that both share (a good or bad
+    # initialisation) cancels in the paired difference, so the paired interval is narrow where the
+    # unpaired one, blind to the pairing, spans 0.
+    base = np.array([0.1, 0.9, 0.3, 0.7, 0.5, 0.2, 0.8, 0.4])
+    a, b = base + 0.05, base + np.array([0.0, 0.01, -0.01, 0.0, 0.01, 0.0, -0.01, 0.0])
+    d, lo, hi = ev.bootstrap_difference(a, b, paired=True)
+    assert d == pytest.approx(np.mean(a - b)) and 0 < lo <= d <= hi
+    _, ulo, uhi = ev.bootstrap_difference(a, b, paired=False)
+    assert ulo < 0 < uhi
+    # Paired = the one-sample bootstrap of the per-seed differences.
+    assert (lo, hi) == ev.bootstrap_interval(a - b)
+    assert ev.bootstrap_difference(a, b, paired=True, seed=4) == \
+        ev.bootstrap_difference(a, b, paired=True, seed=4)
 
 
 def test_summarize():
