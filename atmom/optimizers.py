@@ -458,11 +458,29 @@ def _is_t_state(x: Any) -> bool:
     )
 
 
+def _t_states_with_path(state: optax.OptState) -> list[tuple[tuple, Any]]:
+    """``(path, t-momentum state)`` pairs inside ``state``, in tree order.
+
+    ``optax.tree_utils`` searches a state by the name of a field or of a named tuple, through any
+    wrapper (chain, inject_hyperparams, MultiSteps, apply_if_finite, vmapped states). Every
+    t-momentum state is a named tuple with a field ``k``: the search for ``k`` gives their paths in
+    tree order, the search for those tuples' class names gives the states themselves, and
+    :func:`_is_t_state` keeps the true ones (another optimizer's field ``k`` is not a dof)."""
+    tu = optax.tree_utils
+    found_k = tu.tree_get_all_with_path(
+        state, "k", filtering=lambda path, _: isinstance(path[-1], tu.NamedTupleKey))
+    k_paths = [tuple(path[:-1]) for path, _ in found_k]
+    by_path = {}
+    for name in dict.fromkeys(path[-1].tuple_name for path, _ in found_k):
+        by_path.update((tuple(p), node) for p, node in tu.tree_get_all_with_path(state, name)
+                       if _is_t_state(node))
+    return [(path, by_path[path]) for path in k_paths if path in by_path]
+
+
 def t_momentum_states(state: optax.OptState) -> list[Any]:
     """All t-momentum states (t-Adam, At-Adam and those of ``atmom.family`` / ``atmom.adaterm``)
     found inside an optimizer state, in tree order."""
-    found = jax.tree.leaves(state, is_leaf=_is_t_state)
-    return [x for x in found if _is_t_state(x)]
+    return [node for _, node in _t_states_with_path(state)]
 
 
 def dof_factors(state: optax.OptState, like: Any | None = None) -> Any | None:
@@ -487,14 +505,16 @@ def dof_factors(state: optax.OptState, like: Any | None = None) -> Any | None:
         ValueError: if the state holds several t-momentum states (use :func:`t_momentum_states`),
             or ``like`` has a different number of leaves.
     """
-    states = t_momentum_states(state)
-    if not states:
+    found = _t_states_with_path(state)
+    if not found:
         return None
-    if len(states) > 1:
+    if len(found) > 1:
+        where = ", ".join(jax.tree_util.keystr(path) or "state" for path, _ in found)
         raise ValueError(
-            f"state holds {len(states)} t-momentum states; use atmom.t_momentum_states(state)"
+            f"state holds {len(found)} t-momentum states ({where}); use "
+            "atmom.t_momentum_states(state)"
         )
-    k = states[0].k
+    k = found[0][1].k
     if like is None:
         return k
     treedef = jax.tree.structure(like)

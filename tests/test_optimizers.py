@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -248,3 +249,28 @@ def test_no_worse_than_adam_on_clean_data(errors, name):
     # at that floor scatter by 2x either way, so the per-seed check is convergence, not a ratio.
     assert ours.mean() <= 1.25 * adam.mean(), (ours, adam)
     assert np.all(ours < 0.15), ours
+
+
+def test_t_momentum_states_through_every_wrapper_in_tree_order():
+    # optax.tree_utils' search finds the states through nested wrappers, vmapped states included,
+    # keeps tree order and ignores another optimizer's field named k.
+    class OtherState(NamedTuple):
+        k: jax.Array
+
+    def other():
+        return optax.GradientTransformation(lambda p: OtherState(jnp.zeros(3)),
+                                            lambda u, s, p=None: (u, s))
+
+    p = params()
+    tx = optax.MultiSteps(optax.apply_if_finite(optax.chain(
+        other(), optax.inject_hyperparams(atmom.t_adam)(learning_rate=1e-3, k_dof=2.0),
+        atmom.scale_by_at_adam(k_init=0.5)), 3), 2)
+    found = atmom.t_momentum_states(tx.init(p))
+    assert [type(s).__name__ for s in found] == ["ScaleByTAdamState", "ScaleByAtAdamState"]
+    with pytest.raises(ValueError, match=r"2 t-momentum states \(.*\[1\].*\[2\]\)"):
+        atmom.dof_factors(tx.init(p))
+    one = optax.MultiSteps(optax.chain(other(), atmom.at_adam(1e-3, k_init=0.5)), 2)
+    batched = jax.vmap(one.init)(jax.tree.map(lambda x: jnp.stack([x, x]), p))
+    k = atmom.dof_factors(batched)
+    assert k.shape == (2, len(jax.tree.leaves(p)))
+    np.testing.assert_allclose(k, 0.5, rtol=1e-5)
