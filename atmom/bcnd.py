@@ -102,19 +102,6 @@ class BCNDResult(NamedTuple):
     val_nll: jax.Array
 
 
-def _batched(fn: Callable, x: jax.Array, y: jax.Array, batch: int) -> jax.Array:
-    """``fn(x_b, y_b)`` over row batches of ``x, y`` (padded, then cut back to len(x))."""
-    n = x.shape[0]
-    b = min(batch, n)
-    pad = -n % b
-
-    def padded(a):
-        return jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]).reshape(-1, b, a.shape[1])
-
-    out = jax.lax.map(lambda xy: fn(*xy), (padded(x), padded(y)))
-    return out.reshape(-1)[:n]
-
-
 def normalized_weights(log_lik: jax.Array) -> jax.Array:
     """:math:`N \\operatorname{softmax}(\\log \\pi)`: the likelihoods scaled to mean 1."""
     n = log_lik.shape[0]
@@ -149,10 +136,14 @@ def make_train(config: BCNDConfig, data) -> Callable[[jax.Array], BCNDResult]:
         mean, log_std = policy.distribution(full(net), o)
         return gaussian_nll(mean, log_std, a)
 
+    def batched_nll(net, o, a):
+        # tc.val_batch_size samples per vmapped forward pass bound the memory (per_sample_nll of
+        # one sample, vmapped by lax.map).
+        return jax.lax.map(lambda oa: per_sample_nll(net, *oa), (o, a),
+                           batch_size=tc.val_batch_size)
+
     def val_nll(net):
-        nll = _batched(lambda o, a: per_sample_nll(net, o, a), val_obs, val_actions,
-                       tc.val_batch_size)
-        return jnp.mean(nll)
+        return jnp.mean(batched_nll(net, val_obs, val_actions))
 
     def weighted_loss(net, o, a, w):
         return jnp.mean(w * per_sample_nll(net, o, a))
@@ -184,8 +175,7 @@ def make_train(config: BCNDConfig, data) -> Callable[[jax.Array], BCNDResult]:
 
         init = (net, tx.init(net), net, jnp.asarray(jnp.inf, jnp.float32))
         (net, _, best, best_nll), curve = jax.lax.scan(block, init, jnp.arange(n_blocks))
-        log_lik = -_batched(lambda o, a: per_sample_nll(best, o, a), obs, actions,
-                            tc.val_batch_size)
+        log_lik = -batched_nll(best, obs, actions)
         return net, best, best_nll, curve, normalized_weights(log_lik)
 
     def train(key: jax.Array) -> BCNDResult:

@@ -109,27 +109,26 @@ def _num_models(policy_params) -> int:
     return sizes.pop()
 
 
-def map_in_groups(batched_fn: Callable, xs, group: int):
-    """``batched_fn(xs)`` computed ``group`` rows (of the leading axis) at a time, one group after
-    another with ``lax.map`` inside the same program; the last group is padded with copies of the
-    last row, which are dropped. ``batched_fn`` maps a stacked tree to a stacked tree row by row
-    (e.g. a ``jax.vmap``), so the result is that of one call on all rows, with at most ``group``
-    rows in flight."""
+def map_in_groups(fn: Callable, xs, group: int):
+    """``fn`` on every row of ``xs`` (a tree with one leading axis), ``group`` rows at a time:
+    ``jax.lax.map(fn, xs, batch_size=group)``, i.e. a ``lax.scan`` over groups, each group one
+    ``vmap`` of ``fn``, inside the same program. At most ``group`` rows are in one vmapped step,
+    which is what keeps the CPU stall of :func:`make_evaluate` away.
+
+    The rows are first padded to a multiple of ``group`` with copies of the last row, whose
+    results are dropped: on a ragged axis ``lax.map`` traces and compiles ``fn`` a second time,
+    for the remainder's own ``vmap``, and for an MJX rollout that doubles the compile time."""
     n_rows = {np.shape(x)[0] for x in jax.tree.leaves(xs)}
     if len(n_rows) != 1:
         raise ValueError(f"map_in_groups needs one leading axis size, got {sorted(n_rows)}")
     (m,) = n_rows
-    if group >= m:
-        return batched_fn(xs)
-    n = -(-m // group)
-    pad = n * group - m
-
-    def split(x):
-        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
-        return x.reshape(n, group, *x.shape[1:])
-
-    out = jax.lax.map(batched_fn, jax.tree.map(split, xs))
-    return jax.tree.map(lambda x: x.reshape(n * group, *x.shape[2:])[:m], out)
+    if group >= m:  # one group: a plain vmap, no scan around it
+        return jax.vmap(fn)(xs)
+    pad = -m % group
+    if pad:
+        xs = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), xs)
+    out = jax.lax.map(fn, xs, batch_size=group)
+    return jax.tree.map(lambda x: x[:m], out) if pad else out
 
 
 def _keep_where(done: jax.Array, old, new):
@@ -159,7 +158,8 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
 
     ``max_envs`` bounds how many envs one vmapped env step holds: the ``M`` models are taken in
     groups of ``max(1, max_envs // R)`` (``R`` runs each), one group after another inside the same
-    jit (``lax.map``), the last group padded with copies of the last model. ``None`` (the default)
+    jit (``jax.lax.map`` with ``batch_size``, see :func:`map_in_groups`), the last group padded
+    with copies of the last model. ``None`` (the default)
     steps all ``M x R`` envs at once, which is fastest on a GPU. On a multi-core CPU, XLA can stall
     for good on a vmapped MJX step of 1 024 or more envs of a model with box-box contacts (the
     qbchain arm; ``docs/benchmarks.md``, "Env step"): use ``max_envs=512`` there.
@@ -192,13 +192,14 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
             qpos = jnp.concatenate([_qpos(state0)[None], qpos], axis=0)
         return succ, bad.any(), qpos
 
-    # Inner vmap: runs (one start each); outer vmap: models, all sharing the runs' starts.
-    batched = jax.vmap(jax.vmap(rollout, in_axes=(None, 0)), in_axes=(0, None))
+    # One model in all runs (vmapped over the runs' starts); map_in_groups vmaps it over models,
+    # all sharing the runs' starts.
+    per_model = jax.vmap(rollout, in_axes=(None, 0))
 
     def grouped(stacked_params, starts):
         m, r = _num_models(stacked_params), starts.obs.shape[0]
         group = m if max_envs is None else max(1, min(m, max_envs // r))
-        return map_in_groups(lambda p: batched(p, starts), stacked_params, group)
+        return map_in_groups(lambda p: per_model(p, starts), stacked_params, group)
 
     @jax.jit
     def evaluate(stacked_params, keys):

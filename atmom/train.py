@@ -304,9 +304,8 @@ def _check_seeds(seeds: Sequence[int]) -> list[int]:
 class _Arrays(NamedTuple):
     obs: jax.Array
     actions: jax.Array
-    val_obs: jax.Array  # padded to a multiple of val_batch_size
+    val_obs: jax.Array
     val_actions: jax.Array
-    val_weight: jax.Array  # 1 for real validation samples, 0 for padding
     obs_mean: jax.Array
     obs_std: jax.Array
 
@@ -343,23 +342,13 @@ def check_data(data) -> tuple[int, int]:
     return arrays["obs"].shape[1], arrays["actions"].shape[1]
 
 
-def _device_arrays(data, val_batch_size: int) -> _Arrays:
+def _device_arrays(data) -> _Arrays:
     obs_mean, obs_std = normalization_stats(data.obs)
-    val_obs = np.asarray(data.val_obs, np.float32)
-    val_actions = np.asarray(data.val_actions, np.float32)
-    n_val = val_obs.shape[0]
-    vb = min(val_batch_size, n_val)
-    pad = -n_val % vb
-    weight = np.concatenate([np.ones(n_val, np.float32), np.zeros(pad, np.float32)])
-    # Padding repeats the first sample so the padded forward passes stay finite.
-    val_obs = np.concatenate([val_obs, np.repeat(val_obs[:1], pad, axis=0)])
-    val_actions = np.concatenate([val_actions, np.repeat(val_actions[:1], pad, axis=0)])
     return _Arrays(
         obs=jnp.asarray(data.obs, jnp.float32),
         actions=jnp.asarray(data.actions, jnp.float32),
-        val_obs=jnp.asarray(val_obs).reshape(-1, vb, val_obs.shape[1]),
-        val_actions=jnp.asarray(val_actions).reshape(-1, vb, val_actions.shape[1]),
-        val_weight=jnp.asarray(weight).reshape(-1, vb),
+        val_obs=jnp.asarray(data.val_obs, jnp.float32),
+        val_actions=jnp.asarray(data.val_actions, jnp.float32),
         obs_mean=jnp.asarray(obs_mean),
         obs_std=jnp.asarray(obs_std),
     )
@@ -488,7 +477,7 @@ def _program(config: TrainConfig, data) -> _Program:
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
     obs_dim, action_dim = check_data(data)
     policy = config.policy(obs_dim, action_dim)
-    arrays = _device_arrays(data, config.val_batch_size)
+    arrays = _device_arrays(data)
     tx = config.make_optimizer()
     net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
     dof_fn = _dof_fn(tx, net_shapes)
@@ -505,13 +494,15 @@ def _program(config: TrainConfig, data) -> _Program:
         return policy.nll(full(net, arr), obs, actions)
 
     def val_nll(net, arr: _Arrays) -> jax.Array:
-        def one(batch_):
-            obs, actions, weight = batch_
+        def one(sample):
+            obs, actions = sample
             mean, log_std = policy.distribution(full(net, arr), obs)
-            return jnp.sum(weight * gaussian_nll(mean, log_std, actions))
+            return gaussian_nll(mean, log_std, actions)
 
-        sums = jax.lax.map(one, (arr.val_obs, arr.val_actions, arr.val_weight))
-        return jnp.sum(sums) / jnp.sum(arr.val_weight)
+        # val_batch_size samples per vmapped forward pass bound the memory; the ragged last
+        # batch is lax.map's own remainder vmap (a second, cheap trace of the MLP).
+        nll = jax.lax.map(one, (arr.val_obs, arr.val_actions), batch_size=config.val_batch_size)
+        return jnp.mean(nll)
 
     def init(key: jax.Array) -> TrainState:
         init_key = jax.random.fold_in(key, _INIT)

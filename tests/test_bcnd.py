@@ -136,3 +136,21 @@ def test_bad_input_is_rejected(problem):
     with pytest.raises(ValueError, match="seeds"):
         bcnd.fit_bcnd(bcnd.BCNDConfig(train=TRAIN), problem[0], [])
     assert bcnd.BCNDConfig(rounds=2, train=TRAIN).to_dict()["rounds"] == 2
+
+
+def test_batched_nll_equals_one_pass(problem):
+    # BCND's validation NLL and its next weights computed val_batch_size samples at a time (3 here:
+    # a ragged last batch on both sets) equal those of one pass over all the samples.
+    kw = dict(hidden_sizes=(8,), num_steps=20, batch_size=8, eval_every=10, log_dof_every=10,
+              chunk_size=20)
+    key = seed_keys([5])[0]
+    small, whole = (
+        jax.jit(bcnd.make_train(bcnd.BCNDConfig(rounds=2, train=TrainConfig(**kw,
+                                                                             val_batch_size=vb)),
+                                problem[0]))(key)
+        for vb in (3, 1 << 20))
+    np.testing.assert_allclose(small.val_nll, whole.val_nll, rtol=1e-5)
+    # Weights are exp(log-likelihood - logsumexp): the forward passes' float round-off grows by
+    # the log-likelihood's magnitude on the near-zero weights.
+    np.testing.assert_allclose(small.next_weights, whole.next_weights, rtol=1e-3, atol=1e-6)
+    assert problem[0].obs.shape[0] % 3 and problem[0].val_obs.shape[0] % 3

@@ -156,9 +156,23 @@ def test_max_envs_groups_models_and_matches_one_batch(env, evaluate_fn):
 
 def test_map_in_groups_equals_one_call():
     xs = {"a": jnp.arange(7.0), "b": jnp.arange(14.0).reshape(7, 2)}
-    fn = jax.vmap(lambda x: {"s": x["a"] + x["b"].sum(), "b": 2 * x["b"]})
-    for group in (1, 3, 7, 10):
-        jax.tree.map(np.testing.assert_array_equal, ev.map_in_groups(fn, xs, group), fn(xs))
+    traces = []
+
+    def fn(x):
+        traces.append(np.shape(x["a"]))
+        return {"s": x["a"] + x["b"].sum(), "b": 2 * x["b"]}
+
+    whole = jax.vmap(fn)(xs)
+    for group in (1, 2, 3, 7, 10):
+        traces.clear()
+        got = ev.map_in_groups(fn, xs, group)
+        jax.tree.map(np.testing.assert_array_equal, got, whole)
+        # fn is traced once, for one vmapped group: the ragged last group is padded rather than
+        # given its own vmap (a second trace and compile of an MJX rollout).
+        assert traces == [()], (group, traces)
+    # Groups of 2 of the 7 rows (padded to 8): a scan of 4 steps over [4, 2] rows, 2 at a time.
+    jaxpr = str(jax.make_jaxpr(lambda t: ev.map_in_groups(fn, t, 2))(xs))
+    assert "scan" in jaxpr and "length=4" in jaxpr and "f32[4,2]" in jaxpr
     with pytest.raises(ValueError, match="leading axis"):
         ev.map_in_groups(fn, {"a": jnp.zeros(3), "b": jnp.zeros(4)}, 2)
 

@@ -304,3 +304,20 @@ def test_adaterm_by_name_trains_and_records_its_dof(data):
     net = cfg.policy(12, 4).init_net(jax.random.PRNGKey(0))
     assert jax.tree.structure(res.dof) == jax.tree.structure(net)
     assert np.all(np.isfinite(np.stack(jax.tree.leaves(res.dof))))
+
+
+def test_val_nll_in_batches_equals_one_pass(data):
+    # Validation in batches of 7 of the 100 samples (ragged: lax.map's remainder batch) gives the
+    # NLL of one pass over all of them, and so does a batch larger than the set.
+    from atmom.policy import gaussian_nll
+
+    short = dict(TINY, num_steps=100, chunk_size=100)
+    key = seed_keys([2])[0]
+    res = {vb: jax.jit(make_train(TrainConfig(**short, val_batch_size=vb), data))(key)
+           for vb in (7, 4096)}
+    policy = TrainConfig(**short).policy(12, 4)
+    for vb, r in res.items():
+        mean, log_std = policy.distribution(r.params, jnp.asarray(data.val_obs))
+        direct = float(jnp.mean(gaussian_nll(mean, log_std, jnp.asarray(data.val_actions))))
+        np.testing.assert_allclose(float(r.metrics.val_nll[-1]), direct, rtol=1e-5, err_msg=vb)
+    np.testing.assert_allclose(res[7].metrics.val_nll, res[4096].metrics.val_nll, rtol=1e-5)
