@@ -24,6 +24,27 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
+# What a machine without an offscreen GL library lacks, in the words a reader can act on.
+NO_GL = "no offscreen OpenGL (apt-get install libosmesa6, or MUJOCO_GL=egl with a GPU)"
+
+_gl_checked: list[str | None] = []  # the one answer of gl_unavailable, once asked
+
+
+def gl_unavailable() -> str | None:
+    """Why this process cannot render offscreen, in one line, or ``None`` when it can.
+
+    Tries an 8x8 context of an empty model once (the answer is kept: the GL backend is fixed at
+    mujoco's import). Tests and notebook cells that draw frames ask it first, so that a machine
+    without ``libosmesa6`` skips them with this reason rather than a long GL traceback.
+    """
+    if not _gl_checked:
+        try:
+            mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), height=8, width=8).close()
+            _gl_checked.append(None)
+        except Exception as err:  # the GL backends raise assorted types
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            _gl_checked.append(f"{NO_GL}: MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {first}")
+    return _gl_checked[0]
 
 
 def _qpos_frames(trajectory, nq: int) -> np.ndarray:
@@ -150,4 +171,4 @@ def write_video(frames, path, fps: float = 10.0) -> Path:
     return path
 
 
-__all__ = ["render", "write_video"]
+__all__ = ["NO_GL", "gl_unavailable", "render", "write_video"]

@@ -18,10 +18,14 @@ import sys
 from pathlib import Path
 
 import pytest
+from offscreen_gl import REQUIRE_ENV, gl_required
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK_DIR = ROOT / "notebooks"
 NOTEBOOKS = ("01_at_momentum.ipynb", "02_envs_and_demos.ipynb", "03_results.ipynb")
+# Notebooks with cells that draw MuJoCo frames; without offscreen GL those cells print the reason
+# and skip (NO_GL in their first cell), the rest still runs.
+RENDERING = ("02_envs_and_demos.ipynb",)
 CELL_TIMEOUT_S = 900  # per cell; quick mode needs a few minutes per notebook on 2 slow cores
 KERNEL_NAME = "atmom-notebook-test"
 
@@ -145,6 +149,13 @@ def test_notebook_runs(name, kernel_dir, tmp_path):
     from jupyter_client.kernelspec import KernelSpecManager
     from jupyter_client.manager import AsyncKernelManager
 
+    no_gl = None
+    if name in RENDERING:
+        from envs.render import gl_unavailable
+
+        no_gl = gl_unavailable()
+        if no_gl and gl_required():  # CI: fail now rather than pass without the frames
+            pytest.fail(f"{name} renders; {REQUIRE_ENV}=1 but {no_gl}", pytrace=False)
     nb = _read(name)
     ksm = KernelSpecManager(kernel_dirs=[str(kernel_dir)])
     km = AsyncKernelManager(kernel_name=KERNEL_NAME, kernel_spec_manager=ksm)
@@ -162,6 +173,8 @@ def test_notebook_runs(name, kernel_dir, tmp_path):
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
               if o.output_type == "error"]
     assert not errors, f"{name}: {errors[0].ename}: {errors[0].evalue}"
+    if no_gl:
+        pytest.skip(f"{name} ran, its rendering cells skipped: {no_gl}")
 
 
 def main(argv: list[str]) -> int:

@@ -6,20 +6,18 @@ import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
+from offscreen_gl import REQUIRE_ENV, need_offscreen_gl
 from PIL import Image
 
 import envs
+from envs import render as render_module
 from envs.render import render, write_video
 
 
 @pytest.fixture(scope="module")
 def env():
-    env = envs.make("qbchain_pick_drop")
-    try:
-        mujoco.Renderer(env.mj_model, height=8, width=8).close()
-    except Exception as err:  # the GL backends raise assorted types
-        pytest.skip(f"no offscreen OpenGL context (MUJOCO_GL=osmesa, libosmesa6): {err}")
-    return env
+    need_offscreen_gl("rendering")
+    return envs.make("qbchain_pick_drop")
 
 
 @pytest.fixture(scope="module")
@@ -78,3 +76,29 @@ def test_write_gif_atomically(env, trajectory, tmp_path):
     with pytest.raises(ValueError, match="uint8"):
         write_video(frames.astype(np.float32), tmp_path / "clip.gif")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.gif"]
+
+
+def test_no_gl_skips_with_one_reason_or_fails_when_required(monkeypatch):
+    # Without a GL context: a skip whose reason says what to install; with ATMOM_REQUIRE_GL=1 (CI)
+    # a failure instead. With one, need_offscreen_gl lets the test run.
+    monkeypatch.setattr(render_module, "_gl_checked", ["no offscreen OpenGL (x): y"])
+    monkeypatch.delenv(REQUIRE_ENV, raising=False)
+    with pytest.raises(pytest.skip.Exception, match=r"^rendering: no offscreen OpenGL \(x\): y$"):
+        need_offscreen_gl("rendering")
+    monkeypatch.setenv(REQUIRE_ENV, "1")
+    with pytest.raises(pytest.fail.Exception, match="needs offscreen OpenGL"):
+        need_offscreen_gl("rendering")
+    monkeypatch.setattr(render_module, "_gl_checked", [None])
+    assert need_offscreen_gl("rendering") is None
+
+
+def test_gl_unavailable_names_the_package_or_renders():
+    reason = render_module.gl_unavailable()
+    if reason is None:
+        model = mujoco.MjModel.from_xml_string("<mujoco/>")
+        with mujoco.Renderer(model, height=8, width=8) as r:
+            assert r.render().shape == (8, 8, 3)
+    else:
+        assert reason.startswith(render_module.NO_GL) and "\n" not in reason
+        with pytest.raises(Exception):  # noqa: B017 - the GL backends raise assorted types
+            mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), height=8, width=8)
