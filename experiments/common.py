@@ -497,34 +497,13 @@ def bar_figure(title: str, mixes: Sequence[str], optimizers: Sequence[str],
     """Grouped bars (mix groups x row bars) of success rate with bootstrap 95 % CI bars.
 
     ``optimizers`` are row keys (see :func:`row_label`); ``rates[condition_key(mix, opt)]`` is a
-    :meth:`SuccessSummary.to_dict`. The per-model rates are drawn as dots over each bar, so the
-    spread behind the interval is visible.
+    :meth:`SuccessSummary.to_dict`. Drawn by :func:`experiments.plotting.draw_success_bars`, which
+    also plots a results file (:func:`experiments.plotting.plot_results`).
     """
-    import matplotlib
+    from experiments.plotting import draw_success_bars, figure_size
 
-    n_o = len(optimizers)
-    width = 0.8 / n_o
-    fig, ax = _new_figure((max(4.0, 1.3 * len(mixes) * max(n_o, 2) * 0.6), 3.6))
-    x = np.arange(len(mixes))
-    colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
-    for j, opt in enumerate(optimizers):
-        xs = x - 0.4 + width * (j + 0.5)
-        r = [rates[condition_key(m, opt)] for m in mixes]
-        mean = np.array([100 * s["rate"] for s in r])
-        lo = np.array([100 * s["bootstrap_95"][0] for s in r])
-        hi = np.array([100 * s["bootstrap_95"][1] for s in r])
-        ax.bar(xs, mean, width, color=colors[j % len(colors)], label=row_label(opt),
-               yerr=np.stack([mean - lo, hi - mean]), capsize=3, error_kw={"lw": 1})
-        for xi, s in zip(xs, r, strict=True):
-            pm = 100 * np.asarray(s["per_model"])
-            ax.scatter(np.full(pm.shape, xi), pm, s=6, color="k", alpha=0.5, zorder=3)
-    ax.set_xticks(x, list(mixes))
-    ax.set_xlabel("training set (E: expert episodes, A: amateur episodes)")
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    ax.grid(axis="y", alpha=0.3)
+    fig, ax = _new_figure(figure_size(len(mixes), len(optimizers)))
+    draw_success_bars(ax, mixes, optimizers, rates, {o: row_label(o) for o in optimizers}, title)
     return _figure_bytes(fig)
 
 
