@@ -119,7 +119,7 @@ def _write_manifest(step_dir: str) -> None:
     for rel in _step_files(step_dir):
         full = os.path.join(step_dir, rel)
         files[rel] = [os.path.getsize(full), _file_digest(full)]
-    tmp = os.path.join(step_dir, f".tmp-{MANIFEST}")
+    tmp = os.path.join(step_dir, f".tmp-{os.getpid()}-{MANIFEST}")
     with open(tmp, "w") as f:
         json.dump({"files": files}, f, sort_keys=True)
         f.flush()
@@ -170,7 +170,10 @@ def save(directory: str | os.PathLike, step: int, tree, meta: Mapping[str, Any])
             force=True,
         )
         mngr.wait_until_finished()
-    _write_manifest(os.path.join(os.path.abspath(directory), str(step)))
+    # Every process of a multi-process run calls save (orbax's save is collective) and all see
+    # the same files: one manifest, from the primary process, as orbax writes its metadata.
+    if jax.process_index() == 0:
+        _write_manifest(os.path.join(os.path.abspath(directory), str(step)))
 
 
 def _first_line(e: BaseException, limit: int = 160) -> str:
