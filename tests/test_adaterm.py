@@ -177,6 +177,7 @@ def errors():
             "adaterm": regression_errors(atmom.adaterm(1e-2))}
 
 
+@pytest.mark.slow
 def test_robust_to_one_sided_outliers(errors):
     ratio = errors["adaterm"]["outliers"] / errors["adam"]["outliers"]
     # Measured (6 seeds, 2000 steps, batch 1, 10 % of +20 outliers): Adam ~2.0, AdaTerm ~0.095,

@@ -111,6 +111,7 @@ def _run_lengths(flags: np.ndarray) -> list[int]:
     return lengths
 
 
+@pytest.mark.slow
 def test_skill_zero_is_the_expert(runs):
     (exp_out, _), amateur = runs
     (am_out, miss) = amateur[0.0]
@@ -173,6 +174,7 @@ def test_amateur_still_mostly_succeeds_but_slower(runs):
     assert first(am_success).mean() > first(exp_success).mean() + 2
 
 
+@pytest.mark.slow
 def test_deterministic_by_key():
     op = Amateur(ToyReacher(), AmateurConfig(skill=0.5), ctrl_range=CTRL)
     fn = _rollout_fn(op)
@@ -203,6 +205,7 @@ def test_bad_ctrl_range_and_missing_env():
         Amateur(ToyReacher())
 
 
+@pytest.mark.slow
 def test_traced_skill_zero_is_the_expert():
     """Per-episode skill passed at init (traced): skill 0 rows match the bare expert exactly."""
     op = Amateur(ToyReacher(), AmateurConfig(skill=1.0), ctrl_range=CTRL)

@@ -61,6 +61,7 @@ def _clean_rmse(params, test_obs, test_actions):
     return float(jnp.sqrt(jnp.mean(jnp.sum((mean - test_actions) ** 2, axis=-1))))
 
 
+@pytest.mark.slow
 def test_corrupted_samples_lose_weight_after_round_1(problem, runs):
     _, bad, _, _ = problem
     w = np.asarray(runs[0].weights)  # (seeds, rounds, N)
@@ -138,6 +139,7 @@ def test_bad_input_is_rejected(problem):
     assert bcnd.BCNDConfig(rounds=2, train=TRAIN).to_dict()["rounds"] == 2
 
 
+@pytest.mark.slow
 def test_batched_nll_equals_one_pass(problem):
     # BCND's validation NLL and its next weights computed val_batch_size samples at a time (3 here:
     # a ragged last batch on both sets) equal those of one pass over all the samples.

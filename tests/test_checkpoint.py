@@ -147,6 +147,7 @@ def interrupted_dir(config, data, tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_fit_matches_vmapped_train(config, data, uninterrupted):
     ref = jax.jit(jax.vmap(make_train(config, data)))(seed_keys(SEEDS))
     assert jax.tree.structure(ref) == jax.tree.structure(uninterrupted)
@@ -156,6 +157,7 @@ def test_fit_matches_vmapped_train(config, data, uninterrupted):
     assert uninterrupted.dof is not None
 
 
+@pytest.mark.slow
 def test_resume_after_interruption_is_bit_identical(
     config, data, uninterrupted, interrupted_dir, tmp_path
 ):

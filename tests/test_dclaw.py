@@ -50,6 +50,7 @@ def _hold(env):
     return jnp.tile(jnp.asarray(RESET_POSE, jnp.float32), 3)
 
 
+@pytest.mark.slow
 def test_shapes_and_dtypes(env, reset, step):
     assert (env.observation_size, env.action_size, env.backend) == (27, 9, "mjx")
     s = reset(jax.random.PRNGKey(0))
@@ -227,6 +228,7 @@ def test_randomization_ranges(env, vreset):
     assert np.all(np.abs(damping / 0.1 - 1) <= cfg.damping_noise + 1e-6)
 
 
+@pytest.mark.slow
 def test_brax_registry_wrappers_and_no_randomization():
     from brax import envs as brax_envs
     from brax.envs.wrappers.training import EpisodeWrapper

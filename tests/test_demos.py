@@ -132,6 +132,7 @@ def qbchain():
     return gen, config, episodes, summary
 
 
+@pytest.mark.slow
 def test_qbchain_expert_and_amateur(qbchain):
     gen, config, episodes, summary = qbchain
     expert = [e for e in episodes if e.operator == "expert"]
@@ -158,6 +159,7 @@ def test_qbchain_expert_and_amateur(qbchain):
     assert summary.alpha == pytest.approx(n_am / (n_train + n_am))
 
 
+@pytest.mark.slow
 def test_qbchain_same_seed_same_bytes(qbchain, tmp_path):
     gen, config, _, _ = qbchain
     paths = [tmp_path / f"{i}.hdf5" for i in range(3)]
@@ -174,6 +176,7 @@ def test_qbchain_same_seed_same_bytes(qbchain, tmp_path):
     assert m.obs.shape[1] == 12 and m.val_obs.shape[0] > 0 and 0 < m.alpha < 1
 
 
+@pytest.mark.slow
 def test_load_or_generate_caches(qbchain, tmp_path):
     gen, config, _, _ = qbchain
     path = tmp_path / "cache.hdf5"
@@ -219,6 +222,7 @@ def test_cli_bad_flags(tmp_path, capsys, args, message):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_cli_bad_out_folder_subprocess(tmp_path):
     missing = tmp_path / "no" / "such" / "x.hdf5"
     cmd = [sys.executable, "-m", "envs.demos", "--task", "dclaw", "--out", str(missing)]

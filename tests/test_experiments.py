@@ -93,6 +93,7 @@ def results(out_dir, cache):
 # --------------------------------------------------------------------------- end to end
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
 def test_result_files_and_schema(results, out_dir, name):
     path = os.path.join(out_dir, f"{name}.json")
@@ -406,6 +407,7 @@ def extra_rows(out_dir, cache, tmp_path_factory):
     return out, mod, cfg, payload
 
 
+@pytest.mark.slow
 def test_extra_rows_in_json(extra_rows):
     out, mod, cfg, payload = extra_rows
     assert cfg.optimizers == EXTRA_OWN and cfg.extra_optimizers == ("adaterm",)
@@ -466,6 +468,7 @@ def test_extra_rows_in_summary(extra_rows):
     assert f"| qbchain_clean | {payload['claims'][0]['text']} |" in md
 
 
+@pytest.mark.slow
 def test_extra_rows_on_the_dof_experiment(extra_rows, cache):
     out = extra_rows[0]  # its tiny dataset is already there
     mod, cfg = _parse_tiny("qbchain_dof", out, ["--optimizers", "adaterm", "--quiet"])

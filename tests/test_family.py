@@ -80,6 +80,7 @@ def test_sgd_accumulator_dtype_follows_optax():
     assert all(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(s[0].mu))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["t_sgd", "t_adabelief", "t_yogi", "t_radam"])
 def test_finite_dof_differs_from_plain(name):
     # The weighting acts: on a heavy-tailed stream k = 1 must not reproduce k = inf.
@@ -136,6 +137,7 @@ def errors():
     return get
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plain", sorted(PLAIN))
 @pytest.mark.parametrize("variant", ["t", "at"])
 def test_robust_to_one_sided_outliers(errors, plain, variant):

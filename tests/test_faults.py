@@ -110,6 +110,7 @@ def _equal_trees(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.slow
 def test_fit_refuses_a_damaged_checkpoint_and_falls_back_when_asked(tiny_run, tmp_path, capfd):
     config, data, reference = tiny_run
     d = tmp_path / "run"
@@ -126,6 +127,7 @@ def test_fit_refuses_a_damaged_checkpoint_and_falls_back_when_asked(tiny_run, tm
     assert (d / "damaged-200").is_dir() and ckpt.latest_step(d) == 300
 
 
+@pytest.mark.slow
 def test_resume_with_another_chunk_size_is_bit_identical(tiny_run, tmp_path):
     config, data, reference = tiny_run
     d = str(tmp_path / "run")
@@ -135,6 +137,7 @@ def test_resume_with_another_chunk_size_is_bit_identical(tiny_run, tmp_path):
                  reference)
 
 
+@pytest.mark.slow
 def test_checkpoint_of_other_optimizer_maths_is_refused(tiny_run, tmp_path, monkeypatch):
     # atmom 0.2.0 changed the t-momentum equations: a run checkpointed under other maths must not
     # resume under these (a run would switch algorithms half way).

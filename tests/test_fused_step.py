@@ -62,6 +62,7 @@ def _to64(tree):
     return jax.tree.map(lambda a: np.asarray(a, np.float64) if a.dtype.kind == "f" else a, tree)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,kwargs,obs_dim,action_dim,hidden,batch", CASES)
 def test_fused_step_is_the_xla_step(name, kwargs, obs_dim, action_dim, hidden, batch):
     # Both steps are float32 and differ in the order of their sums. An early t-momentum step
@@ -96,6 +97,7 @@ def test_fused_step_is_the_xla_step(name, kwargs, obs_dim, action_dim, hidden, b
     assert jax.eval_shape(lambda s: s, fused_state) == jax.eval_shape(lambda s: s, ref_state)
 
 
+@pytest.mark.slow
 def test_fused_step_vmaps_over_models():
     policy = Policy(12, 4, (16, 16))
     tx = TrainConfig(optimizer="at_adam").make_optimizer()
@@ -113,6 +115,7 @@ def test_fused_step_vmaps_over_models():
         assert _rel_err(looped, jax.tree.map(lambda x, i=i: x[i], batched)) < 1e-6
 
 
+@pytest.mark.slow
 def test_fused_step_lowers_for_cuda_as_one_triton_kernel_per_layer():
     # The interpreter runs the kernel's jaxpr, not Pallas' Triton lowering rules: lowering for
     # CUDA (no GPU needed) catches an op the Triton backend cannot lower.
@@ -142,6 +145,7 @@ def test_registers_benchmark_reads_every_kernel():
     assert all("tt.dot" in ir for _, ir in irs)
 
 
+@pytest.mark.slow
 def test_make_train_fused_matches_xla(data):
     cfg = paper_config("at_adam_0.9", num_steps=100, eval_every=50, log_dof_every=25,
                        chunk_size=100, hidden_sizes=(16, 16), obs_noise=0.03)

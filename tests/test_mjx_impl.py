@@ -46,6 +46,7 @@ def _rollout(env, keys):
     return jax.jit(run)(keys)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["qbchain", "dclaw"])
 def test_warp_matches_jax(task):
     pytest.importorskip("warp")
@@ -63,6 +64,7 @@ def test_warp_matches_jax(task):
     np.testing.assert_array_equal(succ_w, succ_j)
 
 
+@pytest.mark.slow
 def test_warp_overflows_and_usage():
     pytest.importorskip("warp")
     from envs.mjx_env import warp_overflows, warp_usage
@@ -98,6 +100,7 @@ def test_warp_overflows_and_usage():
             fn(jax_data)
 
 
+@pytest.mark.slow
 def test_warp_box_box_is_mujoco_c():
     """qbchain.xml disables native CCD so that MuJoCo Warp collides boxes with its box-box
     primitive, the one of MuJoCo C (which, like MJX's JAX physics, ignores the flag for boxes):
@@ -137,6 +140,7 @@ def test_warp_box_box_is_mujoco_c():
     np.testing.assert_allclose(got, ref, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_keep_where_under_warp():
     """Merging finished envs' states keeps them per env, and the merge can be stepped again."""
     pytest.importorskip("warp")
@@ -161,6 +165,7 @@ def test_keep_where_under_warp():
     assert np.all(np.isfinite(again.obs))
 
 
+@pytest.mark.slow
 def test_evaluate_warp_matches_jax():
     """``make_evaluate`` on a Warp env: the same rollouts as the JAX physics, to solver noise."""
     pytest.importorskip("warp")

@@ -165,6 +165,7 @@ def test_bad_hyperparameters_are_rejected():
         atmom.t_adam(1e-3, weight_rule="torch")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale_by", [atmom.scale_by_t_adam, atmom.scale_by_at_adam])
 def test_forced_reduction_matches_auto(scale_by):
     # 70 leaves: "auto" takes the fused path; forcing either path gives the same trajectory.
@@ -214,6 +215,7 @@ _SHARDING_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_state_sharding_follows_params_on_8_host_devices():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8",
                JAX_PLATFORMS="cpu")
@@ -233,6 +235,7 @@ def errors():
     return {name: regression_errors(tx) for name, tx in txs.items()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["t_adam", "at_adam"])
 def test_robust_to_one_sided_outliers(errors, name):
     ratio = errors[name]["outliers"] / errors["adam"]["outliers"]

@@ -59,6 +59,7 @@ def last_line(stderr: str) -> str:
     return stderr.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_optimizers_need_only_the_core_dependencies():
     proc = run_without(HEAVY, """
         import json
@@ -100,6 +101,7 @@ def test_optimizers_need_only_the_core_dependencies():
     assert out["heavy"] == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("module", ["atmom.policy", "atmom.data", "atmom.checkpoint",
                                     "atmom.train", "atmom.bcnd", "atmom.fused_step"])
 def test_bc_stack_without_its_extra_names_the_extra(module):
@@ -126,6 +128,7 @@ def test_each_missing_bc_package_is_named():
                                    'pip install "atmom[bc]"')
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("blocked", [("brax",), ("mujoco",), ("mujoco", "brax")])
 def test_envs_without_their_extra_names_the_extra(blocked):
     proc = run_without(blocked, "import envs.qbchain")
@@ -315,6 +318,7 @@ def test_console_scripts(script, target, capsys):
 # --- the API reference ---------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_api_reference_builds_without_warnings(tmp_path):
     # The README's command, as a user runs it; any pdoc warning makes it exit 1.
     proc = subprocess.run([sys.executable, "docs/make_api_docs.py", "--out", str(tmp_path)],

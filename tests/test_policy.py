@@ -58,6 +58,7 @@ def test_act_with_key_samples_the_gaussian(policy, params):
     np.testing.assert_allclose(samples.std(0), std, rtol=0.03)
 
 
+@pytest.mark.slow
 def test_log_std_stays_inside_its_bounds(policy, params):
     obs = 1e4 * jax.random.normal(jax.random.PRNGKey(6), (256, OBS_DIM))
     _, log_std = policy.distribution(params, obs)

@@ -29,6 +29,7 @@ def step(env):
     return jax.jit(env.step)
 
 
+@pytest.mark.slow
 def test_shapes_and_dtypes(env, reset, step):
     state = reset(jax.random.PRNGKey(0))
     assert env.observation_size == 12 and env.action_size == 4 and env.backend == "mjx"
@@ -57,6 +58,7 @@ def test_determinism_by_seed(reset, step):
     np.testing.assert_array_equal(step(a, action).obs, step(b, action).obs)
 
 
+@pytest.mark.slow
 def test_vmap_and_brax_wrappers_match_loop(env, reset, step):
     # Brax's own wrappers do the batching, so one compile covers both claims.
     wrapped = VmapWrapper(EpisodeWrapper(env, episode_length=1, action_repeat=1))
@@ -167,6 +169,7 @@ def test_bad_config_and_action(env, step, reset):
         env.step(reset(jax.random.PRNGKey(0)), jnp.zeros(3))
 
 
+@pytest.mark.slow
 def test_no_randomization_fixes_the_start():
     env = envs.make("qbchain", randomize=False)
     r = jax.jit(env.reset)

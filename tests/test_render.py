@@ -47,6 +47,7 @@ def test_render_stacked_data_gives_non_blank_frames(env, trajectory):
     assert np.abs(frames[0].astype(int) - frames[2].astype(int)).mean() > 0.5
 
 
+@pytest.mark.slow
 def test_render_accepts_qpos_and_sequences(env, trajectory):
     qpos = np.asarray(trajectory.qpos)
     from_qpos = render(env, qpos, height=60, width=80)

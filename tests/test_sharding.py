@@ -255,6 +255,7 @@ def _assert_close(arrays, a: str, b: str, rtol=1e-4, atol=1e-5):
         np.testing.assert_allclose(x, y, rtol=rtol, atol=atol, err_msg=f"{a} vs {b}, leaf {i}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("label,seeds", [("full", FULL), ("padded", PADDED)])
 def test_fit_on_a_mesh_matches_one_device(multi, label, seeds):
     arrays, info = multi
@@ -302,6 +303,7 @@ def test_sharded_evaluation_matches_one_device(multi, m):
         assert info[f"eval_{m}_mesh"]["shard_rows"] == [1]
 
 
+@pytest.mark.slow
 def test_two_processes_on_one_mesh_match_one_device(multi, tmp_path):
     arrays, _ = multi
     with socket.socket() as sock:  # a free port for the coordinator

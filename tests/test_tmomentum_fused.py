@@ -46,6 +46,7 @@ def fused_fn():
     return jax.jit(lambda g, m, v: tmomentum.fused_mahalanobis_sq(g, m, v, 1e-8))
 
 
+@pytest.mark.slow
 def test_fused_matches_per_leaf_on_many_mixed_leaves(fused_fn):
     g, m, v = _tree(1, _mixed_shapes(120))
     per = np.asarray(tmomentum.leaf_mahalanobis_sq(g, m, v, 1e-8, "per_leaf"))
@@ -109,6 +110,7 @@ def test_nan_propagates_to_its_leaf_only():
     assert np.isnan(fused[[1, 5]]).all() and np.isnan(fused).sum() == 2
 
 
+@pytest.mark.slow
 def test_fused_under_vmap_keeps_examples_apart():
     shapes = [(), (1,), (40,), (1500,), (3, 4)] * 15
     seeds = 3
@@ -130,6 +132,7 @@ def test_auto_switches_at_the_threshold():
         np.testing.assert_array_equal(auto, tmomentum.leaf_mahalanobis_sq(*args, expected))
 
 
+@pytest.mark.slow
 def test_policy_sized_trees_are_bit_identical_to_per_leaf_default():
     # The paper's MLP has 22 leaves: t_momentum's default must give the per-leaf sums exactly.
     shapes = [(12, 100), (100,)] + [(100,), (100,), (100, 100), (100,)] * 4 + [(100, 8), (8,)]
@@ -143,6 +146,7 @@ def test_policy_sized_trees_are_bit_identical_to_per_leaf_default():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_fused_and_per_leaf_cores_follow_the_same_trajectory():
     # 80 steps of the adaptive core with each reduction on the same heavy-tailed stream: the
     # float32 rounding differences of D must not grow into different trajectories.
@@ -196,6 +200,7 @@ def test_unknown_reduction_and_bad_chunk_are_rejected():
         tmomentum.fused_mahalanobis_sq(g, m, v, 1e-8, group=0)
 
 
+@pytest.mark.slow
 def test_at_adam_on_many_leaves_matches_float64_algorithm_1():
     # 70 leaves (> FUSED_MIN_LEAVES), so atmom.at_adam's default takes the fused path.
     shapes = [(1,), (3,), (6, 5), (2, 2, 3), (1200,)] * 14

@@ -69,6 +69,7 @@ def adam_run(data):
     return cfg, (train, vtrain), vtrain(seed_keys(SEEDS))
 
 
+@pytest.mark.slow
 def test_loss_decreases(adam_run):
     _, _, res = adam_run
     loss, val = np.asarray(res.metrics.train_loss), np.asarray(res.metrics.val_nll)
@@ -79,6 +80,7 @@ def test_loss_decreases(adam_run):
     np.testing.assert_array_equal(res.metrics.step[0], [50, 100, 150, 200, 250, 300])
 
 
+@pytest.mark.slow
 def test_vmap_over_seeds_equals_a_loop_and_seeds_are_reproducible(adam_run):
     _, (train, vtrain), res = adam_run
     single = jax.jit(train)
@@ -131,6 +133,7 @@ def _ascend_after(step, lr, expect_keys):
     return optax.GradientTransformation(init, update)
 
 
+@pytest.mark.slow
 def test_known_best_step_and_statistics_never_reach_the_optimizer(data):
     probe = TrainConfig(**TINY).policy(12, 4).init_net(jax.random.PRNGKey(0))
     tx = _ascend_after(150, 3e-3, set(probe))
@@ -148,6 +151,7 @@ def test_known_best_step_and_statistics_never_reach_the_optimizer(data):
     assert res.dof is None and res.dof_step is None
 
 
+@pytest.mark.slow
 def test_make_train_many_equals_separate_runs(adam_run, data):
     """Configs trained in one scan (each its own optimizer, batch, noise and network) give the
     results of their own runs, on the same seeds."""
@@ -187,6 +191,7 @@ def test_dof_is_absent_for_adam(adam_run):
     assert res.dof is None and res.dof_step is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["t_adam", "at_adam_0.9"])
 def test_dof_is_recorded_for_t_momentum(data, name):
     cfg = paper_config(name, **TINY)
@@ -296,6 +301,7 @@ def test_every_registry_name_and_extra_row_builds():
         TrainConfig(optimizer="radam", optimizer_kwargs={"k_dof": 1.0})
 
 
+@pytest.mark.slow
 def test_adaterm_by_name_trains_and_records_its_dof(data):
     cfg = optimizer_config("adaterm", **TINY)
     res = jax.jit(jax.vmap(make_train(cfg, data)))(seed_keys([1, 2]))
@@ -306,6 +312,7 @@ def test_adaterm_by_name_trains_and_records_its_dof(data):
     assert np.all(np.isfinite(np.stack(jax.tree.leaves(res.dof))))
 
 
+@pytest.mark.slow
 def test_val_nll_in_batches_equals_one_pass(data):
     # Validation in batches of 7 of the 100 samples (ragged: lax.map's remainder batch) gives the
     # NLL of one pass over all of them, and so does a batch larger than the set.
