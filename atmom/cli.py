@@ -33,45 +33,54 @@ class Terminated(BaseException):
 _pending: list[int] = []
 
 
-def _raise_terminated(signum, frame):
+def _raise_for_signal(signum, frame):
     _pending.append(signum)
-    raise Terminated()
+    raise KeyboardInterrupt() if signum == signal.SIGINT else Terminated()
 
 
 def check_terminated() -> None:
-    """Raise :class:`Terminated` if SIGTERM arrived under :func:`guarded` and was not acted on."""
+    """Raise ``KeyboardInterrupt`` (Ctrl-C) or :class:`Terminated` (SIGTERM) if such a signal
+    arrived under :func:`guarded` and was not acted on (its exception was dropped)."""
+    if signal.SIGINT in _pending:
+        raise KeyboardInterrupt()
     if _pending:
         raise Terminated()
 
 
 def guarded(prog: str, fn: Callable[[], int]) -> int:
-    """Run ``fn()`` with SIGTERM raising :class:`Terminated`; an interruption prints one line on
-    stderr and returns 130 (Ctrl-C) or 143 (SIGTERM)."""
+    """Run ``fn()`` with SIGTERM raising :class:`Terminated` and Ctrl-C ``KeyboardInterrupt``,
+    both recorded as pending (a dropped one is acted on at the next :func:`check_terminated`); an
+    interruption prints one line on stderr and returns 130 (Ctrl-C) or 143 (SIGTERM)."""
     main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    previous = ({sig: signal.signal(sig, _raise_for_signal)
+                 for sig in (signal.SIGTERM, signal.SIGINT)} if main_thread else {})
     previous_hook = sys.unraisablehook
 
     def quiet_terminated(unraisable):
-        # A dropped Terminated stays pending in _pending; its traceback would be noise.
-        if not issubclass(unraisable.exc_type, Terminated):
+        # A dropped interruption stays pending in _pending; its traceback would be noise.
+        if not issubclass(unraisable.exc_type, Terminated | KeyboardInterrupt):
             previous_hook(unraisable)
 
     sys.unraisablehook = quiet_terminated
     _pending.clear()
+    interrupted = False
     try:
         rc = fn()
         if not _pending:
             return rc
+        interrupted = signal.SIGINT in _pending
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted (Ctrl-C); no partial file was left", file=sys.stderr)
-        return EXIT_SIGINT
+        interrupted = True
     except Terminated:
         pass
     finally:
         sys.unraisablehook = previous_hook
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     _pending.clear()
+    if interrupted:
+        print(f"{prog}: interrupted (Ctrl-C); no partial file was left", file=sys.stderr)
+        return EXIT_SIGINT
     print(f"{prog}: terminated (SIGTERM); no partial file was left", file=sys.stderr)
     return EXIT_SIGTERM
 

@@ -355,6 +355,36 @@ sys.exit(guarded("writer", lambda: atdata.write(sys.argv[1], eps, {"task": "qbch
 """
 
 
+@pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted (Ctrl-C)"),
+                                             (signal.SIGTERM, 143, "terminated (SIGTERM)")])
+def test_a_signal_dropped_inside_a_gc_callback_still_stops_the_run(capsys, sig, code, word):
+    # Python drops an exception raised while it runs a weakref or GC callback ("Exception
+    # ignored in ..."): a Ctrl-C that lands there (seen in CI, inside JAX's GC callback) let
+    # envs.demos finish and write its file. The signal stays pending, and the next safe point
+    # acts on it.
+    import weakref
+
+    from atmom.cli import check_terminated, guarded
+
+    class Owner:
+        pass
+
+    steps = []
+
+    def work():
+        owner = Owner()
+        weakref.finalize(owner, os.kill, os.getpid(), sig)
+        del owner  # the handler's exception is raised inside the finalizer, and dropped
+        steps.append("after the drop")
+        check_terminated()
+        steps.append("past the safe point")
+        return 0
+
+    assert guarded("prog", work) == code
+    assert steps == ["after the drop"]
+    assert word in _one_line(capsys.readouterr().err)
+
+
 def test_sigterm_during_a_dataset_write_leaves_no_temp_file(tmp_path):
     out = tmp_path / "d.hdf5"
     out.write_bytes(b"previous dataset")
