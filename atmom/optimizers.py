@@ -119,8 +119,10 @@ def _check_eps_dtype(name: str, value: Any, tree: Any) -> None:
         return
     for leaf in jax.tree.leaves(tree):
         dtype = jnp.result_type(leaf)
-        if jnp.issubdtype(dtype, jnp.floating) and v < float(jnp.finfo(dtype).tiny):
-            tiny = float(jnp.finfo(dtype).tiny)
+        if not jnp.issubdtype(dtype, jnp.floating):
+            continue
+        tiny = float(jnp.finfo(dtype).tiny)
+        if v < tiny:
             raise ValueError(
                 f"{name}={v:g} is below the smallest normal {dtype} number ({tiny:g}) and would "
                 f"be flushed to zero in the {dtype} optimizer state: use {name} >= {tiny:g} or "
