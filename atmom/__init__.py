@@ -1,7 +1,7 @@
 """atmom: robust behavioral cloning with the At-momentum optimizer."""
 
-from atmom.adaterm import ScaleByAdaTermState, adaterm, adaterm_state, scale_by_adaterm
-from atmom.family import (
+from atmom.optim.adaterm import ScaleByAdaTermState, adaterm, adaterm_state, scale_by_adaterm
+from atmom.optim.family import (
     AtMomentumState,
     TMomentumState,
     at_adabelief,
@@ -21,7 +21,7 @@ from atmom.family import (
     t_sgd,
     t_yogi,
 )
-from atmom.optimizers import (
+from atmom.optim.optimizers import (
     OPTIMIZER_REGISTRY,
     ScaleByAtAdamState,
     ScaleByTAdamState,
@@ -35,7 +35,7 @@ from atmom.optimizers import (
     t_adamw,
     t_momentum_states,
 )
-from atmom.tmomentum import TMomentumStats, t_momentum
+from atmom.optim.tmomentum import TMomentumStats, t_momentum
 
 __version__ = "0.2.0"
 

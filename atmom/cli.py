@@ -2,7 +2,7 @@
 exit on Ctrl-C or SIGTERM.
 
 Every file the project writes lands by a rename from a temporary file that is removed when the
-write is interrupted (``atmom.data.write``, ``experiments.common.atomic_write_bytes``). SIGTERM's
+write is interrupted (``atmom.bc.data.write``, ``experiments.common.atomic_write_bytes``). SIGTERM's
 default action kills the process without unwinding, which would leave that temporary file behind;
 :func:`guarded` turns it into an exception, so the cleanup runs, and then reports the interruption
 in one line instead of a traceback.

@@ -14,7 +14,7 @@ Cases:
     the most work per step) in one vmapped jit, for each N of ``--seeds``;
   * ``grid``: the paper's four optimizers x ``--grid-seeds`` seeds: as four jits run one after
     the other, as one jit holding the four vmapped scans, and as one scan stepping all four
-    (``atmom.train.make_train_many``);
+    (``atmom.bc.train.make_train_many``);
   * ``torch``: one model, PyTorch CPU loop with ``TAdam`` (and with ``torch.optim.Adam``).
 
 Timings exclude compilation (reported separately) and are the best of ``--repeats`` runs.
@@ -38,7 +38,7 @@ import jax
 import numpy as np
 import scaling  # benchmarks/scaling.py, beside this script
 
-from atmom.train import PAPER_OPTIMIZERS, paper_config, seed_keys
+from atmom.bc.train import PAPER_OPTIMIZERS, paper_config, seed_keys
 
 OBS_DIM, ACT_DIM = 12, 4
 
@@ -84,7 +84,7 @@ def _config(name: str, args) -> object:
 
 
 def bench_seeds(args, data) -> list[dict]:
-    from atmom.train import make_train
+    from atmom.bc.train import make_train
 
     rows = []
     train = make_train(_config(args.scale_optimizer, args), data)
@@ -114,7 +114,7 @@ def bench_seeds(args, data) -> list[dict]:
 
 
 def bench_grid(args, data) -> list[dict]:
-    from atmom.train import make_train, make_train_many
+    from atmom.bc.train import make_train, make_train_many
 
     n = args.grid_seeds
     keys = seed_keys(range(1, n + 1))

@@ -61,7 +61,7 @@ def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flag
     env = _load(task, impl, batch, contacts_per_env, njmax)  # --chunk is for impl jax only
     lo = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 0], jnp.float32)
     hi = jnp.asarray(env.mj_model.actuator_ctrlrange[:, 1], jnp.float32)
-    from atmom.evaluate import map_in_groups
+    from atmom.bc.evaluate import map_in_groups
     from envs.mjx_env import warp_overflows
 
     def step(s, a):

@@ -25,7 +25,7 @@ import jax
 import numpy as np
 from bc_train import synthetic_data  # benchmarks/bc_train.py, beside this script
 
-from atmom.train import make_train, paper_config, seed_keys
+from atmom.bc.train import make_train, paper_config, seed_keys
 from experiments.common import atomic_write_bytes, positive_int
 
 OPTIMIZERS = ("adam", "t_adam", "at_adam_0.9", "at_adam_0.999")

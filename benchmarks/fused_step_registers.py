@@ -1,6 +1,6 @@
 """Registers, spills, occupancy and compile time of the fused step's Triton kernels, without a GPU.
 
-The fused step (``atmom.fused_step``) runs one model's BC step as a forward kernel and one
+The fused step (``atmom.bc.fused_step``) runs one model's BC step as a forward kernel and one
 backward kernel per hidden layer, one Triton program per model each, so how many registers a
 program needs, how much ptxas spills to local memory and how many programs fit on one SM decide
 its speed. This script lowers the step for CUDA on any machine, compiles each kernel's Triton IR
@@ -35,8 +35,8 @@ import time
 import jax
 import jax.numpy as jnp
 
-from atmom.fused_step import make_fused_step
-from atmom.train import paper_config
+from atmom.bc.fused_step import make_fused_step
+from atmom.bc.train import paper_config
 from experiments.common import atomic_write_bytes, positive_int
 
 OPTIMIZERS = ("adam", "t_adam", "at_adam_0.9", "at_adam_0.999")

@@ -43,7 +43,7 @@ import numpy as np
 import optax
 
 import atmom
-from atmom import tmomentum
+from atmom.optim import tmomentum
 
 OBS, ACT, HIDDEN, DEPTH = 12, 4, 100, 5
 

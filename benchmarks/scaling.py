@@ -1,14 +1,14 @@
 """How training and evaluation throughput grow with the number of seeds, on every local device.
 
-For each seed count N of ``--seeds``, with a mesh over all local devices (``atmom.sharding``):
+For each seed count N of ``--seeds``, with a mesh over all local devices (``atmom.bc.sharding``):
 
 * **train**: model-steps/s of BC training, the program ``fit`` runs per chunk: ``jit(vmap(train))``
   over N seed keys, the seed axis split over the mesh, the dataset replicated. One model-step is
   one optimizer step of one policy (batch, state noise, NLL, backward, update) plus its share of
   validation. The paper's heaviest optimizer (At-Adam, lambda = 0.999) on the 5x100 net, on a
   synthetic dataset with the task's observation/action sizes and ``--pairs`` training rows.
-* **eval**: env-steps/s of evaluation, ``atmom.evaluate.make_evaluate`` through
-  ``atmom.sharding.shard_evaluate``: N models x ``--runs`` runs x the task's budget, one MJX env
+* **eval**: env-steps/s of evaluation, ``atmom.bc.evaluate.make_evaluate`` through
+  ``atmom.bc.sharding.shard_evaluate``: N models x ``--runs`` runs x the task's budget, one MJX env
   step per (model, run, step). The policies are freshly initialised (throughput does not depend
   on what they learned, except through the physics of the states they reach). ``--impl warp``
   evaluates in the same env stepped by MuJoCo Warp, with ``--contacts-per-env`` contacts per
@@ -35,8 +35,8 @@ import types
 import jax
 import numpy as np
 
-from atmom import sharding as shd
-from atmom.train import paper_config, seed_keys
+from atmom.bc import sharding as shd
+from atmom.bc.train import paper_config, seed_keys
 
 DEFAULT_SEEDS = (1, 16, 256, 1024, 4096)
 
@@ -66,7 +66,7 @@ def _best_of(fn, repeats: int) -> float:
 
 
 def bench_train(args, mesh, obs_dim: int, act_dim: int, n: int) -> dict:
-    from atmom.train import make_train
+    from atmom.bc.train import make_train
 
     config = paper_config(
         "at_adam_0.999",
@@ -96,8 +96,8 @@ def bench_train(args, mesh, obs_dim: int, act_dim: int, n: int) -> dict:
 
 
 def bench_eval(args, mesh, env, n: int) -> dict:
-    from atmom.evaluate import eval_keys, make_evaluate
-    from atmom.train import TrainConfig
+    from atmom.bc.evaluate import eval_keys, make_evaluate
+    from atmom.bc.train import TrainConfig
 
     if args.impl == "warp":
         import envs

@@ -48,13 +48,13 @@ def modules(package: str = PACKAGE) -> list[str]:
     """``package`` and its public submodules.
 
     pdoc follows ``__all__``, so it documents only the submodules whose name the package's
-    ``__all__`` holds (``atmom.adaterm``); the others are named here.
+    ``__all__`` holds; the others are named here.
     """
     pkg = importlib.import_module(package)
     listed = set(getattr(pkg, "__all__", ()))
-    subs = [m.name for m in pkgutil.iter_modules(pkg.__path__, package + ".")
-            if not m.name.rpartition(".")[2].startswith("_")
-            and m.name.rpartition(".")[2] not in listed]
+    subs = [m.name for m in pkgutil.walk_packages(pkg.__path__, package + ".")
+            if not any(part.startswith("_") for part in m.name.split("."))
+            and m.name.removeprefix(package + ".") not in listed]
     return [package, *sorted(subs)]
 
 

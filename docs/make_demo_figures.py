@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from atmom import data as atdata  # noqa: E402
+from atmom.bc import data as atdata  # noqa: E402
 from envs import demos, make  # noqa: E402
 
 COLORS = {"expert": "tab:blue", "amateur": "tab:red"}

@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from atmom import train  # noqa: E402
+from atmom.bc import train  # noqa: E402
 from experiments.common import atomic_write_bytes  # noqa: E402
 
 

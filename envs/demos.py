@@ -3,7 +3,7 @@
 ``python -m envs.demos --task qbchain --out demos/qbchain.hdf5`` runs the task's expert and an
 :class:`~envs.operators.amateur.Amateur` around it in the MJX env, batched (``jit(vmap)`` over
 episodes, ``lax.scan`` over the step budget), and writes the episodes with
-:func:`atmom.data.write`. Episode ``i`` of a kind is rolled out from
+:func:`atmom.bc.data.write`. Episode ``i`` of a kind is rolled out from
 ``fold_in(fold_in(key(seed), kind), i)`` and episodes are examined in index order, so the same
 seed and batch size give the same file bytes (on one backend). The batch size is part of that
 identity: XLA compiles each batch shape to slightly different float arithmetic, and contact-rich
@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from atmom import data as atdata
+from atmom.bc import data as atdata
 from atmom.cli import check_seed, check_terminated, check_writable_folder, guarded
 
 from . import ALIASES, make

@@ -6,11 +6,13 @@ the rest:
 
 1. the demo dataset of the task is generated once per ``(task, seed, generator config)`` and cached
    under ``<out>/datasets/`` (atomically; every experiment of a run reuses it);
-2. for every mix, :func:`atmom.data.mix` builds the flat (s, a) pairs, and for every row (the
+2. for every mix, :func:`atmom.bc.data.mix` builds the flat (s, a) pairs, and for every row (the
    experiment's optimizers, then any extra optimizers, then BCND if asked for) all seeds ``1..N``
-   train in one ``jit(vmap)`` (:func:`atmom.train.fit`, :func:`atmom.bcnd.fit_bcnd`), the seeds
+   train in one ``jit(vmap)`` (:func:`atmom.bc.fit.fit`, :func:`atmom.bc.bcnd.fit_bcnd`), the
+   seeds
    split over ``devices`` devices when more than one;
-3. all ``N`` models x ``R`` runs are rolled out in one batched jit (:mod:`atmom.evaluate`) with the
+3. all ``N`` models x ``R`` runs are rolled out in one batched jit (:mod:`atmom.bc.evaluate`) with
+   the
    evaluation seeds ``1..R``, the same for every optimizer and mix;
 4. success rates get a pooled Wilson interval and a BCa bootstrap-over-models interval (the figures
    show the bootstrap one), each claim is checked with a BCa bootstrap interval of the rate
@@ -45,7 +47,8 @@ SCHEMA_VERSION = 1
 CI_IN_FIGURE = "BCa bootstrap over models (95 %)"
 CI_CLAIMS = "BCa bootstrap of the difference, paired over training seeds (95 %)"
 
-# Optimizer names used in configs, and how figures and tables call them: atmom.train.PAPER_LABELS,
+# Optimizer names used in configs, and how figures and tables call them:
+# atmom.bc.train.PAPER_LABELS,
 # spelled out here so that importing this module stays free of JAX (a test keeps the two equal).
 OPTIMIZER_LABELS = {
     "adam": "Adam",
@@ -55,7 +58,7 @@ OPTIMIZER_LABELS = {
 }
 TASKS = ("qbchain", "dclaw")
 # How a row is trained: "bc" is plain BC with the row's optimizer (the paper's method); "bcnd" is
-# BCND's likelihood reweighting (atmom.bcnd) trained with plain Adam, one extra row per mix.
+# BCND's likelihood reweighting (atmom.bc.bcnd) trained with plain Adam, one extra row per mix.
 METHODS = ("bc", "bcnd")
 BCND_ROW = "bcnd"
 BCND_LABEL = "BCND (Adam)"
@@ -86,7 +89,7 @@ CALIBRATED_ENV = {
     "dclaw": {},
 }
 
-# Most envs per vmapped evaluation step on a CPU backend (atmom.evaluate.make_evaluate).
+# Most envs per vmapped evaluation step on a CPU backend (atmom.bc.evaluate.make_evaluate).
 CPU_MAX_ENVS = 512
 
 # Where a claim is judged: "reproduced" when the 95 % interval of the rate difference is above 0,
@@ -128,16 +131,16 @@ class ExperimentConfig:
       task: ``qbchain`` or ``dclaw``.
       preset: ``quick`` or ``paper`` (recorded; the numbers below are what counts).
       mixes: dataset mixes to train on.
-      optimizers: keys of :data:`OPTIMIZER_LABELS` (= ``atmom.train.PAPER_OPTIMIZERS``), the
+      optimizers: keys of :data:`OPTIMIZER_LABELS` (= ``atmom.bc.train.PAPER_OPTIMIZERS``), the
         experiment's own rows, which its claims compare.
       extra_optimizers: further rows trained with plain BC after the experiment's own: keys of
-        ``atmom.train.EXTRA_OPTIMIZERS`` (e.g. ``"adaterm"``) or any name of the optimizer
+        ``atmom.bc.train.EXTRA_OPTIMIZERS`` (e.g. ``"adaterm"``) or any name of the optimizer
         registry (its defaults). No claim refers to them.
       methods: ``("bc",)``, or ``("bc", "bcnd")`` for a further row per mix trained with BCND
-        (``atmom.bcnd``, plain Adam, ``bcnd_rounds`` rounds), keyed ``"bcnd"``.
+        (``atmom.bc.bcnd``, plain Adam, ``bcnd_rounds`` rounds), keyed ``"bcnd"``.
       bcnd_rounds: BCND's rounds (round 0 is plain BC).
       devices: split the seeds of training and the models of evaluation over the first ``devices``
-        JAX devices (``atmom.sharding.seed_mesh``); 1 runs everything on the default device.
+        JAX devices (``atmom.bc.sharding.seed_mesh``); 1 runs everything on the default device.
       seeds: models per (mix, optimizer); training seeds are ``1..seeds``.
       runs: evaluation runs per model; evaluation seeds are ``1..runs``.
       steps: training steps (minibatch updates).
@@ -180,7 +183,7 @@ class ExperimentConfig:
     devices: int = 1
 
     def __post_init__(self):
-        from atmom.train import optimizer_row_names
+        from atmom.bc.train import optimizer_row_names
         from envs.demos import GeneratorConfig, task_name
 
         if self.preset not in PRESETS:
@@ -321,8 +324,8 @@ def condition_key(mix_label: str, optimizer: str) -> str:
 
 def row_label(row: str) -> str:
     """How figures and tables call a row: the paper's optimizers in this module's wording, the
-    BCND row, else ``atmom.train.optimizer_label``."""
-    from atmom.train import optimizer_label
+    BCND row, else ``atmom.bc.train.optimizer_label``."""
+    from atmom.bc.train import optimizer_label
 
     if row in OPTIMIZER_LABELS:
         return OPTIMIZER_LABELS[row]
@@ -448,7 +451,7 @@ def check_claim(claim: Claim, mixes: Sequence[Mix], per_model: dict[str, Sequenc
     ``per_model[key][i]`` is the model of training seed ``i + 1`` in every condition (each trains
     seeds ``1..N`` from the same initialisations and is evaluated from the same starts), so the
     interval of the difference resamples seeds, each with its pair (``paired=True``)."""
-    from atmom.evaluate import bootstrap_difference
+    from atmom.bc.evaluate import bootstrap_difference
 
     keys = []
     for i, opt in (claim.better, claim.worse):
@@ -559,7 +562,7 @@ def add_row_flags(p: argparse.ArgumentParser) -> None:
     """The flags that add rows or devices; shared by every experiment CLI and ``reproduce``."""
     p.add_argument("--optimizers", nargs="+", default=None, metavar="NAME",
                    help="extra rows after the experiment's own optimizers: a key of "
-                        "atmom.train.EXTRA_OPTIMIZERS (e.g. adaterm) or any optimizer registry "
+                        "atmom.bc.train.EXTRA_OPTIMIZERS (e.g. adaterm) or any optimizer registry "
                         "name (its defaults); no claim refers to them")
     p.add_argument("--methods", nargs="+", default=None, choices=METHODS,
                    help="bc (the optimizers' rows; always needed) and bcnd (a further row per "
@@ -573,7 +576,7 @@ def add_row_flags(p: argparse.ArgumentParser) -> None:
 
 def check_row_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Reject bad values of :func:`add_row_flags`' flags with a one-line ``parser.error``."""
-    from atmom.train import optimizer_row_names
+    from atmom.bc.train import optimizer_row_names
 
     known = optimizer_row_names()
     for name in args.optimizers or ():
@@ -711,8 +714,8 @@ class Cache:
 
     def evaluator(self, env, policy, budget: int, record_qpos: bool = False, mesh=None):
         """The compiled evaluator; with ``mesh``, its model axis split over the mesh's devices
-        (``atmom.sharding.shard_evaluate``), one per mesh."""
-        from atmom.evaluate import make_evaluate
+        (``atmom.bc.sharding.shard_evaluate``), one per mesh."""
+        from atmom.bc.evaluate import make_evaluate
 
         key = (id(env), policy, budget, record_qpos, mesh)
         if key not in self.evaluators:
@@ -724,7 +727,7 @@ class Cache:
             fn = make_evaluate(env, policy.act, budget=budget, record_qpos=record_qpos,
                                max_envs=max_envs)
             if mesh is not None:
-                from atmom.sharding import shard_evaluate
+                from atmom.bc.sharding import shard_evaluate
 
                 fn = shard_evaluate(fn, mesh)
             self.evaluators[key] = fn
@@ -795,8 +798,8 @@ def env_budget(env) -> int:
 
 
 def train_config(cfg: ExperimentConfig, optimizer: str):
-    """The ``atmom.train.TrainConfig`` of one optimizer under this experiment."""
-    from atmom import train as attrain
+    """The ``atmom.bc.train.TrainConfig`` of one optimizer under this experiment."""
+    from atmom.bc import train as attrain
 
     # Ten validation points over training; the dof is recorded dof_records times.
     eval_every = cfg.steps // 10 if cfg.steps % 10 == 0 else cfg.steps
@@ -834,7 +837,7 @@ def seed_mesh(cfg: ExperimentConfig):
         return None
     import jax
 
-    from atmom import sharding
+    from atmom.bc import sharding
 
     return sharding.seed_mesh(jax.devices()[: cfg.devices])
 
@@ -849,11 +852,11 @@ def _val_section(steps, per_seed, best, best_step) -> dict:
 
 
 def train_bc(cfg: ExperimentConfig, optimizer: str, data, mesh) -> RowResult:
-    """All seeds of one optimizer, plain BC (``atmom.train.fit``, seeds split over ``mesh``)."""
-    from atmom import train as attrain
+    """All seeds of one optimizer, plain BC (``atmom.bc.fit.fit``, seeds split over ``mesh``)."""
+    from atmom.bc import fit as atfit
 
     tc = train_config(cfg, optimizer)
-    result = attrain.fit(tc, data, cfg.training_seeds, progress=False, mesh=mesh)
+    result = atfit.fit(tc, data, cfg.training_seeds, progress=False, mesh=mesh)
     val = _val_section(result.metrics.step[0], result.metrics.val_nll, result.best_val_nll,
                        result.best_step)
     dof = None if result.dof is None else (result.dof_step[0], result.dof)
@@ -861,26 +864,26 @@ def train_bc(cfg: ExperimentConfig, optimizer: str, data, mesh) -> RowResult:
 
 
 def train_bcnd(cfg: ExperimentConfig, data, mesh) -> RowResult:
-    """All seeds of BCND with plain Adam and this experiment's BC settings (``atmom.bcnd``)."""
+    """All seeds of BCND with plain Adam and this experiment's BC settings (``atmom.bc.bcnd``)."""
     import jax
 
-    from atmom import bcnd
-    from atmom import train as attrain
+    from atmom.bc import bcnd
+    from atmom.bc import train as attrain
 
     tc = train_config(cfg, "adam")
     bc = bcnd.BCNDConfig(rounds=cfg.bcnd_rounds, train=tc)
     if mesh is None:
         res = bcnd.fit_bcnd(bc, data, cfg.training_seeds)
     else:
-        from atmom import sharding
+        from atmom.bc import sharding
 
         res = sharding.sharded_vmap(bcnd.make_train(bc, data), mesh)(
             attrain.seed_keys(cfg.training_seeds))
     res = jax.device_get(res)
     curve = np.asarray(res.val_nll)[:, -1]  # the last round's curve: its policy is evaluated
     steps = np.arange(1, curve.shape[1] + 1) * tc.eval_every
-    # BCND keeps the first strictly lowest finite NLL (a NaN never wins), as atmom.train does;
-    # with none finite the initial parameters stay, reported as step 0 like atmom.train.
+    # BCND keeps the first strictly lowest finite NLL (a NaN never wins), as atmom.bc.train does;
+    # with none finite the initial parameters stay, reported as step 0 like atmom.bc.train.
     finite = np.where(np.isfinite(curve), curve, np.inf)
     best_step = np.where(np.isfinite(finite).any(axis=1), steps[np.argmin(finite, axis=1)], 0)
     val = _val_section(steps, curve, np.asarray(res.best_val_nll)[:, -1], best_step)
@@ -919,8 +922,8 @@ def run(cfg: ExperimentConfig, claims: Sequence[Claim] = (), *, title: str = "",
     """
     import jax
 
-    from atmom import data as atdata
-    from atmom import evaluate as ev
+    from atmom.bc import data as atdata
+    from atmom.bc import evaluate as ev
 
     code_revision()  # now, before the checkout can move on (cached for the payload)
     cache = Cache() if cache is None else cache
@@ -1064,7 +1067,7 @@ def render_video(cfg: ExperimentConfig, cache: Cache, env, policy, params, budge
     """Roll out model ``cfg.video`` in evaluation run 1 with joint positions kept, and render it."""
     import jax
 
-    from atmom import evaluate as ev
+    from atmom.bc import evaluate as ev
     from envs import render
 
     one = jax.tree.map(lambda x: x[cfg.video: cfg.video + 1], params)

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from atmom import bcnd
-from atmom.train import TrainConfig, make_train, seed_keys
+from atmom.bc import bcnd
+from atmom.bc.train import TrainConfig, make_train, seed_keys
 
 SEEDS = [1, 2]
 CORRUPT = 0.3

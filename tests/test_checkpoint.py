@@ -11,8 +11,9 @@ import jax
 import numpy as np
 import pytest
 
-from atmom import checkpoint as ckpt
-from atmom.train import TrainConfig, fit, make_train, paper_config, seed_keys
+from atmom.bc import checkpoint as ckpt
+from atmom.bc.fit import fit
+from atmom.bc.train import TrainConfig, make_train, paper_config, seed_keys
 
 SEEDS = [1, 2]
 TINY = dict(

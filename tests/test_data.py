@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from atmom import data
+from atmom.bc import data
 
 
 def _episodes(seed: int, n_expert: int = 5, n_amateur: int = 3, ds: int = 4, da: int = 2):

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from atmom import data as atdata
+from atmom.bc import data as atdata
 from envs import demos
 
 BATCH = 8

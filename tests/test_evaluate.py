@@ -1,4 +1,4 @@
-"""Tests of atmom.evaluate: batched rollouts on a tiny Brax-API env, and the CI code."""
+"""Tests of atmom.bc.evaluate: batched rollouts on a tiny Brax-API env, and the CI code."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from brax.envs.base import Env, State
 
-from atmom import evaluate as ev
+from atmom.bc import evaluate as ev
 
 
 class _Pipe(NamedTuple):

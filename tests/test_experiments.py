@@ -186,12 +186,12 @@ def test_summary(results, out_dir):
 
 
 def test_interrupted_run_leaves_no_result(results, out_dir, cache, monkeypatch):
-    from atmom import train as attrain
+    from atmom.bc import fit as atfit
 
     out = out_dir  # reuses the cached tiny dataset
     cfg = tiny_config("qbchain_clean", out, name="interrupted", optimizers=("adam", "t_adam"))
     calls = {"n": 0}
-    real_fit = attrain.fit
+    real_fit = atfit.fit
 
     def failing_fit(*args, **kwargs):
         calls["n"] += 1
@@ -199,7 +199,7 @@ def test_interrupted_run_leaves_no_result(results, out_dir, cache, monkeypatch):
             raise RuntimeError("injected failure in the second training run")
         return real_fit(*args, **kwargs)
 
-    monkeypatch.setattr(attrain, "fit", failing_fit)
+    monkeypatch.setattr(atfit, "fit", failing_fit)
     with pytest.raises(RuntimeError, match="injected"):
         common.run(cfg, [], progress=False, cache=cache)
     assert calls["n"] == 2
@@ -320,12 +320,12 @@ def test_config_errors():
 def test_cpu_evaluator_caps_envs_per_step(monkeypatch):
     # On a CPU backend the cached evaluator steps at most CPU_MAX_ENVS envs at once (XLA's CPU
     # runtime can stall on >= 1024 vmapped qbchain envs); elsewhere it steps them all.
-    import atmom.evaluate
+    import atmom.bc.evaluate
 
     seen = []
-    monkeypatch.setattr(atmom.evaluate, "make_evaluate",
+    monkeypatch.setattr(atmom.bc.evaluate, "make_evaluate",
                         lambda env, act, **kw: seen.append(kw) or (lambda p, k: None))
-    from atmom.policy import Policy
+    from atmom.bc.policy import Policy
 
     cache, cpu_env, gpu_env, policy = common.Cache(), object(), object(), Policy(3, 2, (4,))
     cache.evaluator(cpu_env, policy, 40)
@@ -336,14 +336,14 @@ def test_cpu_evaluator_caps_envs_per_step(monkeypatch):
 
 
 def test_paper_rows_labelled_as_in_atmom():
-    from atmom.train import PAPER_LABELS, PAPER_OPTIMIZERS
+    from atmom.bc.train import PAPER_LABELS, PAPER_OPTIMIZERS
 
     assert common.OPTIMIZER_LABELS == dict(PAPER_LABELS)
     assert tuple(common.OPTIMIZER_LABELS) == tuple(PAPER_OPTIMIZERS)
 
 
 def test_tile_pairs():
-    from atmom import data as atdata
+    from atmom.bc import data as atdata
 
     n = 7
     mixed = atdata.TrainingMix(
@@ -432,7 +432,7 @@ def test_extra_rows_in_json(extra_rows):
         assert len(c["val_nll"]["per_seed"]) == cfg.seeds
         assert len(c["val_nll"]["step"]) == len(c["val_nll"]["per_seed"][0]) == 10
         assert all(np.isfinite(c["val_nll"]["best"]))
-    # BCND's best-step rule is atmom.train's: the first lowest validation NLL of the last round.
+    # BCND's best-step rule is atmom.bc.train's: the first lowest validation NLL of the last round.
     for curve, best, step in zip(bc["val_nll"]["per_seed"], bc["val_nll"]["best"],
                                  bc["val_nll"]["best_step"], strict=True):
         assert best == pytest.approx(min(curve), rel=1e-6)

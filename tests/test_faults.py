@@ -19,9 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from atmom import checkpoint as ckpt
-from atmom import data as atdata
-from atmom.train import fit, paper_config
+from atmom.bc import checkpoint as ckpt
+from atmom.bc import data as atdata
+from atmom.bc.fit import fit
+from atmom.bc.train import paper_config
 
 ROOT = Path(__file__).resolve().parents[1]
 # Writable by nobody, root included (a probe file gets EACCES there on Linux).
@@ -141,7 +142,7 @@ def test_resume_with_another_chunk_size_is_bit_identical(tiny_run, tmp_path):
 def test_checkpoint_of_other_optimizer_maths_is_refused(tiny_run, tmp_path, monkeypatch):
     # atmom 0.2.0 changed the t-momentum equations: a run checkpointed under other maths must not
     # resume under these (a run would switch algorithms half way).
-    from atmom import tmomentum
+    from atmom.optim import tmomentum
 
     config, data, _ = tiny_run
     d = str(tmp_path / "run")
@@ -297,7 +298,7 @@ def test_nan_action_is_flagged_and_counted_as_failure():
     import jax.numpy as jnp
 
     import envs
-    from atmom import evaluate as ev
+    from atmom.bc import evaluate as ev
 
     env = envs.make("dclaw", episode_length=3, n_substeps=2)
     state = env.reset(jax.random.key(0))
@@ -343,7 +344,7 @@ def test_summary_only_does_not_create_out(tmp_path, capsys):
 
 SIGTERM_WRITER = """
 import sys, numpy as np
-from atmom import data as atdata
+from atmom.bc import data as atdata
 from atmom.cli import guarded
 rng = np.random.default_rng(0)
 eps = [atdata.Episode(obs=rng.normal(size=(20000, 12)), actions=rng.normal(size=(20000, 4)),

@@ -1,4 +1,4 @@
-"""The fused Pallas BC step (atmom.fused_step): same state and numbers as the XLA step, through
+"""The fused Pallas BC step (atmom.bc.fused_step): same state and numbers as the XLA step, through
 make_train too, and clear errors for what it does not implement. On CPU the kernel runs in
 Pallas' interpreter, which executes the same kernel code as the GPU's Triton lowering."""
 
@@ -12,9 +12,9 @@ import numpy as np
 import optax
 import pytest
 
-from atmom.fused_step import make_fused_step, unsupported_reason
-from atmom.policy import Policy
-from atmom.train import TrainConfig, make_train, paper_config, seed_keys
+from atmom.bc.fused_step import make_fused_step, unsupported_reason
+from atmom.bc.policy import Policy
+from atmom.bc.train import TrainConfig, make_train, paper_config, seed_keys
 from tests.test_train import synthetic
 
 
@@ -186,7 +186,7 @@ def test_fused_step_config_checks():
 
 
 def test_fit_refuses_to_split_the_fused_step_over_gpus():
-    from atmom.train import _fused_mesh_problem
+    from atmom.bc.fit import _fused_mesh_problem
 
     fused = TrainConfig(fused_step=True)
     assert "several GPUs" in _fused_mesh_problem(fused, ["gpu", "gpu"])
@@ -196,7 +196,7 @@ def test_fit_refuses_to_split_the_fused_step_over_gpus():
 
 
 def test_a_fused_run_has_its_own_fingerprint(data):
-    from atmom.train import fingerprint
+    from atmom.bc.fit import fingerprint
 
     cfg = paper_config("at_adam_0.9", hidden_sizes=(16, 16))
     assert fingerprint(cfg, data) != fingerprint(dataclasses.replace(cfg, fused_step=True), data)

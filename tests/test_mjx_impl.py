@@ -144,7 +144,7 @@ def test_warp_box_box_is_mujoco_c():
 def test_keep_where_under_warp():
     """Merging finished envs' states keeps them per env, and the merge can be stepped again."""
     pytest.importorskip("warp")
-    from atmom.evaluate import _keep_where
+    from atmom.bc.evaluate import _keep_where
 
     env = envs.make("qbchain", impl="warp", naconmax=16 * N_ENVS)
     nu = env.action_size
@@ -169,7 +169,7 @@ def test_keep_where_under_warp():
 def test_evaluate_warp_matches_jax():
     """``make_evaluate`` on a Warp env: the same rollouts as the JAX physics, to solver noise."""
     pytest.importorskip("warp")
-    from atmom.evaluate import eval_keys, make_evaluate
+    from atmom.bc.evaluate import eval_keys, make_evaluate
 
     n_models, runs = 2, 2
     env_jax = envs.make("qbchain")

@@ -102,8 +102,8 @@ def test_optimizers_need_only_the_core_dependencies():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("module", ["atmom.policy", "atmom.data", "atmom.checkpoint",
-                                    "atmom.train", "atmom.bcnd", "atmom.fused_step"])
+@pytest.mark.parametrize("module", ["atmom.bc.policy", "atmom.bc.data", "atmom.bc.checkpoint",
+                                    "atmom.bc.train", "atmom.bc.bcnd", "atmom.bc.fused_step"])
 def test_bc_stack_without_its_extra_names_the_extra(module):
     proc = run_without(BC, f"import {module}")
     assert proc.returncode == 1
@@ -118,13 +118,13 @@ def test_bc_stack_without_its_extra_names_the_extra(module):
 def test_each_missing_bc_package_is_named():
     proc = run_without(("h5py",), """
         try:
-            import atmom.data
+            import atmom.bc.data
         except ImportError as err:
             print(err)
-        import atmom.policy  # flax is there: only the data module needs h5py
+        import atmom.bc.policy  # flax is there: only the data module needs h5py
     """)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == ('atmom.data needs h5py, which is not installed: '
+    assert proc.stdout.strip() == ('atmom.bc.data needs h5py, which is not installed: '
                                    'pip install "atmom[bc]"')
 
 

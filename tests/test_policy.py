@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from atmom.policy import GaussianMLP, Policy, gaussian_nll, normalization_stats
+from atmom.bc.policy import GaussianMLP, Policy, gaussian_nll, normalization_stats
 
 OBS_DIM, ACT_DIM = 12, 4
 

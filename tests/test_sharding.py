@@ -1,4 +1,4 @@
-"""atmom.sharding and fit(mesh=...): seeds and models split over devices match one device.
+"""atmom.bc.sharding and fit(mesh=...): seeds and models split over devices match one device.
 
 The multi-device checks need several devices, which a CPU process only has if
 ``--xla_force_host_platform_device_count`` is set before jax starts; the pytest process keeps its
@@ -26,8 +26,9 @@ import numpy as np
 import pytest
 from brax.envs.base import Env, State
 
-from atmom import sharding as shd
-from atmom.train import TrainConfig, fit
+from atmom.bc import sharding as shd
+from atmom.bc.fit import fit
+from atmom.bc.train import TrainConfig
 
 N_DEVICES = 8
 # Tiny: one hidden layer, two chunks of 50 steps; what matters is the placement, not learning.
@@ -117,9 +118,9 @@ def _placement(tree) -> dict:
 
 def run_multi_device(out_dir: str) -> None:
     """The subprocess side: train, resume and evaluate with and without a mesh of 8 devices."""
-    from atmom import checkpoint as ckpt
-    from atmom.evaluate import eval_keys, make_evaluate
-    from atmom.train import make_train, seed_keys
+    from atmom.bc import checkpoint as ckpt
+    from atmom.bc.evaluate import eval_keys, make_evaluate
+    from atmom.bc.train import make_train, seed_keys
 
     if jax.device_count() != N_DEVICES:
         raise RuntimeError(f"expected {N_DEVICES} CPU devices, got {jax.device_count()}")

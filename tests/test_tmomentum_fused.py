@@ -11,7 +11,7 @@ from algorithm1 import assert_matches, heavy_stream, run_with_stats
 from algorithm1 import at_adam as reference_at_adam
 
 import atmom
-from atmom import tmomentum
+from atmom.optim import tmomentum
 
 F32_MAX = float(np.finfo(np.float32).max)
 

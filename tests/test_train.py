@@ -10,9 +10,8 @@ import numpy as np
 import optax
 import pytest
 
-from atmom.optimizers import OPTIMIZER_REGISTRY
-from atmom.policy import normalization_stats
-from atmom.train import (
+from atmom.bc.policy import normalization_stats
+from atmom.bc.train import (
     EXTRA_LABELS,
     EXTRA_OPTIMIZERS,
     OPTIMIZER_NAMES,
@@ -27,6 +26,7 @@ from atmom.train import (
     paper_config,
     seed_keys,
 )
+from atmom.optim.optimizers import OPTIMIZER_REGISTRY
 
 SEEDS = (1, 2, 3)
 TINY = dict(
@@ -316,7 +316,7 @@ def test_adaterm_by_name_trains_and_records_its_dof(data):
 def test_val_nll_in_batches_equals_one_pass(data):
     # Validation in batches of 7 of the 100 samples (ragged: lax.map's remainder batch) gives the
     # NLL of one pass over all of them, and so does a batch larger than the set.
-    from atmom.policy import gaussian_nll
+    from atmom.bc.policy import gaussian_nll
 
     short = dict(TINY, num_steps=100, chunk_size=100)
     key = seed_keys([2])[0]

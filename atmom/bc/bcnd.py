@@ -15,8 +15,8 @@ Round :math:`r = 0, \dots, R-1` trains a fresh policy :math:`\pi_r` on the weigh
 so the weights have mean 1 over the :math:`N` training samples (computed from log-likelihoods with
 a log-sum-exp, since Gaussian densities span many orders of magnitude). Mini-batches, state-noise
 augmentation :math:`\tilde s = s + \eta \epsilon` and the optimizer (plain Adam by default) are
-those of :mod:`atmom.train`; every round picks its best parameters by validation NLL like
-``atmom.train`` does, and the round's best policy defines the next weights (on the clean
+those of :mod:`atmom.bc.train`; every round picks its best parameters by validation NLL like
+``atmom.bc.train`` does, and the round's best policy defines the next weights (on the clean
 observations, no noise).
 
 Differences from the paper, on purpose: one policy per round and seed instead of an ensemble of
@@ -24,9 +24,10 @@ Differences from the paper, on purpose: one policy per round and seed instead of
 fixed number of rounds.
 
 ``make_train(config, data) -> train(key)`` is pure and vmaps over seeds like
-:func:`atmom.train.make_train`; ``fit_bcnd(config, data, seeds)`` runs it jitted and vmapped.
-:mod:`atmom.train` has no per-sample weight hook, so the weighted loop lives here, built from
-:mod:`atmom.policy` and the public pieces of :mod:`atmom.train` (``TrainConfig``, ``seed_keys``,
+:func:`atmom.bc.train.make_train`; ``fit_bcnd(config, data, seeds)`` runs it jitted and vmapped.
+:mod:`atmom.bc.train` has no per-sample weight hook, so the weighted loop lives here, built from
+:mod:`atmom.bc.policy` and the public pieces of :mod:`atmom.bc.train` (``TrainConfig``,
+``seed_keys``,
 ``check_data``).
 
 Reference:
@@ -44,8 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from atmom.policy import gaussian_nll, normalization_stats
-from atmom.train import TrainConfig, check_data, seed_keys
+from atmom.bc.policy import gaussian_nll, normalization_stats
+from atmom.bc.train import TrainConfig, check_data, seed_keys
 
 # Purposes folded into each round's key, so rounds and purposes never share a stream.
 _INIT, _DATA = 0, 1
@@ -71,7 +72,7 @@ class BCNDConfig:
         if self.rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
         if not isinstance(self.train, TrainConfig):
-            raise ValueError(f"train must be an atmom.train.TrainConfig, got "
+            raise ValueError(f"train must be an atmom.bc.train.TrainConfig, got "
                              f"{type(self.train).__name__}")
 
     def to_dict(self) -> dict[str, Any]:
@@ -112,7 +113,7 @@ def make_train(config: BCNDConfig, data) -> Callable[[jax.Array], BCNDResult]:
     """Build ``train(key) -> BCNDResult``: all rounds in one pure function, jit/vmap-able.
 
     ``data`` is any object with ``obs (N, ds)``, ``actions (N, da)``, ``val_obs``, ``val_actions``
-    (e.g. ``atmom.data.TrainingMix``), validated by ``atmom.train.check_data``.
+    (e.g. ``atmom.bc.data.TrainingMix``), validated by ``atmom.bc.train.check_data``.
     """
     if not isinstance(config, BCNDConfig):
         raise ValueError(f"config must be a BCNDConfig, got {type(config).__name__}")
@@ -201,7 +202,7 @@ def make_train(config: BCNDConfig, data) -> Callable[[jax.Array], BCNDResult]:
 
 
 def fit_bcnd(config: BCNDConfig, data, seeds: Sequence[int]) -> BCNDResult:
-    """One BCND run per integer seed, jitted and vmapped; keys from ``atmom.train.seed_keys``
-    (so seed ``s`` here and in ``atmom.train.fit`` start from the same root key)."""
+    """One BCND run per integer seed, jitted and vmapped; keys from ``atmom.bc.train.seed_keys``
+    (so seed ``s`` here and in ``atmom.bc.fit.fit`` start from the same root key)."""
     keys = seed_keys(seeds)
     return jax.jit(jax.vmap(make_train(config, data)))(keys)

@@ -1,7 +1,7 @@
 r"""The t-momentum core: a Student-t weighted first moment with an optional online dof estimate.
 
 This module holds the one piece of mathematics that every t-momentum optimizer shares. It knows
-nothing of Adam: :mod:`atmom.optimizers` combines it with a second moment to build t-Adam and
+nothing of Adam: :mod:`atmom.optim.optimizers` combines it with a second moment to build t-Adam and
 At-Adam, and a t-AdaBelief or t-Yogi would reuse it unchanged.
 
 Per parameter tensor (leaf) of size :math:`d` the t-momentum keeps a scalar weight sum :math:`W`
@@ -313,7 +313,7 @@ def check_weight_rule(weight_rule: str) -> None:
     if weight_rule in _RENAMED_RULES:
         raise ValueError(
             f"weight_rule={weight_rule!r} was renamed: use {_RENAMED_RULES[weight_rule]!r} "
-            f"(one of {WEIGHT_RULES}; see atmom.tmomentum)"
+            f"(one of {WEIGHT_RULES}; see atmom.optim.tmomentum)"
         )
     if weight_rule not in WEIGHT_RULES:
         raise ValueError(f"weight_rule must be one of {WEIGHT_RULES}, got {weight_rule!r}")

@@ -176,7 +176,7 @@ def to_host(tree):
 def shard_evaluate(evaluate_fn: Callable, mesh: Mesh) -> Callable:
     """``evaluate(stacked_params, keys) -> Rollouts`` with the model axis split over ``mesh``.
 
-    ``evaluate_fn`` is what ``atmom.evaluate.make_evaluate`` returns. The stacked parameters (any
+    ``evaluate_fn`` is what ``atmom.bc.evaluate.make_evaluate`` returns. The stacked parameters (any
     number of models ``M``: several optimizers' seeds may be concatenated into one model axis) are
     padded to a multiple of the device count and sharded; the run keys, and so every run's start,
     are replicated, so each model meets the same starts as on one device. The result keeps the

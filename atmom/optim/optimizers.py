@@ -1,13 +1,14 @@
 r"""t-Adam and At-Adam as optax gradient transformations.
 
 ``scale_by_t_adam`` and ``scale_by_at_adam`` are Adam with its first moment replaced by the
-t-momentum of :mod:`atmom.tmomentum` (fixed or online-estimated degrees of freedom). Everything
+t-momentum of :mod:`atmom.optim.tmomentum` (fixed or online-estimated degrees of freedom).
+Everything
 else is ``optax.scale_by_adam``:
 
 .. math::
 
     m_t &= \text{t-momentum}(g_t, m_{t-1}, v_{t-1})
-        \quad\text{(see } \texttt{atmom.tmomentum}\text{)} \\
+        \quad\text{(see } \texttt{atmom.optim.tmomentum}\text{)} \\
     v_t &= \beta_2 v_{t-1} + (1 - \beta_2) g_t^2 \\
     \hat m_t &= m_t / (1 - \beta_1^t), \qquad \hat v_t = v_t / (1 - \beta_2^t) \\
     u_t &= \hat m_t / (\sqrt{\hat v_t} + \epsilon)
@@ -43,8 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from atmom import tmomentum
-from atmom.tmomentum import WeightRule
+from atmom.optim import tmomentum
+from atmom.optim.tmomentum import WeightRule
 
 ScalarOrSchedule = float | jax.Array | optax.Schedule
 
@@ -200,7 +201,7 @@ def _t_momentum_transform(
 
     ``dof_decay=None`` gives the fixed-dof version with state ``states[0]`` (fields count, mu, nu,
     weight_sum, k), otherwise the adaptive one with ``states[1]`` (count, mu, nu, weight_sum,
-    z_mean, z_var, k). ``reduction`` is how D is summed (:func:`atmom.tmomentum.t_momentum`).
+    z_mean, z_var, k). ``reduction`` is how D is summed (:func:`atmom.optim.tmomentum.t_momentum`).
     """
     if reduction not in tmomentum.REDUCTIONS:
         raise ValueError(f"reduction must be one of {tmomentum.REDUCTIONS}, got {reduction!r}")
@@ -296,7 +297,7 @@ def scale_by_t_adam(
 
     Per leaf of size :math:`d` the dof is :math:`\nu = k_{dof} d`; :math:`D` uses the previous
     :math:`m` and the previous (not bias corrected) :math:`v`, and :math:`W_0 = \beta_1/(1-\beta_1)`
-    (equations in :mod:`atmom.tmomentum` and :mod:`atmom.optimizers`).
+    (equations in :mod:`atmom.optim.tmomentum` and :mod:`atmom.optim.optimizers`).
 
     Args:
         b1: decay of the first moment, in (0, 1).
@@ -306,10 +307,10 @@ def scale_by_t_adam(
         mu_dtype: dtype of the first moment (``None``: that of the params), as in optax.
         weight_rule: ``"iros2021"`` (default: :math:`W \leftarrow \beta_1 (W + w)`, as in
             Algorithm 1 of the 2021 paper and the authors' PyTorch ``TAdam``) or
-            ``"tnnls2020"`` (the original rule), see :mod:`atmom.tmomentum`.
+            ``"tnnls2020"`` (the original rule), see :mod:`atmom.optim.tmomentum`.
         reduction: how the per-leaf :math:`D` are summed: ``"auto"`` (default; one reduction
             per leaf below 64 leaves, one fused reduction from 64 on), ``"per_leaf"`` or
-            ``"fused"`` (:func:`atmom.tmomentum.t_momentum`); the same arithmetic, to float32
+            ``"fused"`` (:func:`atmom.optim.tmomentum.t_momentum`); the same arithmetic, to float32
             rounding, at different speeds.
 
     Returns:
@@ -338,7 +339,8 @@ def scale_by_at_adam(
     Each step first updates Aeschliman's statistics :math:`\tilde z, \bar z` with
     :math:`z = \log(D + \epsilon)`, then computes :math:`k`, then weights this step's gradient with
     the new :math:`\nu = k d` (Algorithm 1 of Ilboudo et al. 2021; equations in
-    :mod:`atmom.tmomentum`). Unlike the authors' later adaptive code, :math:`W, \bar z, \tilde z`
+    :mod:`atmom.optim.tmomentum`). Unlike the authors' later adaptive code, :math:`W, \bar z,
+    \tilde z`
     persist in the state from step to step.
 
     Args:
@@ -349,7 +351,7 @@ def scale_by_at_adam(
         k_init: initial dof factor :math:`k_0 > 0` (finite).
         dof_decay: :math:`\lambda \in (0, 1)`, decay of the estimator's running moments.
         mu_dtype: dtype of the first moment (``None``: that of the params), as in optax.
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``, see :mod:`atmom.tmomentum`.
+        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``, see :mod:`atmom.optim.tmomentum`.
         reduction: how the per-leaf :math:`D` are summed (see :func:`scale_by_t_adam`).
 
     Returns:
@@ -453,7 +455,7 @@ def at_adamw(
 
 
 def _is_t_state(x: Any) -> bool:
-    # Other modules' states (atmom.family, atmom.adaterm) opt in with a class attribute
+    # Other modules' states (atmom.optim.family, atmom.optim.adaterm) opt in with a class attribute
     # ``per_leaf_dof = True`` and a float32 vector field ``k``, one entry per params leaf.
     return isinstance(x, _T_STATES) or (
         isinstance(x, tuple) and getattr(type(x), "per_leaf_dof", False) is True
@@ -480,7 +482,8 @@ def _t_states_with_path(state: optax.OptState) -> list[tuple[tuple, Any]]:
 
 
 def t_momentum_states(state: optax.OptState) -> list[Any]:
-    """All t-momentum states (t-Adam, At-Adam and those of ``atmom.family`` / ``atmom.adaterm``)
+    """All t-momentum states (t-Adam, At-Adam and those of ``atmom.optim.family`` /
+    ``atmom.optim.adaterm``)
     found inside an optimizer state, in tree order."""
     return [node for _, node in _t_states_with_path(state)]
 
@@ -535,19 +538,19 @@ OPTIMIZER_REGISTRY: MappingProxyType[str, tuple[str, str]] = MappingProxyType(
         "adabelief": ("optax", "adabelief"),
         "yogi": ("optax", "yogi"),
         "radam": ("optax", "radam"),
-        "t_adam": ("atmom.optimizers", "t_adam"),
-        "at_adam": ("atmom.optimizers", "at_adam"),
-        "t_adamw": ("atmom.optimizers", "t_adamw"),
-        "at_adamw": ("atmom.optimizers", "at_adamw"),
-        "t_sgd": ("atmom.family", "t_sgd"),
-        "at_sgd": ("atmom.family", "at_sgd"),
-        "t_adabelief": ("atmom.family", "t_adabelief"),
-        "at_adabelief": ("atmom.family", "at_adabelief"),
-        "t_yogi": ("atmom.family", "t_yogi"),
-        "at_yogi": ("atmom.family", "at_yogi"),
-        "t_radam": ("atmom.family", "t_radam"),
-        "at_radam": ("atmom.family", "at_radam"),
-        "adaterm": ("atmom.adaterm", "adaterm"),
+        "t_adam": ("atmom.optim.optimizers", "t_adam"),
+        "at_adam": ("atmom.optim.optimizers", "at_adam"),
+        "t_adamw": ("atmom.optim.optimizers", "t_adamw"),
+        "at_adamw": ("atmom.optim.optimizers", "at_adamw"),
+        "t_sgd": ("atmom.optim.family", "t_sgd"),
+        "at_sgd": ("atmom.optim.family", "at_sgd"),
+        "t_adabelief": ("atmom.optim.family", "t_adabelief"),
+        "at_adabelief": ("atmom.optim.family", "at_adabelief"),
+        "t_yogi": ("atmom.optim.family", "t_yogi"),
+        "at_yogi": ("atmom.optim.family", "at_yogi"),
+        "t_radam": ("atmom.optim.family", "t_radam"),
+        "at_radam": ("atmom.optim.family", "at_radam"),
+        "adaterm": ("atmom.optim.adaterm", "adaterm"),
     }
 )
 

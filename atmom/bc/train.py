@@ -6,11 +6,9 @@ trace of t-momentum optimizers, all inside ``lax.scan``. Many seeds train at onc
 ``jax.jit(jax.vmap(train))(seed_keys(seeds))``. ``make_train_many(configs, data)`` trains several
 configs (e.g. the paper's four optimizers) in one scan, each iteration stepping one model of each.
 
-``fit(config, data, seeds)`` runs the same computation in chunks (one jitted, vmapped call per
-chunk), so a long run shows progress, writes orbax checkpoints between chunks and can resume. A
-resumed run gives bit-identical results to an uninterrupted one: the chunk function is the same
-program and all randomness of step ``t`` is ``fold_in(data_key, t)``, so nothing depends on where
-a run was cut.
+``atmom.bc.fit.fit(config, data, seeds)`` runs the same computation in chunks, with checkpoints
+(see :mod:`atmom.bc.fit`): all randomness of step ``t`` is ``fold_in(data_key, t)``, so nothing
+depends on where a run was cut.
 
 Training step ``t`` (batch ``B``, noise scale ``eta``), after the paper's BC recipe:
 
@@ -26,9 +24,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import inspect
-import json
 import math
-import os
 from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
 from typing import Any, NamedTuple
@@ -38,11 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from atmom import tmomentum
-from atmom.fused_step import make_fused_step
-from atmom.fused_step import unsupported_reason as fused_unsupported
-from atmom.optimizers import OPTIMIZER_REGISTRY, dof_factors, optimizer_by_name
-from atmom.policy import Policy, gaussian_nll, normalization_stats
+from atmom.bc.fused_step import make_fused_step
+from atmom.bc.fused_step import unsupported_reason as fused_unsupported
+from atmom.bc.policy import Policy, gaussian_nll, normalization_stats
+from atmom.optim.optimizers import OPTIMIZER_REGISTRY, dof_factors, optimizer_by_name
 
 # Every name a TrainConfig accepts: the optimizer registry's (optax's and atmom's).
 OPTIMIZER_NAMES = tuple(OPTIMIZER_REGISTRY)
@@ -67,7 +62,8 @@ PAPER_LABELS: Mapping[str, str] = MappingProxyType(
 )
 
 # Rows beyond the paper's four, for the experiments' extra rows: same form as PAPER_OPTIMIZERS.
-# AdaTerm takes its authors' defaults (atmom.adaterm); the family's At- variants take the paper's
+# AdaTerm takes its authors' defaults (atmom.optim.adaterm); the family's At- variants take the
+# paper's
 # At-Adam setting lambda = 0.999; the plain optax optimizers are there to pair with them.
 EXTRA_OPTIMIZERS: Mapping[str, tuple[str, Mapping[str, float]]] = MappingProxyType(
     {
@@ -112,7 +108,7 @@ class TrainConfig:
     """Everything that defines a BC run except the data and the seeds.
 
     Attributes:
-      optimizer: a name of :data:`OPTIMIZER_NAMES` (``atmom.optimizers.OPTIMIZER_REGISTRY``:
+      optimizer: a name of :data:`OPTIMIZER_NAMES` (``atmom.optim.optimizers.OPTIMIZER_REGISTRY``:
         ``"adam"``, ``"t_adam"``, ``"at_adam"``, ``"adaterm"``, the t-momentum family, optax's
         ``"sgd"``, ``"radam"``, ...), or any ``optax.GradientTransformation`` (then
         ``learning_rate`` and ``optimizer_kwargs`` are not used: the transformation carries its
@@ -130,9 +126,9 @@ class TrainConfig:
         chunks); a multiple of ``eval_every``. The last chunk may be shorter.
       val_batch_size: validation samples per forward pass; bounds memory when many seeds are
         vmapped over a large validation set.
-      hidden_sizes, log_std_min, log_std_max: the policy network (see ``atmom.policy``).
+      hidden_sizes, log_std_min, log_std_max: the policy network (see ``atmom.bc.policy``).
       fused_step: run each optimizer step (forward, NLL, backward and update) as Pallas kernels
-        that keep the gradients on chip (:mod:`atmom.fused_step`) instead of XLA's ops: on a
+        that keep the gradients on chip (:mod:`atmom.bc.fused_step`) instead of XLA's ops: on a
         GPU it moves about half the bytes per step. Same state and results to float32
         rounding; only for the named optimizers ``"adam"``, ``"t_adam"`` and ``"at_adam"``. Off
         a GPU it runs in Pallas' interpreter, correct but slow.
@@ -574,7 +570,7 @@ def make_train(config: TrainConfig, data) -> Callable[[jax.Array], TrainResult]:
     """Build ``train(key) -> TrainResult``: a pure function, jit- and vmap-able over keys.
 
     ``data`` is any object with numpy-like ``obs (N, ds)``, ``actions (N, da)``, ``val_obs`` and
-    ``val_actions`` (e.g. ``atmom.data.TrainingMix``). Typical use::
+    ``val_actions`` (e.g. ``atmom.bc.data.TrainingMix``). Typical use::
 
         train = jax.jit(jax.vmap(make_train(config, mix)))
         result = train(seed_keys(range(1, 11)))   # ten models, one compiled program
@@ -637,319 +633,3 @@ def make_train_many(
 
 
 # --------------------------------------------------------------------------- chunked driver
-
-
-# Fields of TrainConfig that change how fit splits the work but not its numbers: a run resumed with
-# another chunk_size gives the same result, so they are not part of a run's identity.
-_NOT_IDENTITY = ("chunk_size",)
-
-
-def run_description(config: TrainConfig, data) -> dict[str, Any]:
-    """What identifies a run: the optimizers' maths (:data:`atmom.tmomentum.MATHS`), the config
-    (less :data:`_NOT_IDENTITY`), the data's SHA-256 and the optimizer-state layout's. Stored in
-    checkpoints, so a mismatch can name what changed."""
-    described = config.to_dict()
-    for name in _NOT_IDENTITY:
-        del described[name]
-    return {
-        # Which equations the named optimizers follow: a checkpoint written under other maths
-        # (atmom 0.1.0's t-momentum) must not resume under these.
-        "optimizer_maths": tmomentum.MATHS,
-        "config": json.loads(json.dumps(described, sort_keys=True, default=str)),
-        "data": data_fingerprint(data),
-        "state_layout": hashlib.sha256(_state_layout(config, data).encode()).hexdigest(),
-    }
-
-
-def _state_layout(config: TrainConfig, data) -> str:
-    obs_dim, action_dim = check_data(data)
-    net = jax.eval_shape(config.policy(obs_dim, action_dim).init_net, jax.random.PRNGKey(0))
-    state = jax.eval_shape(config.make_optimizer().init, net)
-    # A custom transformation is known only by type: its state layout tells more of it apart.
-    return str(jax.tree.structure(state)) + str(
-        [(x.shape, str(x.dtype)) for x in jax.tree.leaves(state)]
-    )
-
-
-def fingerprint(config: TrainConfig, data) -> str:
-    """SHA-256 of :func:`run_description`: a checkpoint of one run is only resumed by the same run
-    (whatever its ``chunk_size``)."""
-    return hashlib.sha256(
-        json.dumps(run_description(config, data), sort_keys=True).encode()
-    ).hexdigest()
-
-
-def _run_mismatch(meta: Mapping[str, Any], fingerprints: Sequence[str],
-                  run: Mapping[str, Any]) -> str | None:
-    """Why checkpoint metadata ``meta`` is not of the run described by ``run``, or None."""
-    if meta.get("fingerprint") in fingerprints:
-        return None
-    stored = meta.get("run")
-    if not isinstance(stored, Mapping):
-        return "its fingerprint differs (it predates recording which fields make it up)"
-    parts = []
-    if stored.get("optimizer_maths") != run["optimizer_maths"]:
-        parts.append(f"it was written by other optimizer maths "
-                     f"({stored.get('optimizer_maths') or 'atmom 0.1.0'}, not "
-                     f"{run['optimizer_maths']}); start a new run")
-    old, new = stored.get("config") or {}, run["config"]
-    for key in sorted(set(old) | set(new)):
-        if old.get(key) != new.get(key):
-            parts.append(f"config.{key} {old.get(key)!r} -> {new.get(key)!r}")
-    if stored.get("data") != run["data"]:
-        parts.append("the data arrays differ")
-    if stored.get("state_layout") != run["state_layout"] and not parts:
-        parts.append("the optimizer-state layout differs")
-    return "its fingerprint differs: " + ("; ".join(parts) or "unknown field")
-
-
-def check_checkpoint_dir(checkpoint_dir, *, create: bool = True) -> None:
-    """Raise a one-line ``ValueError`` unless ``checkpoint_dir`` is (or, with ``create``, can be
-    made) a writable folder, so fit fails before any compute rather than after its first chunk."""
-    path = os.fspath(checkpoint_dir)
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise ValueError(f"checkpoint_dir {path} exists and is not a directory")
-    if not create and not os.path.exists(path):
-        return
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError as e:
-        raise ValueError(f"cannot create checkpoint_dir {path}: {e.strerror}") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise ValueError(f"checkpoint_dir {path} is not writable")
-
-
-def _fused_mesh_problem(config: TrainConfig, platforms: Sequence[str]) -> str | None:
-    """Why ``config`` cannot be split over devices of these platforms, or None. On a GPU the
-    fused step is a Triton custom call that XLA's partitioner cannot split by rows."""
-    on_gpu = any(p.lower() in ("gpu", "cuda", "rocm") for p in platforms)
-    if config.fused_step and len(platforms) > 1 and on_gpu:
-        return ("fused_step=True does not split over a mesh of several GPUs (XLA cannot partition "
-                "its Pallas kernel); run one fit per device, or set fused_step=False")
-    return None
-
-
-def fit(
-    config: TrainConfig,
-    data,
-    seeds: Sequence[int],
-    *,
-    progress: bool = True,
-    checkpoint_dir: str | None = None,
-    resume: bool = False,
-    max_chunks: int | None = None,
-    mesh: jax.sharding.Mesh | None = None,
-    fallback: bool = False,
-) -> TrainResult | None:
-    """Train one model per seed, vmapped, in chunks of ``config.chunk_size`` steps.
-
-    Between chunks a tqdm bar shows the seeds' mean training loss and validation NLL, and, with
-    ``checkpoint_dir``, an orbax checkpoint of all seeds is written (atomically). ``resume=True``
-    continues from the latest checkpoint there (it must exist and match config, data and seeds);
-    the result is bit-identical to an uninterrupted run. ``max_chunks`` stops after that many
-    chunks in this call (e.g. to split a run over jobs) and then returns None if the run is not
-    finished. The result equals ``jax.vmap(make_train(config, data))(seed_keys(seeds))``.
-
-    ``mesh`` (e.g. ``atmom.sharding.seed_mesh()``) splits the seed axis over its devices, the data
-    replicated on each; the seed count is padded to a multiple of the device count by repeating the
-    last seed, and the copies are dropped from the result and from checkpoints. Without a mesh
-    everything runs on the default device. Results agree to float rounding whatever the device
-    count, and a checkpoint written under one mesh (or none) resumes under any other.
-    """
-    from atmom import checkpoint as ckpt  # orbax is slow to import; only fit needs it
-
-    seeds = _check_seeds(seeds)
-    if max_chunks is not None and (not _is_int(max_chunks) or max_chunks < 1):
-        raise ValueError(f"max_chunks must be a positive int or None, got {max_chunks!r}")
-    if resume and checkpoint_dir is None:
-        raise ValueError("resume=True needs a checkpoint_dir")
-    if not isinstance(fallback, bool) or (fallback and not resume):
-        raise ValueError(f"fallback must be a bool and needs resume=True, got {fallback!r}")
-    if checkpoint_dir is not None:
-        # A resumed run's folder must exist already (a missing one is reported below).
-        check_checkpoint_dir(checkpoint_dir, create=not resume)
-    prog = _program(config, data)
-    arrays = prog.arrays
-    n_seeds = len(seeds)
-    total_blocks = config.num_steps // config.eval_every
-    blocks_per_chunk = config.chunk_size // config.eval_every
-    place = _Placement(mesh, n_seeds)
-    if mesh is not None:
-        problem = _fused_mesh_problem(config, [d.platform for d in np.ravel(mesh.devices)])
-        if problem:
-            raise ValueError(problem)
-    arrays = place.shared(arrays)
-
-    keys = seed_keys(seeds)
-    init = jax.vmap(prog.init)
-    state_shape = jax.eval_shape(init, keys)
-    # Host-side curves for the whole run; chunks fill them in order.
-    chunk_shape = jax.eval_shape(
-        jax.vmap(lambda s: prog.run_blocks(s, arrays, total_blocks)[1]), state_shape
-    )
-    history = jax.tree.map(lambda x: np.full(x.shape, np.nan, x.dtype), chunk_shape)
-    done_blocks = 0
-    state = None
-
-    run = run_description(config, data)
-    meta = {
-        "fingerprint": fingerprint(config, data),
-        "run": run,
-        "seeds": seeds,
-        "num_steps": config.num_steps,
-        "eval_every": config.eval_every,
-    }
-    accepted = (meta["fingerprint"],)
-    if checkpoint_dir is not None:
-        existing = ckpt.latest_step(checkpoint_dir)
-        if resume:
-            if existing is None:
-                raise FileNotFoundError(f"resume=True but {checkpoint_dir} holds no checkpoint")
-            restored, stored = ckpt.restore(
-                checkpoint_dir,
-                {"state": state_shape, "history": history},
-                expect={"seeds": seeds},
-                check=lambda m: _run_mismatch(m, accepted, run),
-                step=existing,
-                fallback=fallback,
-            )
-            if stored["step"] != existing:
-                # Resumed from an older intact step: the damaged newer ones move aside, so the
-                # run can write their step numbers again.
-                for newer in ckpt.all_steps(checkpoint_dir):
-                    if newer > stored["step"]:
-                        ckpt.quarantine(checkpoint_dir, newer)
-                existing = stored["step"]
-            if existing % config.eval_every:
-                raise ValueError(
-                    f"checkpoint step {existing} is not a multiple of eval_every "
-                    f"({config.eval_every})"
-                )
-            state = place.rows(restored["state"])
-            history = jax.tree.map(np.array, restored["history"])
-            done_blocks = existing // config.eval_every
-        elif existing is not None:
-            raise ValueError(
-                f"{checkpoint_dir} already holds checkpoints (latest step {existing}); pass "
-                "resume=True to continue that run or choose an empty directory"
-            )
-    # From here on the curves hold the padded rows too; checkpoints and the result drop them.
-    history = place.pad(history)
-    if state is None:
-        state = place.jit(init, 1)(place.rows(keys))
-
-    compiled: dict[int, Callable] = {}
-
-    def chunk_fn(n: int) -> Callable:
-        if n not in compiled:
-            compiled[n] = place.jit(
-                jax.vmap(lambda s, a: prog.run_blocks(s, a, n), in_axes=(0, None)),
-                1,
-                shared=1,
-                donate_argnums=0,
-            )
-        return compiled[n]
-
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(
-            total=config.num_steps,
-            initial=done_blocks * config.eval_every,
-            unit="step",
-            desc=f"{_name(config)} x{n_seeds}",
-        )
-    chunks_run = 0
-    try:
-        while done_blocks < total_blocks:
-            if max_chunks is not None and chunks_run >= max_chunks:
-                return None
-            n = min(blocks_per_chunk, total_blocks - done_blocks)
-            state, out = chunk_fn(n)(state, arrays)
-            out = place.to_host(out)
-            sl = slice(done_blocks, done_blocks + n)
-            history = _Chunk(
-                _put(history.train_loss, out.train_loss, sl),
-                _put(history.val_nll, out.val_nll, sl),
-                None
-                if out.dof is None
-                else jax.tree.map(lambda h, o, sl=sl: _put(h, o, sl), history.dof, out.dof),
-            )
-            done_blocks += n
-            chunks_run += 1
-            step = done_blocks * config.eval_every
-            if checkpoint_dir is not None:
-                tree = {"state": place.to_host(state), "history": history}
-                ckpt.save(checkpoint_dir, step, place.unpad(tree), meta)
-            if bar is not None:
-                bar.update(n * config.eval_every)
-                bar.set_postfix(
-                    loss=f"{np.nanmean(out.train_loss[:, -1]):.3f}",
-                    val_nll=f"{np.nanmean(out.val_nll[:, -1]):.3f}",
-                )
-    finally:
-        if bar is not None:
-            bar.close()
-    history = place.rows(history)
-    finish = place.jit(jax.vmap(prog.finish, in_axes=(0, 0, None)), 2, shared=1)
-    return place.unpad(finish(state, history, arrays))
-
-
-class _Placement:
-    """Where ``fit`` keeps its per-seed rows and its shared arrays: the default device without a
-    mesh; with one, rows padded to a multiple of its device count and split over it, shared arrays
-    replicated."""
-
-    def __init__(self, mesh, n_seeds: int):
-        self.mesh, self.n_seeds = mesh, n_seeds
-        if mesh is None:
-            self.n_rows = n_seeds
-            return
-        from atmom import sharding  # late: only sharded runs need it
-
-        if not isinstance(mesh, jax.sharding.Mesh):
-            raise ValueError(f"mesh must be a jax.sharding.Mesh or None, got {type(mesh).__name__}")
-        self._shd = sharding
-        self.n_rows = sharding.padded_size(n_seeds, mesh)
-        self.row_sharding = sharding.row_sharding(mesh)
-        self.shared_sharding = sharding.replicated(mesh)
-
-    def pad(self, tree):
-        return tree if self.mesh is None else self._shd.pad_rows(tree, self.n_rows)
-
-    def unpad(self, tree):
-        return tree if self.mesh is None else self._shd.unpad_rows(tree, self.n_seeds)
-
-    def rows(self, tree):
-        """Per-seed rows (host or device) as device arrays, padded and split over the mesh."""
-        if self.mesh is None:
-            return jax.tree.map(jnp.asarray, tree)
-        return self._shd.put(self.pad(jax.device_get(tree)), self.row_sharding)
-
-    def shared(self, tree):
-        return tree if self.mesh is None else self._shd.replicate(tree, self.mesh)
-
-    def to_host(self, tree):
-        return jax.device_get(tree) if self.mesh is None else self._shd.to_host(tree)
-
-    def jit(self, fn: Callable, n_row_args: int, *, shared: int = 0, **kwargs) -> Callable:
-        """``jax.jit(fn)``; with a mesh, its first ``n_row_args`` arguments and all outputs split
-        over the seed axis, the next ``shared`` arguments replicated."""
-        if self.mesh is None:
-            return jax.jit(fn, **kwargs)
-        in_shardings = (self.row_sharding,) * n_row_args + (self.shared_sharding,) * shared
-        return jax.jit(fn, in_shardings=in_shardings, out_shardings=self.row_sharding, **kwargs)
-
-
-def _put(dst: np.ndarray, src: np.ndarray, sl: slice) -> np.ndarray:
-    dst = np.array(dst)
-    dst[:, sl] = src
-    return dst
-
-
-def _name(config: TrainConfig) -> str:
-    if isinstance(config.optimizer, str):
-        kw = ",".join(f"{k}={v}" for k, v in config.optimizer_kwargs.items())
-        return f"{config.optimizer}({kw})" if kw else config.optimizer
-    return type(config.optimizer).__name__

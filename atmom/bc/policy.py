@@ -16,7 +16,7 @@ mean negative log-likelihood of the demonstrated actions,
 
 Observations are standardised with training-set statistics that travel with the parameters:
 ``params = {"net": <flax params>, "obs_mean": (ds,), "obs_std": (ds,)}``. Only ``params["net"]``
-is ever given to an optimizer (see ``atmom.train``), so the statistics are never updated.
+is ever given to an optimizer (see ``atmom.bc.train``), so the statistics are never updated.
 """
 
 from __future__ import annotations

@@ -447,7 +447,9 @@ def mix(
     episodes chosen do not depend on it.
     """
     if not isinstance(dataset, Dataset):
-        raise TypeError(f"mix needs a Dataset (from atmom.data.read), got {type(dataset).__name__}")
+        raise TypeError(
+            f"mix needs a Dataset (from atmom.bc.data.read), got {type(dataset).__name__}"
+        )
     train_expert, amateur = dataset.split("train_expert"), dataset.split("amateur")
     valid = dataset.split("valid_expert")
     n_valid = len(valid) if n_valid is None else n_valid

@@ -1,7 +1,7 @@
 r"""One BC training step of the Gaussian MLP policy as a few Pallas kernels.
 
-:func:`make_fused_step` builds what ``atmom.train`` calls once per optimizer step of one model:
-the forward pass of the policy (:mod:`atmom.policy`), its Gaussian NLL, the backward pass and the
+:func:`make_fused_step` builds what ``atmom.bc.train`` calls once per optimizer step of one model:
+the forward pass of the policy (:mod:`atmom.bc.policy`), its Gaussian NLL, the backward pass and the
 Adam, t-Adam or At-Adam update of every leaf. One kernel runs the forward pass, the NLL and the
 head's gradient and update; then one kernel per hidden layer, from the last down, runs that
 layer's backward pass and updates its four leaves. Between them only small per-model arrays go
@@ -16,17 +16,17 @@ coalescing pass grows much faster than linearly with a kernel's loads and stores
 as one kernel took 14 minutes to compile (Triton 3.9, one core of a 2-core CPU), the per-layer
 kernels about 22 s in all, and they fit in registers without spilling.
 
-It computes the same mathematics as ``atmom.train``'s XLA step with the same optimizer, reading
+It computes the same mathematics as ``atmom.bc.train``'s XLA step with the same optimizer, reading
 and writing the same ``net`` and optax state, so checkpoints, ``atmom.dof_factors`` and every
 other tool see no difference. Results agree to float32 rounding, not bit for bit: sums run in
 another order, and on a GPU the matmuls run on tensor cores in TF32 as XLA's default precision
 does. The optimizer's update is written out here, so only the optimizers below are supported:
 
 * ``"adam"`` (optax's), with ``b1``, ``b2``, ``eps``;
-* ``"t_adam"`` and ``"at_adam"`` (:mod:`atmom.optimizers`), with ``b1``, ``b2``, ``eps``,
+* ``"t_adam"`` and ``"at_adam"`` (:mod:`atmom.optim.optimizers`), with ``b1``, ``b2``, ``eps``,
   ``k_dof`` / ``k_init``, ``dof_decay`` and ``weight_rule`` (``mu_dtype`` must stay ``None``).
 
-Per leaf the update is the one of :mod:`atmom.tmomentum` and ``optax.scale_by_adam``:
+Per leaf the update is the one of :mod:`atmom.optim.tmomentum` and ``optax.scale_by_adam``:
 
 .. math::
 
@@ -59,9 +59,9 @@ import optax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from atmom import tmomentum
-from atmom.optimizers import optimizer_by_name
-from atmom.policy import Policy
+from atmom.bc.policy import Policy
+from atmom.optim import tmomentum
+from atmom.optim.optimizers import optimizer_by_name
 
 FUSED_OPTIMIZERS = ("adam", "t_adam", "at_adam")
 _ALLOWED_KWARGS = {
@@ -220,7 +220,8 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
     ``interpret=None`` runs the Triton kernel on a GPU and Pallas' interpreter elsewhere; ``False``
     forces the kernel, e.g. to lower it for a GPU on a machine without one.
 
-    ``opt_state`` is the state of ``atmom.train``'s optimizer for the same name and kwargs (optax's
+    ``opt_state`` is the state of ``atmom.bc.train``'s optimizer for the same name and kwargs
+    (optax's
     ``adam`` or ``atmom.t_adam`` / ``atmom.at_adam``, chained with the learning rate). Raises
     ``ValueError`` when the optimizer is not one the kernel implements.
     """
@@ -302,7 +303,7 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
 
                 dist = jnp.minimum(_fold(pieces, add_dist, jnp.float32(0.0)), _F32_MAX)
                 weight_sum = _pick(stats["weight_sum"], li)
-                # The elementwise maths of atmom.tmomentum on this leaf's scalars, so the two
+                # The elementwise maths of atmom.optim.tmomentum on this leaf's scalars, so the two
                 # backends cannot drift apart.
                 if adaptive:
                     z_mean, z_var = _pick(stats["z_mean"], li), _pick(stats["z_var"], li)

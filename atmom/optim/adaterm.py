@@ -61,7 +61,7 @@ Numerics: finite gradients of any magnitude keep the state finite (squared devia
 D` and the variances saturate at the largest float32); non-finite gradients propagate, as in
 ``optax.adam`` (wrap the optimizer in ``optax.apply_if_finite``). The per-leaf scalars
 (:math:`\nu`, :math:`c_1, c_2`) are float32 vectors with one entry per leaf, as in
-:mod:`atmom.tmomentum`; elementwise statistics are computed in float32 and stored in the
+:mod:`atmom.optim.tmomentum`; elementwise statistics are computed in float32 and stored in the
 parameters' dtype.
 
 References:
@@ -82,7 +82,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from atmom.optimizers import ScalarOrSchedule, _check, _check_eps_dtype, _concrete
+from atmom.optim.optimizers import ScalarOrSchedule, _check, _check_eps_dtype, _concrete
 
 _F32 = jnp.float32
 _F32_MAX = float(np.finfo(np.float32).max)
@@ -112,7 +112,7 @@ class ScaleByAdaTermState(NamedTuple):
     bias1: jax.Array
     bias2: jax.Array
 
-    # Lets atmom.dof_factors / t_momentum_states find this state (see atmom.optimizers).
+    # Lets atmom.dof_factors / t_momentum_states find this state (see atmom.optim.optimizers).
     per_leaf_dof = True
 
 
@@ -269,7 +269,7 @@ def adaterm(
 
     Examples:
         >>> import jax.numpy as jnp, atmom, optax
-        >>> tx = atmom.adaterm(1e-3)
+        >>> tx = atmom.optim.adaterm(1e-3)
         >>> params = {"w": jnp.ones(3)}
         >>> state = tx.init(params)
         >>> updates, state = tx.update({"w": jnp.ones(3)}, state)

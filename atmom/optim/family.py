@@ -1,7 +1,7 @@
 r"""The t-momentum applied to more optax optimizers: SGD with momentum, AdaBelief, Yogi, RAdam.
 
 Each optimizer keeps its own second moment and update rule exactly as optax defines them and only
-replaces the first moment's exponential average by the t-momentum of :mod:`atmom.tmomentum`
+replaces the first moment's exponential average by the t-momentum of :mod:`atmom.optim.tmomentum`
 (fixed dof factor ``k_dof`` for the ``t_*`` versions, Aeschliman's online estimate for the
 ``at_*`` versions). Per leaf of size :math:`d`, with :math:`\sigma^2` the optimizer's own
 variance estimate *before* this step,
@@ -12,7 +12,7 @@ variance estimate *before* this step,
     w = \frac{\nu + d}{\nu + D},\ \nu = k d, \qquad
     m \leftarrow \frac{W}{W + w} m + \frac{w}{W + w} g
 
-and :math:`W` as in :mod:`atmom.tmomentum`. With ``k_dof=inf`` the weight is 1, the mixing
+and :math:`W` as in :mod:`atmom.optim.tmomentum`. With ``k_dof=inf`` the weight is 1, the mixing
 coefficients are exactly :math:`\beta_1, 1-\beta_1` and every optimizer here is bit-identical to
 its optax counterpart (tested with ``assert_array_equal``).
 
@@ -40,7 +40,8 @@ The second moments and updates (optax 0.2 definitions):
   :math:`r_t = \sqrt{(\rho_t-4)(\rho_t-2)\rho_\infty / ((\rho_\infty-4)(\rho_\infty-2)\rho_t)}`.
 
 :math:`\epsilon` (the optimizer's own ``eps``) also regularises :math:`D` and the dof estimator,
-as in t-Adam. Numerics follow :mod:`atmom.optimizers`: finite gradients of any magnitude keep the
+as in t-Adam. Numerics follow :mod:`atmom.optim.optimizers`: finite gradients of any magnitude keep
+the
 state finite (second moments saturate at the largest value of their dtype), non-finite ones
 propagate (wrap in ``optax.apply_if_finite`` to skip them). All numeric hyperparameters are
 traced, so ``optax.inject_hyperparams`` works. Nesterov momentum is not offered.
@@ -62,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from atmom.optimizers import (
+from atmom.optim.optimizers import (
     ScalarOrSchedule,
     _check,
     _check_common,
@@ -71,7 +72,7 @@ from atmom.optimizers import (
     _t_momentum_transform,
     _with_lr,
 )
-from atmom.tmomentum import WeightRule
+from atmom.optim.tmomentum import WeightRule
 
 
 class TMomentumState(NamedTuple):
@@ -88,7 +89,7 @@ class TMomentumState(NamedTuple):
     weight_sum: jax.Array
     k: jax.Array
 
-    # Lets atmom.dof_factors / t_momentum_states find this state (see atmom.optimizers).
+    # Lets atmom.dof_factors / t_momentum_states find this state (see atmom.optim.optimizers).
     per_leaf_dof = True
 
 
@@ -209,7 +210,7 @@ def scale_by_t_sgd(
         eps: added to that variance in :math:`D`.
         k_dof: dof factor :math:`k > 0` (inf allowed).
         accumulator_dtype: dtype of the trace, as in ``optax.trace``.
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"`` (see :mod:`atmom.tmomentum`).
+        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"`` (see :mod:`atmom.optim.tmomentum`).
 
     Returns:
         An ``optax.GradientTransformation`` with state :class:`TMomentumState`.

@@ -1,0 +1,13 @@
+"""Behavioral cloning with the optimizers of :mod:`atmom.optim` (needs ``atmom[bc]``).
+
+- :mod:`atmom.bc.policy`: the paper's Gaussian MLP policy and its negative log-likelihood.
+- :mod:`atmom.bc.data`: demonstration datasets (HDF5), splits and normalisation.
+- :mod:`atmom.bc.train`: ``make_train(config, data)`` -> a pure ``train(key)``; many seeds in one
+jit.
+- :mod:`atmom.bc.fit`: the chunked driver with checkpoints (resumable training).
+- :mod:`atmom.bc.checkpoint`: orbax checkpoints with a config fingerprint and checksums.
+- :mod:`atmom.bc.evaluate`: closed-loop success of trained policies and interval estimates.
+- :mod:`atmom.bc.sharding`: spreading seeds over devices and processes.
+- :mod:`atmom.bc.fused_step`: the training step as Pallas kernels (GPU).
+- :mod:`atmom.bc.bcnd`: the BCND baseline (self-weighted behavioral cloning).
+"""
