@@ -7,6 +7,7 @@ jit.
 - :mod:`atmom.bc.fit`: the chunked driver with checkpoints (resumable training).
 - :mod:`atmom.bc.checkpoint`: orbax checkpoints with a config fingerprint and checksums.
 - :mod:`atmom.bc.evaluate`: closed-loop success of trained policies and interval estimates.
+- :mod:`atmom.bc.stats`: paired comparisons, Holm's correction across a study, verdicts, sizing.
 - :mod:`atmom.bc.sharding`: spreading seeds over devices and processes.
 - :mod:`atmom.bc.fused_step`: the training step as Pallas kernels (GPU).
 - :mod:`atmom.bc.bcnd`: the BCND baseline (self-weighted behavioral cloning).
