@@ -21,12 +21,12 @@ _TINY32 = float(np.finfo(np.float32).tiny)
 
 def _adaterm_adaptive_bias(learning_rate, k_dof=1.0, dof_decay=0.9):
     # A named signature: optax.inject_hyperparams inspects it to find what it may inject.
-    return atmom.optim.adaterm(learning_rate, k_dof=k_dof, dof_decay=dof_decay,
+    return atmom.adaterm(learning_rate, k_dof=k_dof, dof_decay=dof_decay,
                          adaptive_bias_correction=True)
 
 
 CASES = {
-    "adaterm": Case(atmom.optim.adaterm),
+    "adaterm": Case(atmom.adaterm),
     "adaterm_adaptive_bias": Case(_adaterm_adaptive_bias, (("k_dof", 2.0), ("dof_decay", 0.5))),
 }
 
@@ -107,7 +107,7 @@ def test_matches_float64_transcription(case):
     stream = jax.tree.map(
         lambda g: jnp.where(rng.uniform(size=g.shape[:1]).reshape((-1,) + (1,) * (g.ndim - 1))
                             < 0.1, 50.0 * g, g), stream)
-    tx = atmom.optim.adaterm(lr, b1=c["b1"], b2=c["b2"], eps=c["eps"], k_dof=c["k_min"],
+    tx = atmom.adaterm(lr, b1=c["b1"], b2=c["b2"], eps=c["eps"], k_dof=c["k_min"],
                        dof_decay=c["dof_decay"], dof_init=c["dof_init"],
                        adaptive_bias_correction=c["adaptive_bias"])
 
@@ -131,7 +131,7 @@ def test_matches_float64_transcription(case):
 
 def test_infinite_dof_keeps_floor_at_eps_squared():
     p = params()
-    _, s = run(atmom.optim.adaterm(1e-2, k_dof=INF, eps=1e-3), p, 20)
+    _, s = run(atmom.adaterm(1e-2, k_dof=INF, eps=1e-3), p, 20)
     for leaf in jax.tree.leaves(s[0].floor):
         np.testing.assert_allclose(leaf, 1e-6, rtol=1e-6)
     assert bool(jnp.all(jnp.isinf(s[0].k)))
@@ -174,7 +174,7 @@ def test_dof_rises_on_gaussian_gradients_and_less_with_outliers():
 @pytest.fixture(scope="module")
 def errors():
     return {"adam": regression_errors(optax.adam(1e-2)),
-            "adaterm": regression_errors(atmom.optim.adaterm(1e-2))}
+            "adaterm": regression_errors(atmom.adaterm(1e-2))}
 
 
 @pytest.mark.slow
@@ -196,24 +196,24 @@ def test_converges_on_clean_data(errors):
 
 def test_bad_hyperparameters_are_rejected():
     with pytest.raises(ValueError, match="b1"):
-        atmom.optim.adaterm(1e-3, b1=1.0)
+        atmom.adaterm(1e-3, b1=1.0)
     with pytest.raises(ValueError, match="b2"):
         atmom.scale_by_adaterm(b2=-0.5)
     with pytest.raises(ValueError, match="eps"):
-        atmom.optim.adaterm(1e-3, eps=0.0)
+        atmom.adaterm(1e-3, eps=0.0)
     with pytest.raises(ValueError, match="k_dof"):
-        atmom.optim.adaterm(1e-3, k_dof=-1.0)
+        atmom.adaterm(1e-3, k_dof=-1.0)
     with pytest.raises(ValueError, match="dof_decay"):
-        atmom.optim.adaterm(1e-3, dof_decay=1.5)
+        atmom.adaterm(1e-3, dof_decay=1.5)
     with pytest.raises(ValueError, match="dof_init"):
-        atmom.optim.adaterm(1e-3, dof_init=INF)
+        atmom.adaterm(1e-3, dof_init=INF)
     with pytest.raises(ValueError, match="adaptive_bias_correction"):
-        atmom.optim.adaterm(1e-3, adaptive_bias_correction=1)
+        atmom.adaterm(1e-3, adaptive_bias_correction=1)
 
 
 def test_adaterm_state_is_found():
     p = params()
-    s = optax.chain(optax.clip_by_global_norm(1.0), atmom.optim.adaterm(1e-3)).init(p)
+    s = optax.chain(optax.clip_by_global_norm(1.0), atmom.adaterm(1e-3)).init(p)
     assert isinstance(atmom.adaterm_state(s), atmom.ScaleByAdaTermState)
     assert atmom.adaterm_state(optax.adam(1e-3).init(p)) is None
     np.testing.assert_allclose(atmom.dof_factors(s), 1.0 + 1e-5, rtol=1e-6)

@@ -82,7 +82,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from atmom.optim.optimizers import ScalarOrSchedule, _check, _check_eps_dtype, _concrete
+from atmom.optim._common import ScalarOrSchedule, _check, _check_eps_dtype, _concrete
 
 _F32 = jnp.float32
 _F32_MAX = float(np.finfo(np.float32).max)

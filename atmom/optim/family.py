@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from atmom.optim.optimizers import (
+from atmom.optim._common import (
     ScalarOrSchedule,
     _check,
     _check_common,

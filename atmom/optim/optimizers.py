@@ -34,7 +34,6 @@ References:
 from __future__ import annotations
 
 import importlib
-import math
 from collections.abc import Callable
 from types import MappingProxyType
 from typing import Any, NamedTuple
@@ -45,9 +44,16 @@ import numpy as np
 import optax
 
 from atmom.optim import tmomentum
+from atmom.optim._common import (
+    ScalarOrSchedule,
+    _check_common,
+    _dof_args,
+    _Rule,
+    _saturate,
+    _t_momentum_transform,
+    _with_lr,
+)
 from atmom.optim.tmomentum import WeightRule
-
-ScalarOrSchedule = float | jax.Array | optax.Schedule
 
 
 class ScaleByTAdamState(NamedTuple):
@@ -82,182 +88,6 @@ class ScaleByAtAdamState(NamedTuple):
 
 
 _T_STATES = (ScaleByTAdamState, ScaleByAtAdamState)
-
-
-def _concrete(x: Any) -> float | None:
-    """The Python value of a hyperparameter if it is known now, else None (traced)."""
-    try:
-        return float(x)
-    except (TypeError, jax.errors.ConcretizationTypeError):
-        return None
-
-
-def _check(name: str, value: Any, ok: Callable[[float], bool], rule: str) -> None:
-    v = _concrete(value)
-    if v is not None and not ok(v):
-        raise ValueError(f"{name} must be {rule}, got {v}")
-
-
-def _check_common(b1: Any, b2: Any, eps: Any, weight_rule: str) -> None:
-    tmomentum.check_weight_rule(weight_rule)
-    _check("b1", b1, lambda v: 0.0 < v < 1.0, "in (0, 1)")
-    if weight_rule == "tnnls2020":
-        # (2 b1 - 1) / b1 <= 0 would drive W to its floor at the first step.
-        _check("b1", b1, lambda v: v > 0.5, 'in (0.5, 1) with weight_rule="tnnls2020"')
-    _check("b2", b2, lambda v: 0.0 <= v < 1.0, "in [0, 1)")
-    _check("eps", eps, lambda v: v > 0.0 and math.isfinite(v), "finite and > 0")
-
-
-def _check_eps_dtype(name: str, value: Any, tree: Any) -> None:
-    """Refuse a positive ``value`` that the dtype of a float leaf of ``tree`` flushes to zero.
-
-    Such a term (Adam's eps in ``sqrt(v_hat) + eps``, say) is added in the params' dtype, so with
-    float16 params the default 1e-8 is 0 and a zero gradient gives 0 / 0 = NaN; ``optax.adam``
-    refuses the same setup. Traced values (e.g. under ``inject_hyperparams``) are not checked.
-    """
-    v = _concrete(value)
-    if v is None or v <= 0.0:
-        return
-    for leaf in jax.tree.leaves(tree):
-        dtype = jnp.result_type(leaf)
-        if not jnp.issubdtype(dtype, jnp.floating):
-            continue
-        tiny = float(jnp.finfo(dtype).tiny)
-        if v < tiny:
-            raise ValueError(
-                f"{name}={v:g} is below the smallest normal {dtype} number ({tiny:g}) and would "
-                f"be flushed to zero in the {dtype} optimizer state: use {name} >= {tiny:g} or "
-                "float32 params"
-            )
-
-
-def _dof_args(k_dof: Any, k_init: Any, dof_decay: Any, adaptive: bool) -> tuple[Any, Any]:
-    """Validated ``(k0, dof_decay)``; ``dof_decay=None`` selects the fixed-dof version."""
-    if adaptive:
-        _check("k_init", k_init, lambda v: 0.0 < v < math.inf, "finite and > 0")
-        _check("dof_decay", dof_decay, lambda v: 0.0 < v < 1.0, "in (0, 1)")
-        return k_init, dof_decay
-    _check("k_dof", k_dof, lambda v: v > 0.0, "> 0 (inf allowed)")
-    return k_dof, None
-
-
-class _Rule(NamedTuple):
-    """What distinguishes one optimizer with a t-momentum first moment (this module, family.py).
-
-    init_nu: params -> the initial variance tree.
-    finish: (grads, new_mu, old_mu, old_nu, count) -> (updates, new_nu, count + 1): the
-        optimizer's own second moment and update (as optax writes them), given the new first
-        moment.
-    trace_form: the stored first moment is optax's trace ``m / (1 - b1)`` (SGD) rather than m.
-    eps_terms: ``(name, value)`` of the stabilising constants that ``finish`` adds in the params'
-        dtype, checked at init against that dtype (:func:`_check_eps_dtype`).
-    """
-
-    init_nu: Callable[[Any], Any]
-    finish: Callable[..., tuple[Any, Any, jax.Array]]
-    trace_form: bool = False
-    eps_terms: tuple[tuple[str, Any], ...] = ()
-
-
-def _saturate(tree: Any) -> Any:
-    # Squares of |g| > ~1.8e19 overflow in float32; a saturated variance keeps the state finite.
-    return jax.tree.map(lambda v: jnp.minimum(v, jnp.finfo(v.dtype).max), tree)
-
-
-def _first_moment(g_leaves, mu_leaves, nu_leaves, stats, *, b1, eps, dof_decay, weight_rule,
-                  trace_form, reduction="auto"):
-    """The t-momentum step on lists of leaves; with ``trace_form`` the moments are traces."""
-    if not trace_form:
-        step = tmomentum.t_momentum(g_leaves, mu_leaves, nu_leaves, stats, b1=b1, eps=eps,
-                                    dof_decay=dof_decay, weight_rule=weight_rule,
-                                    reduction=reduction)
-        return step.mu, step.stats
-    # D is a statement about the mean m = (1 - b1) T, not about the trace T.
-    means = [(1 - b1) * t for t in mu_leaves]
-    step = tmomentum.t_momentum(g_leaves, means, nu_leaves, stats, b1=b1, eps=eps,
-                                dof_decay=dof_decay, weight_rule=weight_rule,
-                                reduction=reduction)
-    beta, one_minus, _ = tmomentum.momentum_coefficients(stats.weight_sum, step.weight,
-                                                         step.stats.k, b1, weight_rule)
-    # Exactly 1 at k = inf, so the trace is g + b1 T bit for bit, as optax.trace computes it.
-    gain = jnp.where(jnp.isinf(step.stats.k), 1.0, one_minus / (1 - b1)).astype(jnp.float32)
-    new = [gain[i].astype(g.dtype) * g + beta[i].astype(t.dtype) * t
-           for i, (g, t) in enumerate(zip(g_leaves, mu_leaves, strict=True))]
-    return new, step.stats
-
-
-def _t_momentum_transform(
-    rule: _Rule,
-    b1: Any,
-    eps: Any,
-    k0: Any,
-    dof_decay: Any | None,
-    mu_dtype: Any,
-    weight_rule: WeightRule,
-    states: tuple[type, type],
-    reduction: tmomentum.Reduction = "auto",
-) -> optax.GradientTransformation:
-    """Any optimizer ``rule`` with its first moment replaced by the t-momentum.
-
-    ``dof_decay=None`` gives the fixed-dof version with state ``states[0]`` (fields count, mu, nu,
-    weight_sum, k), otherwise the adaptive one with ``states[1]`` (count, mu, nu, weight_sum,
-    z_mean, z_var, k). ``reduction`` is how D is summed (:func:`atmom.optim.tmomentum.t_momentum`).
-    """
-    if reduction not in tmomentum.REDUCTIONS:
-        raise ValueError(f"reduction must be one of {tmomentum.REDUCTIONS}, got {reduction!r}")
-    adaptive = dof_decay is not None
-    fixed_state, adaptive_state = states
-    mu_dtype = None if mu_dtype is None else jax.dtypes.canonicalize_dtype(mu_dtype)
-
-    def make_state(count, mu, nu, stats):
-        if adaptive:
-            return adaptive_state(count, mu, nu, stats.weight_sum, stats.z_mean, stats.z_var,
-                                  stats.k)
-        return fixed_state(count, mu, nu, stats.weight_sum, stats.k)
-
-    def init_fn(params):
-        for name, value in rule.eps_terms:
-            _check_eps_dtype(name, value, params)
-        mu = optax.tree.zeros_like(params, dtype=mu_dtype)
-        nu = rule.init_nu(params)
-        sizes = tmomentum.leaf_sizes(jax.tree.leaves(params))
-        stats = tmomentum.init_stats(sizes, b1, k0, adaptive=adaptive)
-        return make_state(jnp.zeros([], jnp.int32), mu, nu, stats)
-
-    def update_fn(updates, state, params=None):
-        del params
-        g_leaves, treedef = jax.tree.flatten(updates)
-        mu_leaves = treedef.flatten_up_to(state.mu)
-        nu_leaves = treedef.flatten_up_to(state.nu)
-        if adaptive:
-            stats = tmomentum.TMomentumStats(state.weight_sum, state.z_mean, state.z_var, state.k)
-        else:
-            # The hyperparameter, not the stored copy: under optax.inject_hyperparams a new k_dof
-            # must act from the next step on.
-            zeros = jnp.zeros_like(state.weight_sum)
-            stats = tmomentum.TMomentumStats(state.weight_sum, zeros, zeros,
-                                             jnp.full_like(state.k, k0))
-        new_mu, new_stats = _first_moment(g_leaves, mu_leaves, nu_leaves, stats, b1=b1, eps=eps,
-                                          dof_decay=dof_decay, weight_rule=weight_rule,
-                                          trace_form=rule.trace_form, reduction=reduction)
-        mu = jax.tree.unflatten(treedef, new_mu)
-        out, nu, count = rule.finish(updates, mu, state.mu, state.nu, state.count)
-        mu = optax.tree.cast(mu, mu_dtype)
-        nu = optax.tree.cast_like(_saturate(nu), state.nu)
-        return out, make_state(count, mu, nu, new_stats)
-
-    return optax.GradientTransformation(init_fn, update_fn)
-
-
-def _with_lr(
-    tx: optax.GradientTransformation,
-    learning_rate: ScalarOrSchedule,
-    decay: tuple[Any, Any] | None = None,
-) -> optax.GradientTransformationExtraArgs:
-    """``chain(tx, scale_by_learning_rate(lr))``; with ``decay=(weight_decay, mask)`` the
-    decoupled weight decay goes between them, where ``optax.adamw`` puts it."""
-    middle = () if decay is None else (optax.add_decayed_weights(*decay),)
-    return optax.chain(tx, *middle, optax.scale_by_learning_rate(learning_rate))
 
 
 def _adam_rule(b1: Any, b2: Any, eps: Any) -> _Rule:
