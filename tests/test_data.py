@@ -13,20 +13,25 @@ import pytest
 from atmom.bc import data
 
 
-def _episodes(seed: int, n_expert: int = 5, n_amateur: int = 3, ds: int = 4, da: int = 2):
+def _episodes(seed: int, n_expert: int = 5, n_amateur: int = 3, ds: int = 4, da: int = 2,
+              transitions: bool = True):
+    """Tiny random episodes; ``transitions``: with rewards and next_obs (what a rollout gives)."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n_expert + n_amateur):
         t = int(rng.integers(3, 9))
         amateur = i >= n_expert
+        obs = rng.normal(size=(t + 1, ds))
         out.append(
             data.Episode(
-                obs=rng.normal(size=(t, ds)),
+                obs=obs[:-1],
                 actions=rng.normal(size=(t, da)),
                 deviation=(rng.random(t) < 0.4) if amateur else np.zeros(t, bool),
                 success=True,
                 operator="amateur" if amateur else "expert",
                 states=rng.normal(size=(t, 3)) if i % 2 == 0 else None,
+                rewards=rng.random(t) if transitions else None,
+                next_obs=obs[1:] if transitions else None,
             )
         )
     return out
@@ -58,10 +63,11 @@ def test_round_trip(written):
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.deviation, b.deviation)
         assert a.operator == b.operator and a.success == b.success
-        if b.states is None:
-            assert a.states is None
-        else:
-            np.testing.assert_array_equal(a.states, b.states)
+        for field in ("states", "rewards", "next_obs"):
+            if getattr(b, field) is None:
+                assert getattr(a, field) is None
+            else:
+                np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
     assert ds.masks["train_expert"] == (0, 1, 2)
     assert ds.masks["valid_expert"] == (3, 4)
     assert ds.masks["amateur"] == (5, 6, 7)
@@ -73,7 +79,8 @@ def test_readable_with_plain_h5py(written):
         assert int(f.attrs["schema_version"]) == data.SCHEMA_VERSION
         assert json.loads(f.attrs["metadata"])["seed"] == 3
         demo = f["data/demo_6"]
-        assert demo["obs"].dtype == np.float32 and demo["deviation"].dtype == bool
+        assert demo["obs/obs"].dtype == np.float32 and demo["deviation"].dtype == bool
+        np.testing.assert_array_equal(demo["obs/obs"][()], episodes[6].obs)
         assert demo.attrs["operator"] == "amateur"
         assert int(demo.attrs["num_samples"]) == episodes[6].num_samples
         assert list(f["mask/valid_expert"][()]) == [b"demo_3", b"demo_4"]
@@ -123,7 +130,7 @@ def test_any_flipped_byte_is_detected_or_harmless(tmp_path, written):
         # Undetected flips must be in bytes the reader does not use (free space, padding).
         assert ds.task == ref.task and ds.metadata == ref.metadata and ds.masks == ref.masks
         for a, b in zip(ds.episodes, ref.episodes, strict=True):
-            for field in ("obs", "actions", "deviation"):
+            for field in ("obs", "actions", "deviation", "rewards", "next_obs"):
                 np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
             assert (a.success, a.operator) == (b.success, b.operator)
     assert detected > 100
@@ -250,3 +257,256 @@ def test_training_mix_checks_its_arrays(written):
         dataclasses.replace(m, actions=m.actions[:-1])
     with pytest.raises(ValueError, match="val_obs has"):
         dataclasses.replace(m, val_actions=m.val_actions[:-1])
+
+
+# --------------------------------------------------------------------------- robomimic's layout
+
+
+def _robomimic_view(path):
+    """The file as robomimic's loaders see it (robomimic.utils.dataset.SequenceDataset and
+    robomimic.utils.file_utils, v0.3): demos listed from /data and sorted by the number after
+    ``demo_``, ``num_samples`` per demo, ``obs/<key>`` and ``next_obs/<key>`` per obs key,
+    ``actions``/``rewards``/``dones`` cast to float32, ``env_args`` a JSON dict, masks decoded."""
+    with h5py.File(path, "r") as f:
+        demos = list(f["data"].keys())
+        demos = [demos[i] for i in np.argsort([int(d[5:]) for d in demos])]
+        env_meta = json.loads(f["data"].attrs["env_args"])
+        first = f[f"data/{list(f['data'].keys())[0]}"]
+        shapes = {k: first[f"obs/{k}"].shape[1:] for k in sorted(first["obs"])}
+        ac_dim = first["actions"].shape[1]
+        episodes = {}
+        for ep in demos:
+            g = f[f"data/{ep}"]
+            episodes[ep] = {
+                "num_samples": g.attrs["num_samples"],
+                "obs": {k: g[f"obs/{k}"][()] for k in shapes},
+                "next_obs": {k: g[f"next_obs/{k}"][()] for k in shapes},
+                **{k: g[k][()].astype("float32") for k in ("actions", "rewards", "dones")},
+            }
+        masks = {k: [e.decode("utf-8") for e in np.array(f[f"mask/{k}"][:])] for k in f["mask"]}
+    return demos, env_meta, shapes, ac_dim, episodes, masks
+
+
+def test_robomimic_loaders_view(written):
+    path, episodes = written
+    demos, env_meta, shapes, ac_dim, eps, masks = _robomimic_view(path)
+    assert demos == [f"demo_{i}" for i in range(len(episodes))]
+    assert set(env_meta) == {"env_name", "type", "env_kwargs"}
+    assert env_meta["env_name"] == "toy_task"
+    assert shapes == {"obs": (4,)} and ac_dim == 2
+    for i, e in enumerate(episodes):
+        got = eps[f"demo_{i}"]
+        assert got["num_samples"] == e.num_samples == got["actions"].shape[0]
+        np.testing.assert_array_equal(got["obs"]["obs"], e.obs)
+        np.testing.assert_array_equal(got["next_obs"]["obs"], e.next_obs)
+        np.testing.assert_array_equal(got["actions"], e.actions)
+        np.testing.assert_array_equal(got["rewards"], e.rewards)
+        assert got["dones"].tolist() == [0.0] * (e.num_samples - 1) + [1.0]
+    assert masks["train"] == ["demo_0", "demo_1", "demo_2", "demo_5", "demo_6", "demo_7"]
+    assert masks["valid"] == masks["valid_expert"] == ["demo_3", "demo_4"]
+    with h5py.File(path, "r") as f:
+        assert int(f["data"].attrs["total"]) == sum(e.num_samples for e in episodes)
+        assert json.loads(f["data"].attrs["obs_keys"]) == ["obs"]
+
+
+@pytest.mark.parametrize("task", ["qbchain_pick_drop", "dclaw_turn"])
+def test_project_tasks_get_named_obs_keys(tmp_path, task):
+    ds, da = data.TASK_DIMS[task]
+    assert sum(w for _, w in data.OBS_KEYS[task]) == ds
+    eps = _episodes(1, n_expert=2, n_amateur=1, ds=ds, da=da)
+    meta = {"task": task, "generator": {"env_config": {"episode_length": 50}}}
+    path = tmp_path / "t.hdf5"
+    data.write(path, eps, meta, n_valid_expert=1)
+    _, env_meta, shapes, _, got, _ = _robomimic_view(path)
+    assert env_meta == {"env_name": task, "type": data.ENV_TYPE,
+                        "env_kwargs": {"episode_length": 50}}
+    assert shapes == {k: (w,) for k, w in data.OBS_KEYS[task]}
+    order = [k for k, _ in data.OBS_KEYS[task]]
+    np.testing.assert_array_equal(
+        np.concatenate([got["demo_2"]["obs"][k] for k in order], axis=1), eps[2].obs)
+    back = data.read(path, task=task)
+    np.testing.assert_array_equal(back.episodes[2].obs, eps[2].obs)
+    np.testing.assert_array_equal(back.episodes[2].next_obs, eps[2].next_obs)
+
+
+def test_custom_obs_keys_and_env_args(tmp_path):
+    path = tmp_path / "k.hdf5"
+    env_args = {"env_name": "toy_task", "type": 2, "env_kwargs": {"a": 1}}
+    data.write(path, _episodes(0), META, obs_keys=[("pos", 1), ("vel", 3)], env_args=env_args)
+    with h5py.File(path, "r") as f:
+        assert f["data/demo_0/obs/pos"].shape[1] == 1 and f["data/demo_0/obs/vel"].shape[1] == 3
+        assert json.loads(f["data"].attrs["env_args"]) == env_args
+    np.testing.assert_array_equal(data.read(path).episodes[0].obs, _episodes(0)[0].obs)
+    for bad, match in (([("pos", 1), ("vel", 2)], "add up to the observation dim 4"),
+                       ([("pos", 2), ("pos", 2)], "distinct"), ([("a/b", 4)], "without '/'")):
+        with pytest.raises(data.DatasetError, match=match):
+            data.write(tmp_path / "x.hdf5", _episodes(0), META, obs_keys=bad)
+    with pytest.raises(data.DatasetError, match="env_kwargs"):
+        data.write(tmp_path / "x.hdf5", _episodes(0), META, env_args={"env_name": "toy_task"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["k.hdf5"]
+
+
+def test_transitions_all_or_none(tmp_path):
+    eps = _episodes(0)
+    eps[3] = dataclasses.replace(eps[3], rewards=None)
+    with pytest.raises(data.DatasetError, match="episode 3 lacks rewards"):
+        data.write(tmp_path / "x.hdf5", eps, META)
+    plain = _episodes(0, transitions=False)
+    data.write(tmp_path / "p.hdf5", plain, META)
+    ds = data.read(tmp_path / "p.hdf5")
+    assert all(e.rewards is None and e.next_obs is None for e in ds.episodes)
+    with h5py.File(tmp_path / "p.hdf5", "r") as f:
+        assert "next_obs" not in f["data/demo_0"] and "rewards" not in f["data/demo_0"]
+        assert f["data/demo_0/dones"][-1] == 1
+    with pytest.raises(data.DatasetError, match="next_obs must have shape"):
+        dataclasses.replace(plain[0], next_obs=plain[0].obs[:-1])
+
+
+def test_inconsistent_robomimic_fields_are_caught(tmp_path, written):
+    bad = _copy(tmp_path, written[0], "dones.hdf5")
+    with h5py.File(bad, "a") as f:
+        f["data/demo_1/dones"][0] = 1
+    with pytest.raises(data.DatasetError, match="dones must be 0 except 1 at the last step"):
+        data.read(bad)
+    bad = _copy(tmp_path, written[0], "train.hdf5")
+    with h5py.File(bad, "a") as f:
+        del f["mask/train"]
+        f["mask/train"] = np.array([b"demo_0"], dtype="S16")
+    with pytest.raises(data.DatasetError, match="mask/train disagrees"):
+        data.read(bad)
+    bad = _copy(tmp_path, written[0], "key.hdf5")
+    with h5py.File(bad, "a") as f:
+        f["data"].attrs["obs_keys"] = json.dumps(["velocity"])
+    with pytest.raises(data.DatasetError, match="missing /data/demo_0/obs/velocity"):
+        data.read(bad)
+
+
+# --------------------------------------------------------------------------- older files
+
+
+def _write_v1(path, episodes, meta, n_valid_expert):
+    """A file of schema version 1 (flat obs array, no env_args, dones or robomimic masks), as the
+    first format wrote it."""
+    meta_json = json.dumps(meta, sort_keys=True)
+    masks = data.make_masks(episodes, n_valid_expert)
+    with h5py.File(path, "w", libver=("v110", "v110")) as f:
+        f.attrs["schema_version"] = 1
+        f.attrs["task"] = meta["task"]
+        f.attrs["metadata"] = meta_json
+        f.attrs["metadata_sha256"] = hashlib.sha256(meta_json.encode()).hexdigest()
+        g = f.create_group("data")
+        g.attrs["total"] = sum(e.num_samples for e in episodes)
+        g.attrs["num_episodes"] = len(episodes)
+        for i, e in enumerate(episodes):
+            d = g.create_group(f"demo_{i}")
+            d["obs"], d["actions"], d["deviation"] = e.obs, e.actions, e.deviation
+            if e.states is not None:
+                d["states"] = e.states
+            d.attrs.update(num_samples=e.num_samples, success=e.success, operator=e.operator)
+        for key, idx in masks.items():
+            f[f"mask/{key}"] = np.array([f"demo_{i}".encode() for i in idx], dtype="S16")
+
+
+def test_schema_version_1_still_reads(tmp_path):
+    episodes = _episodes(0, transitions=False)
+    path = tmp_path / "v1.hdf5"
+    _write_v1(path, episodes, META, 2)
+    ds = data.read(path, task="toy_task")
+    assert ds.masks == data.make_masks(episodes, 2)
+    for a, b in zip(ds.episodes, episodes, strict=True):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        assert a.rewards is None and a.next_obs is None
+    # The same episodes written today read back the same.
+    data.write(tmp_path / "v2.hdf5", episodes, META, n_valid_expert=2)
+    now = data.read(tmp_path / "v2.hdf5")
+    assert now.masks == ds.masks and all(
+        np.array_equal(a.obs, b.obs) for a, b in zip(now.episodes, ds.episodes, strict=True))
+
+
+def test_unknown_version_says_how_to_regenerate(tmp_path, written):
+    bad = _copy(tmp_path, written[0], "v0.hdf5")
+    with h5py.File(bad, "a") as f:
+        f.attrs["schema_version"] = 0
+    with pytest.raises(data.DatasetError, match=r"schema version 0 .*python -m envs.demos"):
+        data.read(bad)
+
+
+# --------------------------------------------------------------------------- other files
+
+
+def _external_file(path):
+    """A robomimic-style file as another tool writes it: demos from demo_1 with a gap, obs keys
+    of several widths and an image key, rewards (T,), dones, train/valid masks, no atmom attrs."""
+    rng = np.random.default_rng(7)
+    lengths = {"demo_1": 5, "demo_2": 4, "demo_10": 6, "demo_3": 3}
+    with h5py.File(path, "w") as f:
+        data_group = f.create_group("data")
+        data_group.attrs["env_args"] = json.dumps(
+            {"env_name": "Lift", "type": 1, "env_kwargs": {}})
+        data_group.attrs["total"] = sum(lengths.values())
+        for name, t in lengths.items():
+            g = data_group.create_group(name)
+            g["obs/robot0_eef_pos"] = rng.normal(size=(t, 3))
+            g["obs/object"] = rng.normal(size=(t, 10)).astype(np.float32)
+            g["obs/agentview_image"] = rng.integers(0, 255, (t, 8, 8, 3), dtype=np.uint8)
+            g["actions"] = rng.uniform(-1, 1, (t, 7))
+            g["rewards"] = np.zeros(t)
+            g["dones"] = np.eye(t, dtype=np.int64)[-1]
+            g.attrs["num_samples"] = t
+        f["mask/train"] = np.array([b"demo_1", b"demo_2", b"demo_10"])
+        f["mask/valid"] = np.array([b"demo_3"])
+        f["mask/worse"] = np.array([b"demo_10"])
+    return lengths
+
+
+def test_read_robomimic_external_file(tmp_path):
+    path = tmp_path / "lift.hdf5"
+    lengths = _external_file(path)
+    with pytest.raises(data.DatasetError, match=r"agentview_image has shape \(5, 8, 8, 3\)"):
+        data.read_robomimic(path)
+    ds = data.read_robomimic(path, obs_keys=["object", "robot0_eef_pos"], amateur_mask="worse")
+    assert ds.task == "Lift" and ds.metadata["obs_keys"] == ["object", "robot0_eef_pos"]
+    # robomimic's order: by demo number.
+    assert [e.num_samples for e in ds.episodes] == [lengths[f"demo_{i}"] for i in (1, 2, 3, 10)]
+    assert ds.masks == {"expert": (0, 1, 2), "amateur": (3,), "train_expert": (0, 1),
+                        "valid_expert": (2,)}
+    with h5py.File(path, "r") as f:
+        want = np.concatenate([f["data/demo_2/obs/object"][()],
+                               f["data/demo_2/obs/robot0_eef_pos"][()]], axis=1)
+    np.testing.assert_allclose(ds.episodes[1].obs, want)
+    m = data.mix(ds, n_expert=2, n_amateur=1)
+    assert m.obs.shape == (5 + 4 + 6, 13) and m.val_obs.shape == (3, 13) and m.actions.shape[1] == 7
+    with pytest.raises(data.DatasetError, match="missing /mask/test"):
+        data.read_robomimic(path, obs_keys=["object"], valid_mask="test")
+
+
+def test_read_robomimic_of_our_file_matches_read(written):
+    path, _ = written
+    ours = data.read(path)
+    theirs = data.read_robomimic(path, valid_mask="valid_expert", amateur_mask="amateur")
+    assert theirs.masks == ours.masks and theirs.task == ours.task
+    for a, b in zip(theirs.episodes, ours.episodes, strict=True):
+        assert a.operator == b.operator
+        for field in ("obs", "actions", "deviation", "rewards", "next_obs"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+
+
+def test_from_arrays(tmp_path):
+    rng = np.random.default_rng(0)
+    obs, actions = rng.normal(size=(20, 3)), rng.normal(size=(20, 2))
+    ds = data.from_arrays(obs, actions, [5, 5, 4, 6], n_valid_expert=1,
+                          amateur=[False, True, False, False])
+    assert ds.masks == {"expert": (0, 2, 3), "amateur": (1,), "train_expert": (0, 2),
+                        "valid_expert": (3,)}
+    np.testing.assert_array_equal(ds.episodes[3].obs, obs[14:].astype(np.float32))
+    m = data.mix(ds, n_expert=2, n_amateur=1)
+    assert m.num_pairs == 14 and m.val_obs.shape == (6, 3)
+    data.write(tmp_path / "mine.hdf5", ds.episodes, ds.metadata, n_valid_expert=1)
+    assert data.read(tmp_path / "mine.hdf5").masks == ds.masks
+    with pytest.raises(data.DatasetError, match="add up to 20"):
+        data.from_arrays(obs, actions, [5, 5])
+    with pytest.raises(data.DatasetError, match="same N"):
+        data.from_arrays(obs, actions[:-1], [20])
+    with pytest.raises(data.DatasetError, match="2 flags for 1 episodes"):
+        data.from_arrays(obs, actions, [20], amateur=[True, False])

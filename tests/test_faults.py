@@ -229,9 +229,10 @@ def _replace(path, key, make):
 @pytest.mark.parametrize(
     "key, make, message",
     [
-        ("obs", lambda x: x[:, :11], "obs/action dims 11/4, task qbchain_pick_drop has 12/4"),
-        ("obs", lambda x: np.char.mod(b"%.3f", x), "obs must be floating point"),
-        ("obs", lambda x: x.astype(np.complex64) * 1j, "obs must be floating point"),
+        ("obs/actuator_force", lambda x: x[:, :3],
+         "obs/action dims 11/4, task qbchain_pick_drop has 12/4"),
+        ("obs/joint_pos", lambda x: np.char.mod(b"%.3f", x), "obs must be floating point"),
+        ("obs/joint_vel", lambda x: x.astype(np.complex64) * 1j, "obs must be floating point"),
         ("deviation", lambda x: np.full(x.shape, 0.3), "deviation must be booleans"),
         ("actions", lambda x: np.where(np.arange(len(x))[:, None] == 2, 3e38, x),
          "actions reach magnitude 3e+38"),

@@ -1,20 +1,33 @@
 """The demonstration dataset: on-disk format, validation, and the training mix of an experiment.
 
-A dataset is one HDF5 file in robomimic's layout (readable with plain ``h5py``, no atmom needed)::
+A dataset is one HDF5 file in robomimic's layout, so robomimic's loaders (and plain ``h5py``) read
+it without atmom::
 
-    /                       attrs: schema_version (int), task (str), metadata (JSON str),
+    /                       attrs: schema_version (int 2), task (str), metadata (JSON str),
                             metadata_sha256 (hex str of the metadata's SHA-256)
-    /data                   attrs: total (int, number of (s, a) pairs), num_episodes (int)
-    /data/demo_<i>/obs          float32 (T, ds)   observation before step t
-    /data/demo_<i>/actions      float32 (T, da)   operator action at step t
-    /data/demo_<i>/deviation    bool    (T,)      step t was an amateur deviation
-    /data/demo_<i>/states       float32 (T, dq)   optional: simulator state (qpos) before step t
+    /data                   attrs: total (int, number of (s, a) pairs), num_episodes (int),
+                            env_args (JSON str: env_name, type, env_kwargs),
+                            obs_keys (JSON str: the obs key names in concatenation order)
+    /data/demo_<i>/obs/<key>       float32 (T, w)   slice of the observation before step t
+    /data/demo_<i>/next_obs/<key>  float32 (T, w)   optional: the observation after step t
+    /data/demo_<i>/actions         float32 (T, da)  operator action at step t
+    /data/demo_<i>/rewards         float32 (T,)     optional: the env's reward for step t
+    /data/demo_<i>/dones           int64   (T,)     1 at the episode's last step, else 0
+    /data/demo_<i>/deviation       bool    (T,)     step t was an amateur deviation
+    /data/demo_<i>/states          float32 (T, dq)  optional: simulator state (qpos) before step t
                     attrs: num_samples (int T), success (bool), operator ("expert"|"amateur")
     /mask/<key>             bytes (n,)  demo names in the split: expert, amateur, train_expert,
-                                        valid_expert
+                                        valid_expert, and robomimic's train (train_expert +
+                                        amateur) and valid (= valid_expert)
 
-Episodes are numbered in the order they were written. ``metadata`` holds what made the file (task
-config, generator config, seed, package version); this module only requires it to be JSON.
+The observation vector is split into named keys (:data:`OBS_KEYS` for the project's tasks, one key
+``obs`` otherwise); reading concatenates them in the order of ``obs_keys``. Episodes are numbered in
+the order they were written. ``metadata`` holds what made the file (task config, generator config,
+seed, package version); this module only requires it to be JSON.
+
+Schema version 1 (before robomimic's obs groups: ``obs`` one (T, ds) array, no ``env_args``,
+``dones`` or ``train``/``valid`` masks) is still read. :func:`read_robomimic` reads any file in
+robomimic's layout, e.g. one written by another tool.
 
 Identical inputs give identical bytes: no timestamps are stored (``track_times=False``) and the
 HDF5 format version is pinned, so "same seed → same file" can be checked with a hash. Arrays carry
@@ -40,9 +53,13 @@ from atmom.cli import check_terminated
 with needs_extra("bc", __name__):
     import h5py
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+# Versions this reader understands (1: the flat ``obs`` array of the first format).
+READABLE_VERSIONS = (1, 2)
 OPERATORS = ("expert", "amateur")
 MASK_KEYS = ("expert", "amateur", "train_expert", "valid_expert")
+# robomimic's conventional split names (its ``train.hdf5_filter_key`` / validation filter key).
+ROBOMIMIC_MASK_KEYS = ("train", "valid")
 # Pinned so the bytes do not depend on the HDF5 library's default format version.
 _LIBVER = ("v110", "v110")
 # Fletcher-32 checksums on every array, so a damaged file fails to read instead of loading noise
@@ -51,15 +68,48 @@ _DSET = {"track_times": False, "fletcher32": True}
 # (observation, action) dims of the project's tasks (envs' observation_size, action_size; a test
 # keeps them equal), so that a file is checked against its task without importing the physics.
 TASK_DIMS = {"qbchain_pick_drop": (12, 4), "dclaw_turn": (27, 9)}
+# The named slices of each task's observation vector, in order: (key, width). They follow the
+# envs' ``_obs`` (envs/qbchain.py: qpos[:4], qvel[:4], actuator_force[:4]; envs/dclaw.py: the 9
+# finger qpos and qvel, then target, cos, sin; valve angle, cos, sin; valve velocity; the success
+# flag; the signed angle error). Kept here so this module needs no physics import.
+OBS_KEYS = {
+    "qbchain_pick_drop": (("joint_pos", 4), ("joint_vel", 4), ("actuator_force", 4)),
+    "dclaw_turn": (
+        ("joint_pos", 9),
+        ("joint_vel", 9),
+        ("valve_target", 3),
+        ("valve_angle", 3),
+        ("valve_vel", 1),
+        ("valve_success", 1),
+        ("angle_error", 1),
+    ),
+}
+# robomimic's ``env_args["type"]`` for the project's tasks: MJX/Brax envs, none of robomimic's own
+# env types, so robomimic trains on the file with rollouts off; ``envs.make(env_name,
+# **env_kwargs)`` (or Brax's ``get_environment``) builds the env.
+ENV_TYPE = "brax"
 # The CLIs' short task names (envs.ALIASES).
 TASK_ALIASES = {"qbchain": "qbchain_pick_drop", "dclaw": "dclaw_turn"}
 # Larger magnitudes square to inf in float32 (sqrt of its max, 1.8e19), so normalisation statistics
 # and the network's LayerNorm would overflow on them.
 MAX_ABS_VALUE = float(np.sqrt(np.finfo(np.float32).max))
+# How to make a file of the current version from an old one.
+_REGENERATE = "regenerate it with `python -m envs.demos --task TASK --out PATH`"
 
 
 class DatasetError(ValueError):
     """A dataset file or its contents are invalid (corrupt, wrong schema, wrong task, ...)."""
+
+
+def _check_values(name: str, x: np.ndarray) -> None:
+    if not np.all(np.isfinite(x)):
+        raise DatasetError(f"episode has non-finite {name}")
+    big = float(np.max(np.abs(x)))
+    if big > MAX_ABS_VALUE:
+        raise DatasetError(
+            f"episode {name} reach magnitude {big:.3g}, beyond {MAX_ABS_VALUE:.3g} "
+            "(float32 squares overflow)"
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +117,8 @@ class Episode:
     """One demonstration: ``T`` steps of observation, action and deviation flag.
 
     ``states`` is optional simulator state for analysis (figures); learners never need it.
+    ``rewards`` (T,) and ``next_obs`` (T, ds), the observation after each step, are optional too:
+    robomimic's loaders want ``next_obs`` by default, Minari's format needs both.
     """
 
     obs: np.ndarray
@@ -75,6 +127,8 @@ class Episode:
     success: bool
     operator: str
     states: np.ndarray | None = None
+    rewards: np.ndarray | None = None
+    next_obs: np.ndarray | None = None
 
     def __post_init__(self):
         obs = np.asarray(self.obs, np.float32)
@@ -96,12 +150,7 @@ class Episode:
         if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(actions))):
             raise DatasetError("episode has non-finite observations or actions")
         for name, x in (("obs", obs), ("actions", actions)):
-            big = float(np.max(np.abs(x)))
-            if big > MAX_ABS_VALUE:
-                raise DatasetError(
-                    f"episode {name} reach magnitude {big:.3g}, beyond {MAX_ABS_VALUE:.3g} "
-                    "(float32 squares overflow)"
-                )
+            _check_values(name, x)
         if self.operator not in OPERATORS:
             raise DatasetError(f"operator must be one of {OPERATORS}, got {self.operator!r}")
         object.__setattr__(self, "obs", obs)
@@ -113,6 +162,18 @@ class Episode:
             if states.ndim != 2 or states.shape[0] != t:
                 raise DatasetError(f"states must have shape ({t}, dq), got {states.shape}")
             object.__setattr__(self, "states", states)
+        if self.rewards is not None:
+            rewards = np.asarray(self.rewards, np.float32)
+            if rewards.shape != (t,):
+                raise DatasetError(f"rewards must have shape ({t},), got {rewards.shape}")
+            _check_values("rewards", rewards)
+            object.__setattr__(self, "rewards", rewards)
+        if self.next_obs is not None:
+            next_obs = np.asarray(self.next_obs, np.float32)
+            if next_obs.shape != obs.shape:
+                raise DatasetError(f"next_obs must have shape {obs.shape}, got {next_obs.shape}")
+            _check_values("next_obs", next_obs)
+            object.__setattr__(self, "next_obs", next_obs)
 
     @property
     def num_samples(self) -> int:
@@ -158,6 +219,14 @@ def make_masks(episodes: Sequence[Episode], n_valid_expert: int) -> dict[str, tu
     }
 
 
+def _robomimic_masks(masks: Mapping[str, tuple[int, ...]]) -> dict[str, tuple[int, ...]]:
+    """robomimic's ``train`` (every demo a model may train on) and ``valid`` splits."""
+    return {
+        "train": tuple(sorted(masks["train_expert"] + masks["amateur"])),
+        "valid": tuple(masks["valid_expert"]),
+    }
+
+
 def canonical_task(task: str) -> str:
     """The full task name of ``task`` (the CLIs' short names are accepted)."""
     return TASK_ALIASES.get(task, task)
@@ -179,6 +248,65 @@ def _check_shapes(episodes: Sequence[Episode], where: str = "", task: str | None
         raise DatasetError(
             f"{prefix}episodes have obs/action dims {ds}/{da}, task {task} has {want[0]}/{want[1]}"
         )
+    # A file either has a field for every episode or for none, so that a loader asking for it
+    # (robomimic's next_obs, Minari's rewards) works on every demo.
+    for field in ("rewards", "next_obs"):
+        have = [getattr(e, field) is not None for e in episodes]
+        if any(have) and not all(have):
+            raise DatasetError(
+                f"{prefix}episode {have.index(not have[0])} "
+                f"{'lacks' if have[0] else 'has'} {field}, episode 0 "
+                f"{'has' if have[0] else 'lacks'} it (all episodes or none)"
+            )
+
+
+def obs_keys_for(task: str, obs_dim: int) -> tuple[tuple[str, int], ...]:
+    """The named obs slices a file of ``task`` gets: :data:`OBS_KEYS`, else one key ``obs``."""
+    keys = OBS_KEYS.get(canonical_task(task))
+    if keys is not None and sum(w for _, w in keys) == obs_dim:
+        return keys
+    return (("obs", obs_dim),)
+
+
+def _check_obs_keys(obs_keys, obs_dim: int) -> tuple[tuple[str, int], ...]:
+    try:
+        keys = tuple((str(k), int(w)) for k, w in obs_keys)
+    except (TypeError, ValueError):
+        raise DatasetError(f"obs_keys must be (name, width) pairs, got {obs_keys!r}") from None
+    names = [k for k, _ in keys]
+    if not keys or len(set(names)) != len(names) or any(not k or "/" in k for k in names):
+        raise DatasetError(f"obs_keys need distinct non-empty names without '/', got {names}")
+    if any(w < 1 for _, w in keys) or sum(w for _, w in keys) != obs_dim:
+        raise DatasetError(
+            f"obs_keys widths {[w for _, w in keys]} must be positive and add up to the "
+            f"observation dim {obs_dim}"
+        )
+    return keys
+
+
+def _default_env_args(task: str, metadata: Mapping[str, Any]) -> dict[str, Any]:
+    """robomimic's env description: for the project's tasks, ``envs.make(env_name, **env_kwargs)``
+    with the keyword arguments the generator passed (its metadata's ``generator.env_config``)."""
+    if canonical_task(task) not in TASK_DIMS:
+        return {"env_name": task, "type": None, "env_kwargs": {}}
+    generator = metadata.get("generator")
+    kwargs = generator.get("env_config") if isinstance(generator, Mapping) else None
+    return {
+        "env_name": canonical_task(task),
+        "type": ENV_TYPE,
+        "env_kwargs": dict(kwargs) if isinstance(kwargs, Mapping) else {},
+    }
+
+
+def _env_args_json(env_args: Mapping[str, Any]) -> str:
+    if not isinstance(env_args, Mapping) or not isinstance(env_args.get("env_name"), str):
+        raise DatasetError(f"env_args must be a mapping with a string env_name, got {env_args!r}")
+    if "type" not in env_args or not isinstance(env_args.get("env_kwargs"), Mapping):
+        raise DatasetError("env_args needs 'type' and an 'env_kwargs' mapping (robomimic's keys)")
+    try:
+        return json.dumps(dict(env_args), sort_keys=True)
+    except TypeError as err:
+        raise DatasetError(f"env_args is not JSON-serialisable: {err}") from None
 
 
 def write(
@@ -187,6 +315,8 @@ def write(
     metadata: Mapping[str, Any],
     *,
     n_valid_expert: int = 0,
+    obs_keys: Sequence[tuple[str, int]] | None = None,
+    env_args: Mapping[str, Any] | None = None,
 ) -> None:
     """Write ``episodes`` to ``path`` atomically (temporary file in the same folder, then rename).
 
@@ -196,16 +326,27 @@ def write(
       episodes: the demonstrations, in the order they get numbered.
       metadata: JSON-serialisable; must contain ``task`` (str).
       n_valid_expert: how many expert episodes (the last ones) form the validation split.
+      obs_keys: ``(name, width)`` slices of the observation, stored as ``obs/<name>``; default
+        :func:`obs_keys_for` the task.
+      env_args: robomimic's ``{"env_name", "type", "env_kwargs"}``; default: the task with
+        ``type`` :data:`ENV_TYPE` and the generator's env config (project tasks), else
+        ``type`` ``None``.
     """
     episodes = tuple(episodes)
     if "task" not in metadata or not isinstance(metadata["task"], str):
         raise DatasetError("metadata must contain 'task' (a string)")
-    _check_shapes(episodes, task=metadata["task"])
+    task = metadata["task"]
+    _check_shapes(episodes, task=task)
     try:
         meta_json = json.dumps(dict(metadata), sort_keys=True)
     except TypeError as err:
         raise DatasetError(f"metadata is not JSON-serialisable: {err}") from None
+    ds = episodes[0].obs.shape[1]
+    keys = _check_obs_keys(obs_keys_for(task, ds) if obs_keys is None else obs_keys, ds)
+    env_json = _env_args_json(_default_env_args(task, metadata) if env_args is None else env_args)
     masks = make_masks(episodes, n_valid_expert)
+    masks.update(_robomimic_masks(masks))
+    bounds = np.cumsum([0] + [w for _, w in keys])
 
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
@@ -216,19 +357,31 @@ def write(
         os.chmod(tmp, 0o644)
         with h5py.File(tmp, "w", libver=_LIBVER) as f:
             f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
-            f.attrs["task"] = metadata["task"]
+            f.attrs["task"] = task
             f.attrs["metadata"] = meta_json
             # Root attributes escape HDF5's own checksums; guard the metadata ourselves.
             f.attrs["metadata_sha256"] = hashlib.sha256(meta_json.encode()).hexdigest()
             data = f.create_group("data")
             data.attrs["total"] = np.int64(sum(e.num_samples for e in episodes))
             data.attrs["num_episodes"] = np.int64(len(episodes))
+            data.attrs["env_args"] = env_json
+            data.attrs["obs_keys"] = json.dumps([k for k, _ in keys])
             for i, e in enumerate(episodes):
                 # A SIGTERM whose exception Python dropped (see atmom.cli) still stops the write.
                 check_terminated()
                 g = data.create_group(_demo_name(i))
-                g.create_dataset("obs", data=e.obs, **_DSET)
+                for group, x in (("obs", e.obs), ("next_obs", e.next_obs)):
+                    if x is None:
+                        continue
+                    og = g.create_group(group)
+                    for j, (k, _) in enumerate(keys):
+                        og.create_dataset(k, data=x[:, bounds[j] : bounds[j + 1]], **_DSET)
                 g.create_dataset("actions", data=e.actions, **_DSET)
+                if e.rewards is not None:
+                    g.create_dataset("rewards", data=e.rewards, **_DSET)
+                dones = np.zeros(e.num_samples, np.int64)
+                dones[-1] = 1
+                g.create_dataset("dones", data=dones, **_DSET)
                 g.create_dataset("deviation", data=e.deviation, **_DSET)
                 if e.states is not None:
                     g.create_dataset("states", data=e.states, **_DSET)
@@ -236,7 +389,7 @@ def write(
                 g.attrs["success"] = np.bool_(e.success)
                 g.attrs["operator"] = e.operator
             mask = f.create_group("mask")
-            for key in MASK_KEYS:
+            for key in (*MASK_KEYS, *ROBOMIMIC_MASK_KEYS):
                 names = np.array([_demo_name(i).encode() for i in masks[key]], dtype="S16")
                 mask.create_dataset(key, data=names, **_DSET)
         check_terminated()
@@ -246,6 +399,56 @@ def write(
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def from_arrays(
+    obs,
+    actions,
+    episode_lengths: Sequence[int],
+    *,
+    n_valid_expert: int = 0,
+    amateur: Sequence[bool] | None = None,
+    task: str = "custom",
+    metadata: Mapping[str, Any] | None = None,
+) -> Dataset:
+    """A :class:`Dataset` from flat arrays: ``obs (N, ds)``, ``actions (N, da)``, cut into
+    consecutive episodes of ``episode_lengths`` steps (adding up to ``N``).
+
+    ``amateur[i]`` marks episode ``i`` as an amateur's (default: all expert); the last
+    ``n_valid_expert`` expert episodes form the validation split. Deviation flags are all False
+    (unknown), ``success`` True. :func:`mix` then builds the training arrays, and :func:`write`
+    saves the episodes in robomimic's layout.
+    """
+    obs, actions = np.asarray(obs), np.asarray(actions)
+    lengths = [int(n) for n in episode_lengths]
+    if obs.ndim != 2 or actions.ndim != 2 or obs.shape[0] != actions.shape[0]:
+        raise DatasetError(
+            f"obs and actions must be (N, ds) and (N, da) with the same N, got {obs.shape} "
+            f"and {actions.shape}"
+        )
+    if any(n < 1 for n in lengths) or sum(lengths) != obs.shape[0]:
+        raise DatasetError(
+            f"episode_lengths must be positive and add up to {obs.shape[0]} (the number of "
+            f"steps), got {sum(lengths)} in {len(lengths)} episodes"
+        )
+    flags = [False] * len(lengths) if amateur is None else [bool(a) for a in amateur]
+    if len(flags) != len(lengths):
+        raise DatasetError(f"amateur has {len(flags)} flags for {len(lengths)} episodes")
+    starts = np.cumsum([0, *lengths])
+    episodes = tuple(
+        Episode(
+            obs=obs[a:b],
+            actions=actions[a:b],
+            deviation=np.zeros(b - a, bool),
+            success=True,
+            operator="amateur" if flag else "expert",
+        )
+        for a, b, flag in zip(starts[:-1], starts[1:], flags, strict=True)
+    )
+    _check_shapes(episodes)
+    meta = {"task": task, **(dict(metadata) if metadata else {})}
+    return Dataset(task=task, metadata=meta, episodes=episodes,
+                   masks=make_masks(episodes, n_valid_expert))
 
 
 def _get(node, key: str, path: str):
@@ -261,30 +464,40 @@ def _attr(node, key: str, path: str):
     return value.decode() if isinstance(value, bytes) else value
 
 
-def read(path: str | os.PathLike, task: str | None = None) -> Dataset:
-    """Read and validate a dataset file; ``task`` (if given) must match the file's task.
-
-    Raises:
-      DatasetError: the file is missing, truncated or corrupt, has another schema version, lacks a
-        key, has inconsistent shapes, or belongs to another task.
-    """
+def _open(path: str | os.PathLike):
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise DatasetError(f"{path}: no such dataset file")
     try:
-        f = h5py.File(path, "r")
+        return path, h5py.File(path, "r")
     except OSError as err:
         raise DatasetError(
             f"{path}: not a readable HDF5 file (truncated or corrupt?): {err}"
         ) from None
+
+
+def _guarded(path: str, f, fn):
     try:
         with f:
-            return _read_open(f, path, task)
+            return fn()
     except DatasetError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as err:
         # h5py raises these when a chunk of an otherwise opened file is damaged.
         raise DatasetError(f"{path}: corrupt dataset: {err}") from None
+
+
+def read(path: str | os.PathLike, task: str | None = None) -> Dataset:
+    """Read and validate a dataset file; ``task`` (if given) must match the file's task.
+
+    Files of schema version 1 (flat ``obs``) read too.
+
+    Raises:
+      DatasetError: the file is missing, truncated or corrupt, has an unknown schema version,
+        lacks a key, has inconsistent shapes, or belongs to another task.
+    """
+    path, f = _open(path)
+    return _guarded(path, f, lambda: _read_open(f, path, task))
 
 
 def _is_flag(x) -> bool:
@@ -298,7 +511,7 @@ def _is_flag(x) -> bool:
 def _check_raw(arrays: Mapping[str, np.ndarray], success, operator) -> None:
     """What Episode's conversions would hide: strings or complex numbers parsed as floats, a 0.3
     flag becoming True."""
-    for name in ("obs", "actions", "states"):
+    for name in ("obs", "actions", "states", "rewards", "next_obs"):
         if name in arrays and not np.issubdtype(np.asarray(arrays[name]).dtype, np.floating):
             raise DatasetError(f"{name} must be floating point, got dtype {arrays[name].dtype}")
     if not _is_flag(arrays["deviation"]):
@@ -311,12 +524,50 @@ def _check_raw(arrays: Mapping[str, np.ndarray], success, operator) -> None:
         raise DatasetError(f"attribute operator must be a string, got {operator!r}")
 
 
+def _concat_obs(g, group: str, keys: Sequence[str], path: str) -> np.ndarray:
+    """The observation vector of ``g/<group>/<key>...`` in ``keys`` order, each key (T,) or
+    (T, w); the arrays' dtype is kept so that a non-float key is caught by ``_check_raw``."""
+    og = _get(g, group, path)
+    if not isinstance(og, h5py.Group):
+        raise DatasetError(f"{path}: {og.name} must be a group of obs keys")
+    parts = []
+    for k in keys:
+        x = _get(og, k, path)[()]
+        if x.ndim == 1:
+            x = x[:, None]
+        if x.ndim != 2:
+            raise DatasetError(
+                f"{path}: {og.name}/{k} has shape {x.shape}; only (T,) or (T, w) keys are read "
+                "(choose low-dimensional obs keys)"
+            )
+        if parts and x.shape[0] != parts[0].shape[0]:
+            raise DatasetError(f"{path}: {og.name}/{k} has {x.shape[0]} steps, not {len(parts[0])}")
+        parts.append(x)
+    if any(not np.issubdtype(x.dtype, np.floating) for x in parts):
+        bad = next(x.dtype for x in parts if not np.issubdtype(x.dtype, np.floating))
+        raise DatasetError(f"{path}: {og.name}: {group} must be floating point, got dtype {bad}")
+    return np.concatenate(parts, axis=1)
+
+
+def _read_obs_keys(data, path: str) -> list[str]:
+    raw = _attr(data, "obs_keys", path)
+    try:
+        keys = json.loads(raw)
+    except (json.JSONDecodeError, TypeError):
+        raise DatasetError(f"{path}: /data attribute obs_keys is not a JSON list") from None
+    if not (isinstance(keys, list) and keys and all(isinstance(k, str) for k in keys)):
+        raise DatasetError(f"{path}: /data attribute obs_keys must list the obs key names")
+    return keys
+
+
 def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
     version = _attr(f, "schema_version", path)
-    if int(version) != SCHEMA_VERSION:
+    if int(version) not in READABLE_VERSIONS:
         raise DatasetError(
-            f"{path}: schema version {int(version)} not supported (this reader: {SCHEMA_VERSION})"
+            f"{path}: schema version {int(version)} not supported (this reader: "
+            f"{', '.join(map(str, READABLE_VERSIONS))}); {_REGENERATE}"
         )
+    version = int(version)
     file_task = str(_attr(f, "task", path))
     if task is not None and canonical_task(task) != file_task:
         raise DatasetError(f"{path}: dataset is for task {file_task!r}, expected {task!r}")
@@ -331,11 +582,37 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
         raise DatasetError(f"{path}: task attribute {file_task!r} disagrees with the metadata")
     data = _get(f, "data", path)
     n = int(_attr(data, "num_episodes", path))
+    obs_keys = None
+    if version >= 2:
+        obs_keys = _read_obs_keys(data, path)
+        try:
+            env_args = json.loads(_attr(data, "env_args", path))
+        except (json.JSONDecodeError, TypeError):
+            raise DatasetError(f"{path}: /data attribute env_args is not valid JSON") from None
+        if not isinstance(env_args, dict) or env_args.get("env_name") != canonical_task(
+            file_task
+        ):
+            raise DatasetError(f"{path}: /data env_args do not name the file's task {file_task!r}")
     episodes = []
     for i in range(n):
         g = _get(data, _demo_name(i), path)
         # Fetched outside the try below: their errors already name the file.
-        arrays = {k: _get(g, k, path)[()] for k in ("obs", "actions", "deviation")}
+        arrays = {k: _get(g, k, path)[()] for k in ("actions", "deviation")}
+        if version == 1:
+            arrays["obs"] = _get(g, "obs", path)[()]
+        else:
+            arrays["obs"] = _concat_obs(g, "obs", obs_keys, path)
+            if set(_get(g, "obs", path)) != set(obs_keys):
+                raise DatasetError(f"{path}: {g.name}/obs keys differ from /data obs_keys")
+            if "next_obs" in g:
+                arrays["next_obs"] = _concat_obs(g, "next_obs", obs_keys, path)
+            if "rewards" in g:
+                arrays["rewards"] = g["rewards"][()]
+            dones = _get(g, "dones", path)[()]
+            want = np.zeros(len(dones), np.int64)
+            want[-1:] = 1
+            if dones.shape != (len(arrays["actions"]),) or not np.array_equal(dones, want):
+                raise DatasetError(f"{path}: {g.name}/dones must be 0 except 1 at the last step")
         if "states" in g:
             arrays["states"] = g["states"][()]
         success, operator = _attr(g, "success", path), _attr(g, "operator", path)
@@ -348,6 +625,8 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
                 success=bool(success),
                 operator=operator,
                 states=arrays.get("states"),
+                rewards=arrays.get("rewards"),
+                next_obs=arrays.get("next_obs"),
             )
         except DatasetError as err:
             raise DatasetError(f"{path}: {g.name}: {err}") from None
@@ -359,15 +638,8 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
         raise DatasetError(f"{path}: /data total disagrees with the episodes")
     mask_group = _get(f, "mask", path)
     masks = {}
-    for key in MASK_KEYS:
-        names = [s.decode() for s in _get(mask_group, key, path)[()]]
-        try:
-            idx = tuple(int(s.removeprefix("demo_")) for s in names)
-        except ValueError:
-            raise DatasetError(f"{path}: mask/{key} holds a name that is not demo_<i>") from None
-        if any(not 0 <= j < n for j in idx):
-            raise DatasetError(f"{path}: mask/{key} names an episode that does not exist")
-        masks[key] = idx
+    for key in MASK_KEYS + (ROBOMIMIC_MASK_KEYS if version >= 2 else ()):
+        masks[key] = _mask_indices(mask_group, key, {_demo_name(j): j for j in range(n)}, path)
     for key, kind in (("expert", "expert"), ("amateur", "amateur")):
         if any(episodes[j].operator != kind for j in masks[key]):
             raise DatasetError(f"{path}: mask/{key} lists a non-{kind} episode")
@@ -375,7 +647,136 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
         raise DatasetError(f"{path}: train_expert and valid_expert do not cover mask/expert")
     if set(masks["train_expert"]) & set(masks["valid_expert"]):
         raise DatasetError(f"{path}: train_expert and valid_expert overlap")
+    if version >= 2:
+        for key, want in _robomimic_masks(masks).items():
+            if masks.pop(key) != want:
+                raise DatasetError(f"{path}: mask/{key} disagrees with the atmom splits")
     return Dataset(task=file_task, metadata=metadata, episodes=tuple(episodes), masks=masks)
+
+
+def _mask_indices(mask_group, key: str, index: Mapping[str, int], path: str) -> tuple[int, ...]:
+    names = [s.decode() for s in _get(mask_group, key, path)[()]]
+    if any(s not in index for s in names):
+        raise DatasetError(f"{path}: mask/{key} names an episode that does not exist")
+    return tuple(index[s] for s in names)
+
+
+def _demo_names(data, path: str) -> list[str]:
+    """The demos of a robomimic file, in robomimic's order (by the number after ``demo_``)."""
+    names = [k for k in data if isinstance(data[k], h5py.Group)]
+    try:
+        names.sort(key=lambda s: int(s.removeprefix("demo_")))
+    except ValueError:
+        bad = next(s for s in names if not s.removeprefix("demo_").isdigit())
+        raise DatasetError(f"{path}: /data/{bad} is not named demo_<number>") from None
+    if not names:
+        raise DatasetError(f"{path}: /data holds no demos")
+    return names
+
+
+def read_robomimic(
+    path: str | os.PathLike,
+    *,
+    obs_keys: Sequence[str] | None = None,
+    valid_mask: str | None = "valid",
+    amateur_mask: str | None = None,
+) -> Dataset:
+    """Read any HDF5 file in robomimic's layout (``data/demo_<n>/obs/<key>``, ``actions``,
+    ``mask/<split>``), e.g. one that another tool wrote, as a :class:`Dataset`.
+
+    Args:
+      path: the ``.hdf5`` file.
+      obs_keys: obs keys to concatenate, in order; default the file's ``/data`` attribute
+        ``obs_keys`` (files written here), else every key of the first demo, sorted (robomimic's
+        order). Only (T,) and (T, w) keys are read: pick low-dimensional keys when a file has
+        images.
+      valid_mask: the split whose demos validate (``valid_expert``); used if the file has it
+        when left at its default, required when named; ``None``: no validation split.
+      amateur_mask: a split whose demos count as amateur; default none (all expert).
+
+    Episodes follow robomimic's order (by demo number) and are indexed from 0 in that order;
+    ``success`` is a demo's ``success`` attribute if present, else True; ``deviation`` its
+    ``deviation`` array if present, else all False. ``task`` is ``env_args["env_name"]`` (else
+    the file name); ``metadata`` holds ``task``, ``env_args`` and the ``obs_keys`` read.
+    """
+    path, f = _open(path)
+    return _guarded(path, f, lambda: _read_robomimic_open(f, path, obs_keys, valid_mask,
+                                                          amateur_mask))
+
+
+def _read_robomimic_open(f, path, obs_keys, valid_mask, amateur_mask) -> Dataset:
+    data = _get(f, "data", path)
+    names = _demo_names(data, path)
+    env_args: Any = None
+    if "env_args" in data.attrs:
+        try:
+            env_args = json.loads(_attr(data, "env_args", path))
+        except (json.JSONDecodeError, TypeError):
+            raise DatasetError(f"{path}: /data attribute env_args is not valid JSON") from None
+    if obs_keys is None:
+        if "obs_keys" in data.attrs:
+            obs_keys = _read_obs_keys(data, path)
+        else:
+            obs_keys = sorted(_get(data[names[0]], "obs", path))
+    obs_keys = [str(k) for k in obs_keys]
+    if not obs_keys:
+        raise DatasetError(f"{path}: no obs keys to read")
+    episodes = []
+    for name in names:
+        g = data[name]
+        arrays = {"obs": _concat_obs(g, "obs", obs_keys, path),
+                  "actions": _get(g, "actions", path)[()]}
+        t = arrays["obs"].shape[0]
+        arrays["deviation"] = g["deviation"][()] if "deviation" in g else np.zeros(t, bool)
+        if "rewards" in g:
+            arrays["rewards"] = np.reshape(g["rewards"][()], (-1,))
+        if "next_obs" in g and all(k in g["next_obs"] for k in obs_keys):
+            arrays["next_obs"] = _concat_obs(g, "next_obs", obs_keys, path)
+        if "states" in g and g["states"].ndim == 2:
+            arrays["states"] = g["states"][()]
+        success = _attr(g, "success", path) if "success" in g.attrs else True
+        try:
+            _check_raw(arrays, success, "expert")
+            e = Episode(
+                obs=arrays["obs"],
+                actions=arrays["actions"],
+                deviation=arrays["deviation"],
+                success=bool(success),
+                operator="expert",
+                states=arrays.get("states"),
+                rewards=arrays.get("rewards"),
+                next_obs=arrays.get("next_obs"),
+            )
+        except DatasetError as err:
+            raise DatasetError(f"{path}: {g.name}: {err}") from None
+        if "num_samples" in g.attrs and int(_attr(g, "num_samples", path)) != e.num_samples:
+            raise DatasetError(f"{path}: {g.name} num_samples disagrees with its arrays")
+        episodes.append(e)
+    index = {name: i for i, name in enumerate(names)}
+    mask_group = f["mask"] if "mask" in f else {}
+    amateur: tuple[int, ...] = ()
+    if amateur_mask is not None:
+        amateur = _mask_indices(_get(f, "mask", path), amateur_mask, index, path)
+        episodes = [dataclasses.replace(e, operator="amateur") if i in amateur else e
+                    for i, e in enumerate(episodes)]
+    _check_shapes(episodes, path)
+    valid: tuple[int, ...] = ()
+    if valid_mask is not None and (valid_mask != "valid" or valid_mask in mask_group):
+        valid = _mask_indices(_get(f, "mask", path), valid_mask, index, path)
+    if set(valid) & set(amateur):
+        raise DatasetError(f"{path}: mask/{valid_mask} and mask/{amateur_mask} overlap")
+    expert = tuple(i for i in range(len(episodes)) if i not in amateur)
+    masks = {
+        "expert": expert,
+        "amateur": tuple(sorted(amateur)),
+        "train_expert": tuple(i for i in expert if i not in valid),
+        "valid_expert": tuple(sorted(valid)),
+    }
+    file_task = (env_args.get("env_name") if isinstance(env_args, dict) else None) or (
+        os.path.splitext(os.path.basename(path))[0]
+    )
+    metadata = {"task": str(file_task), "env_args": env_args, "obs_keys": obs_keys}
+    return Dataset(task=str(file_task), metadata=metadata, episodes=tuple(episodes), masks=masks)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -502,7 +903,11 @@ def mix(
 
 
 __all__ = [
+    "ENV_TYPE",
     "MASK_KEYS",
+    "OBS_KEYS",
+    "READABLE_VERSIONS",
+    "ROBOMIMIC_MASK_KEYS",
     "SCHEMA_VERSION",
     "TASK_ALIASES",
     "TASK_DIMS",
@@ -511,8 +916,11 @@ __all__ = [
     "Episode",
     "TrainingMix",
     "canonical_task",
+    "from_arrays",
     "make_masks",
     "mix",
+    "obs_keys_for",
     "read",
+    "read_robomimic",
     "write",
 ]
