@@ -2,8 +2,8 @@
 
 ``pip install atmom`` installs the optimizers only (jax, optax, numpy, scipy). The rest of the
 project needs an extra: the BC stack ``[bc]``, the environments ``[envs]``, the reproduction
-``[experiments]``, MuJoCo Warp ``[warp]``. A module that needs one imports it inside
-:func:`needs_extra`::
+``[experiments]``, MuJoCo Warp ``[warp]``, the Minari export ``[minari]``. A module that needs one
+imports it inside :func:`needs_extra`::
 
     with needs_extra("bc"):
         import flax.linen as nn
@@ -31,6 +31,8 @@ PROVIDED_BY: dict[str, tuple[str, str]] = {
     "imageio": ("experiments", "imageio"),
     "imageio_ffmpeg": ("experiments", "imageio-ffmpeg"),
     "warp": ("warp", "warp-lang"),
+    "minari": ("minari", "minari"),
+    "gymnasium": ("minari", "gymnasium"),
 }
 
 # Each extra and the extras it includes (pyproject.toml's `atmom[...]` self-references).
@@ -39,6 +41,7 @@ INCLUDES: dict[str, tuple[str, ...]] = {
     "envs": ("bc", "envs"),
     "experiments": ("bc", "envs", "experiments"),
     "warp": ("bc", "envs", "warp"),
+    "minari": ("bc", "minari"),
 }
 EXTRAS = tuple(INCLUDES)
 

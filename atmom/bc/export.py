@@ -1,0 +1,248 @@
+"""Export a demonstration dataset to another tool's format: a Minari dataset (Farama's offline-RL
+datasets, ``minari`` 0.5).
+
+``python -m atmom.bc.export demos/qbchain.hdf5 --minari atmom/qbchain_pick_drop/demos-v0`` writes
+the dataset under Minari's datasets folder (``MINARI_DATASETS_PATH``, else ``~/.minari/datasets``;
+``--root`` picks another), where ``minari.load_dataset("atmom/qbchain_pick_drop/demos-v0")`` reads
+it. In Python::
+
+    from atmom.bc import export
+    export.to_minari("demos/qbchain.hdf5", "atmom/qbchain_pick_drop/demos-v0")
+
+Each episode becomes one Minari episode, in file order: ``observations`` (T + 1, ds), the
+observation before every step and after the last (``next_obs``), ``actions`` (T, da),
+``rewards``, ``terminations`` (True at the last step of a successful demo), ``truncations`` (True
+at the last step of an unsuccessful one, which ran out its step budget) and ``infos`` with
+``deviation`` and ``amateur`` (T + 1,) flags (entry ``t + 1`` belongs to step ``t``, entry 0 to
+the reset, as Gymnasium returns them). Minari needs the observation after the last step and the
+rewards; a file without them is refused unless ``drop_last_step`` (each episode loses its last
+action, whose next observation is unknown) and ``fill_rewards`` (a constant reward) say how to do
+without. The spaces are unbounded ``Box`` es; no Gymnasium env is registered (the envs are
+Brax/MJX ones: ``envs.make(task)``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import shutil
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from atmom._extras import needs_extra
+from atmom.bc import data as atdata
+from atmom.cli import check_terminated, guarded
+
+
+@contextlib.contextmanager
+def _datasets_root(root: str | os.PathLike | None) -> Iterator[None]:
+    """Minari finds its folder in the environment only; point it at ``root`` for the call."""
+    if root is None:
+        yield
+        return
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = os.fspath(os.path.abspath(root))
+    try:
+        yield
+    finally:
+        if previous is None:
+            del os.environ["MINARI_DATASETS_PATH"]
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous
+
+
+def _episode_arrays(
+    e: atdata.Episode, drop_last_step: bool, fill_rewards: float | None
+) -> dict[str, Any] | None:
+    """One episode as Minari's buffers, or None when dropping its last step leaves nothing."""
+    obs, actions, deviation, rewards = e.obs, e.actions, e.deviation, e.rewards
+    if e.next_obs is not None:
+        observations = np.concatenate([obs, e.next_obs[-1:]])
+    else:
+        # obs[t + 1] is the observation after step t; the one after the last step is unknown.
+        observations, actions, deviation = obs, actions[:-1], deviation[:-1]
+        rewards = None if rewards is None else rewards[:-1]
+    t = actions.shape[0]
+    if t == 0:
+        return None
+    if rewards is None:
+        rewards = np.full(t, fill_rewards, np.float32)
+    last = np.zeros(t, bool)
+    last[-1] = True
+    # An episode cut short by drop_last_step did not reach its end: truncated, not terminated.
+    ended = e.next_obs is not None
+    return {
+        "observations": observations.astype(np.float32),
+        "actions": actions.astype(np.float32),
+        "rewards": rewards.astype(np.float64),
+        "terminations": last & (e.success and ended),
+        "truncations": last & (not (e.success and ended)),
+        "infos": {
+            "deviation": np.concatenate([[False], deviation]),
+            "amateur": np.full(t + 1, e.operator == "amateur"),
+        },
+    }
+
+
+def _description(ds: atdata.Dataset, split: str | None, dropped: bool, fill) -> str:
+    keys = atdata.obs_keys_for(ds.task, ds.episodes[0].obs.shape[1])
+    layout = ", ".join(f"{k} ({w})" for k, w in keys)
+    lines = [
+        f"Demonstrations of {ds.task} (atmom): scripted expert and amateur operators"
+        f"{'' if split is None else f', split {split!r}'}.",
+        f"Observation layout: {layout}.",
+        "infos: 'deviation' (the step was an amateur deviation), 'amateur' (amateur episode).",
+    ]
+    if dropped:
+        lines.append("The last step of each episode was dropped (no next observation in the file).")
+    if fill is not None:
+        lines.append(f"Rewards were not recorded; every reward is {fill}.")
+    return " ".join(lines)
+
+
+def to_minari(
+    source: str | os.PathLike | atdata.Dataset,
+    dataset_id: str,
+    *,
+    root: str | os.PathLike | None = None,
+    split: str | None = None,
+    drop_last_step: bool = False,
+    fill_rewards: float | None = None,
+    author: str | None = None,
+    author_email: str | None = None,
+    code_permalink: str | None = None,
+):
+    """Write ``source`` (a dataset file or a :class:`~atmom.bc.data.Dataset`) as the Minari
+    dataset ``dataset_id`` and return it (a ``minari.MinariDataset``).
+
+    Args:
+      source: a file that :func:`atmom.bc.data.read` reads, or a dataset in memory.
+      dataset_id: Minari's ``(namespace/)(env_name/)dataset_name-v(version)``; must not exist yet.
+      root: Minari's datasets folder for this call (default: ``MINARI_DATASETS_PATH`` or
+        ``~/.minari/datasets``).
+      split: export only this split's episodes (a key of ``masks``, e.g. ``"train_expert"``).
+      drop_last_step: for episodes without ``next_obs``, drop the last step instead of refusing.
+      fill_rewards: for episodes without ``rewards``, this constant reward instead of refusing.
+      author, author_email, code_permalink: Minari's dataset metadata.
+
+    Raises:
+      DatasetError: the source is invalid or lacks what Minari needs (and no fallback is given).
+      ValueError: Minari refuses the id (bad syntax, or the dataset exists).
+    """
+    with needs_extra("minari", "atmom.bc.export (Minari datasets)"):
+        import gymnasium as gym
+        import minari
+        from minari.data_collector import EpisodeBuffer
+    ds = source if isinstance(source, atdata.Dataset) else atdata.read(source)
+    episodes = ds.episodes if split is None else ds.split(split)
+    if not episodes:
+        raise atdata.DatasetError(f"split {split!r} has no episodes to export")
+    missing_obs = any(e.next_obs is None for e in episodes)
+    missing_rewards = any(e.rewards is None for e in episodes)
+    if missing_obs and not drop_last_step:
+        raise atdata.DatasetError(
+            "episodes have no next_obs, and Minari needs the observation after the last step: "
+            "export a file written with next_obs, or pass drop_last_step=True (--drop-last-step)"
+        )
+    if missing_rewards and fill_rewards is None:
+        raise atdata.DatasetError(
+            "episodes have no rewards, which Minari needs: export a file written with rewards, "
+            "or pass fill_rewards=<constant> (--fill-rewards)"
+        )
+    buffers = []
+    for e in episodes:
+        arrays = _episode_arrays(e, drop_last_step, fill_rewards)
+        if arrays is not None:
+            buffers.append(EpisodeBuffer(id=len(buffers), **arrays))
+    if not buffers:
+        raise atdata.DatasetError("no episode has more than one step: nothing left to export")
+    ds_dim, da = episodes[0].obs.shape[1], episodes[0].actions.shape[1]
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (ds_dim,), np.float32)
+    act_space = gym.spaces.Box(-np.inf, np.inf, (da,), np.float32)
+    with _datasets_root(root):
+        from minari.storage.datasets_root_dir import get_dataset_path
+
+        folder = get_dataset_path(dataset_id)
+        existed = os.path.exists(folder)
+        try:
+            check_terminated()
+            return minari.create_dataset_from_buffers(
+                dataset_id,
+                buffers,
+                observation_space=obs_space,
+                action_space=act_space,
+                algorithm_name="atmom envs.demos: scripted expert and amateur operators",
+                author=author,
+                author_email=author_email,
+                code_permalink=code_permalink,
+                description=_description(ds, split, missing_obs, fill_rewards if
+                                         missing_rewards else None),
+                data_format="hdf5",
+            )
+        except BaseException:
+            # Leave no half-made dataset behind (but never touch one that was there before).
+            if not existed and os.path.exists(folder):
+                shutil.rmtree(folder)
+            raise
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m atmom.bc.export",
+        description="Export an atmom demonstration file to another tool's dataset format.",
+    )
+    p.add_argument("file", help="the .hdf5 dataset file (atmom.bc.data format)")
+    p.add_argument("--minari", metavar="DATASET_ID", required=True,
+                   help="write a Minari dataset with this id, e.g. "
+                   "atmom/qbchain_pick_drop/demos-v0")
+    p.add_argument("--root", help="Minari's datasets folder (default: MINARI_DATASETS_PATH or "
+                   "~/.minari/datasets)")
+    p.add_argument("--split", help="export only this split (expert, amateur, train_expert, ...)")
+    p.add_argument("--drop-last-step", action="store_true",
+                   help="for a file without next_obs, drop each episode's last step")
+    p.add_argument("--fill-rewards", type=float, metavar="R",
+                   help="for a file without rewards, use this constant reward")
+    p.add_argument("--author")
+    p.add_argument("--author-email")
+    p.add_argument("--code-permalink")
+    return p
+
+
+def _main(argv) -> int:
+    args = _parser().parse_args(argv)
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            # Minari warns about every optional metadata field left out; the CLI has flags.
+            warnings.simplefilter("ignore", UserWarning)
+            dataset = to_minari(
+                args.file,
+                args.minari,
+                root=args.root,
+                split=args.split,
+                drop_last_step=args.drop_last_step,
+                fill_rewards=args.fill_rewards,
+                author=args.author,
+                author_email=args.author_email,
+                code_permalink=args.code_permalink,
+            )
+    except (ValueError, OSError, ModuleNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(f"{args.minari}: {dataset.total_episodes} episodes, {dataset.total_steps} steps")
+    return 0
+
+
+def main(argv=None) -> int:
+    return guarded("atmom.bc.export", lambda: _main(argv))
+
+
+__all__ = ["main", "to_minari"]
+
+if __name__ == "__main__":
+    sys.exit(main())
