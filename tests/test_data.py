@@ -510,3 +510,36 @@ def test_from_arrays(tmp_path):
         data.from_arrays(obs, actions[:-1], [20])
     with pytest.raises(data.DatasetError, match="2 flags for 1 episodes"):
         data.from_arrays(obs, actions, [20], amateur=[True, False])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["qbchain_pick_drop", "dclaw_turn"])
+def test_obs_keys_name_the_envs_observation(task):
+    """The names of OBS_KEYS say what the envs' observation holds in each slice: the env's
+    observation function on a simulator state of random positions, velocities and forces."""
+    jnp = pytest.importorskip("jax.numpy")
+    envs = pytest.importorskip("envs")
+    env = envs.make(task)
+    assert (env.observation_size, env.action_size) == data.TASK_DIMS[task]
+    rng = np.random.default_rng(0)
+    d = env._make_data()
+    d = d.replace(**{k: jnp.asarray(rng.uniform(-1, 1, getattr(d, k).shape), jnp.float32)
+                     for k in ("qpos", "qvel", "actuator_force")})
+    obs = np.asarray(env._obs(d))
+    bounds = np.cumsum([0] + [w for _, w in data.OBS_KEYS[task]])
+    part = {k: obs[bounds[j]:bounds[j + 1]] for j, (k, _) in enumerate(data.OBS_KEYS[task])}
+    n = env.action_size
+    np.testing.assert_array_equal(part["joint_pos"], np.asarray(d.qpos[:n]))
+    np.testing.assert_array_equal(part["joint_vel"], np.asarray(d.qvel[:n]))
+    if task == "qbchain_pick_drop":
+        np.testing.assert_array_equal(part["actuator_force"], np.asarray(d.actuator_force[:4]))
+        return
+    metrics = env._metrics(d)
+    theta, target = float(metrics["valve_angle"]), float(env.config.target)
+    np.testing.assert_allclose(part["valve_target"], [target, np.cos(target), np.sin(target)],
+                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(part["valve_angle"], [theta, np.cos(theta), np.sin(theta)],
+                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(part["valve_vel"], [float(metrics["valve_vel"])], rtol=1e-6)
+    assert part["valve_success"][0] == float(metrics["success"])
+    np.testing.assert_allclose(part["angle_error"], [float(metrics["angle_error"])], rtol=1e-6)
