@@ -2,11 +2,12 @@
 
 ``envs.make(name, **config)`` builds a task by its registered name; the same names are registered in
 Brax's registry, so ``brax.envs.get_environment(name, **config)`` and Brax's wrappers work too.
+Every task's facts (env class, configs, dataset sizes, expert, budget, success rule) are in its
+``envs.tasks`` entry: ``envs.get_task(name)`` returns it.
 """
 
 from __future__ import annotations
 
-import importlib
 import os
 
 # MuJoCo picks its OpenGL backend when it is first imported (brax imports it below): without a
@@ -20,36 +21,27 @@ from atmom._extras import needs_extra
 with needs_extra("envs", "envs (the MJX environments)"):
     from brax import envs as _brax_envs
 
-# name -> (module, class); modules are imported on first use so that `import envs` stays cheap.
-_TASKS = {
-    "qbchain_pick_drop": ("envs.qbchain", "QbChainPickDrop"),
-    "dclaw_turn": ("envs.dclaw", "DClawTurn"),
-}
-# Short names used by the CLIs (`--task qbchain`).
-ALIASES = {"qbchain": "qbchain_pick_drop", "dclaw": "dclaw_turn"}
+from .tasks import ALIASES, REGISTRY, SUCCESS_RULES, TaskSpec, task_name
+from .tasks import get as get_task
 
 
 def task_class(name: str):
     """The environment class registered under ``name`` (or its short alias)."""
-    full = ALIASES.get(name, name)
-    if full not in _TASKS:
-        known = ", ".join(sorted([*_TASKS, *ALIASES]))
-        raise ValueError(f"unknown task {name!r}; known tasks: {known}")
-    module, cls = _TASKS[full]
-    return getattr(importlib.import_module(module), cls)
+    return get_task(name).env_class
 
 
 def make(name: str, **config):
     """Build the task ``name`` (``qbchain_pick_drop``/``qbchain`` or ``dclaw_turn``/``dclaw``)."""
-    return task_class(name)(**config)
+    return get_task(name).make_env(**config)
 
 
 def _register() -> None:
-    for full in _TASKS:
-        # Brax calls the factory with the user's kwargs; import lazily through task_class.
+    for full in REGISTRY:
+        # Brax calls the factory with the user's kwargs; the class is imported on first use.
         _brax_envs.register_environment(full, lambda _n=full, **kw: make(_n, **kw))
 
 
 _register()
 
-__all__ = ["ALIASES", "make", "task_class"]
+__all__ = ["ALIASES", "REGISTRY", "SUCCESS_RULES", "TaskSpec", "get_task", "make", "task_class",
+           "task_name"]

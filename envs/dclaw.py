@@ -16,7 +16,9 @@ where ``theta`` is the valve angle (unwrapped, rad), ``angle_error = wrap(theta 
 
 ``done`` becomes 1 once ``episode_length`` control steps have run (and stays 1), so
 ``EpisodeWrapper`` with the same length agrees with it. Reaching the target does not end the
-episode: the task is to get there *and stay*, as the success flag is read at the last step.
+episode; a run succeeds if the valve came within tolerance at some step of the budget (the task's
+``success_rule``, ``"ever"``: the paper's "capable of bringing the object's position within the
+range"), and ``success`` at the last step tells whether it stayed there.
 """
 
 from __future__ import annotations
@@ -134,18 +136,16 @@ class DClawTurn(MjxTaskEnv):
     physics holds a NaN or infinity, e.g. after a NaN action).
     """
 
+    task_name = "dclaw_turn"
+
     def __init__(self, **config):
-        self._config = make_config(**config)
-        self._mj_model = mujoco.MjModel.from_xml_path(str(XML_PATH))
-        self._put_model()
+        super().__init__(make_config(**config), mujoco.MjModel.from_xml_path(str(XML_PATH)))
         m = self._mj_model
         if m.nu != N_JOINTS or m.nq != N_JOINTS + 1:
             raise ValueError(f"{XML_PATH.name} must have 9 finger actuators and a valve joint")
         self._valve_qpos = int(m.jnt_qposadr[m.joint("valve").id])
         self._valve_dof = int(m.jnt_dofadr[m.joint("valve").id])
         self._tip_sites = jnp.asarray([m.site(f"f{i}_tip").id for i in range(N_FINGERS)])
-        self._ctrl_lo = jnp.asarray(m.actuator_ctrlrange[:, 0], jnp.float32)
-        self._ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], jnp.float32)
         self._valve_damping = float(m.dof_damping[self._valve_dof])
 
     # --- properties -----------------------------------------------------------------------------

@@ -10,17 +10,22 @@ identity: XLA compiles each batch shape to slightly different float arithmetic, 
 physics amplifies the last-bit differences, so another ``--batch-size`` gives other (statistically
 alike) episodes from the same keys; it is recorded in the file's metadata.
 
-An episode's recorded length is up to and including the first step after which the task's
-``metrics["success"]`` holds, else the full budget. By default only successful episodes are kept
-(the paper: "all demonstrations were successful"); failed ones are discarded and more are rolled
-out, up to a cap. The defaults are the paper's dataset sizes.
+An episode is recorded up to and including the first step after which the task's
+``metrics["success"]`` holds plus the task's ``demo_hold_steps`` (``envs.tasks``; D'Claw 20: the
+operator keeps the valve at the target while the recording goes on, so that the observation's
+success flag is set in training pairs too), else for the full budget. By default only successful
+episodes are kept (the paper: "all demonstrations were successful"); failed ones are discarded and
+more are rolled out, up to a cap. The defaults are the paper's dataset sizes.
+
+Files carry ``metadata["demo_version"]`` (:data:`DEMO_VERSION`); :func:`check_current` refuses a
+file of an older generator (version 1 cut D'Claw demos at the first success) and
+:func:`load_or_generate` regenerates it, saying so in one line.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import json
 import os
 import sys
@@ -35,39 +40,18 @@ import numpy as np
 from atmom.bc import data as atdata
 from atmom.cli import check_seed, check_terminated, check_writable_folder, guarded
 
-from . import ALIASES, make
+from . import make
 from .operators.amateur import Amateur, AmateurConfig
+from .tasks import ALIASES, REGISTRY, task_name
 
 KINDS = ("expert", "amateur")
+# What the generator records. 1: demos cut at the first success (files without the key);
+# 2: each task's demo_hold_steps recorded after it (D'Claw 20).
+DEMO_VERSION = 2
 
 
-@dataclasses.dataclass(frozen=True)
-class TaskDefaults:
-    """Paper dataset sizes of a task: expert train + validation episodes, amateur episodes."""
-
-    n_train_expert: int
-    n_valid_expert: int
-    n_amateur: int
-    expert: tuple[str, str]  # (module, class) of the scripted expert
-
-
-# Sizes from the paper's experiments: qbchain 56 expert (36 train / 20 validation) + 34 amateur;
-# D'Claw 20 expert (10 / 10) + 14 amateur.
-TASKS = {
-    "qbchain_pick_drop": TaskDefaults(
-        36, 20, 34, ("envs.operators.qbchain_expert", "QbChainExpert")
-    ),
-    "dclaw_turn": TaskDefaults(10, 10, 14, ("envs.operators.dclaw_expert", "DClawExpert")),
-}
-
-
-def task_name(task: str) -> str:
-    """The full registered name of ``task`` (accepts the short CLI names)."""
-    full = ALIASES.get(task, task)
-    if full not in TASKS:
-        known = ", ".join(sorted([*TASKS, *ALIASES]))
-        raise ValueError(f"unknown task {task!r}; known tasks: {known}")
-    return full
+# The paper's dataset sizes, experts and hold policies per task: the registry's entries.
+TASKS = REGISTRY
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,9 +66,9 @@ class GeneratorConfig:
       seed: root seed of everything random (env resets, operators).
       skill: the amateur's severity, :attr:`AmateurConfig.skill`.
       keep_failed: keep unsuccessful episodes instead of discarding and replacing them.
-      hold_steps: steps still recorded after the first success (within the budget), for tasks
-        whose success must also be held (D'Claw's is read at the last step); 0 ends a demo at
-        its first success.
+      hold_steps: steps still recorded after the first success (within the budget); ``None``
+        takes the task's ``demo_hold_steps`` (qbchain 0: a demo ends when the cube rests in the
+        box; D'Claw 20: the operator holds the valve at the target while recording goes on).
       batch_size: episodes rolled out per compiled call (memory vs. progress granularity).
       max_attempts_factor: give up after ``factor · n + batch_size`` attempts for one kind.
       env_config: keyword arguments of the task's env.
@@ -97,7 +81,7 @@ class GeneratorConfig:
     seed: int = 0
     skill: float = 0.5
     keep_failed: bool = False
-    hold_steps: int = 0
+    hold_steps: int | None = None
     batch_size: int = 32
     max_attempts_factor: int = 4
     env_config: Mapping[str, Any] = dataclasses.field(default_factory=dict)
@@ -110,6 +94,8 @@ class GeneratorConfig:
         n_amateur = d.n_amateur if self.n_amateur is None else self.n_amateur
         object.__setattr__(self, "n_expert", n_expert)
         object.__setattr__(self, "n_amateur", n_amateur)
+        if self.hold_steps is None:
+            object.__setattr__(self, "hold_steps", d.demo_hold_steps)
         ints = ("n_expert", "n_amateur", "seed", "hold_steps", "batch_size", "max_attempts_factor")
         for name in ints:
             value = getattr(self, name)
@@ -179,8 +165,7 @@ def episode_budget(env) -> int:
 
 def make_expert(task: str, env):
     """The task's scripted expert operator."""
-    module, cls = TASKS[task_name(task)].expert
-    return getattr(importlib.import_module(module), cls)(env)
+    return REGISTRY[task_name(task)].make_expert(env)
 
 
 def make_rollout(env, operator, budget: int):
@@ -400,6 +385,7 @@ def metadata(config: GeneratorConfig, summary: Summary, env=None) -> dict[str, A
     env_dict = dataclasses.asdict(env_cfg) if dataclasses.is_dataclass(env_cfg) else {}
     return {
         "task": config.task,
+        "demo_version": DEMO_VERSION,
         "env_config": json.loads(json.dumps(env_dict, default=list)),
         "generator": config.to_dict(),
         "seed": config.seed,
@@ -427,17 +413,42 @@ def write_dataset(
     return summary
 
 
+def _stale(ds: atdata.Dataset) -> str | None:
+    """Why ``ds`` is not what this generator version makes, or None."""
+    version = ds.metadata.get("demo_version", 1)
+    if version == DEMO_VERSION:
+        return None
+    why = " (D'Claw demos cut at the first success)" if version == 1 else ""
+    return f"made by demo generator version {version}{why}, this is version {DEMO_VERSION}"
+
+
+def check_current(ds: atdata.Dataset, path="dataset") -> atdata.Dataset:
+    """``ds`` if a generator of this :data:`DEMO_VERSION` made it, else a one-line
+    ``atdata.DatasetError`` saying how to regenerate it."""
+    reason = _stale(ds)
+    if reason is not None:
+        short = REGISTRY[task_name(ds.task)].short_name
+        raise atdata.DatasetError(f"{path}: {reason}; regenerate it: python -m envs.demos "
+                                  f"--task {short} --out {path} --force")
+    return ds
+
+
 def load_or_generate(
     path, config: GeneratorConfig, *, progress: bool = False, generator: Generator | None = None
 ) -> atdata.Dataset:
-    """The dataset at ``path`` if it was made by ``config``; else generate it there first.
+    """The dataset at ``path`` if this generator version made it from ``config``; else generate
+    it there first (an old or unreadable file is replaced, with a one-line note on stderr).
 
     For experiments that build their data on the fly and cache it to a file.
     """
     if os.path.exists(path):
         try:
             ds = atdata.read(path, task=config.task)
-        except atdata.DatasetError:
+        except atdata.DatasetError as err:
+            print(f"envs.demos: regenerating an unreadable file: {err}", file=sys.stderr)
+            ds = None
+        if ds is not None and _stale(ds) is not None:
+            print(f"envs.demos: regenerating {path}: {_stale(ds)}", file=sys.stderr)
             ds = None
         if ds is not None and ds.metadata.get("generator") == json.loads(
             json.dumps(config.to_dict())
@@ -461,7 +472,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--skill", type=float, default=0.5, help="amateur severity in [0, 1]")
     p.add_argument("--batch-size", type=int, default=32, help="episodes per compiled rollout")
     p.add_argument(
-        "--hold-steps", type=int, default=0, help="steps recorded after the first success"
+        "--hold-steps", type=int, default=None,
+        help="steps recorded after the first success (default: the task's, qbchain 0, dclaw 20)",
     )
     p.add_argument(
         "--keep-failed", action="store_true", help="keep unsuccessful episodes too (default: drop)"

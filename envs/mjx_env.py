@@ -1,9 +1,13 @@
 """What every task of this package shares as a Brax ``Env`` on ``mjx.Model``/``mjx.Data``.
 
-A task's constructor sets ``_config`` (its frozen config, with ``n_substeps`` physics steps per
-control step and the MJX implementation fields checked by ``check_impl``), ``_mj_model`` and
-``_ctrl_lo``/``_ctrl_hi``, then calls ``_put_model``; the properties below expose them alike for
-rendering, benchmarks and operators.
+The contract of a task class (:class:`MjxTaskEnv`): it names its registry entry in the class
+attribute ``task_name`` (``envs.tasks``), and its constructor calls
+``super().__init__(config, mj_model)`` with its frozen config (``impl``, ``naconmax``, ``njmax``
+checked by ``check_impl``, ``n_substeps`` physics steps per control step, ``episode_length``) and
+its compiled ``mujoco.MjModel``; the base class puts the model on the device and derives the
+action bounds from the actuators' ``ctrlrange``. It implements ``reset``, ``step``,
+``observation_size`` and ``action_size`` (Brax's abstract ``Env``). The properties below expose
+all of it alike for rendering, benchmarks, operators and the evaluator.
 
 Two MJX implementations can step a task. ``"jax"`` (default) is MJX's own JAX physics: it runs on
 any backend and evaluates every contact pair at its worst case each step. ``"warp"`` hands the
@@ -17,6 +21,7 @@ Under ``"warp"`` the contact fields of ``mjx.Data`` are not batched, so merge st
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -94,7 +99,29 @@ def warp_usage(data: mjx.Data) -> dict[str, jax.Array]:
 
 
 class MjxTaskEnv(Env):
-    """A Brax environment stepped by MJX; subclasses implement ``reset``, ``step`` and sizes."""
+    """A Brax environment stepped by MJX (see the module docstring for a subclass's contract).
+
+    Args:
+      config: the task's frozen config.
+      mj_model: the task's compiled MuJoCo model.
+    """
+
+    #: The task's name in ``envs.tasks.REGISTRY``; every subclass sets it.
+    task_name: ClassVar[str]
+
+    def __init__(self, config, mj_model: mujoco.MjModel):
+        if not isinstance(getattr(type(self), "task_name", None), str):
+            raise TypeError(f"{type(self).__name__} must set the class attribute task_name")
+        for field in ("impl", "naconmax", "njmax", "n_substeps", "episode_length"):
+            if not hasattr(config, field):
+                raise TypeError(f"{type(self).__name__}'s config lacks {field!r}")
+        if not isinstance(mj_model, mujoco.MjModel):
+            raise TypeError(f"mj_model must be a mujoco.MjModel, got {type(mj_model).__name__}")
+        self._config = config
+        self._mj_model = mj_model
+        self._ctrl_lo = jnp.asarray(mj_model.actuator_ctrlrange[:, 0], jnp.float32)
+        self._ctrl_hi = jnp.asarray(mj_model.actuator_ctrlrange[:, 1], jnp.float32)
+        self._put_model()
 
     def _put_model(self) -> None:
         cfg = self._config
@@ -156,6 +183,23 @@ class MjxTaskEnv(Env):
     @property
     def ctrl_range(self) -> tuple[jax.Array, jax.Array]:
         return self._ctrl_lo, self._ctrl_hi
+
+    @property
+    def episode_length(self) -> int:
+        """Control steps per episode (``done`` turns 1 after them)."""
+        return self._config.episode_length
+
+    @property
+    def spec(self):
+        """This task's ``envs.tasks.TaskSpec``."""
+        from envs import tasks
+
+        return tasks.get(self.task_name)
+
+    @property
+    def success_rule(self) -> str:
+        """How a run is scored (``envs.tasks.SUCCESS_RULES``); the evaluator reads it."""
+        return self.spec.success_rule
 
 
 def nonfinite(data: mjx.Data) -> jax.Array:

@@ -154,17 +154,15 @@ class QbChainPickDrop(MjxTaskEnv):
     (1.0 once the physics holds a NaN or infinity, e.g. after a NaN action).
     """
 
+    task_name = "qbchain_pick_drop"
+
     def __init__(self, **config):
-        self._config = make_config(**config)
-        self._mj_model = mujoco.MjModel.from_xml_path(str(XML_PATH))
-        self._put_model()
+        super().__init__(make_config(**config), mujoco.MjModel.from_xml_path(str(XML_PATH)))
         m = self._mj_model
         self._obj_body = m.body("object").id
         self._grasp_site = m.site("grasp").id
         self._obj_qpos = int(m.jnt_qposadr[m.joint("object").id])
         self._box_pos = jnp.asarray(m.body("box").pos, jnp.float32)
-        self._ctrl_lo = jnp.asarray(m.actuator_ctrlrange[:, 0], jnp.float32)
-        self._ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], jnp.float32)
 
     # --- properties -----------------------------------------------------------------------------
     @property

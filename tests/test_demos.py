@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -103,6 +104,52 @@ def test_config_validation():
         demos.GeneratorConfig("qbchain", hold_steps=-1)
     with pytest.raises(ValueError, match="nothing to generate"):
         demos.GeneratorConfig("qbchain", n_expert=0, n_amateur=0)
+
+
+def test_hold_is_a_task_default():
+    # D'Claw's observation holds a success flag: its demos go on after the first success.
+    assert demos.GeneratorConfig("dclaw").hold_steps == demos.TASKS["dclaw_turn"].demo_hold_steps
+    assert demos.GeneratorConfig("dclaw").hold_steps == 20
+    assert demos.GeneratorConfig("qbchain").hold_steps == 0
+    assert demos.GeneratorConfig("dclaw", hold_steps=0).hold_steps == 0
+    assert demos.GeneratorConfig("dclaw").to_dict()["hold_steps"] == 20
+
+
+def _synthetic_dclaw_file(path, generator: dict, version: int | None):
+    rng = np.random.default_rng(0)
+    episodes = [
+        atdata.Episode(obs=rng.normal(size=(5, 27)), actions=rng.normal(size=(5, 9)),
+                       deviation=np.zeros(5, bool), success=True, operator=op)
+        for op in ("expert", "expert", "amateur")
+    ]
+    meta = {"task": "dclaw_turn", "generator": generator}
+    if version is not None:
+        meta["demo_version"] = version
+    atdata.write(path, episodes, meta, n_valid_expert=1)
+
+
+def test_old_cut_at_success_files_are_refused_or_regenerated(tmp_path, monkeypatch, capsys):
+    config = demos.GeneratorConfig("dclaw", n_expert=2, n_amateur=1, n_valid=1)
+    path = tmp_path / "old.hdf5"
+    # A version-1 file (no demo_version) of the same settings, as the old generator wrote them.
+    _synthetic_dclaw_file(path, {**config.to_dict(), "hold_steps": 0}, None)
+    with pytest.raises(atdata.DatasetError, match="version 1 .D'Claw demos cut at the first "
+                       "success.*python -m envs.demos --task dclaw"):
+        demos.check_current(atdata.read(path), path)
+    written = []
+
+    def regenerate(p, cfg, **_):  # stands in for the MJX generation: the file it would write
+        written.append(cfg)
+        _synthetic_dclaw_file(p, json.loads(json.dumps(cfg.to_dict())), demos.DEMO_VERSION)
+
+    monkeypatch.setattr(demos, "write_dataset", regenerate)
+    ds = demos.load_or_generate(path, config)
+    assert written == [config] and ds.metadata["demo_version"] == demos.DEMO_VERSION
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "regenerating" in err[0] and "version 1" in err[0]
+    assert demos.check_current(ds) is ds
+    # A current file of the same config is served as it is.
+    assert demos.load_or_generate(path, config).metadata == ds.metadata and len(written) == 1
 
 
 # --- the real tasks ---------------------------------------------------------------------------
@@ -248,3 +295,98 @@ def test_dclaw_expert_and_amateur():
     ta, pa, ja = _joint_metrics(amateur, 9)
     assert ta.mean() > te.mean() and ja.mean() > 1.2 * je.mean() and pa.mean() > pe.mean()
     assert np.mean([e.deviation.mean() for e in amateur]) > 0.05
+    # The demos go on for the hold after the first success, so training pairs carry the
+    # observation's success flag (index 25); the expert keeps the valve in tolerance throughout.
+    hold = config.hold_steps
+    for e in episodes:
+        flag = e.obs[:, 25]
+        first = int(np.argmax(flag))
+        assert flag.any() and e.num_samples == min(first + hold, gen.budget)
+    assert all(e.obs[:, 25].sum() == hold for e in expert if e.num_samples < gen.budget)
+
+
+# --- the task registry ---------------------------------------------------------------------------
+
+
+def test_task_registry_is_the_one_table():
+    import envs
+    from envs import tasks
+    from envs.mjx_env import MjxTaskEnv
+
+    assert set(tasks.REGISTRY) == {"qbchain_pick_drop", "dclaw_turn"}
+    assert dict(envs.ALIASES) == {"qbchain": "qbchain_pick_drop", "dclaw": "dclaw_turn"}
+    sizes = {n: (s.n_train_expert, s.n_valid_expert, s.n_amateur, s.obs_noise, s.episode_budget)
+             for n, s in tasks.REGISTRY.items()}
+    assert sizes == {"qbchain_pick_drop": (36, 20, 34, 0.03, 40),
+                     "dclaw_turn": (10, 10, 14, 0.0, 200)}
+    for name, spec in tasks.REGISTRY.items():
+        assert tasks.get(spec.short_name) is spec and envs.get_task(name) is spec
+        cls = envs.task_class(spec.short_name)
+        assert issubclass(cls, MjxTaskEnv) and cls.task_name == name
+        # The budget is the env config's default episode length, and the config the env's.
+        assert spec.default_env_config().episode_length == spec.episode_budget
+        assert isinstance(spec.default_env_config(), spec.config_class)
+        assert spec.expert_class.__name__.endswith("Expert")
+        with pytest.raises(ValueError, match="unknown .* config keys"):
+            spec.make_config(no_such_key=1)
+    qb = tasks.get("qbchain").calibrated_config()
+    assert (qb.cube_radius_range, qb.cube_angle_range, qb.cube_yaw_range) == (
+        (0.215, 0.215), (0.0, 0.0), 0.0)
+    assert tasks.get("dclaw").calibrated_config() == tasks.get("dclaw").default_env_config()
+    with pytest.raises(ValueError, match="unknown task 'cartpole'; known tasks"):
+        tasks.get("cartpole")
+    with pytest.raises(TypeError):
+        tasks.get("dclaw").calibrated_env_config["x"] = 1  # read-only
+
+
+def test_mjx_task_env_contract():
+    import mujoco
+
+    from envs.mjx_env import MjxTaskEnv
+    from envs.qbchain import XML_PATH, make_config
+
+    class Nameless(MjxTaskEnv):
+        reset = step = observation_size = action_size = None
+
+    model = mujoco.MjModel.from_xml_path(str(XML_PATH))
+    with pytest.raises(TypeError, match="must set the class attribute task_name"):
+        Nameless(make_config(), model)
+
+    class Named(Nameless):
+        task_name = "qbchain_pick_drop"
+
+    with pytest.raises(TypeError, match="config lacks 'impl'"):
+        Named(object(), model)
+    with pytest.raises(TypeError, match="mj_model must be a mujoco.MjModel"):
+        Named(make_config(), "qbchain.xml")
+    env = Named(make_config(), model)
+    lo, hi = env.ctrl_range
+    np.testing.assert_array_equal(np.stack([lo, hi], 1),
+                                  model.actuator_ctrlrange.astype(np.float32))
+    assert env.success_rule == "ever" and env.episode_length == 40
+
+
+# --- the observation audit -----------------------------------------------------------------------
+
+
+def test_obs_audit_flags_a_feature_constant_in_training():
+    from envs import obs_audit
+
+    rng = np.random.default_rng(0)
+    train = np.stack([rng.normal(size=200), np.zeros(200), rng.uniform(0, 1, 200)], 1)
+    # Feature 1 (the trap: constant in training) moves at test time; feature 2 drifts beyond
+    # its training range; feature 0 stays within.
+    evaluation = np.stack([np.clip(rng.normal(size=100), -1, 1), (rng.uniform(size=100) > 0.5),
+                           rng.uniform(0.5, 1.5, 100)], 1)
+    rows = obs_audit.compare(train, evaluation, ["a", "flag", "b"])
+    assert [r.verdict for r in rows] == ["ok", "TRAP", "shift"]
+    assert rows[1].train_std == 0 and rows[1].outside > 0.3
+    assert 0.3 < rows[2].outside < 0.7
+    # Float32 round-off of a constant feature is no spread, and a constant everywhere no trap.
+    same = np.full((10, 1), np.float32(np.pi))
+    assert obs_audit.compare(same, same + 1e-7, ["c"])[0].verdict == "ok"
+    text = obs_audit.table(rows)
+    assert text.count("\n") == 4 and "| 1 | flag |" in text and "TRAP" in text
+    with pytest.raises(ValueError, match="names for 3"):
+        obs_audit.compare(train, evaluation, ["a"])
+    assert [len(v) for v in obs_audit.FEATURES.values()] == [12, 27]
