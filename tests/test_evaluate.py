@@ -179,12 +179,100 @@ def test_map_in_groups_equals_one_call():
 
 def test_success_at_end_not_ever(env):
     # Overshooting policy x -> x + clip(-3 x): small starts pass near 0 and then oscillate away.
+    # PointEnv declares no rule, so it is judged at the last step.
     fn = ev.make_evaluate(env, act, budget=40)
     out = fn({"w": jnp.array([-3.0])}, ev.eval_keys(range(1, 101)))
     assert not out.success.any()
+    np.testing.assert_array_equal(out.success, out.success_last_step)
     assert out.ever_success.any()
     # Success at the end is a subset of success at any step.
     assert (np.asarray(out.ever_success) >= np.asarray(out.success)).all()
+    ever = ev.make_evaluate(env, act, budget=40, success_rule="ever")(
+        {"w": jnp.array([-3.0])}, ev.eval_keys(range(1, 101)))
+    np.testing.assert_array_equal(ever.success, out.ever_success)
+
+
+class ScriptedEnv(Env):
+    """Test fixture: success after step ``t`` is ``script[k, t]``, where ``k`` is the (integer)
+    action, so model ``k`` of a stacked policy plays row ``k``; ``broken[k, t]`` turns the physics
+    non-finite from step ``t`` on. ``success_rule`` is declared like a task of ``envs`` does."""
+
+    def __init__(self, script, broken, success_rule):
+        self.script = jnp.asarray(script, jnp.float32)
+        self.broken = jnp.asarray(broken, bool)
+        self.success_rule = success_rule
+
+    def reset(self, rng):
+        del rng
+        return self._state(jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), False)
+
+    def step(self, state, action):
+        k = action[0].astype(jnp.int32)
+        t = state.info["t"]
+        bad = state.metrics["nonfinite"] > 0.5
+        return self._state(t + 1, k, bad | self.broken[k, t], self.script[k, t])
+
+    def _state(self, t, k, bad, succ=0.0):
+        return State(
+            pipeline_state=_Pipe(qpos=jnp.zeros(1)), obs=jnp.zeros(1), reward=jnp.zeros(()),
+            done=jnp.zeros(()),
+            metrics={"success": jnp.asarray(succ, jnp.float32),
+                     "nonfinite": jnp.asarray(bad, jnp.float32)},
+            info={"t": t, "k": k},
+        )
+
+    @property
+    def observation_size(self):
+        return 1
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def backend(self):
+        return "test"
+
+
+# Rows: reached then lost; reached at the last step only; never; held from step 1; reached at
+# step 1, then the physics went non-finite at step 3.
+SCRIPT = [[0, 1, 1, 0, 0], [0, 0, 0, 0, 1], [0, 0, 0, 0, 0], [0, 1, 1, 1, 1], [0, 1, 0, 0, 0]]
+BROKEN = [[0] * 5, [0] * 5, [0] * 5, [0] * 5, [0, 0, 0, 1, 0]]
+
+
+def _scripted(rule, override=None):
+    env = ScriptedEnv(SCRIPT, BROKEN, rule)
+    fn = ev.make_evaluate(env, lambda p, obs: p["k"] * jnp.ones(1), budget=5,
+                          success_rule=override)
+    return jax.tree.map(np.asarray, fn({"k": jnp.arange(5.0)}, ev.eval_keys([1, 2])))
+
+
+def test_success_rules_on_a_scripted_env():
+    ever = _scripted("ever")
+    np.testing.assert_array_equal(ever.success[:, 0], [True, True, False, True, False])
+    np.testing.assert_array_equal(ever.ever_success[:, 0], [True, True, False, True, True])
+    np.testing.assert_array_equal(ever.success_last_step[:, 0], [False, True, False, True, False])
+    np.testing.assert_array_equal(ever.nonfinite[:, 0], [False] * 4 + [True])
+    last = _scripted("last_step")
+    np.testing.assert_array_equal(last.success, last.success_last_step)
+    np.testing.assert_array_equal(last.ever_success, ever.ever_success)
+    # An explicit rule wins over the env's own; every view is [M, R].
+    over = _scripted("last_step", override="ever")
+    np.testing.assert_array_equal(over.success, ever.success)
+    assert over.success.shape == over.success_last_step.shape == over.ever_success.shape == (5, 2)
+    with pytest.raises(ValueError, match="success_rule must be one of"):
+        _scripted("sometimes")
+    with pytest.raises(ValueError, match="success_rule must be one of"):
+        ev.score(jnp.zeros((1, 2)), jnp.zeros(1, bool), "final")
+
+
+def test_tasks_declare_their_rule():
+    envs = pytest.importorskip("envs")
+    assert ev.success_rule_of(PointEnv()) == ev.DEFAULT_SUCCESS_RULE == "last_step"
+    assert tuple(envs.SUCCESS_RULES) == ev.SUCCESS_RULES
+    for name in envs.REGISTRY:
+        assert envs.get_task(name).success_rule == "ever"
+        assert envs.task_class(name).success_rule.fget is not None  # a property of the env
 
 
 def test_terminated_runs_keep_terminal_success():

@@ -13,11 +13,23 @@ Protocol
 * **Deterministic policy.** ``act_fn(params, obs)`` is called without a sampling key and must return
   the policy's mean action; as is standard in BC evaluation, the Gaussian's noise only serves the
   training likelihood.
-* **Success at the end.** A run succeeds when ``metrics["success"]`` holds at the end of the budget.
-  That is the same as "success at some step after which it holds to the end": the cube must rest in
-  the box, the valve must stop within tolerance of its target, not merely pass through it. If the
-  env signals ``done`` earlier, its state is frozen from then on, so the terminal step's success
-  counts. Whether success ever held (``ever_success``) is kept as a diagnostic.
+* **Success as the task judges it.** Each task declares its primary rule (``env.success_rule``,
+  from the task registry ``envs.tasks``; or ``success_rule=`` given to :func:`make_evaluate`), one
+  of :data:`SUCCESS_RULES`:
+
+  - ``"ever"``: the run succeeds when ``metrics["success"]`` holds after some step within the
+    budget. Both tasks of the paper are judged so: D'Claw succeeds "if the imitator is capable of
+    bringing the object's position within the range of the target position" in its 200 steps,
+    qbchain fails "if it is not able to complete the task within this number of steps" (40).
+  - ``"last_step"``: it succeeds when ``metrics["success"]`` holds after the budget's last step
+    (the cube must still rest in the box, the valve still be within tolerance). The default for
+    an env that declares no rule.
+
+  :class:`Rollouts` carries all three views, each bool ``[M, R]``: ``success`` (the primary
+  rule), ``success_last_step`` and ``ever_success``. If the env signals ``done`` earlier, its
+  state is frozen from then on, so the terminal step's success counts as the last step's. A run
+  whose physics went non-finite fails under every rule from that step on, and its primary
+  ``success`` is False whatever happened before (a NaN action is no solution).
 
 Confidence intervals
 --------------------
@@ -49,19 +61,28 @@ EVAL_ROOT = 20_211_004
 
 ActFn = Callable[[Any, jax.Array], jax.Array]
 
+# How a run is scored from its per-step success (the names of envs.tasks.SUCCESS_RULES).
+SUCCESS_RULES = ("ever", "last_step")
+# The rule of an env that declares none.
+DEFAULT_SUCCESS_RULE = "last_step"
+
 
 class Rollouts(NamedTuple):
     """Outcome of evaluating ``M`` models in ``R`` runs.
 
     Attributes:
-      success: bool ``[M, R]``, success at the end of the budget (see the module docstring).
-      ever_success: bool ``[M, R]``, success held at some step (diagnostic).
+      success: bool ``[M, R]``, the task's primary rule (``success_rule``; see the module
+        docstring), False for a non-finite run.
+      ever_success: bool ``[M, R]``, success held after some step of the budget.
       success_steps: bool ``[M, R, T]``, success after each step.
       qpos: float ``[M, R, T + 1, nq]`` joint positions from the reset state on, or ``None`` when
         not recorded; feed one ``qpos[m, r]`` to the renderer to watch a rollout.
       nonfinite: bool ``[M, R]``, the run's physics (``metrics["nonfinite"]``, else the
         observation) went NaN or infinite at some step. Such a run counts as a failure, whatever
         its success flag says (a NaN state can pass a comparison).
+      success_last_step: bool ``[M, R]``, success held after the budget's last step.
+
+    Which rule ``success`` follows: :func:`success_rule_of` of the env (and override) evaluated.
     """
 
     success: jax.Array
@@ -69,6 +90,27 @@ class Rollouts(NamedTuple):
     success_steps: jax.Array
     qpos: jax.Array | None
     nonfinite: jax.Array | None = None
+    success_last_step: jax.Array | None = None
+
+
+def success_rule_of(env, success_rule: str | None = None) -> str:
+    """The rule to score ``env``'s runs by: ``success_rule`` if given, else the env's own
+    ``success_rule`` attribute, else :data:`DEFAULT_SUCCESS_RULE`; one-line error for others."""
+    rule = success_rule if success_rule is not None else getattr(
+        env, "success_rule", DEFAULT_SUCCESS_RULE)
+    if rule not in SUCCESS_RULES:
+        raise ValueError(f"success_rule must be one of {SUCCESS_RULES}, got {rule!r}")
+    return rule
+
+
+def score(success_steps: jax.Array, nonfinite: jax.Array, rule: str):
+    """``(success, ever_success, success_last_step)`` from per-step success ``[..., T]``
+    (already False from a non-finite step on) and the per-run ``nonfinite`` flag ``[...]``."""
+    if rule not in SUCCESS_RULES:
+        raise ValueError(f"success_rule must be one of {SUCCESS_RULES}, got {rule!r}")
+    ever, last = success_steps.any(-1), success_steps[..., -1]
+    primary = ever if rule == "ever" else last
+    return primary & ~nonfinite, ever, last
 
 
 def eval_keys(eval_seeds: Sequence[int]) -> jax.Array:
@@ -150,8 +192,11 @@ def _keep_where(done: jax.Array, old, new):
 
 
 def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
-                  max_envs: int | None = None):
+                  max_envs: int | None = None, success_rule: str | None = None):
     """Build ``evaluate(stacked_params, keys) -> Rollouts``, jitted, for one env and policy form.
+
+    ``success_rule`` (one of :data:`SUCCESS_RULES`) overrides the env's own ``success_rule``,
+    which the tasks of ``envs`` declare; see the module docstring.
 
     Build it once per (env, budget) and call it for every optimizer and dataset mix: parameter trees
     of the same shapes reuse the compiled rollout.
@@ -174,6 +219,7 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
         not isinstance(max_envs, int) or isinstance(max_envs, bool) or max_envs <= 0
     ):
         raise ValueError(f"max_envs must be a positive int or None, got {max_envs!r}")
+    rule = success_rule_of(env, success_rule)
 
     def rollout(params, state0):
         def step(state, _):
@@ -205,9 +251,10 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
     def evaluate(stacked_params, keys):
         starts = jax.vmap(env.reset)(keys)
         succ, bad, qpos = grouped(stacked_params, starts)
+        primary, ever, last = score(succ, bad, rule)
         return Rollouts(
-            success=succ[..., -1], ever_success=succ.any(-1), success_steps=succ, qpos=qpos,
-            nonfinite=bad,
+            success=primary, ever_success=ever, success_steps=succ, qpos=qpos, nonfinite=bad,
+            success_last_step=last,
         )
 
     return evaluate
@@ -222,6 +269,7 @@ def evaluate(
     budget: int,
     record_qpos: bool = False,
     max_envs: int | None = None,
+    success_rule: str | None = None,
 ) -> Rollouts:
     """Roll out every model (leading axis of ``policy_params``) in every evaluation run.
 
@@ -233,13 +281,15 @@ def evaluate(
       budget: steps per run (qbchain 40, D'Claw 200).
       record_qpos: also return the joint positions of every step, for rendering.
       max_envs: at most this many envs per vmapped env step (see :func:`make_evaluate`).
+      success_rule: overrides the env's ``success_rule`` (see the module docstring).
 
     Returns:
-      :class:`Rollouts` with ``success`` of shape ``[M, R]``.
+      :class:`Rollouts` with ``success`` (the task's primary rule) of shape ``[M, R]``.
     """
     _num_models(policy_params)
     keys = eval_keys(eval_seeds)
-    fn = make_evaluate(env, act_fn, budget=budget, record_qpos=record_qpos, max_envs=max_envs)
+    fn = make_evaluate(env, act_fn, budget=budget, record_qpos=record_qpos, max_envs=max_envs,
+                       success_rule=success_rule)
     return fn(policy_params, keys)
 
 
@@ -423,14 +473,18 @@ def summarize(success, confidence: float = 0.95, *, seed: int = 0) -> SuccessSum
 
 
 __all__ = [
+    "DEFAULT_SUCCESS_RULE",
     "EVAL_ROOT",
     "Rollouts",
+    "SUCCESS_RULES",
     "SuccessSummary",
     "bootstrap_difference",
     "bootstrap_interval",
     "eval_keys",
     "evaluate",
     "make_evaluate",
+    "score",
+    "success_rule_of",
     "summarize",
     "wilson_interval",
 ]
