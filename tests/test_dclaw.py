@@ -324,3 +324,12 @@ def test_expert_protocol_state(env, reset):
     lo, hi = env.ctrl_range
     assert np.all(a >= lo) and np.all(a <= hi)
     assert expert.action_size == env.action_size
+
+
+def test_registry_entry(env):
+    # The paper judges a run by whether the valve got within pi +- 0.1 within its 200 steps.
+    spec = env.spec
+    assert (spec.name, spec.short_name, env.success_rule) == ("dclaw_turn", "dclaw", "ever")
+    assert env.episode_length == spec.episode_budget == T_EPISODE
+    assert isinstance(spec.make_expert(env), DClawExpert)
+    assert spec.demo_hold_steps > 0  # the observation holds a success flag

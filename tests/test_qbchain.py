@@ -239,3 +239,12 @@ def test_expert_protocol_state(env, reset):
     assert action.shape == (4,) and action.dtype == jnp.float32
     assert dev.dtype == jnp.bool_ and dev.shape == ()
     assert type(op2) is type(op)
+
+
+def test_registry_entry(env):
+    spec = env.spec
+    assert (spec.name, spec.short_name) == ("qbchain_pick_drop", "qbchain")
+    assert env.success_rule == "ever"  # "not able to complete the task within" 40 steps
+    assert env.episode_length == spec.episode_budget == 40
+    assert spec.obs_noise == 0.03 and spec.demo_hold_steps == 0
+    assert type(spec.make_expert(env)).__name__ == "QbChainExpert"
