@@ -31,10 +31,12 @@ COLORS = {"expert": "tab:blue", "amateur": "tab:red"}
 DCLAW_THETA = 21
 
 
-def episode_stats(episodes, da: int) -> dict[str, float]:
+def episode_stats(episodes, da: int, hold: int = 0) -> dict[str, float]:
     """Mean time to success, joint-space path length, mean |jerk| (3rd difference of actions)
-    and deviation share; the observation starts with the ``da`` actuated joint angles."""
-    t = [e.num_samples for e in episodes]
+    and deviation share; the observation starts with the ``da`` actuated joint angles. A
+    successful episode was recorded for ``hold`` steps after its first success (the generator's
+    ``hold_steps``), which the path and jerk include and the time to success does not."""
+    t = [e.num_samples - (hold if e.success else 0) for e in episodes]
     path = [np.abs(np.diff(e.obs[:, :da], axis=0)).sum() for e in episodes]
     jerk = [np.abs(np.diff(e.actions, n=3, axis=0)).mean() for e in episodes if e.num_samples > 3]
     dev = [e.deviation.mean() for e in episodes]
@@ -52,14 +54,14 @@ def table(ds: atdata.Dataset, da: int) -> str:
     mix = atdata.mix(ds, len(ds.split("train_expert")), len(ds.split("amateur")))
     rows = [
         f"**{ds.task}** (seed {meta['seed']}, budget {meta['budget']} steps, "
-        f"alpha = {mix.alpha:.3f})",
+        f"hold {meta['generator']['hold_steps']} steps, alpha = {mix.alpha:.3f})",
         "",
         "| kind | episodes | kept / attempts | steps to success | joint path (rad) | "
         "action jerk (rad) | deviation steps |",
         "|---|---|---|---|---|---|---|",
     ]
     for kind in demos.KINDS:
-        s = episode_stats(ds.split(kind), da)
+        s = episode_stats(ds.split(kind), da, meta["generator"]["hold_steps"])
         kept = s["episodes"]
         rows.append(
             f"| {kind} | {kept} | {kept} / {meta['attempts'][kind]} | {s['steps']:.1f} | "
@@ -171,11 +173,10 @@ def main(argv=None) -> int:
     ):
         folder = os.path.dirname(os.path.abspath(path))
         os.makedirs(folder, exist_ok=True)
-        if os.path.exists(path):
-            ds = atdata.read(path, task=demos.task_name(task))
-        else:
+        if not os.path.exists(path):
             print(f"generating {path}", file=sys.stderr)
-            ds = demos.load_or_generate(path, demos.GeneratorConfig(task), progress=True)
+        # An older generator's file (or another config's) is regenerated, with a note.
+        ds = demos.load_or_generate(path, demos.GeneratorConfig(task), progress=True)
         print(table(ds, da), end="\n\n")
         draw(ds, os.path.join(args.out, f"demos_{task}.png"))
     return 0
