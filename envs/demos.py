@@ -473,7 +473,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=32, help="episodes per compiled rollout")
     p.add_argument(
         "--hold-steps", type=int, default=None,
-        help="steps recorded after the first success (default: the task's, qbchain 0, dclaw 20)",
+        help="steps recorded after the first success (default: the task's, "
+        + ", ".join(f"{t.short_name} {t.demo_hold_steps}" for t in REGISTRY.values()) + ")",
     )
     p.add_argument(
         "--keep-failed", action="store_true", help="keep unsuccessful episodes too (default: drop)"

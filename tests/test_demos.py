@@ -337,6 +337,9 @@ def test_task_registry_is_the_one_table():
         tasks.get("cartpole")
     with pytest.raises(TypeError):
         tasks.get("dclaw").calibrated_env_config["x"] = 1  # read-only
+    # The dataset reader keeps its own copy of the names (atmom.bc does not import envs).
+    assert atdata.TASK_ALIASES == dict(tasks.ALIASES)
+    assert set(atdata.TASK_DIMS) == set(tasks.REGISTRY)
 
 
 def test_mjx_task_env_contract():
