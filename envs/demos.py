@@ -174,7 +174,8 @@ def make_rollout(env, operator, budget: int):
     ``operator`` is an :class:`Amateur`; ``skill=0`` episodes are exactly its expert's, so one
     compiled function rolls out both kinds. Each record at step ``t`` holds the observation
     *before* the action, the action, its deviation flag, whether the task is solved *after* it,
-    and the simulator's ``qpos`` before it.
+    the simulator's ``qpos`` before it, and the observation and reward *after* it (robomimic's
+    ``next_obs`` and ``rewards``).
     """
 
     def rollout(key, skill):
@@ -192,6 +193,8 @@ def make_rollout(env, operator, budget: int):
                 jnp.asarray(deviation, bool),
                 nxt.metrics["success"] > 0.5,
                 state.pipeline_state.qpos,
+                nxt.obs,
+                jnp.asarray(nxt.reward, jnp.float32),
             )
             return (nxt, op_state), record
 
@@ -209,7 +212,7 @@ def episode_keys(seed: int, kind: str, start: int, count: int) -> jax.Array:
 
 
 def _trim(records, i: int, kind: str, hold_steps: int = 0) -> atdata.Episode:
-    obs, actions, deviation, success, qpos = (r[i] for r in records)
+    obs, actions, deviation, success, qpos, next_obs, rewards = (r[i] for r in records)
     solved = bool(success.any())
     budget = success.shape[0]
     length = min(int(success.argmax()) + 1 + hold_steps, budget) if solved else budget
@@ -220,6 +223,8 @@ def _trim(records, i: int, kind: str, hold_steps: int = 0) -> atdata.Episode:
         success=solved,
         operator=kind,
         states=qpos[:length],
+        rewards=rewards[:length],
+        next_obs=next_obs[:length],
     )
 
 

@@ -32,7 +32,9 @@ def _synthetic_rollout(success_prob: dict[float, float], budget: int = 6):
         when = jax.random.randint(k2, (), 1, budget)
         success = solved & (jnp.arange(budget) >= when)
         obs = jax.random.normal(k2, (budget, 3))
-        return obs, obs[:, :2], jnp.zeros(budget, bool) | (skill > 0), success, obs[:, :1]
+        deviation = jnp.zeros(budget, bool) | (skill > 0)
+        next_obs = jnp.roll(obs, -1, axis=0)
+        return obs, obs[:, :2], deviation, success, obs[:, :1], next_obs, success.astype(float)
 
     return jax.jit(jax.vmap(one))
 
@@ -84,6 +86,8 @@ def test_trim_hold_steps_extends_within_budget():
         e = demos._trim(records, i, "expert", hold_steps=2)
         assert e.num_samples == min(first + 3, 6) and e.success
         np.testing.assert_array_equal(e.obs, records[0][i][: e.num_samples])
+        np.testing.assert_array_equal(e.next_obs, records[5][i][: e.num_samples])
+        np.testing.assert_array_equal(e.rewards, records[6][i][: e.num_samples])
 
 
 def test_config_validation():
