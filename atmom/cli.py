@@ -2,7 +2,7 @@
 exit on Ctrl-C or SIGTERM.
 
 Every file the project writes lands by a rename from a temporary file that is removed when the
-write is interrupted (``atmom.bc.data.write``, ``experiments.common.atomic_write_bytes``). SIGTERM's
+write is interrupted (``atmom.bc.data.write``, ``atmom._io.atomic_write_bytes``). SIGTERM's
 default action kills the process without unwinding, which would leave that temporary file behind;
 :func:`guarded` turns it into an exception, so the cleanup runs, and then reports the interruption
 in one line instead of a traceback.
@@ -10,6 +10,7 @@ in one line instead of a traceback.
 
 from __future__ import annotations
 
+import argparse
 import os
 import signal
 import sys
@@ -107,3 +108,14 @@ def check_seed(seed, name: str = "seed") -> int:
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
         raise ValueError(f"{name} must be an integer in [0, 2**32), got {seed!r}")
     return int(seed)
+
+
+def positive_int(text: str) -> int:
+    """argparse ``type=`` for a positive integer, with a one-line error naming the bad value."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value

@@ -25,8 +25,9 @@ import jax
 import numpy as np
 from bc_train import synthetic_data  # benchmarks/bc_train.py, beside this script
 
+from atmom._io import atomic_write_bytes
 from atmom.bc.train import make_train, paper_config, seed_keys
-from experiments.common import atomic_write_bytes, positive_int
+from atmom.cli import positive_int
 
 OPTIMIZERS = ("adam", "t_adam", "at_adam_0.9", "at_adam_0.999")
 

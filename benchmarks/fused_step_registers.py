@@ -35,9 +35,10 @@ import time
 import jax
 import jax.numpy as jnp
 
+from atmom._io import atomic_write_bytes
 from atmom.bc.fused_step import make_fused_step
 from atmom.bc.train import paper_config
-from experiments.common import atomic_write_bytes, positive_int
+from atmom.cli import positive_int
 
 OPTIMIZERS = ("adam", "t_adam", "at_adam_0.9", "at_adam_0.999")
 # Per-SM limits of compute capability 9.0 (CUDA C Programming Guide, "Compute Capabilities").

@@ -24,10 +24,11 @@ import jax
 import numpy as np
 
 import envs
+from atmom._io import atomic_write_bytes
+from atmom.cli import positive_int
 from envs.demos import make_expert
 from envs.mjx_env import warp_overflows, warp_usage
 from envs.operators.amateur import Amateur, AmateurConfig
-from experiments.common import atomic_write_bytes, positive_int
 
 OPERATORS = ("random", "expert", "amateur")
 

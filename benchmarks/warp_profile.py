@@ -37,7 +37,8 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_ALLOCATOR", "platform")
 import numpy as np  # noqa: E402
 
 import envs  # noqa: E402
-from experiments.common import atomic_write_bytes, positive_int  # noqa: E402
+from atmom._io import atomic_write_bytes  # noqa: E402
+from atmom.cli import positive_int  # noqa: E402
 
 
 def reset_states(env, n: int, seed: int = 0) -> dict[str, np.ndarray]:

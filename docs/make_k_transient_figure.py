@@ -24,8 +24,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from atmom._io import atomic_write_bytes  # noqa: E402
 from atmom.bc import train  # noqa: E402
-from experiments.common import atomic_write_bytes  # noqa: E402
 
 
 def synthetic_bc(seed: int, amateur: float, n: int = 20_000, obs_dim: int = 12,
