@@ -38,7 +38,8 @@ import jax
 import numpy as np
 import scaling  # benchmarks/scaling.py, beside this script
 
-from atmom.bc.train import PAPER_OPTIMIZERS, paper_config, seed_keys
+from atmom.bc.train import seed_keys
+from experiments.rows import PAPER_ROWS, train_config
 
 OBS_DIM, ACT_DIM = 12, 4
 
@@ -67,8 +68,8 @@ def _time(fn, args, repeats: int) -> tuple[float, float, float]:
 
 
 def _config(name: str, args) -> object:
-    cfg = paper_config(
-        name,
+    cfg = train_config(
+        PAPER_ROWS[name],
         num_steps=args.steps,
         eval_every=args.eval_every,
         log_dof_every=args.eval_every // 5,
@@ -118,7 +119,7 @@ def bench_grid(args, data) -> list[dict]:
 
     n = args.grid_seeds
     keys = seed_keys(range(1, n + 1))
-    configs = [_config(name, args) for name in PAPER_OPTIMIZERS]
+    configs = [_config(name, args) for name in PAPER_ROWS]
     trains = [jax.vmap(make_train(c, data)) for c in configs]
     total_models = n * len(trains)
     rows = []
@@ -130,7 +131,7 @@ def bench_grid(args, data) -> list[dict]:
     rows.append(
         dict(
             case="grid: 4 jits",
-            optimizer="+".join(PAPER_OPTIMIZERS),
+            optimizer="+".join(PAPER_ROWS),
             models=total_models,
             steps=args.steps,
             compile_s=compile_s,
@@ -250,7 +251,7 @@ def parse_args(argv=None):
                    help="model counts for the one-optimizer scaling case")
     p.add_argument("--grid-seeds", type=int, default=10,
                    help="seeds per optimizer in the 4-optimizer grid (0 skips it)")
-    p.add_argument("--scale-optimizer", default="at_adam_0.999", choices=list(PAPER_OPTIMIZERS))
+    p.add_argument("--scale-optimizer", default="at_adam_0.999", choices=list(PAPER_ROWS))
     p.add_argument("--steps", type=int, default=2000, help="training steps per timed run")
     p.add_argument("--eval-every", type=int, default=500)
     p.add_argument("--train-size", type=int, default=20_000)

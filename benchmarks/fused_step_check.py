@@ -26,15 +26,16 @@ import numpy as np
 from bc_train import synthetic_data  # benchmarks/bc_train.py, beside this script
 
 from atmom._io import atomic_write_bytes
-from atmom.bc.train import make_train, paper_config, seed_keys
+from atmom.bc.train import make_train, seed_keys
 from atmom.cli import positive_int
+from experiments.rows import PAPER_ROWS, train_config
 
-OPTIMIZERS = ("adam", "t_adam", "at_adam_0.9", "at_adam_0.999")
+OPTIMIZERS = tuple(PAPER_ROWS)
 
 
 def check(name: str, seeds: int, steps: int, data) -> dict:
     eval_every = max(steps // 2, 1)
-    cfg = paper_config(name, num_steps=2 * eval_every, eval_every=eval_every,
+    cfg = train_config(PAPER_ROWS[name], num_steps=2 * eval_every, eval_every=eval_every,
                        log_dof_every=eval_every, chunk_size=2 * eval_every, obs_noise=0.03)
     keys = seed_keys(range(1, seeds + 1))
     runs, seconds = {}, {}

@@ -37,10 +37,10 @@ import jax.numpy as jnp
 
 from atmom._io import atomic_write_bytes
 from atmom.bc.fused_step import make_fused_step
-from atmom.bc.train import paper_config
 from atmom.cli import positive_int
+from experiments.rows import PAPER_ROWS, train_config
 
-OPTIMIZERS = ("adam", "t_adam", "at_adam_0.9", "at_adam_0.999")
+OPTIMIZERS = tuple(PAPER_ROWS)
 # Per-SM limits of compute capability 9.0 (CUDA C Programming Guide, "Compute Capabilities").
 _SM_REGISTERS = 65536
 _SM_SHARED = 228 * 1024
@@ -55,7 +55,7 @@ def kernel_irs(name: str, obs_dim: int, action_dim: int) -> list[tuple[str, str]
     # Private hook: Pallas does not expose the Triton module it builds, only its bytecode.
     from jax._src.pallas.triton import pallas_call_registration as registration
 
-    cfg = paper_config(name)
+    cfg = train_config(PAPER_ROWS[name])
     policy = cfg.policy(obs_dim, action_dim)
     step = make_fused_step(policy, cfg.optimizer, cfg.optimizer_kwargs, cfg.learning_rate,
                            cfg.batch_size, interpret=False)

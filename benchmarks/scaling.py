@@ -36,7 +36,8 @@ import jax
 import numpy as np
 
 from atmom.bc import sharding as shd
-from atmom.bc.train import paper_config, seed_keys
+from atmom.bc.train import seed_keys
+from experiments.rows import PAPER_ROWS, train_config
 
 DEFAULT_SEEDS = (1, 16, 256, 1024, 4096)
 
@@ -68,8 +69,8 @@ def _best_of(fn, repeats: int) -> float:
 def bench_train(args, mesh, obs_dim: int, act_dim: int, n: int) -> dict:
     from atmom.bc.train import make_train
 
-    config = paper_config(
-        "at_adam_0.999",
+    config = train_config(
+        PAPER_ROWS["at_adam_0.999"],
         num_steps=args.steps,
         eval_every=args.steps,
         log_dof_every=args.steps,

@@ -40,6 +40,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from experiments import rows as _rows
+
 PRESETS = ("quick", "paper")
 SCHEMA_VERSION = 1
 # The intervals a result file's figure and claims use, recorded in its "evaluation" section
@@ -47,15 +49,8 @@ SCHEMA_VERSION = 1
 CI_IN_FIGURE = "BCa bootstrap over models (95 %)"
 CI_CLAIMS = "BCa bootstrap of the difference, paired over training seeds (95 %)"
 
-# Optimizer names used in configs, and how figures and tables call them:
-# atmom.bc.train.PAPER_LABELS,
-# spelled out here so that importing this module stays free of JAX (a test keeps the two equal).
-OPTIMIZER_LABELS = {
-    "adam": "Adam",
-    "t_adam": "t-Adam (k=1)",
-    "at_adam_0.9": "At-Adam λ=0.9",
-    "at_adam_0.999": "At-Adam λ=0.999",
-}
+# The paper's rows and how figures and tables call them (experiments.rows, the one table).
+OPTIMIZER_LABELS = {k: r.label for k, r in _rows.PAPER_ROWS.items()}
 TASKS = ("qbchain", "dclaw")
 # How a row is trained: "bc" is plain BC with the row's optimizer (the paper's method); "bcnd" is
 # BCND's likelihood reweighting (atmom.bc.bcnd) trained with plain Adam, one extra row per mix.
@@ -183,7 +178,6 @@ class ExperimentConfig:
     devices: int = 1
 
     def __post_init__(self):
-        from atmom.bc.train import optimizer_row_names
         from envs.demos import GeneratorConfig, task_name
 
         if self.preset not in PRESETS:
@@ -204,9 +198,9 @@ class ExperimentConfig:
         object.__setattr__(self, "extra_optimizers", tuple(self.extra_optimizers))
         object.__setattr__(self, "methods", tuple(self.methods))
         for o in self.extra_optimizers:
-            if o not in optimizer_row_names():
+            if o not in _rows.row_names():
                 raise ValueError(f"unknown extra optimizer {o!r}; known: "
-                                 f"{', '.join(optimizer_row_names())}")
+                                 f"{', '.join(_rows.row_names())}")
         rows = [*self.optimizers, *self.extra_optimizers]
         if len(set(rows)) != len(rows):
             raise ValueError(f"an optimizer is listed twice in optimizers + extra_optimizers: "
@@ -325,13 +319,7 @@ def condition_key(mix_label: str, optimizer: str) -> str:
 def row_label(row: str) -> str:
     """How figures and tables call a row: the paper's optimizers in this module's wording, the
     BCND row, else ``atmom.bc.train.optimizer_label``."""
-    from atmom.bc.train import optimizer_label
-
-    if row in OPTIMIZER_LABELS:
-        return OPTIMIZER_LABELS[row]
-    if row == BCND_ROW:
-        return BCND_LABEL
-    return optimizer_label(row)
+    return _rows.label(row)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -576,9 +564,7 @@ def add_row_flags(p: argparse.ArgumentParser) -> None:
 
 def check_row_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Reject bad values of :func:`add_row_flags`' flags with a one-line ``parser.error``."""
-    from atmom.bc.train import optimizer_row_names
-
-    known = optimizer_row_names()
+    known = _rows.row_names()
     for name in args.optimizers or ():
         if name not in known:
             parser.error(f"--optimizers: unknown optimizer {name!r}; known: {', '.join(known)}")
@@ -799,8 +785,6 @@ def env_budget(env) -> int:
 
 def train_config(cfg: ExperimentConfig, optimizer: str):
     """The ``atmom.bc.train.TrainConfig`` of one optimizer under this experiment."""
-    from atmom.bc import train as attrain
-
     # Ten validation points over training; the dof is recorded dof_records times.
     eval_every = cfg.steps // 10 if cfg.steps % 10 == 0 else cfg.steps
     log_every = eval_every
@@ -809,8 +793,8 @@ def train_config(cfg: ExperimentConfig, optimizer: str):
         while eval_every % per_block:
             per_block -= 1
         log_every = eval_every // per_block
-    return attrain.optimizer_config(
-        optimizer,
+    return _rows.train_config(
+        _rows.get(optimizer),
         num_steps=cfg.steps,
         batch_size=cfg.batch_size,
         obs_noise=float(cfg.obs_noise),

@@ -13,7 +13,7 @@ import pytest
 
 from atmom.bc import checkpoint as ckpt
 from atmom.bc.fit import fit
-from atmom.bc.train import TrainConfig, make_train, paper_config, seed_keys
+from atmom.bc.train import TrainConfig, make_train, seed_keys
 
 SEEDS = [1, 2]
 TINY = dict(
@@ -132,7 +132,7 @@ def data():
 
 @pytest.fixture(scope="module")
 def config():
-    return paper_config("at_adam_0.9", **TINY)
+    return TrainConfig(optimizer="at_adam", optimizer_kwargs={"dof_decay": 0.9}, **TINY)
 
 
 @pytest.fixture(scope="module")

@@ -336,10 +336,10 @@ def test_cpu_evaluator_caps_envs_per_step(monkeypatch):
 
 
 def test_paper_rows_labelled_as_in_atmom():
-    from atmom.bc.train import PAPER_LABELS, PAPER_OPTIMIZERS
+    from experiments.rows import PAPER_ROWS
 
-    assert common.OPTIMIZER_LABELS == dict(PAPER_LABELS)
-    assert tuple(common.OPTIMIZER_LABELS) == tuple(PAPER_OPTIMIZERS)
+    assert common.OPTIMIZER_LABELS == {k: r.label for k, r in PAPER_ROWS.items()}
+    assert tuple(common.OPTIMIZER_LABELS) == tuple(PAPER_ROWS)
 
 
 def test_tile_pairs():

@@ -22,7 +22,7 @@ import pytest
 from atmom.bc import checkpoint as ckpt
 from atmom.bc import data as atdata
 from atmom.bc.fit import fit
-from atmom.bc.train import paper_config
+from atmom.bc.train import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 # Writable by nobody, root included (a probe file gets EACCES there on Linux).
@@ -102,7 +102,7 @@ def tiny_run():
     actions = np.tanh(obs[:, :4]).astype(np.float32)
     data = types.SimpleNamespace(obs=obs, actions=actions, val_obs=obs[:40],
                                  val_actions=actions[:40])
-    config = paper_config("adam", **TINY)
+    config = TrainConfig(**TINY)
     return config, data, fit(config, data, [1, 2], progress=False)
 
 
@@ -133,7 +133,7 @@ def test_resume_with_another_chunk_size_is_bit_identical(tiny_run, tmp_path):
     config, data, reference = tiny_run
     d = str(tmp_path / "run")
     fit(config, data, [1, 2], progress=False, checkpoint_dir=d, max_chunks=1)
-    other = paper_config("adam", **{**TINY, "chunk_size": 50})
+    other = TrainConfig(**{**TINY, "chunk_size": 50})
     _equal_trees(fit(other, data, [1, 2], progress=False, checkpoint_dir=d, resume=True),
                  reference)
 

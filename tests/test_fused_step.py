@@ -14,7 +14,7 @@ import pytest
 
 from atmom.bc.fused_step import make_fused_step, unsupported_reason
 from atmom.bc.policy import Policy
-from atmom.bc.train import TrainConfig, make_train, paper_config, seed_keys
+from atmom.bc.train import TrainConfig, make_train, seed_keys
 from tests.test_train import synthetic
 
 
@@ -147,8 +147,9 @@ def test_registers_benchmark_reads_every_kernel():
 
 @pytest.mark.slow
 def test_make_train_fused_matches_xla(data):
-    cfg = paper_config("at_adam_0.9", num_steps=100, eval_every=50, log_dof_every=25,
-                       chunk_size=100, hidden_sizes=(16, 16), obs_noise=0.03)
+    cfg = TrainConfig(optimizer="at_adam", optimizer_kwargs={"dof_decay": 0.9}, num_steps=100,
+                      eval_every=50, log_dof_every=25, chunk_size=100, hidden_sizes=(16, 16),
+                      obs_noise=0.03)
     keys = seed_keys([1, 2])
     xla = jax.jit(jax.vmap(make_train(cfg, data)))(keys)
     fused = jax.jit(jax.vmap(make_train(dataclasses.replace(cfg, fused_step=True), data)))(keys)
@@ -198,5 +199,6 @@ def test_fit_refuses_to_split_the_fused_step_over_gpus():
 def test_a_fused_run_has_its_own_fingerprint(data):
     from atmom.bc.fit import fingerprint
 
-    cfg = paper_config("at_adam_0.9", hidden_sizes=(16, 16))
+    cfg = TrainConfig(optimizer="at_adam", optimizer_kwargs={"dof_decay": 0.9},
+                      hidden_sizes=(16, 16))
     assert fingerprint(cfg, data) != fingerprint(dataclasses.replace(cfg, fused_step=True), data)

@@ -12,18 +12,11 @@ import pytest
 
 from atmom.bc.policy import normalization_stats
 from atmom.bc.train import (
-    EXTRA_LABELS,
-    EXTRA_OPTIMIZERS,
     OPTIMIZER_NAMES,
-    PAPER_OPTIMIZERS,
     TrainConfig,
     check_data,
     make_train,
     make_train_many,
-    optimizer_config,
-    optimizer_label,
-    optimizer_row_names,
-    paper_config,
     seed_keys,
 )
 from atmom.optim.optimizers import OPTIMIZER_REGISTRY
@@ -156,8 +149,8 @@ def test_make_train_many_equals_separate_runs(adam_run, data):
     """Configs trained in one scan (each its own optimizer, batch, noise and network) give the
     results of their own runs, on the same seeds."""
     adam_cfg, _, adam_res = adam_run
-    other = paper_config("at_adam_0.9", **{**TINY, "batch_size": 16, "obs_noise": 0.0,
-                                          "hidden_sizes": (8,)})
+    other = TrainConfig(optimizer="at_adam", optimizer_kwargs={"dof_decay": 0.9},
+                        **{**TINY, "batch_size": 16, "obs_noise": 0.0, "hidden_sizes": (8,)})
     many = jax.jit(jax.vmap(make_train_many([adam_cfg, other], data)))(seed_keys(SEEDS))
     alone = jax.jit(jax.vmap(make_train(other, data)))(seed_keys(SEEDS))
     assert len(many) == 2
@@ -192,9 +185,10 @@ def test_dof_is_absent_for_adam(adam_run):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["t_adam", "at_adam_0.9"])
-def test_dof_is_recorded_for_t_momentum(data, name):
-    cfg = paper_config(name, **TINY)
+@pytest.mark.parametrize("name, kwargs", [("t_adam", {"k_dof": 1.0}),
+                                          ("at_adam", {"dof_decay": 0.9})])
+def test_dof_is_recorded_for_t_momentum(data, name, kwargs):
+    cfg = TrainConfig(optimizer=name, optimizer_kwargs=kwargs, **TINY)
     res = jax.jit(jax.vmap(make_train(cfg, data)))(seed_keys([1, 2]))
     net = cfg.policy(12, 4).init_net(jax.random.PRNGKey(0))
     # One trace per network leaf; nothing for the normalisation statistics.
@@ -208,15 +202,6 @@ def test_dof_is_recorded_for_t_momentum(data, name):
     else:
         assert np.ptp(k, axis=-1).max() > 1e-3  # At-Adam estimates it online
     assert np.all(np.asarray(res.metrics.val_nll)[:, -1] < np.asarray(res.metrics.val_nll)[:, 0])
-
-
-def test_paper_presets():
-    assert set(PAPER_OPTIMIZERS) == {"adam", "t_adam", "at_adam_0.9", "at_adam_0.999"}
-    cfg = paper_config("at_adam_0.999", num_steps=1000)
-    assert cfg.optimizer == "at_adam" and cfg.optimizer_kwargs["dof_decay"] == 0.999
-    assert paper_config("t_adam").optimizer_kwargs["k_dof"] == 1.0
-    with pytest.raises(ValueError, match="unknown paper optimizer"):
-        paper_config("sgd")
 
 
 @pytest.mark.parametrize(
@@ -272,7 +257,7 @@ def test_bad_data_is_rejected(data, change, match):
 
 
 def test_config_is_frozen_and_serialisable():
-    cfg = paper_config("at_adam_0.9")
+    cfg = TrainConfig(optimizer="at_adam", optimizer_kwargs={"dof_decay": 0.9})
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.batch_size = 64
     d = cfg.to_dict()
@@ -280,30 +265,17 @@ def test_config_is_frozen_and_serialisable():
     assert TrainConfig(optimizer=optax.sgd(0.1)).to_dict()["optimizer"].startswith("custom:")
 
 
-def test_every_registry_name_and_extra_row_builds():
+def test_every_registry_name_builds():
     assert OPTIMIZER_NAMES == tuple(OPTIMIZER_REGISTRY)
-    assert "adaterm" in EXTRA_OPTIMIZERS and set(EXTRA_LABELS) == set(EXTRA_OPTIMIZERS)
-    assert not set(EXTRA_OPTIMIZERS) & set(PAPER_OPTIMIZERS)
     for name in OPTIMIZER_NAMES:
         assert TrainConfig(optimizer=name).optimizer == name
-    for name, (optimizer, kwargs) in {**PAPER_OPTIMIZERS, **EXTRA_OPTIMIZERS}.items():
-        cfg = optimizer_config(name, num_steps=1000)
-        assert cfg.optimizer == optimizer and dict(cfg.optimizer_kwargs) == dict(kwargs)
-        assert cfg.num_steps == 1000
-    assert optimizer_config("at_adam_0.999") == paper_config("at_adam_0.999")
-    assert optimizer_config("sgd").optimizer == "sgd"  # a bare registry name: its defaults
-    assert optimizer_label("adaterm") == "AdaTerm" and optimizer_label("t_sgd") == "t_sgd"
-    assert len(set(optimizer_row_names())) == len(optimizer_row_names())
-    for bad in (lambda: optimizer_config("lion"), lambda: optimizer_label("lion")):
-        with pytest.raises(ValueError, match="unknown optimizer 'lion'; known: adam"):
-            bad()
     with pytest.raises(ValueError, match=r"\['k_dof'\] are not arguments of radam"):
         TrainConfig(optimizer="radam", optimizer_kwargs={"k_dof": 1.0})
 
 
 @pytest.mark.slow
 def test_adaterm_by_name_trains_and_records_its_dof(data):
-    cfg = optimizer_config("adaterm", **TINY)
+    cfg = TrainConfig(optimizer="adaterm", **TINY)
     res = jax.jit(jax.vmap(make_train(cfg, data)))(seed_keys([1, 2]))
     val = np.asarray(res.metrics.val_nll)
     assert np.all(np.isfinite(val)) and np.all(val[:, -1] < val[:, 0] - 1.0)

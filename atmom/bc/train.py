@@ -42,61 +42,10 @@ from atmom.optim.optimizers import OPTIMIZER_REGISTRY, dof_factors, optimizer_by
 # Every name a TrainConfig accepts: the optimizer registry's (optax's and atmom's).
 OPTIMIZER_NAMES = tuple(OPTIMIZER_REGISTRY)
 
-# The four optimizers compared in the paper: name -> (optimizer, optimizer_kwargs).
-PAPER_OPTIMIZERS: Mapping[str, tuple[str, Mapping[str, float]]] = MappingProxyType(
-    {
-        "adam": ("adam", MappingProxyType({})),
-        "t_adam": ("t_adam", MappingProxyType({"k_dof": 1.0})),
-        "at_adam_0.9": ("at_adam", MappingProxyType({"dof_decay": 0.9})),
-        "at_adam_0.999": ("at_adam", MappingProxyType({"dof_decay": 0.999})),
-    }
-)
-# How figures, tables and the experiments' JSON call them.
-PAPER_LABELS: Mapping[str, str] = MappingProxyType(
-    {
-        "adam": "Adam",
-        "t_adam": "t-Adam (k=1)",
-        "at_adam_0.9": "At-Adam λ=0.9",
-        "at_adam_0.999": "At-Adam λ=0.999",
-    }
-)
-
-# Rows beyond the paper's four, for the experiments' extra rows: same form as PAPER_OPTIMIZERS.
-# AdaTerm takes its authors' defaults (atmom.optim.adaterm); the family's At- variants take the
-# paper's
-# At-Adam setting lambda = 0.999; the plain optax optimizers are there to pair with them.
-EXTRA_OPTIMIZERS: Mapping[str, tuple[str, Mapping[str, float]]] = MappingProxyType(
-    {
-        "adaterm": ("adaterm", MappingProxyType({})),
-        "radam": ("radam", MappingProxyType({})),
-        "at_radam_0.999": ("at_radam", MappingProxyType({"dof_decay": 0.999})),
-        "adabelief": ("adabelief", MappingProxyType({})),
-        "at_adabelief_0.999": ("at_adabelief", MappingProxyType({"dof_decay": 0.999})),
-        "yogi": ("yogi", MappingProxyType({})),
-        "at_yogi_0.999": ("at_yogi", MappingProxyType({"dof_decay": 0.999})),
-    }
-)
-EXTRA_LABELS: Mapping[str, str] = MappingProxyType(
-    {
-        "adaterm": "AdaTerm",
-        "radam": "RAdam",
-        "at_radam_0.999": "At-RAdam λ=0.999",
-        "adabelief": "AdaBelief",
-        "at_adabelief_0.999": "At-AdaBelief λ=0.999",
-        "yogi": "Yogi",
-        "at_yogi_0.999": "At-Yogi λ=0.999",
-    }
-)
-
 # Root of the training PRNG streams; each seed's key is fold_in(root, seed), and each purpose
 # (initialisation, data sampling) folds in its own constant so the streams never overlap.
 TRAIN_ROOT = 20_210_928
 _INIT, _DATA = 0, 1
-
-
-def _optimizer_factory(name: str) -> Callable[..., optax.GradientTransformation]:
-    # The registry imports a factory's module only when it is named.
-    return optimizer_by_name(name)
 
 
 def _is_int(x) -> bool:
@@ -160,7 +109,7 @@ class TrainConfig:
                     f"unknown optimizer {self.optimizer!r}; known: {', '.join(OPTIMIZER_NAMES)} "
                     "(or pass an optax.GradientTransformation)"
                 )
-            params = inspect.signature(_optimizer_factory(self.optimizer)).parameters
+            params = inspect.signature(optimizer_by_name(self.optimizer)).parameters
             allowed = set(params) - {"learning_rate"}
             unknown = sorted(set(self.optimizer_kwargs) - allowed)
             if unknown:
@@ -222,7 +171,7 @@ class TrainConfig:
     def make_optimizer(self) -> optax.GradientTransformation:
         if isinstance(self.optimizer, optax.GradientTransformation):
             return self.optimizer
-        factory = _optimizer_factory(self.optimizer)
+        factory = optimizer_by_name(self.optimizer)
         return factory(learning_rate=self.learning_rate, **self.optimizer_kwargs)
 
     def to_dict(self) -> dict[str, Any]:
@@ -233,40 +182,6 @@ class TrainConfig:
         if not isinstance(self.optimizer, str):
             out["optimizer"] = f"custom:{type(self.optimizer).__name__}"
         return out
-
-
-def paper_config(name: str, **overrides) -> TrainConfig:
-    """The config of one of the paper's optimizers (a key of ``PAPER_OPTIMIZERS``)."""
-    if name not in PAPER_OPTIMIZERS:
-        raise ValueError(f"unknown paper optimizer {name!r}; known: {', '.join(PAPER_OPTIMIZERS)}")
-    optimizer, kwargs = PAPER_OPTIMIZERS[name]
-    return TrainConfig(optimizer=optimizer, optimizer_kwargs=dict(kwargs), **overrides)
-
-
-def optimizer_config(name: str, **overrides) -> TrainConfig:
-    """The config of a named row: a key of ``PAPER_OPTIMIZERS`` or ``EXTRA_OPTIMIZERS`` (with its
-    hyperparameters), else any name of :data:`OPTIMIZER_NAMES` with the factory's defaults."""
-    table = {**PAPER_OPTIMIZERS, **EXTRA_OPTIMIZERS}
-    if name in table:
-        optimizer, kwargs = table[name]
-        return TrainConfig(optimizer=optimizer, optimizer_kwargs=dict(kwargs), **overrides)
-    if name in OPTIMIZER_NAMES:
-        return TrainConfig(optimizer=name, **overrides)
-    raise ValueError(f"unknown optimizer {name!r}; known: {', '.join(optimizer_row_names())}")
-
-
-def optimizer_row_names() -> tuple[str, ...]:
-    """Every name :func:`optimizer_config` takes: the paper's rows, the extra rows, the registry."""
-    names = [*PAPER_OPTIMIZERS, *EXTRA_OPTIMIZERS, *OPTIMIZER_NAMES]
-    return tuple(dict.fromkeys(names))
-
-
-def optimizer_label(name: str) -> str:
-    """How figures and tables call a row of :func:`optimizer_config` (a bare registry name is
-    its own label)."""
-    if name not in optimizer_row_names():
-        raise ValueError(f"unknown optimizer {name!r}; known: {', '.join(optimizer_row_names())}")
-    return {**PAPER_LABELS, **EXTRA_LABELS}.get(name, name)
 
 
 # ----------------------------------------------------------------------------------------- seeds
@@ -595,7 +510,8 @@ def make_train_many(
     """Build ``train(key) -> (TrainResult, ...)``: several configs trained in one ``lax.scan``.
 
     Every iteration steps one model of each config, so a comparison (e.g. the paper's four
-    optimizers, ``[paper_config(n) for n in PAPER_OPTIMIZERS]``) runs as one loop whose body holds
+    optimizers, ``[TrainConfig(optimizer=o, optimizer_kwargs=kw) for o, kw in ...]``) runs as one
+    loop whose body holds
     the configs' independent work side by side; on a CPU the runtime overlaps it, where separate
     scans run one op at a time. The configs may differ in anything but ``num_steps``,
     ``eval_every`` and ``log_dof_every`` (optimizer, learning rate, batch size, noise, network),

@@ -1,0 +1,103 @@
+"""The rows an experiment trains: one table, the only place a row's optimizer, kwargs and label are.
+
+A row is a key (how configs, files and claims name it), the optimizer of
+``atmom.optim.optimizers.OPTIMIZER_REGISTRY`` with its keyword arguments, and the label figures
+and tables show. :data:`PAPER_ROWS` are the paper's four (Section IV); :data:`EXTRA_ROWS` are
+further rows for comparison, no claim refers to them; :data:`BCND` is BCND's reweighting trained
+with plain Adam. Any bare registry name is a row too (its factory's defaults, its own label).
+
+Every row of an experiment gets the same learning rate and training settings
+(:func:`train_config`): nothing is tuned per optimizer. Importing this module does not import JAX.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from types import MappingProxyType
+
+# How a row is trained: "bc" is plain BC with the row's optimizer (the paper's method); "bcnd" is
+# BCND's likelihood reweighting (atmom.bc.bcnd) with the row's optimizer.
+METHODS = ("bc", "bcnd")
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One trained row: ``key``, ``optimizer`` (a registry name) with ``kwargs``, ``label``."""
+
+    key: str
+    optimizer: str
+    kwargs: Mapping[str, float]
+    label: str
+    method: str = "bc"
+
+    def __post_init__(self):
+        object.__setattr__(self, "kwargs", MappingProxyType(dict(sorted(self.kwargs.items()))))
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
+
+
+def _rows(*rows: Row) -> Mapping[str, Row]:
+    return MappingProxyType({r.key: r for r in rows})
+
+
+# The paper's four optimizers (Section IV-A): Adam, t-Adam with k = 1 and At-Adam with
+# lambda = 0.9 and 0.999 (k_init = 1, the defaults of atmom.optim.optimizers.at_adam).
+PAPER_ROWS = _rows(
+    Row("adam", "adam", {}, "Adam"),
+    Row("t_adam", "t_adam", {"k_dof": 1.0}, "t-Adam (k=1)"),
+    Row("at_adam_0.9", "at_adam", {"dof_decay": 0.9}, "At-Adam λ=0.9"),
+    Row("at_adam_0.999", "at_adam", {"dof_decay": 0.999}, "At-Adam λ=0.999"),
+)
+# Rows beyond the paper's: AdaTerm with its authors' defaults (atmom.optim.adaterm); the
+# t-momentum family's At- variants with the paper's At-Adam setting lambda = 0.999, each beside
+# the plain optax optimizer it robustifies.
+EXTRA_ROWS = _rows(
+    Row("adaterm", "adaterm", {}, "AdaTerm"),
+    Row("radam", "radam", {}, "RAdam"),
+    Row("at_radam_0.999", "at_radam", {"dof_decay": 0.999}, "At-RAdam λ=0.999"),
+    Row("adabelief", "adabelief", {}, "AdaBelief"),
+    Row("at_adabelief_0.999", "at_adabelief", {"dof_decay": 0.999}, "At-AdaBelief λ=0.999"),
+    Row("yogi", "yogi", {}, "Yogi"),
+    Row("at_yogi_0.999", "at_yogi", {"dof_decay": 0.999}, "At-Yogi λ=0.999"),
+)
+BCND = Row("bcnd", "adam", {}, "BCND (Adam)", method="bcnd")
+# Learning rate of every row (Kingma & Ba's Adam default, atmom.bc.train.TrainConfig's default).
+DEFAULT_LEARNING_RATE = 1e-3
+
+
+def registry_names() -> tuple[str, ...]:
+    from atmom.optim.optimizers import OPTIMIZER_REGISTRY
+
+    return tuple(OPTIMIZER_REGISTRY)
+
+
+def row_names() -> tuple[str, ...]:
+    """Every key :func:`get` takes except BCND's: paper rows, extra rows, registry names."""
+    return tuple(dict.fromkeys([*PAPER_ROWS, *EXTRA_ROWS, *registry_names()]))
+
+
+def get(key: str) -> Row:
+    """The row ``key``: a paper or extra row, ``"bcnd"``, or a bare registry name."""
+    if key in PAPER_ROWS:
+        return PAPER_ROWS[key]
+    if key in EXTRA_ROWS:
+        return EXTRA_ROWS[key]
+    if key == BCND.key:
+        return BCND
+    if key in registry_names():
+        return Row(key, key, {}, key)
+    raise ValueError(f"unknown row {key!r}; known: {', '.join(row_names())}, {BCND.key}")
+
+
+def label(key: str) -> str:
+    """How figures and tables call the row ``key``."""
+    return get(key).label
+
+
+def train_config(row: Row, *, learning_rate: float = DEFAULT_LEARNING_RATE, **fields):
+    """The ``atmom.bc.train.TrainConfig`` of ``row`` with the given shared training ``fields``."""
+    from atmom.bc.train import TrainConfig
+
+    return TrainConfig(optimizer=row.optimizer, optimizer_kwargs=dict(row.kwargs),
+                       learning_rate=learning_rate, **fields)
