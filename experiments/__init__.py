@@ -1,11 +1,15 @@
-"""The paper's experiments, one module per figure, and ``experiments.reproduce`` for all six.
+"""The paper's experiments, one module per figure, and ``experiments.reproduce`` for all of them.
 
-Each module is a CLI (``python -m experiments.<name> --preset quick|paper``) that generates or
-reuses the demo datasets, trains every optimizer on every dataset mix (all seeds of one optimizer in
-one ``jit(vmap)``), evaluates all models x runs in one batched rollout, and writes
-``<out>/<name>.json`` and ``<out>/figures/<name>.png``. The shared runner is ``experiments.common``.
+Each experiment is data, an :class:`experiments.specs.ExperimentSpec` (task, mixes, rows, the
+paper's counts, claims), and a CLI (``python -m experiments.<name> --preset quick|paper|decisive``)
+that generates or reuses the demo datasets, trains every row on every mix (all seeds of a row in
+one ``jit(vmap)``), evaluates all models x runs in one batched rollout, stores each row as it is
+done (a rerun resumes), and writes ``<out>/<name>.json`` and ``<out>/figures/<name>.png``.
+Modules: ``rows`` (the row table), ``config``, ``specs``, ``claims``, ``training``, ``runner``,
+``results``, ``figures``, ``cli``, ``study`` (the decisive preset), ``reproduce``, ``plotting``.
 """
 
+# The paper's six figures, in the order reproduce runs them.
 NAMES = (
     "qbchain_mix",
     "qbchain_amateur_advantage",
@@ -14,5 +18,9 @@ NAMES = (
     "dclaw_mix",
     "dclaw_amateur_only",
 )
+# Beyond the paper's figures: the learning-rate sensitivity experiments (part of the decisive
+# preset's study; run them in the other presets with --only).
+EXTRA_NAMES = ("qbchain_lr", "dclaw_lr")
+ALL_NAMES = NAMES + EXTRA_NAMES
 
-__all__ = ["NAMES"]
+__all__ = ["ALL_NAMES", "EXTRA_NAMES", "NAMES"]

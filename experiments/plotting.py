@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 # The results schema versions this module reads (docs/results_schema.md).
-READABLE_SCHEMA_VERSIONS = (1,)
+READABLE_SCHEMA_VERSIONS = (1, 2)
 
 
 def load_results(path_or_dict: str | os.PathLike | dict) -> dict:

@@ -1,41 +1,20 @@
-"""qbchain, clean data: 36 expert episodes only, eta = 0; Adam vs t-Adam vs At-Adam (5 x 5).
+"""qbchain, clean data: 36 expert episodes only, eta = 0 (Fig. sr3).
 
-Without amateur data At-Adam should still do at least as well: its dof estimate lets it behave
-like Adam when the gradients have no outliers.
+The experiment is data: its spec in :mod:`experiments.specs` (mixes, rows, counts, claims).
+``python -m experiments.qbchain_clean --preset quick|paper|decisive`` runs it.
 """
 
 from __future__ import annotations
 
 import sys
 
-from experiments import common
-from experiments.common import Claim, ExperimentConfig, Mix
+from experiments.specs import SPECS
 
-NAME = "qbchain_clean"
-TITLE = "qbchain pick-and-drop, 36 expert demos only (eta = 0)"
-OPTIMIZERS = ("adam", "t_adam", "at_adam_0.999")
-
-
-def config(preset: str = "quick", **overrides) -> ExperimentConfig:
-    return common.preset_config(
-        NAME, "qbchain", preset, overrides, mixes=(Mix(36, 0),), optimizers=OPTIMIZERS,
-        paper_seeds=5, paper_runs=5, obs_noise=0.0)
-
-
-def claims(cfg: ExperimentConfig) -> list[Claim]:
-    best = "at_adam_0.999"
-    if best not in cfg.optimizers:
-        return []
-    return [
-        Claim(f"without amateur data: At-Adam λ=0.999 > {common.OPTIMIZER_LABELS[o]}",
-              (0, best), (0, o))
-        for o in cfg.optimizers if o != best
-    ]
-
-
-def main(argv=None) -> int:
-    return common.main(NAME, __doc__.splitlines()[0], config, claims, TITLE, argv)
-
+SPEC = SPECS["qbchain_clean"]
+NAME, TITLE = SPEC.name, SPEC.title
+config = SPEC.config
+claims = SPEC.claims_for
+main = SPEC.main
 
 if __name__ == "__main__":
     sys.exit(main())

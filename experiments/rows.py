@@ -30,11 +30,19 @@ class Row:
     kwargs: Mapping[str, float]
     label: str
     method: str = "bc"
+    # Only for a learning-rate sweep (key ``<row>@lr<rate>``, see :func:`get`): this row's rate
+    # instead of the experiment's. None: the experiment's, the same for every row.
+    learning_rate: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "kwargs", MappingProxyType(dict(sorted(self.kwargs.items()))))
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
+
+    @property
+    def base(self) -> str:
+        """The row's key without a learning-rate suffix."""
+        return self.key.split(LR_SEP)[0]
 
 
 def _rows(*rows: Row) -> Mapping[str, Row]:
@@ -62,6 +70,9 @@ EXTRA_ROWS = _rows(
     Row("at_yogi_0.999", "at_yogi", {"dof_decay": 0.999}, "At-Yogi λ=0.999"),
 )
 BCND = Row("bcnd", "adam", {}, "BCND (Adam)", method="bcnd")
+# A row key ``<paper row>@lr<rate>`` (e.g. ``adam@lr0.0003``) is that row at its own learning rate,
+# for the learning-rate sensitivity experiment.
+LR_SEP = "@lr"
 # Learning rate of every row (Kingma & Ba's Adam default, atmom.bc.train.TrainConfig's default).
 DEFAULT_LEARNING_RATE = 1e-3
 
@@ -77,8 +88,26 @@ def row_names() -> tuple[str, ...]:
     return tuple(dict.fromkeys([*PAPER_ROWS, *EXTRA_ROWS, *registry_names()]))
 
 
+def with_learning_rate(key: str, learning_rate: float) -> str:
+    """The key of paper row ``key`` at its own ``learning_rate``."""
+    return f"{key}{LR_SEP}{learning_rate:g}"
+
+
 def get(key: str) -> Row:
-    """The row ``key``: a paper or extra row, ``"bcnd"``, or a bare registry name."""
+    """The row ``key``: a paper or extra row, ``"bcnd"``, a bare registry name, or a paper row at
+    its own learning rate (``<key>@lr<rate>``)."""
+    if LR_SEP in key:
+        base, _, rate = key.partition(LR_SEP)
+        try:
+            lr = float(rate)
+        except ValueError:
+            lr = 0.0
+        if base not in PAPER_ROWS or not 0 < lr < float("inf"):
+            raise ValueError(f"row {key!r}: {LR_SEP}<rate> needs a paper row ("
+                             f"{', '.join(PAPER_ROWS)}) and a positive rate")
+        row = PAPER_ROWS[base]
+        return dataclasses.replace(row, key=key, label=f"{row.label}, lr {lr:g}",
+                                   learning_rate=lr)
     if key in PAPER_ROWS:
         return PAPER_ROWS[key]
     if key in EXTRA_ROWS:
@@ -96,8 +125,11 @@ def label(key: str) -> str:
 
 
 def train_config(row: Row, *, learning_rate: float = DEFAULT_LEARNING_RATE, **fields):
-    """The ``atmom.bc.train.TrainConfig`` of ``row`` with the given shared training ``fields``."""
+    """The ``atmom.bc.train.TrainConfig`` of ``row`` with the given shared training ``fields``
+    (and ``learning_rate``, unless the row is one of a learning-rate sweep)."""
     from atmom.bc.train import TrainConfig
 
+    if row.learning_rate is not None:
+        learning_rate = row.learning_rate
     return TrainConfig(optimizer=row.optimizer, optimizer_kwargs=dict(row.kwargs),
                        learning_rate=learning_rate, **fields)

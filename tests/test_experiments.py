@@ -2,6 +2,7 @@
 
 All six modules run once (module-scoped fixture) with two seeds, two runs, a few training steps
 and a handful of demo episodes, sharing one cache of envs, datasets and compiled evaluators.
+Resume, claims and the decisive preset: tests/test_experiments_study.py.
 """
 
 from __future__ import annotations
@@ -17,9 +18,12 @@ import sys
 import numpy as np
 import pytest
 
+from atmom.bc.stats import VERDICTS
 from envs.demos import GeneratorConfig
-from experiments import NAMES, common, reproduce
-from experiments.common import Mix
+from experiments import NAMES, cli, reproduce, results, runner, training
+from experiments import config as cfglib
+from experiments.config import Mix
+from experiments.specs import SPECS
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -35,20 +39,20 @@ TINY_MIXES = {
     "qbchain_mix": (Mix(2, 2),),
     "qbchain_amateur_advantage": (Mix(2, 0), Mix(2, 1), Mix(2, 2)),
     "qbchain_clean": (Mix(2, 0),),
-    "qbchain_dof": (Mix(2, 2),),
+    "qbchain_dof": (Mix(2, 2), Mix(2, 0)),
     "dclaw_mix": (Mix(2, 0), Mix(2, 1), Mix(2, 2)),
-    "dclaw_amateur_only": (Mix(0, 1), Mix(0, 2)),
+    "dclaw_amateur_only": (Mix(0, 1), Mix(0, 2), Mix(2, 2)),
 }
 # Fewer optimizers where the module compares many: each costs a compilation.
 TINY_OPTIMIZERS = {
     "qbchain_mix": ("adam", "at_adam_0.999"),
     "qbchain_amateur_advantage": ("adam", "at_adam_0.999"),
+    "dclaw_mix": ("adam", "at_adam_0.999"),
 }
 
 
-def tiny_config(module: str, out: str, **overrides) -> common.ExperimentConfig:
-    mod = importlib.import_module(f"experiments.{module}")
-    base = mod.config("quick")
+def tiny_config(module: str, out: str, **overrides) -> cfglib.ExperimentConfig:
+    base = SPECS[module].config("quick")
     kw = dict(
         mixes=TINY_MIXES[module],
         dataset=TINY[base.task],
@@ -70,24 +74,24 @@ def tiny_config(module: str, out: str, **overrides) -> common.ExperimentConfig:
 @pytest.fixture(scope="module")
 def out_dir(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("results"))
-    common.enable_compilation_cache(os.path.join(out, ".cache", "jax"))
+    cli.enable_compilation_cache(os.path.join(out, ".cache", "jax"))
     return out
 
 
 @pytest.fixture(scope="module")
 def cache():
-    return common.Cache()
+    return runner.Cache()
+
+
+def run_tiny(cfg, cache, **kw):
+    spec = SPECS[cfg.name] if cfg.name in SPECS else SPECS["qbchain_clean"]
+    return runner.run(cfg, spec.claims_for(cfg), title=spec.title, progress=False, cache=cache,
+                      **kw)
 
 
 @pytest.fixture(scope="module")
-def results(out_dir, cache):
-    payloads = {}
-    for name in NAMES:
-        mod = importlib.import_module(f"experiments.{name}")
-        cfg = tiny_config(name, out_dir)
-        payloads[name] = common.run(cfg, mod.claims(cfg), title=mod.TITLE, progress=False,
-                                    cache=cache)
-    return payloads
+def results_fx(out_dir, cache):
+    return {name: run_tiny(tiny_config(name, out_dir), cache) for name in NAMES}
 
 
 # --------------------------------------------------------------------------- end to end
@@ -95,12 +99,12 @@ def results(out_dir, cache):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
-def test_result_files_and_schema(results, out_dir, name):
+def test_result_files_and_schema(results_fx, out_dir, name):
     path = os.path.join(out_dir, f"{name}.json")
     with open(path) as f:
         r = json.load(f)
-    assert r == json.loads(json.dumps(results[name]))
-    assert r["schema_version"] == common.SCHEMA_VERSION and r["name"] == name
+    assert r == json.loads(json.dumps(results_fx[name]))
+    assert r["schema_version"] == results.SCHEMA_VERSION and r["name"] == name
     for key in ("config", "environment", "dataset", "evaluation", "conditions", "claims",
                 "figure", "timings"):
         assert key in r, key
@@ -118,12 +122,20 @@ def test_result_files_and_schema(results, out_dir, name):
         for lo, hi in (s["wilson_95"], s["bootstrap_95"]):
             assert 0.0 <= lo <= s["rate"] + 1e-12 and s["rate"] - 1e-12 <= hi <= 1.0
         assert 0.0 <= c["ever_success_rate"] <= 1.0 and 0.0 <= c["alpha"] <= 1.0
-        assert len(c["val_nll"]["per_seed"]) == cfg["seeds"]
+        assert len(c["val_nll"]["per_seed"]) == cfg["seeds"] == len(c["seeds"])
+        mse = c["action_mse"]["per_seed"]
+        assert len(mse) == cfg["seeds"] and all(v is not None and v >= 0 for v in mse)
+        assert c["success_last_step"]["per_model"] == s["per_model"]
         assert c["timings"]["train_s"] > 0 and c["timings"]["eval_s"] > 0
+        rows = os.path.join(out_dir, r["rows"], f"{c['mix']}__{c['optimizer']}__seeds1-2.json")
+        assert os.path.exists(rows), rows
+    assert r["claims"] and r["claims"] == runner.judge(
+        tiny_config(name, out_dir), SPECS[name].claims_for(tiny_config(name, out_dir)),
+        {c["key"]: c for c in r["conditions"]})
     for j in r["claims"]:
-        assert j["verdict"] in common.VERDICTS
-        lo, hi = j["difference_bootstrap_95"]
-        assert lo <= j["difference"] <= hi
+        assert j["verdict"] in VERDICTS and j["n_models"] == cfg["seeds"]
+        lo, hi = j["ci_95"]
+        assert lo <= j["difference"] <= hi and j["half_width"] == pytest.approx((hi - lo) / 2)
     png = os.path.join(out_dir, r["figure"])
     with open(png, "rb") as f:
         head = f.read(8)
@@ -131,16 +143,30 @@ def test_result_files_and_schema(results, out_dir, name):
     assert not [f for f in os.listdir(out_dir) if f.startswith(".tmp")]
 
 
-def test_claims_present(results):
-    assert len(results["qbchain_mix"]["claims"]) == 1  # tiny run: Adam vs At-Adam only
-    assert len(results["qbchain_clean"]["claims"]) == 2
-    assert len(results["qbchain_amateur_advantage"]["claims"]) == 2
-    assert len(results["dclaw_mix"]["claims"]) == 2
-    assert len(results["dclaw_amateur_only"]["claims"]) == 1
+def test_claims_present(results_fx):
+    def kinds(name):
+        return [(j["metric"], j["kind"], j["family"]) for j in results_fx[name]["claims"]]
+
+    # Tiny runs train fewer rows where noted in TINY_OPTIMIZERS, so fewer claims apply.
+    offline = [("success_last_step", "greater", "secondary"), ("val_nll", "greater", "secondary"),
+               ("action_mse", "greater", "secondary")]
+    assert kinds("qbchain_mix") == [("success", "greater", "primary"), *offline]
+    assert kinds("qbchain_clean") == [("success", "greater", "primary")] * 3 + offline
+    assert len(kinds("qbchain_amateur_advantage")) == 1
+    assert kinds("qbchain_dof") == [("median_k", "greater", "primary"),
+                                    ("median_k", "greater", "secondary")]
+    assert kinds("dclaw_mix") == [("success", "equivalent", "primary"),
+                                  ("success", "greater", "primary"),
+                                  ("success", "greater", "primary")]
+    assert len(kinds("dclaw_amateur_only")) == 6
+    for r in results_fx.values():
+        assert all(j["paper_lines"] for j in r["claims"])
 
 
-def test_dof_traces(results):
-    (c,) = results["qbchain_dof"]["conditions"]
+def test_dof_traces(results_fx):
+    c, clean = results_fx["qbchain_dof"]["conditions"]
+    assert (c["mix"], clean["mix"]) == ("2E+2A", "2E+0A")
+    assert len(c["dof"]["median_k_last_per_seed"]) == 2
     dof = c["dof"]
     assert len(dof["step"]) == 10
     assert len(dof["leaves"]) > 5  # a 5x100 MLP with LayerNorms has many leaves
@@ -150,32 +176,34 @@ def test_dof_traces(results):
         np.testing.assert_allclose(med, np.median(np.asarray(v["per_seed"]), axis=0))
 
 
-def test_datasets_cached_once_per_task(results, out_dir):
+def test_datasets_cached_once_per_task(results_fx, out_dir):
     files = sorted(os.listdir(os.path.join(out_dir, "datasets")))
     assert len([f for f in files if f.endswith(".hdf5")]) == 2, files
 
 
-def test_same_eval_seeds_same_result(results, out_dir, cache):
+def test_same_eval_seeds_same_result(results_fx, out_dir, cache):
     # Re-running one condition reproduces its numbers (training and evaluation are seeded).
     cfg = tiny_config("qbchain_clean", out_dir, name="rerun", optimizers=("adam",))
-    again = common.run(cfg, [], progress=False, cache=cache)
-    first = {c["key"]: c for c in results["qbchain_clean"]["conditions"]}
+    again = runner.run(cfg, [], progress=False, cache=cache)
+    first = {c["key"]: c for c in results_fx["qbchain_clean"]["conditions"]}
     (c,) = again["conditions"]
     assert c["success_per_run"] == first[c["key"]]["success_per_run"]
     assert c["val_nll"]["per_seed"] == first[c["key"]]["val_nll"]["per_seed"]
 
 
-def test_summary(results, out_dir):
-    md = reproduce.summary_markdown(results, wall_s=12.0)
+def test_summary(results_fx, out_dir):
+    md = reproduce.summary_markdown(results_fx, wall_s=12.0)
     assert "| qbchain_mix |" in md and "| dclaw_amateur_only |" in md
-    # Every judged claim is a row of the claims table, ending in its own verdict (the intro names
-    # all the verdicts, so looking for any of them in the text would prove nothing).
+    # Every judged claim is a row of the claims table, ending in its study-wide verdict (the
+    # intro names all the verdicts, so looking for any of them in the text would prove nothing).
     rows = [ln for ln in md.splitlines() if ln.startswith("| ") and ln.endswith("** |")]
-    judged = [(name, j) for name, r in results.items() for j in r["claims"]]
-    assert judged and len(rows) == len(judged)
+    judged = reproduce.study_claims(results_fx)
+    assert len(judged) == sum(len(r["claims"]) for r in results_fx.values()) and judged
+    assert len(rows) == len(judged)
     for (name, j), row in zip(judged, rows, strict=True):
         assert row.startswith(f"| {name} | {j['text']} |")
-        assert row.endswith(f"| **{j['verdict']}** |") and j["verdict"] in common.VERDICTS
+        assert row.endswith(f"| **{j['verdict']}** |") and j["verdict"] in VERDICTS
+        assert "study, " in j["holm_scope"]
     assert "At-Adam's degrees of freedom" in md
     assert reproduce.main(["--out", out_dir, "--summary-only", "--quiet"]) == 0
     with open(os.path.join(out_dir, "summary.md")) as f:
@@ -185,7 +213,7 @@ def test_summary(results, out_dir):
 # --------------------------------------------------------------------------- atomicity
 
 
-def test_interrupted_run_leaves_no_result(results, out_dir, cache, monkeypatch):
+def test_interrupted_run_leaves_no_result(results_fx, out_dir, cache, monkeypatch):
     from atmom.bc import fit as atfit
 
     out = out_dir  # reuses the cached tiny dataset
@@ -201,31 +229,33 @@ def test_interrupted_run_leaves_no_result(results, out_dir, cache, monkeypatch):
 
     monkeypatch.setattr(atfit, "fit", failing_fit)
     with pytest.raises(RuntimeError, match="injected"):
-        common.run(cfg, [], progress=False, cache=cache)
+        runner.run(cfg, [], progress=False, cache=cache)
     assert calls["n"] == 2
     assert not os.path.exists(os.path.join(out, "interrupted.json"))
     assert not os.path.exists(os.path.join(out, "figures", "interrupted.png"))
+    # The first row was complete and stays, for a rerun to resume from; the second is not there.
+    assert os.listdir(os.path.join(out, "interrupted", "rows")) == ["2E+0A__adam__seeds1-2.json"]
     leftovers = [f for _, _, fs in os.walk(out) for f in fs if f.startswith(".tmp")]
     assert not leftovers
 
 
 def test_failed_write_keeps_previous_result(tmp_path, monkeypatch):
     out = str(tmp_path)
-    common.write_result(out, "x", {"a": 1}, PNG_SIGNATURE + b"old")
+    results.write_result(out, "x", {"a": 1}, PNG_SIGNATURE + b"old")
 
     def boom(*_a, **_k):
         raise KeyboardInterrupt
 
     real_replace = os.replace
-    monkeypatch.setattr(common.os, "replace", boom)
+    monkeypatch.setattr(os, "replace", boom)
     with pytest.raises(KeyboardInterrupt):
-        common.write_result(out, "x", {"a": 2}, PNG_SIGNATURE + b"new")
-    monkeypatch.setattr(common.os, "replace", real_replace)
+        results.write_result(out, "x", {"a": 2}, PNG_SIGNATURE + b"new")
+    monkeypatch.setattr(os, "replace", real_replace)
     with open(os.path.join(out, "x.json")) as f:
         assert json.load(f) == {"a": 1}
     assert not [f for _, _, fs in os.walk(out) for f in fs if f.startswith(".tmp")]
     with pytest.raises(ValueError):
-        common.write_result(out, "y", {"a": float("nan")}, b"")
+        results.write_result(out, "y", {"a": float("nan")}, b"")
     assert not os.path.exists(os.path.join(out, "y.json"))
 
 
@@ -267,7 +297,9 @@ def test_cli_unwritable_out(capsys, tmp_path):
 def test_reproduce_bad_flags(capsys, tmp_path):
     for argv, message in ((["--preset", "x"], "unknown preset"),
                           (["--only", "nope"], "unknown experiment"),
-                          (["--runs", "0"], "--runs must be positive")):
+                          (["--runs", "0"], "--runs must be positive"),
+                          (["--max-models", "9"], "--max-models only applies to --preset decisive"),
+                          (["--learning-rate", "-1"], "--learning-rate must be a positive")):
         with pytest.raises(SystemExit) as exc:
             reproduce.main([*argv, "--out", str(tmp_path)])
         assert exc.value.code == 2
@@ -275,15 +307,22 @@ def test_reproduce_bad_flags(capsys, tmp_path):
 
 
 def test_presets_valid_and_deterministic():
-    for name in NAMES:
+    from experiments import ALL_NAMES
+
+    for name in ALL_NAMES:
         mod = importlib.import_module(f"experiments.{name}")
-        for preset in common.PRESETS:
+        assert mod.SPEC is SPECS[name] and mod.NAME == name
+        for preset in cfglib.PRESETS:
             cfg = mod.config(preset)
             assert cfg == mod.config(preset)
             assert cfg.training_seeds == list(range(1, cfg.seeds + 1))
             assert cfg.eval_seeds == list(range(1, cfg.runs + 1))
+            if preset == "decisive":
+                assert cfg.runs >= 10 and cfg.seeds == cfglib.DECISIVE_PILOT
+            # Every claim of the spec applies to its own presets.
+            assert len(mod.claims(cfg)) == len(SPECS[name].claims)
             for claim in mod.claims(cfg):
-                for i, opt in (claim.better, claim.worse):
+                for i, opt in claim.arms():
                     assert 0 <= i < len(cfg.mixes) and opt in cfg.optimizers
     paper = importlib.import_module("experiments.qbchain_mix").config("paper")
     assert (paper.seeds, paper.runs, paper.mixes) == (10, 10, (Mix(36, 34),))
@@ -317,6 +356,18 @@ def test_config_errors():
         Mix(0, 0)
 
 
+def test_learning_rate_applies_to_every_row():
+    cfg = SPECS["qbchain_mix"].config("quick", learning_rate=3e-4)
+    assert {training.train_config(cfg, r).learning_rate for r in cfg.rows} == {3e-4}
+    lr = SPECS["qbchain_lr"].config("quick")
+    rates = [training.train_config(lr, r).learning_rate for r in lr.rows]
+    assert sorted(set(rates)) == [3e-4, 1e-3, 3e-3] and len(rates) == 12
+    with pytest.raises(ValueError, match="learning_rate must be positive"):
+        SPECS["qbchain_mix"].config("quick", learning_rate=0.0)
+    with pytest.raises(ValueError, match="impl must be one of"):
+        SPECS["qbchain_mix"].config("quick", impl="mjwarp")
+
+
 def test_cpu_evaluator_caps_envs_per_step(monkeypatch):
     # On a CPU backend the cached evaluator steps at most CPU_MAX_ENVS envs at once (XLA's CPU
     # runtime can stall on >= 1024 vmapped qbchain envs); elsewhere it steps them all.
@@ -327,19 +378,12 @@ def test_cpu_evaluator_caps_envs_per_step(monkeypatch):
                         lambda env, act, **kw: seen.append(kw) or (lambda p, k: None))
     from atmom.bc.policy import Policy
 
-    cache, cpu_env, gpu_env, policy = common.Cache(), object(), object(), Policy(3, 2, (4,))
+    cache, cpu_env, gpu_env, policy = runner.Cache(), object(), object(), Policy(3, 2, (4,))
     cache.evaluator(cpu_env, policy, 40)
     monkeypatch.setattr("jax.default_backend", lambda: "gpu")
     cache.evaluator(gpu_env, policy, 40)
-    assert [kw["max_envs"] for kw in seen] == [common.CPU_MAX_ENVS, None]
-    assert common.CPU_MAX_ENVS <= 512
-
-
-def test_paper_rows_labelled_as_in_atmom():
-    from experiments.rows import PAPER_ROWS
-
-    assert common.OPTIMIZER_LABELS == {k: r.label for k, r in PAPER_ROWS.items()}
-    assert tuple(common.OPTIMIZER_LABELS) == tuple(PAPER_ROWS)
+    assert [kw["max_envs"] for kw in seen] == [runner.CPU_MAX_ENVS, None]
+    assert runner.CPU_MAX_ENVS <= 512
 
 
 def test_tile_pairs():
@@ -352,26 +396,13 @@ def test_tile_pairs():
         deviation=np.zeros(n, bool), episode_index=np.zeros(n, np.int32), alpha=0.0,
         n_expert=1, n_amateur=0, n_valid=1, obs_mean=np.zeros(1), obs_std=np.ones(1),
         act_mean=np.zeros(1), act_std=np.ones(1))
-    tiled = common.tile_pairs(mixed, 100, seed=0)
+    tiled = training.tile_pairs(mixed, 100, seed=0)
     assert tiled.obs.shape == (100, 1) and tiled.actions.shape == (100, 1)
     counts = np.bincount(tiled.obs[:, 0].astype(int), minlength=n)
     assert set(counts) <= {14, 15} and counts.sum() == 100
-    np.testing.assert_array_equal(common.tile_pairs(mixed, 100, seed=0).obs, tiled.obs)
+    np.testing.assert_array_equal(training.tile_pairs(mixed, 100, seed=0).obs, tiled.obs)
     with pytest.raises(ValueError, match="below the mix"):
-        common.tile_pairs(mixed, 5, seed=0)
-
-
-def test_check_claim_verdicts():
-    mixes = (Mix(1, 0),)
-    pm = {"1E+0A/adam": [0.0, 0.1, 0.0], "1E+0A/at_adam_0.999": [0.9, 1.0, 0.8]}
-    good = common.Claim("x", (0, "at_adam_0.999"), (0, "adam"))
-    bad = common.Claim("y", (0, "adam"), (0, "at_adam_0.999"))
-    assert common.check_claim(good, mixes, pm)["verdict"] == "reproduced"
-    assert common.check_claim(bad, mixes, pm)["verdict"] == "contradicted"
-    pm2 = {"1E+0A/adam": [0.2, 0.8], "1E+0A/at_adam_0.999": [0.3, 0.7]}
-    assert common.check_claim(good, mixes, pm2)["verdict"] == "inconclusive"
-    with pytest.raises(ValueError, match="refers to mix 3"):
-        common.check_claim(common.Claim("z", (3, "adam"), (0, "adam")), mixes, pm)
+        training.tile_pairs(mixed, 5, seed=0)
 
 
 # --------------------------------------------------------------------------- extra rows, devices
@@ -392,9 +423,9 @@ def _copy_tiny_dataset(cache, src_out: str, dst_out: str, task: str) -> None:
 def _parse_tiny(module: str, out: str, argv: list[str], **overrides):
     """A module's CLI flags parsed onto its tiny config (the CLI's own parser and checks)."""
     mod = importlib.import_module(f"experiments.{module}")
-    parser = common.build_parser(module, mod.__doc__)
-    cfg, _ = common.parse_config(parser, [*argv, "--out", out],
-                                 lambda preset: tiny_config(module, out, **overrides))
+    parser = cli.build_parser(module, mod.__doc__)
+    cfg, _ = cli.parse_config(parser, [*argv, "--out", out],
+                              lambda preset: tiny_config(module, out, **overrides))
     return mod, cfg
 
 
@@ -403,7 +434,7 @@ def extra_rows(out_dir, cache, tmp_path_factory):
     out = str(tmp_path_factory.mktemp("extra_rows"))
     _copy_tiny_dataset(cache, out_dir, out, "qbchain")
     mod, cfg = _parse_tiny("qbchain_clean", out, EXTRA_ARGV, optimizers=EXTRA_OWN)
-    payload = common.run(cfg, mod.claims(cfg), title=mod.TITLE, progress=False, cache=cache)
+    payload = run_tiny(cfg, cache)
     return out, mod, cfg, payload
 
 
@@ -448,7 +479,7 @@ def test_extra_rows_in_json(extra_rows):
     # The claims are the paper's: the extra rows add none.
     plain = dataclasses.replace(cfg, extra_optimizers=(), methods=("bc",))
     assert [j["text"] for j in r["claims"]] == [c.text for c in mod.claims(plain)]
-    assert len(r["claims"]) == 1
+    assert len(r["claims"]) == 4  # At-Adam vs Adam on success, and on the secondary metrics
     assert r["config"]["extra_optimizers"] == ["adaterm"]
     assert r["config"]["methods"] == ["bc", "bcnd"]
     png = os.path.join(out, r["figure"])
@@ -472,8 +503,9 @@ def test_extra_rows_in_summary(extra_rows):
 def test_extra_rows_on_the_dof_experiment(extra_rows, cache):
     out = extra_rows[0]  # its tiny dataset is already there
     mod, cfg = _parse_tiny("qbchain_dof", out, ["--optimizers", "adaterm", "--quiet"])
-    r = common.run(cfg, mod.claims(cfg), title=mod.TITLE, progress=False, cache=cache)
-    at, ada = r["conditions"]
+    r = run_tiny(cfg, cache)
+    at, ada = r["conditions"][:2]
+    assert len(r["conditions"]) == 4
     assert (at["optimizer"], ada["optimizer"]) == ("at_adam_0.999", "adaterm")
     # The figure shows the experiment's own At-Adam; AdaTerm's dof (its nu) is recorded too.
     assert set(at["dof"]["leaves"]) == set(ada["dof"]["leaves"])
@@ -486,18 +518,19 @@ def test_extra_rows_on_the_dof_experiment(extra_rows, cache):
 def test_row_flags_add_only_new_rows():
     from experiments import qbchain_dof, qbchain_mix
 
-    parser = common.build_parser("x", "x")
+    parser = cli.build_parser("x", "x")
     args = parser.parse_args(["--optimizers", "t_adam", "adaterm", "t_adam", "--methods",
                               "bcnd", "bc", "--devices", "1"])
-    common.check_row_flags(parser, args)
-    mix = common.row_overrides(args, qbchain_mix.config("quick"))
-    dof = common.row_overrides(args, qbchain_dof.config("quick"))
-    assert mix == {"extra_optimizers": ("adaterm",), "methods": ("bc", "bcnd"), "devices": 1}
+    cli.check_flags(parser, args)
+    mix = cli.overrides(args, qbchain_mix.config("quick"))
+    dof = cli.overrides(args, qbchain_dof.config("quick"))
+    assert mix == {"out": "results", "extra_optimizers": ("adaterm",),
+                   "methods": ("bc", "bcnd"), "devices": 1}
     assert dof["extra_optimizers"] == ("t_adam", "adaterm")
     cfg = dataclasses.replace(qbchain_mix.config("quick"), **mix)
-    assert [r for r, _ in cfg.rows] == ["adam", "t_adam", "at_adam_0.9", "at_adam_0.999",
-                                        "adaterm", "bcnd"]
-    assert common.row_overrides(parser.parse_args([]), cfg) == {}
+    assert [r.key for r in cfg.rows] == ["adam", "t_adam", "at_adam_0.9", "at_adam_0.999",
+                                         "adaterm", "bcnd"]
+    assert cli.overrides(parser.parse_args([]), cfg) == {"out": "results"}
 
 
 @pytest.mark.parametrize(
@@ -533,7 +566,7 @@ def run_mesh_script(out: str) -> None:
     import jax
 
     assert jax.device_count() == 2, jax.devices()
-    cache = common.Cache()
+    cache = runner.Cache()
     for n in (1, 2):
         sub = os.path.join(out, f"devices{n}")
         os.makedirs(os.path.join(sub, "datasets"))
@@ -542,7 +575,7 @@ def run_mesh_script(out: str) -> None:
         mod, cfg = _parse_tiny("qbchain_clean", sub, [*MESH_ARGV, "--devices", str(n)],
                                optimizers=("adam",), seeds=3)
         assert cfg.devices == n
-        common.run(cfg, mod.claims(cfg), title=mod.TITLE, progress=False, cache=cache)
+        run_tiny(cfg, cache)
 
 
 @pytest.mark.slow

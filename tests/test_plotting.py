@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from experiments import common  # noqa: E402
+from experiments import figures, results  # noqa: E402
 from experiments.plotting import READABLE_SCHEMA_VERSIONS, load_results, plot_results  # noqa: E402
 
 RESULTS = sorted((Path(__file__).resolve().parents[1] / "docs" / "results").glob("*.json"))
@@ -74,11 +74,11 @@ def test_small_dict_and_own_axes():
 
 def test_unknown_schema_version_is_refused(tmp_path):
     payload = _small_payload()
-    payload["schema_version"] = 2
+    payload["schema_version"] = 99
     path = tmp_path / "future.json"
     path.write_text(json.dumps(payload))
     for bad in (path, str(path), payload):
-        with pytest.raises(ValueError, match=r"schema_version 2 is not one") as err:
+        with pytest.raises(ValueError, match=r"schema_version 99 is not one") as err:
             plot_results(bad)
         assert "\n" not in str(err.value)
     missing = copy.deepcopy(payload)
@@ -88,10 +88,10 @@ def test_unknown_schema_version_is_refused(tmp_path):
 
 
 def test_experiments_figure_is_drawn_by_the_same_code():
-    # common.bar_figure (the experiments' PNG) and plot_results draw the same bars.
+    # figures.bar_figure (the experiments' PNG) and plot_results draw the same bars.
     payload = _small_payload()
     rates = {c["key"]: c["success"] for c in payload["conditions"]}
-    png = common.bar_figure("t", ["2E+0A", "2E+2A"], ["adam", "at_adam_0.999"], rates)
+    png = figures.bar_figure("t", ["2E+0A", "2E+2A"], ["adam", "at_adam_0.999"], rates)
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 2000
     # The version the experiments write is one the plotter reads.
-    assert common.SCHEMA_VERSION in READABLE_SCHEMA_VERSIONS
+    assert results.SCHEMA_VERSION in READABLE_SCHEMA_VERSIONS

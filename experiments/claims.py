@@ -1,0 +1,182 @@
+"""The paper's claims as checkable, paired comparisons, and their verdicts.
+
+A :class:`Claim` compares two arms ``a`` and ``b``, each ``(mix index, row key)`` of one
+experiment, on one metric: ``a > b`` (kind ``"greater"``) or ``|a - b| < margin`` (kind
+``"equivalent"``). Every arm trains the same seeds ``1..M``, so model ``i`` of ``a`` and model ``i``
+of ``b`` share their initialisation and data order, and the comparison is paired over seeds
+(:func:`atmom.bc.stats.paired_comparison`). Verdicts are Holm-adjusted across a whole study, one
+family per ``family`` (``"primary"``: the paper's statements on success; ``"secondary"``: the same
+comparisons on other metrics, and controls): :func:`study_verdicts`.
+
+Metrics, per model, oriented so that larger is better:
+
+* ``success``: the primary success rate over the model's evaluation runs;
+* ``success_last_step``: the task's success flag at the end of the budget;
+* ``val_nll``, ``action_mse``: offline, on the held-out expert pairs (lower is better, so negated);
+* ``median_k``: the median over parameter leaves of the dof factor k of the model's last record,
+  compared with the constant ``reference`` (``b`` is then ``None``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+KINDS = ("greater", "equivalent")
+# metric -> sign that makes larger better
+METRICS = {"success": 1.0, "success_last_step": 1.0, "val_nll": -1.0, "action_mse": -1.0,
+           "median_k": 1.0}
+FAMILIES = ("primary", "secondary")
+# Success points within which two arms count as equivalent, and the half-width the decisive
+# preset sizes every primary comparison for.
+MARGIN = 0.05
+HALF_WIDTH = 0.05
+ALPHA = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    """A checkable reading of the paper.
+
+    ``a`` and ``b`` are ``(mix index, row key)`` into the experiment's config (a negative index
+    counts from the last mix), so a claim survives overriding the mix sizes; ``b`` is ``None``
+    when ``a`` is compared with the constant ``reference``. ``paper_lines`` are the line numbers
+    of the statement in the paper's source (at_momentum_iros2021.tex); ``central`` claims are
+    sized and trained first by the decisive preset.
+    """
+
+    text: str
+    a: tuple[int, str]
+    b: tuple[int, str] | None
+    kind: str = "greater"
+    metric: str = "success"
+    paper_lines: str = ""
+    central: bool = False
+    family: str = "primary"
+    margin: float = MARGIN
+    reference: float | None = None
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"claim kind must be one of {KINDS}, got {self.kind!r}")
+        if self.metric not in METRICS:
+            raise ValueError(f"claim metric must be one of {tuple(METRICS)}, got {self.metric!r}")
+        if self.family not in FAMILIES:
+            raise ValueError(f"claim family must be one of {FAMILIES}, got {self.family!r}")
+        if (self.b is None) == (self.reference is None):
+            raise ValueError("a claim compares a with either an arm b or a reference value")
+
+    def arms(self) -> list[tuple[int, str]]:
+        return [self.a] if self.b is None else [self.a, self.b]
+
+    def resolved(self, n_mixes: int) -> Claim:
+        """The claim with negative mix indices turned into positive ones."""
+        def fix(arm):
+            if arm is None:
+                return None
+            i, row = arm
+            j = i + n_mixes if i < 0 else i
+            if not 0 <= j < n_mixes:
+                raise ValueError(f"claim {self.text!r} refers to mix {i}; this run has {n_mixes}")
+            return (j, row)
+
+        return dataclasses.replace(self, a=fix(self.a), b=fix(self.b))
+
+
+def per_model(entry: dict, metric: str) -> np.ndarray:
+    """A condition's per-model values of ``metric``, oriented larger-is-better (NaN: missing)."""
+    sign = METRICS[metric]
+    if metric in ("success", "success_last_step"):
+        values = entry[metric]["per_model"]
+    elif metric == "val_nll":
+        values = entry["val_nll"]["best"]
+    elif metric == "action_mse":
+        values = entry["action_mse"]["per_seed"]
+    else:
+        if "dof" not in entry:
+            raise ValueError(f"{entry['key']} has no dof record (record_dof is off)")
+        values = entry["dof"]["median_k_last_per_seed"]
+    return sign * np.asarray([math.nan if v is None else v for v in values], float)
+
+
+def paired_values(claim: Claim, mixes: Sequence, conditions: dict[str, dict]):
+    """``(a values, b values, key a, key b)`` over the seeds both arms trained (seeds 1..n)."""
+    from experiments.config import condition_key
+
+    keys = []
+    for i, row in claim.arms():
+        key = condition_key(mixes[i].label, row)
+        if key not in conditions:
+            raise ValueError(f"claim {claim.text!r} refers to {key!r}, not a condition of this run")
+        keys.append(key)
+    a = per_model(conditions[keys[0]], claim.metric)
+    if claim.b is None:
+        return a, np.full_like(a, claim.reference), keys[0], None
+    b = per_model(conditions[keys[1]], claim.metric)
+    n = min(len(a), len(b))  # arms may hold more models than the claim needs (decisive preset)
+    return a[:n], b[:n], keys[0], keys[1]
+
+
+def compare(claim: Claim, mixes: Sequence, conditions: dict[str, dict], *, seed: int = 0) -> dict:
+    """The claim's paired comparison, without a verdict (that needs the study: :func:`verdicts`)."""
+    from atmom.bc import stats
+
+    claim = claim.resolved(len(mixes))
+    a, b, key_a, key_b = paired_values(claim, mixes, conditions)
+    ok = np.isfinite(a) & np.isfinite(b)
+    # An equivalence margin in success points; the other metrics have no such scale here.
+    margin = claim.margin if claim.metric in ("success", "success_last_step") else None
+    c = stats.paired_comparison(a[ok], b[ok], margin=margin, seed=seed)
+    sign = METRICS[claim.metric]
+    return {
+        "text": claim.text,
+        "kind": claim.kind,
+        "metric": claim.metric,
+        "family": claim.family,
+        "central": claim.central,
+        "paper_lines": claim.paper_lines,
+        "a": key_a,
+        "b": key_b,
+        "reference": claim.reference,
+        "margin": margin,
+        # In the metric's own units (a val_nll in nats, not negated).
+        "value_a": float(sign * np.mean(a[ok])) if ok.any() else None,
+        "value_b": float(sign * np.mean(b[ok])) if ok.any() else None,
+        "n_models": int(c.n),
+        # Oriented larger-is-better: a positive difference favours a.
+        "difference": float(c.point),
+        "ci_95": [float(c.low), float(c.high)],
+        "half_width": float((c.high - c.low) / 2),
+        "p": float(c.p),
+        "p_equiv": None if c.p_equiv is None else float(c.p_equiv),
+        "per_seed_difference_sd": float(np.std(a[ok] - b[ok], ddof=1)) if ok.sum() > 1 else None,
+    }
+
+
+def verdicts(judged: Sequence[dict], *, alpha: float = ALPHA, scope: str = "study") -> list[dict]:
+    """``judged`` (from :func:`compare`) with Holm-adjusted p-values and verdicts
+    (:func:`atmom.bc.stats.verdicts`), each family adjusted across all of ``judged`` together.
+
+    A ``greater`` claim is *reproduced* when the adjusted test finds ``a`` above ``b``,
+    *contradicted* when below, *equivalent* when the two are shown to be within the margin, else
+    *inconclusive*; an ``equivalent`` claim is *reproduced* when equivalence is shown,
+    *contradicted* when a difference is.
+    """
+    from atmom.bc import stats
+
+    out = [dict(j) for j in judged]
+    for family in FAMILIES:
+        idx = [i for i, j in enumerate(out) if j["family"] == family]
+        if not idx:
+            continue
+        comps = [stats.Comparison(out[i]["difference"], *out[i]["ci_95"], out[i]["p"],
+                                  out[i]["p_equiv"], out[i]["n_models"]) for i in idx]
+        words = stats.verdicts(comps, kinds=[out[i]["kind"] for i in idx], alpha=alpha)
+        p_holm = stats.holm([c.p for c in comps])
+        for i, word, p in zip(idx, words, p_holm, strict=True):
+            out[i].update(verdict=word, p_holm=float(p),
+                          holm_scope=f"{scope}, {family} family of {len(idx)} claims")
+    return out

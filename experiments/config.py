@@ -1,0 +1,245 @@
+"""What an experiment is: dataset mixes, rows, model and run counts, training settings.
+
+:class:`ExperimentConfig` is a frozen, validated description of one experiment run; the presets
+(``quick``, ``paper``, ``decisive``) and the task tables below fill it in from an experiment's
+spec (:mod:`experiments.specs`). Importing this module does not import JAX.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+from experiments import rows as rowtable
+
+PRESETS = ("quick", "paper", "decisive")
+TASKS = ("qbchain", "dclaw")
+METHODS = rowtable.METHODS
+IMPLS = ("jax", "warp")  # envs.mjx_env.IMPLS, spelled out to stay free of JAX at import
+
+
+class Scale(NamedTuple):
+    """Models per condition, evaluation runs per model, training steps."""
+
+    seeds: int
+    runs: int
+    steps: int
+
+
+# The quick preset: the same structure with fewer models, runs and steps, so that all six
+# experiments finish within minutes on a 2-core CPU (see docs/experiments.md for the timing).
+QUICK = {"qbchain": Scale(3, 5, 4000), "dclaw": Scale(3, 5, 4000)}
+# The paper preset's training length: the paper trains a fixed number of epochs; we train a fixed
+# number of minibatch steps, long enough that every optimizer passes its best validation NLL (the
+# t-momentum ones get there about 2x later than Adam), and evaluate the best parameters.
+PAPER_STEPS = {"qbchain": 20_000, "dclaw": 20_000}
+# The decisive preset (experiments.study): a pilot of this many models per arm sizes the rest;
+# at least this many evaluation runs per model.
+DECISIVE_PILOT = 32
+DECISIVE_MIN_RUNS = 10
+# Task variants fixed by the calibration pilot with plain Adam only (docs/experiments.md):
+# qbchain's observation (joint angles, velocities, efforts) does not show the cube, so a cube placed
+# at random is invisible to the policy and BC failed every run; the cube is put at its nominal pose
+# (the arm's start stays randomized). D'Claw keeps its default randomization.
+CALIBRATED_ENV = {
+    "qbchain": {"cube_radius_range": (0.215, 0.215), "cube_angle_range": (0.0, 0.0),
+                "cube_yaw_range": 0.0},
+    "dclaw": {},
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Mix:
+    """A training set: the first ``n_expert`` training-expert and ``n_amateur`` amateur episodes."""
+
+    n_expert: int
+    n_amateur: int
+
+    def __post_init__(self):
+        for name in ("n_expert", "n_amateur"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"Mix.{name} must be a non-negative int, got {v!r}")
+        if self.n_expert + self.n_amateur == 0:
+            raise ValueError("a Mix needs at least one episode")
+
+    @property
+    def label(self) -> str:
+        return f"{self.n_expert}E+{self.n_amateur}A"
+
+
+def _positive_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v > 0
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """One experiment: which mixes, which rows, how many models and runs, how to train.
+
+    Attributes:
+      name: the experiment name; results go to ``<out>/<name>.json``, ``<out>/figures/<name>.png``
+        and, row by row, ``<out>/<name>/rows/``.
+      task: ``qbchain`` or ``dclaw``.
+      preset: ``quick``, ``paper`` or ``decisive`` (recorded; the numbers below are what counts).
+      mixes: dataset mixes to train on.
+      optimizers: the experiment's own rows (keys of ``experiments.rows.PAPER_ROWS``), which its
+        claims compare.
+      extra_optimizers: further plain-BC rows after the own ones: keys of
+        ``experiments.rows.EXTRA_ROWS`` or any optimizer registry name. No claim refers to them.
+      methods: ``("bc",)``, or ``("bc", "bcnd")`` for a further row per mix trained with BCND
+        (``atmom.bc.bcnd``, plain Adam, ``bcnd_rounds`` rounds), keyed ``"bcnd"``.
+      bcnd_rounds: BCND's rounds (round 0 is plain BC).
+      devices: split the seeds of training and the models of evaluation over the first ``devices``
+        JAX devices (``atmom.bc.sharding.seed_mesh``); 1 runs everything on the default device.
+      seeds: models per (mix, row); training seeds are ``1..seeds``.
+      runs: evaluation runs per model; evaluation seeds are ``1..runs``.
+      steps: training steps (minibatch updates).
+      batch_size: minibatch size (the paper: 32).
+      learning_rate: of every row alike (nothing is tuned per optimizer).
+      obs_noise: eta, the state-noise augmentation of training (qbchain 0.03, D'Claw 0).
+      dataset: how the demo dataset is generated (``envs.demos.GeneratorConfig``).
+      budget: evaluation steps per run; ``None`` takes the env's episode length.
+      params: evaluate the ``"best"`` parameters by expert validation NLL (the default: the same
+        model-selection rule for every optimizer) or the ``"final"`` ones.
+      fixed_pairs: tile every mix's training pairs to this many rows (``experiments.training.
+        tile_pairs``) so all mixes of a task share one compiled training program; ``None`` trains
+        on the exact mix.
+      record_dof: keep the t-momentum rows' per-leaf dof traces (the dof figure and its claims).
+      dof_records: how many dof records over training (with ``record_dof``).
+      impl: MJX implementation of the evaluation envs, ``"jax"`` or ``"warp"`` (MuJoCo Warp).
+      deterministic: XLA was asked for deterministic GPU kernels and highest matmul precision
+        (``experiments.cli.make_deterministic``); recorded, and part of every row's fingerprint.
+      out: result folder.
+      video: render this model index's first evaluation run of every condition (``None``: none).
+    """
+
+    name: str
+    task: str
+    preset: str
+    mixes: tuple[Mix, ...]
+    optimizers: tuple[str, ...]
+    seeds: int
+    runs: int
+    steps: int
+    batch_size: int
+    obs_noise: float
+    dataset: Any
+    learning_rate: float = rowtable.DEFAULT_LEARNING_RATE
+    budget: int | None = None
+    params: str = "best"
+    fixed_pairs: int | None = 2**17
+    record_dof: bool = False
+    dof_records: int = 50
+    out: str = "results"
+    video: int | None = None
+    extra_optimizers: tuple[str, ...] = ()
+    methods: tuple[str, ...] = ("bc",)
+    bcnd_rounds: int = 3
+    devices: int = 1
+    impl: str = "jax"
+    deterministic: bool = False
+
+    def __post_init__(self):
+        from envs.demos import GeneratorConfig, task_name
+
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; known: {', '.join(PRESETS)}")
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; known: {', '.join(TASKS)}")
+        if not isinstance(self.dataset, GeneratorConfig):
+            raise ValueError("dataset must be an envs.demos.GeneratorConfig")
+        if task_name(self.task) != self.dataset.task:
+            raise ValueError(f"task {self.task!r} but dataset is for {self.dataset.task!r}")
+        for name in ("mixes", "optimizers", "extra_optimizers", "methods"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        if not self.mixes or not self.optimizers:
+            raise ValueError("an experiment needs at least one mix and one optimizer")
+        for o in self.optimizers:
+            if o.split(rowtable.LR_SEP)[0] not in rowtable.PAPER_ROWS:
+                raise ValueError(f"unknown optimizer {o!r}; known: "
+                                 f"{', '.join(rowtable.PAPER_ROWS)} (or <row>@lr<rate>)")
+            rowtable.get(o)
+        for o in self.extra_optimizers:
+            if o not in rowtable.row_names():
+                raise ValueError(f"unknown extra optimizer {o!r}; known: "
+                                 f"{', '.join(rowtable.row_names())}")
+        keys = [*self.optimizers, *self.extra_optimizers]
+        if len(set(keys)) != len(keys):
+            raise ValueError(f"an optimizer is listed twice in optimizers + extra_optimizers: "
+                             f"{', '.join(keys)}")
+        for m in self.methods:
+            if m not in METHODS:
+                raise ValueError(f"unknown method {m!r}; known: {', '.join(METHODS)}")
+        if "bc" not in self.methods or len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"methods must hold 'bc' (the optimizers' rows, which the claims "
+                             f"compare) and no repeats, got {', '.join(self.methods)}")
+        self._check_dataset()
+        for name in ("seeds", "runs", "steps", "batch_size", "dof_records", "bcnd_rounds",
+                     "devices"):
+            v = getattr(self, name)
+            if not _positive_int(v):
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        for name, v in (("obs_noise", self.obs_noise), ("learning_rate", self.learning_rate)):
+            if isinstance(v, bool) or not (isinstance(v, int | float) and 0 <= v < math.inf):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.learning_rate <= 0:
+            raise ValueError(f"learning_rate must be positive, got {self.learning_rate!r}")
+        if self.budget is not None and not _positive_int(self.budget):
+            raise ValueError(f"budget must be a positive int or None, got {self.budget!r}")
+        if self.fixed_pairs is not None and not _positive_int(self.fixed_pairs):
+            raise ValueError(f"fixed_pairs must be a positive int or None, got {self.fixed_pairs}")
+        if self.params not in ("final", "best"):
+            raise ValueError(f"params must be 'final' or 'best', got {self.params!r}")
+        if self.impl not in IMPLS:
+            raise ValueError(f"impl must be one of {', '.join(IMPLS)}, got {self.impl!r}")
+        if not isinstance(self.deterministic, bool):
+            raise ValueError(f"deterministic must be a bool, got {self.deterministic!r}")
+        if self.video is not None and not 0 <= self.video < self.seeds:
+            raise ValueError(f"--video model index {self.video} not in [0, {self.seeds})")
+        if self.devices > 1:
+            import jax
+
+            if self.devices > jax.device_count():
+                raise ValueError(f"devices={self.devices} but JAX sees {jax.device_count()} "
+                                 f"({jax.default_backend()})")
+
+    def _check_dataset(self) -> None:
+        n_train = self.dataset.n_expert - self.dataset.n_valid
+        if self.dataset.n_valid == 0:
+            raise ValueError("the dataset needs validation expert episodes (n_valid > 0)")
+        for m in self.mixes:
+            if m.n_expert > n_train or m.n_amateur > self.dataset.n_amateur:
+                raise ValueError(
+                    f"mix {m.label} needs more episodes than the dataset has "
+                    f"({n_train} training expert, {self.dataset.n_amateur} amateur)"
+                )
+
+    @property
+    def rows(self) -> tuple[rowtable.Row, ...]:
+        """Every trained row per mix, in figure and table order: own, extra, then BCND."""
+        out = [rowtable.get(k) for k in (*self.optimizers, *self.extra_optimizers)]
+        if "bcnd" in self.methods:
+            out.append(rowtable.BCND)
+        return tuple(out)
+
+    @property
+    def training_seeds(self) -> list[int]:
+        return list(range(1, self.seeds + 1))
+
+    @property
+    def eval_seeds(self) -> list[int]:
+        return list(range(1, self.runs + 1))
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["mixes"] = [{"n_expert": m.n_expert, "n_amateur": m.n_amateur, "label": m.label}
+                      for m in self.mixes]
+        for name in ("optimizers", "extra_optimizers", "methods"):
+            d[name] = list(d[name])
+        d["dataset"] = self.dataset.to_dict()
+        return d
+
+
+def condition_key(mix_label: str, row: str) -> str:
+    return f"{mix_label}/{row}"

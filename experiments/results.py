@@ -1,0 +1,156 @@
+"""Result files: the per-row files a run resumes from, the experiment's JSON, its environment.
+
+Layout under ``<out>``:
+
+* ``<name>/rows/<mix>__<row>__seeds<first>-<last>.json``: one trained and evaluated row (one
+  chunk of its seeds), with the fingerprint of everything that determines its numbers; written as
+  soon as the row is done, so an interrupted run loses at most the row it was on;
+* ``<name>.json`` and ``figures/<name>.png``: assembled from the row files once every row is there.
+
+Every file lands by an atomic rename (:mod:`atmom._io`). Importing this module does not import JAX.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.metadata
+import json
+import os
+import platform
+import subprocess
+import sys
+
+import numpy as np
+
+from atmom._io import atomic_write_bytes
+
+SCHEMA_VERSION = 2
+ROW_SCHEMA_VERSION = 1
+
+
+def _json_default(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(x).__name__}")
+
+
+def to_json(payload: dict) -> bytes:
+    return json.dumps(payload, indent=1, default=_json_default, allow_nan=False).encode()
+
+
+def write_result(out: str, name: str, payload: dict, figure_png: bytes) -> tuple[str, str]:
+    """Write ``<out>/figures/<name>.png`` and ``<out>/<name>.json``.
+
+    Both are rendered in memory before anything touches the disk and each lands by a rename, so an
+    interruption leaves the previous result (or none), never a partial file.
+    """
+    data = to_json(payload)
+    png_path = os.path.join(out, "figures", f"{name}.png")
+    json_path = os.path.join(out, f"{name}.json")
+    atomic_write_bytes(png_path, figure_png)
+    atomic_write_bytes(json_path, data)
+    return json_path, png_path
+
+
+def fingerprint(identity: dict) -> str:
+    """A short hash of a JSON-able ``identity``: equal exactly when the identities are equal."""
+    text = json.dumps(identity, sort_keys=True, default=_json_default)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def row_path(out: str, name: str, mix_label: str, row: str, first: int, last: int) -> str:
+    return os.path.join(out, name, "rows", f"{mix_label}__{row}__seeds{first}-{last}.json")
+
+
+def load_row(path: str, identity: dict) -> dict | None:
+    """The row entry stored at ``path`` if it was computed under ``identity``, else ``None``
+    (missing, unreadable, or computed under another config)."""
+    try:
+        with open(path) as f:
+            stored = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if (stored.get("row_schema_version") != ROW_SCHEMA_VERSION
+            or stored.get("fingerprint") != fingerprint(identity)):
+        return None
+    return stored["entry"]
+
+
+def write_row(path: str, identity: dict, entry: dict) -> None:
+    atomic_write_bytes(path, to_json({"row_schema_version": ROW_SCHEMA_VERSION,
+                                      "fingerprint": fingerprint(identity),
+                                      "identity": identity, "entry": entry}))
+
+
+@functools.cache
+def code_revision() -> dict:
+    """The git commit of the code that runs, and whether its tracked files differ from it.
+
+    From ``git`` where the package sits in a checkout; else from ``ATMOM_GIT_COMMIT`` (a copy of
+    the tree without its ``.git``, e.g. on a remote machine); else ``None``s. Read once per
+    process: the checkout may move on while a long run goes on, but the code in memory does not.
+    """
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        commit = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True,
+                                text=True, check=True, timeout=10).stdout.strip()
+        status = subprocess.run(["git", "-C", root, "status", "--porcelain",
+                                 "--untracked-files=no"], capture_output=True, text=True,
+                                check=True, timeout=10).stdout
+        return {"commit": commit, "dirty": bool(status.strip())}
+    except (OSError, subprocess.SubprocessError):
+        commit = os.environ.get("ATMOM_GIT_COMMIT") or None
+        return {"commit": commit, "dirty": None}
+
+
+def environment_info() -> dict:
+    """Package versions, the code's git revision, Python, platform, JAX devices and numerics."""
+    import jax
+
+    import atmom
+
+    versions = {}
+    for pkg in ("jax", "jaxlib", "optax", "flax", "mujoco", "mujoco-mjx", "brax",
+                "numpy", "h5py", "matplotlib"):
+        try:
+            versions[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            versions[pkg] = None
+    # The module's own version: the package need not be installed to run (PYTHONPATH).
+    versions = {"atmom": atmom.__version__, **versions}
+    return {
+        "versions": versions,
+        "code": code_revision(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "jax_backend": jax.default_backend(),
+        "devices": [f"{d.platform}:{getattr(d, 'device_kind', '?')}" for d in jax.devices()],
+        "cpu_count": os.cpu_count(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "matmul_precision": str(jax.config.jax_default_matmul_precision),
+    }
+
+
+def check_out_dir(out: str) -> None:
+    """Create ``out`` if needed; raise ``ValueError`` when it cannot be written."""
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"cannot create output folder {out!r}: {err.strerror}") from None
+    from atmom.cli import check_writable_folder
+
+    check_writable_folder(out, "output folder")
+
+
+def load_results(out: str, names) -> dict[str, dict]:
+    """The experiment JSON files of ``names`` found in ``out``, keyed by name."""
+    results = {}
+    for name in names:
+        path = os.path.join(out, f"{name}.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                results[name] = json.load(f)
+    return results

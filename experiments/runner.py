@@ -1,0 +1,489 @@
+"""The experiment runner: rows trained and evaluated one at a time, stored, then assembled.
+
+A figure of the paper is ``(dataset mixes x rows x seeds) -> train -> evaluate``:
+
+1. the demo dataset of the task is generated once per ``(task, seed, generator config)`` and cached
+   under ``<out>/datasets/`` (atomically; every experiment of a run reuses it);
+2. for every mix, :func:`atmom.bc.data.mix` builds the flat (s, a) pairs; for every row all seeds
+   of a chunk train in one ``jit(vmap)`` (:func:`experiments.training.train_row`), split over
+   ``devices`` devices when more than one;
+3. the chunk's models x ``R`` runs are rolled out in one batched jit (:mod:`atmom.bc.evaluate`)
+   with the evaluation seeds ``1..R``, the same for every row and mix; the mean-action MSE on the
+   held-out expert pairs is computed from the same parameters;
+4. the row is written to ``<out>/<name>/rows/`` with the fingerprint of its settings; a rerun with
+   the same ``--out`` loads a row whose fingerprint matches instead of computing it (``force``
+   recomputes);
+5. once every row is there, :func:`assemble` pools each condition's chunks, judges the claims
+   (:mod:`experiments.claims`) and writes ``<out>/<name>.json`` and ``<out>/figures/<name>.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from experiments import claims as claimlib
+from experiments import results, training
+from experiments import rows as rowtable
+from experiments.config import ExperimentConfig, condition_key
+
+# Most envs per vmapped evaluation step on a CPU backend (atmom.bc.evaluate.make_evaluate).
+CPU_MAX_ENVS = 512
+# MuJoCo Warp's contact pool per env of a vmapped step (envs.mjx_env: about 16 suffice).
+WARP_CONTACTS_PER_ENV = 16
+# The intervals a result file's figure and claims use (docs/results_schema.md).
+CI_IN_FIGURE = "BCa bootstrap over models (95 %)"
+CI_CLAIMS = ("BCa bootstrap of the mean difference, paired over training seeds (95 %); "
+             "two-sided paired test; Holm across the claims of each family")
+
+
+def log(enabled: bool, msg: str) -> None:
+    if enabled:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def timer() -> Callable[[], float]:
+    t0 = time.perf_counter()
+    return lambda: time.perf_counter() - t0
+
+
+def fmt_rate(s: dict) -> str:
+    lo, hi = s["bootstrap_95"]
+    wl, wh = s["wilson_95"]
+    return (f"{100 * s['rate']:5.1f}% [boot {100 * lo:.0f}-{100 * hi:.0f}, "
+            f"Wilson {100 * wl:.0f}-{100 * wh:.0f}]")
+
+
+class Cache:
+    """What one process reuses across experiments: environments, datasets, compiled evaluators."""
+
+    def __init__(self):
+        self.envs: dict[str, Any] = {}
+        self.datasets: dict[tuple[str, str], Any] = {}
+        self.evaluators: dict[tuple, Callable] = {}
+
+    def env(self, task: str, env_config: dict | None = None):
+        """The task's env, built with ``env_config`` (the demo generator's, same task variant)."""
+        env_config = dict(env_config or {})
+        key = json.dumps([task, env_config], sort_keys=True, default=str)
+        if key not in self.envs:
+            import envs
+
+            self.envs[key] = envs.make(task, **env_config)
+        return self.envs[key]
+
+    def dataset(self, out: str, generator, progress: bool):
+        """The dataset of ``generator``: from ``<out>/datasets/``, or generated there atomically."""
+        from envs import demos
+
+        path = os.path.join(out, "datasets", training.dataset_filename(generator))
+        key = (os.path.abspath(path), json.dumps(generator.to_dict(), sort_keys=True))
+        if key not in self.datasets:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            self.datasets[key] = (demos.load_or_generate(path, generator, progress=progress), path)
+        return self.datasets[key]
+
+    def evaluator(self, env, policy, budget: int, record_qpos: bool = False, mesh=None):
+        """The compiled evaluator; with ``mesh``, its model axis split over the mesh's devices
+        (``atmom.bc.sharding.shard_evaluate``), one per mesh."""
+        from atmom.bc.evaluate import make_evaluate
+
+        key = (id(env), policy, budget, record_qpos, mesh)
+        if key not in self.evaluators:
+            fn = make_evaluate(env, policy.act, budget=budget, record_qpos=record_qpos,
+                               max_envs=max_envs())
+            if mesh is not None:
+                from atmom.bc.sharding import shard_evaluate
+
+                fn = shard_evaluate(fn, mesh)
+            self.evaluators[key] = fn
+        return self.evaluators[key]
+
+
+def max_envs() -> int | None:
+    """Envs per vmapped evaluation step: a multi-core CPU can stall on a vmapped MJX step of
+    >= 1024 qbchain envs (XLA's CPU runtime; docs/benchmarks.md), so at most 512 there; a GPU
+    takes them all."""
+    import jax
+
+    return CPU_MAX_ENVS if jax.default_backend() == "cpu" else None
+
+
+class Context:
+    """One experiment's run: its config and the dataset, env, policy and rows it has so far."""
+
+    def __init__(self, cfg: ExperimentConfig, cache: Cache, progress: bool, force: bool):
+        self.cfg, self.cache, self.progress, self.force = cfg, cache, progress, force
+        t = timer()
+        self.dataset, self.dataset_path = cache.dataset(cfg.out, cfg.dataset, progress)
+        self.dataset_s = t()
+        self.mesh = training.seed_mesh(cfg)
+        self.train_configs = {r.key: training.train_config(cfg, r) for r in cfg.rows}
+        self.done: dict[tuple[int, str], dict[tuple[int, int], dict]] = {}
+        self._mixes: dict[int, tuple] = {}
+        self._policy = None
+
+    def env(self, n_models: int | None = None):
+        """The evaluation env: the dataset's task variant under ``cfg.impl``; with MuJoCo Warp,
+        its contact pool sized for one vmapped step of ``n_models`` x runs envs."""
+        env_config = dict(self.cfg.dataset.env_config)
+        if self.cfg.impl == "warp":
+            n = (n_models or 1) * self.cfg.runs
+            cap = max_envs()
+            if cap is not None:
+                n = max(1, cap // self.cfg.runs) * self.cfg.runs if n > cap else n
+            env_config.update(impl="warp", naconmax=WARP_CONTACTS_PER_ENV * n)
+        return self.cache.env(self.cfg.task, env_config)
+
+    @property
+    def budget(self) -> int:
+        if self.cfg.budget is not None:
+            return self.cfg.budget
+        from envs.demos import episode_budget
+
+        return episode_budget(self.cache.env(self.cfg.task, self.cfg.dataset.env_config))
+
+    def policy(self, env):
+        if self._policy is None:
+            tc = next(iter(self.train_configs.values()))  # every row trains the same network
+            self._policy = tc.policy(env.observation_size, env.action_size)
+        return self._policy
+
+    def mix(self, i: int):
+        """``(training pairs, untiled pair count, alpha)`` of mix ``i``."""
+        if i not in self._mixes:
+            from atmom.bc import data as atdata
+
+            m = self.cfg.mixes[i]
+            data = atdata.mix(self.dataset, m.n_expert, m.n_amateur, seed=self.cfg.dataset.seed)
+            n_pairs, alpha = data.num_pairs, data.alpha
+            if self.cfg.fixed_pairs is not None:
+                data = training.tile_pairs(data, self.cfg.fixed_pairs, self.cfg.dataset.seed)
+            self._mixes[i] = (data, n_pairs, alpha)
+        return self._mixes[i]
+
+    def identity(self, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> dict:
+        """Everything that determines a row chunk's numbers (its fingerprint's input)."""
+        cfg = self.cfg
+        return {
+            "task": cfg.task,
+            "dataset": cfg.dataset.to_dict(),
+            "mix": cfg.mixes[i].label,
+            "fixed_pairs": cfg.fixed_pairs,
+            "row": {"key": row.key, "optimizer": row.optimizer, "kwargs": dict(row.kwargs),
+                    "method": row.method},
+            "train": self.train_configs[row.key].to_dict(),
+            "bcnd_rounds": cfg.bcnd_rounds if row.method == "bcnd" else None,
+            "seeds": list(seeds),
+            "runs": cfg.runs,
+            "budget": self.budget,
+            "params": cfg.params,
+            "record_dof": cfg.record_dof,
+            "impl": cfg.impl,
+            "deterministic": cfg.deterministic,
+        }
+
+    def row_file(self, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> str:
+        return results.row_path(self.cfg.out, self.cfg.name, self.cfg.mixes[i].label, row.key,
+                                *seeds)
+
+
+def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> dict:
+    """Train and evaluate one chunk of one row: its raw per-seed, per-run JSON entry."""
+    import jax
+
+    from atmom.bc import evaluate as ev
+
+    cfg = ctx.cfg
+    mix = cfg.mixes[i]
+    data, n_pairs, alpha = ctx.mix(i)
+    seed_list = list(range(seeds[0], seeds[1] + 1))
+    t = timer()
+    result = training.train_row(cfg, row, data, seed_list, ctx.mesh,
+                                ctx.train_configs[row.key])
+    jax.block_until_ready(result.params)
+    train_s = t()
+    params = result.params if cfg.params == "final" else result.best_params
+    env = ctx.env(len(seed_list))
+    policy = ctx.policy(env)
+    t = timer()
+    rollouts = jax.device_get(ctx.cache.evaluator(env, policy, ctx.budget, mesh=ctx.mesh)(
+        params, ev.eval_keys(cfg.eval_seeds)))
+    eval_s = t()
+    flags = success_flags(rollouts)
+    entry = {
+        "key": condition_key(mix.label, row.key),
+        "mix": mix.label,
+        "n_expert": mix.n_expert,
+        "n_amateur": mix.n_amateur,
+        "alpha": alpha,
+        "n_pairs": n_pairs,
+        "optimizer": row.key,
+        "optimizer_label": row.label,
+        "method": row.method,
+        "extra_row": row.key not in cfg.optimizers,
+        "train_config": result.train_config,
+        "seeds": seed_list,
+        "success_per_run": flags["success"].astype(int).tolist(),
+        "success_last_step_per_run": flags["success_last_step"].astype(int).tolist(),
+        "ever_success_per_run": np.asarray(rollouts.ever_success, int).tolist(),
+        # Runs whose physics went NaN/inf: counted as failures in "success".
+        "nonfinite_per_run": np.asarray(rollouts.nonfinite, int).tolist(),
+        "val_nll": result.val_nll,
+        "action_mse": {"per_seed": training.action_mse(policy, params, data.val_obs,
+                                                       data.val_actions)},
+        "timings": {"train_s": train_s, "eval_s": eval_s},
+        **result.extra,
+    }
+    if cfg.record_dof and result.dof is not None:
+        entry["dof"] = training.dof_section(result.dof)
+    if cfg.video is not None and seeds[0] <= cfg.video + 1 <= seeds[1]:
+        entry["video"] = render_video(ctx, env, policy, params, cfg.video + 1 - seeds[0],
+                                      entry["key"])
+    return entry
+
+
+def success_flags(rollouts) -> dict[str, np.ndarray]:
+    """Per (model, run) flags of the two success metrics; a run with non-finite physics fails.
+
+    ``success_last_step`` is the task's success flag at the end of the budget. ``success`` is the
+    primary metric; until the task registry of ``envs`` defines its own, it is the same flag (the
+    one place to switch it over).
+    """
+    last = np.asarray(rollouts.success, bool)
+    return {"success": last, "success_last_step": last}
+
+
+def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, int]]],
+              desc: str | None = None) -> None:
+    """Load or compute each ``(mix index, row, (first seed, last seed))`` unit into ``ctx.done``:
+    a stored row with the same fingerprint is loaded (unless ``ctx.force``), any other is
+    computed and stored at once. One line tells how many were already complete; a tqdm bar with
+    an ETA follows the rest."""
+    todo = []
+    for i, row, seeds in units:
+        identity = ctx.identity(i, row, seeds)
+        entry = None if ctx.force else results.load_row(ctx.row_file(i, row, seeds), identity)
+        if entry is None:
+            todo.append((i, row, seeds, identity))
+        else:
+            ctx.done.setdefault((i, row.key), {})[seeds] = entry
+    name = desc or ctx.cfg.name
+    skipped = len(units) - len(todo)
+    if skipped:
+        log(ctx.progress, f"[{name}] {skipped} of {len(units)} rows already complete under "
+                          f"{os.path.join(ctx.cfg.out, ctx.cfg.name, 'rows')} with the same "
+                          "config: skipped (--force recomputes them)")
+    if not todo:
+        return
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(todo), desc=name, unit="row", disable=not ctx.progress, file=sys.stderr)
+    try:
+        for i, row, seeds, identity in todo:
+            key = condition_key(ctx.cfg.mixes[i].label, row.key)
+            bar.set_postfix_str(f"{key} seeds {seeds[0]}-{seeds[1]}")
+            entry = compute_row(ctx, i, row, seeds)
+            results.write_row(ctx.row_file(i, row, seeds), identity, entry)
+            ctx.done.setdefault((i, row.key), {})[seeds] = entry
+            bar.update()
+            if ctx.progress:
+                s = merge_chunks([entry])
+                bad = s["nonfinite_runs"]
+                bar.write(f"[{name}] {key:28s} seeds {seeds[0]}-{seeds[1]} "
+                          f"{fmt_rate(s['success'])}  train {entry['timings']['train_s']:.1f}s "
+                          f"eval {entry['timings']['eval_s']:.1f}s"
+                          + (f"  ({bad} runs with non-finite physics, counted as failures)"
+                             if bad else ""), file=sys.stderr)
+    finally:
+        bar.close()
+
+
+def _concat(chunks: list[dict], path: Sequence[str]) -> list:
+    out = []
+    for c in chunks:
+        x = c
+        for p in path:
+            x = x[p]
+        out.extend(x)
+    return out
+
+
+def merge_chunks(chunks: list[dict]) -> dict:
+    """One condition's entry from its chunks (in seed order): per-run arrays concatenated over
+    models, summaries (rates, both intervals) computed over all of them."""
+    from atmom.bc import evaluate as ev
+
+    first = chunks[0]
+    out = {k: v for k, v in first.items() if not k.endswith("_per_run")}
+    out["seeds"] = _concat(chunks, ["seeds"])
+    for metric in ("success", "success_last_step"):
+        runs = np.asarray(_concat(chunks, [f"{metric}_per_run"]), bool)
+        out[metric] = ev.summarize(runs).to_dict()
+    out["success_per_run"] = _concat(chunks, ["success_per_run"])
+    out["ever_success_rate"] = float(np.mean(_concat(chunks, ["ever_success_per_run"])))
+    out["nonfinite_runs"] = int(np.sum(_concat(chunks, ["nonfinite_per_run"])))
+    out["val_nll"] = dict(first["val_nll"], **{k: _concat(chunks, ["val_nll", k])
+                                              for k in ("per_seed", "best", "best_step")})
+    mse = _concat(chunks, ["action_mse", "per_seed"])
+    finite = [v for v in mse if v is not None]
+    out["action_mse"] = {"per_seed": mse, "mean": float(np.mean(finite)) if finite else None}
+    out["timings"] = {k: float(sum(c["timings"][k] for c in chunks)) for k in first["timings"]}
+    out["chunks"] = [[c["seeds"][0], c["seeds"][-1]] for c in chunks]
+    if "dof" in first:
+        leaves = {n: np.asarray(_concat(chunks, ["dof", "leaves", n, "per_seed"]))
+                  for n in first["dof"]["leaves"]}
+        out["dof"] = {
+            "step": first["dof"]["step"],
+            "leaves": {n: {"median_over_seeds": np.median(x, axis=0).tolist(),
+                           "per_seed": x.tolist()} for n, x in leaves.items()},
+            "median_k_last_per_seed": _concat(chunks, ["dof", "median_k_last_per_seed"]),
+        }
+    if "bcnd" in first:
+        out["bcnd"] = dict(first["bcnd"])
+        for k, v in first["bcnd"].items():
+            if isinstance(v, list):
+                out["bcnd"][k] = _concat(chunks, ["bcnd", k])
+    return out
+
+
+def conditions(ctx: Context) -> dict[str, dict]:
+    """Every condition of ``ctx.done`` pooled over its chunks, in mix x row order."""
+    out = {}
+    for i, mix in enumerate(ctx.cfg.mixes):
+        for row in ctx.cfg.rows:
+            chunks = ctx.done.get((i, row.key))
+            if chunks:
+                out[condition_key(mix.label, row.key)] = merge_chunks(
+                    [chunks[s] for s in sorted(chunks)])
+    return out
+
+
+def judge(cfg: ExperimentConfig, claims: Sequence[claimlib.Claim],
+          conds: dict[str, dict]) -> list[dict]:
+    """The claims compared on ``conds``, with Holm within this experiment (a study's summary
+    adjusts across all its experiments instead: ``experiments.claims.verdicts``)."""
+    return claimlib.verdicts([claimlib.compare(c, cfg.mixes, conds) for c in claims],
+                             scope=f"experiment {cfg.name}")
+
+
+def figure(cfg: ExperimentConfig, title: str, conds: dict[str, dict]) -> bytes:
+    from experiments import figures
+
+    counts = sorted({len(c["seeds"]) for c in conds.values()})
+    models = "/".join(str(n) for n in counts)
+    if cfg.record_dof:
+        dof = next(((k, c["dof"]) for k, c in conds.items() if "dof" in c), None)
+        if dof is None:
+            raise ValueError(f"{cfg.name}: record_dof but no row of this run has a dof")
+        series = {f"{n} ({dof[0].split('/')[0]})": v["median_over_seeds"]
+                  for n, v in dof[1]["leaves"].items()}
+        return figures.line_figure(f"{title}\nmedian over {models} seeds of each leaf's k "
+                                   f"({dof[0]})", dof[1]["step"], series, "dof factor k",
+                                   logy=True)
+    caption = (f"{title}\n{models} models x {cfg.runs} runs, {cfg.steps} steps; "
+               "bars: 95% BCa bootstrap CI over models")
+    return figures.bar_figure(caption, [m.label for m in cfg.mixes], [r.key for r in cfg.rows],
+                              {k: c["success"] for k, c in conds.items()})
+
+
+def assemble(ctx: Context, claims: Sequence[claimlib.Claim], title: str, total_s: float,
+             extra: dict | None = None) -> dict:
+    """The experiment's payload from its rows (and ``extra`` top-level sections); writes
+    ``<out>/<name>.json`` and its figure."""
+    cfg = ctx.cfg
+    conds = conditions(ctx)
+    judged = judge(cfg, claims, conds)
+    for j in judged:
+        lo, hi = j["ci_95"]
+        log(ctx.progress, f"[{cfg.name}] claim: {j['text']} -> {j['verdict']} "
+                          f"(diff {j['difference']:+.3g}, 95% CI {lo:+.3g}..{hi:+.3g}, "
+                          f"n={j['n_models']})")
+    title = title or cfg.name
+    png = figure(cfg, title, conds)
+    payload = {
+        "schema_version": results.SCHEMA_VERSION,
+        "name": cfg.name,
+        "title": title,
+        "config": cfg.to_dict(),
+        "environment": results.environment_info(),
+        "dataset": {
+            "path": os.path.relpath(ctx.dataset_path, cfg.out),
+            "episodes": len(ctx.dataset.episodes),
+            "generator": cfg.dataset.to_dict(),
+        },
+        "evaluation": {
+            "budget": ctx.budget,
+            "eval_seeds": cfg.eval_seeds,
+            "training_seeds": sorted({s for c in conds.values() for s in c["seeds"]}),
+            "success": "the primary success metric: metrics['success'] at the end of the budget "
+                       "until the task defines its own (experiments.runner.success_flags)",
+            "success_last_step": "metrics['success'] at the end of the budget",
+            "policy": "deterministic (mean action)",
+            "params": cfg.params,
+            "impl": cfg.impl,
+            "ci_in_figure": CI_IN_FIGURE,
+            "ci_claims": CI_CLAIMS,
+        },
+        "conditions": list(conds.values()),
+        "claims": judged,
+        "figure": os.path.join("figures", f"{cfg.name}.png"),
+        "rows": os.path.join(cfg.name, "rows"),
+        "timings": {"dataset_s": ctx.dataset_s, "total_s": total_s,
+                    "rows_compute_s": float(sum(c["timings"]["train_s"] + c["timings"]["eval_s"]
+                                                for c in conds.values()))},
+        **(extra or {}),
+    }
+    results.write_result(cfg.out, cfg.name, payload, png)
+    log(ctx.progress, f"[{cfg.name}] wrote {os.path.join(cfg.out, cfg.name + '.json')} "
+                      f"({total_s:.0f}s)")
+    return payload
+
+
+def prepare(cfg: ExperimentConfig, cache: Cache | None = None, *, progress: bool = True,
+            force: bool = False) -> Context:
+    results.code_revision()  # now, before the checkout can move on (cached for the payload)
+    results.check_out_dir(cfg.out)
+    ctx = Context(cfg, Cache() if cache is None else cache, progress, force)
+    log(progress, f"[{cfg.name}] dataset {ctx.dataset_path} ({len(ctx.dataset.episodes)} "
+                  f"episodes, {ctx.dataset_s:.1f}s)")
+    return ctx
+
+
+def run(cfg: ExperimentConfig, claims: Sequence[claimlib.Claim] = (), *, title: str = "",
+        progress: bool = True, cache: Cache | None = None, force: bool = False) -> dict:
+    """Train and evaluate every row on every mix (seeds ``1..cfg.seeds``), reusing rows already
+    stored under ``cfg.out`` with the same settings, judge the claims, write JSON and figure.
+
+    Returns the payload written to ``<out>/<name>.json``.
+    """
+    total = timer()
+    ctx = prepare(cfg, cache, progress=progress, force=force)
+    run_units(ctx, [(i, row, (1, cfg.seeds)) for i in range(len(cfg.mixes)) for row in cfg.rows])
+    return assemble(ctx, claims, title, total())
+
+
+def render_video(ctx: Context, env, policy, params, index: int, key: str) -> str:
+    """Roll out the model at ``index`` of ``params`` in evaluation run 1 with joint positions
+    kept, and render it."""
+    import jax
+
+    from atmom.bc import evaluate as ev
+    from envs import render
+
+    cfg = ctx.cfg
+    one = jax.tree.map(lambda x: x[index: index + 1], params)
+    fn = ctx.cache.evaluator(env, policy, ctx.budget, record_qpos=True)
+    rollouts = jax.device_get(fn(one, ev.eval_keys(cfg.eval_seeds[:1])))
+    traj = np.asarray(rollouts.qpos[0, 0])
+    name = f"{cfg.name}_{key.replace('/', '_')}_model{cfg.video}.gif"
+    path = os.path.join(cfg.out, "videos", name)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    render.write_video(render.render(env, traj), path, fps=1.0 / float(env.dt))
+    return os.path.relpath(path, cfg.out)

@@ -1,0 +1,235 @@
+"""The paper's experiments as data: one :class:`ExperimentSpec` per figure, with its claims.
+
+A spec names the task, the training mixes, the experiment's own rows, the paper's model and run
+counts, eta and the claims the figure supports, each quoted with its line numbers in the paper's
+source (at_momentum_iros2021.tex, Section IV). ``spec.config(preset)`` is its
+:class:`~experiments.config.ExperimentConfig`; ``python -m experiments.<name>`` runs it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+from experiments import config as cfglib
+from experiments.claims import Claim
+from experiments.config import ExperimentConfig, Mix
+
+PAPER_FOUR = ("adam", "t_adam", "at_adam_0.9", "at_adam_0.999")
+THREE = ("adam", "t_adam", "at_adam_0.999")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentSpec:
+    """One experiment: what it trains under the paper's preset, and what it claims.
+
+    ``mixes`` are the paper's; ``quick_mixes`` (if given) replace them in the quick preset.
+    ``fields`` are further :class:`ExperimentConfig` fields (e.g. ``record_dof``).
+    """
+
+    name: str
+    title: str
+    description: str
+    task: str
+    mixes: tuple[Mix, ...]
+    rows: tuple[str, ...]
+    paper_seeds: int
+    paper_runs: int
+    obs_noise: float
+    claims: tuple[Claim, ...] = ()
+    quick_mixes: tuple[Mix, ...] | None = None
+    fields: tuple[tuple[str, object], ...] = ()
+
+    def config(self, preset: str = "quick", **overrides) -> ExperimentConfig:
+        """The experiment's config under ``preset``, then the caller's ``overrides`` (any field).
+
+        ``quick``: :data:`experiments.config.QUICK`'s counts; ``paper``: the paper's models and
+        runs; ``decisive``: a pilot of ``DECISIVE_PILOT`` models with at least
+        ``DECISIVE_MIN_RUNS`` runs each (``experiments.study`` sizes the rest).
+        """
+        from envs.demos import GeneratorConfig
+
+        if preset not in cfglib.PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; known: {', '.join(cfglib.PRESETS)}")
+        quick = cfglib.QUICK[self.task]
+        seeds, runs, steps = {
+            "quick": (quick.seeds, quick.runs, quick.steps),
+            "paper": (self.paper_seeds, self.paper_runs, cfglib.PAPER_STEPS[self.task]),
+            "decisive": (cfglib.DECISIVE_PILOT, max(self.paper_runs, cfglib.DECISIVE_MIN_RUNS),
+                         cfglib.PAPER_STEPS[self.task]),
+        }[preset]
+        mixes = self.quick_mixes if preset == "quick" and self.quick_mixes else self.mixes
+        cfg = ExperimentConfig(
+            name=self.name, task=self.task, preset=preset, mixes=mixes, optimizers=self.rows,
+            seeds=seeds, runs=runs, steps=steps, batch_size=32, obs_noise=self.obs_noise,
+            # The paper's dataset sizes in every preset: one file per task serves all experiments.
+            dataset=GeneratorConfig(self.task, seed=0, env_config=cfglib.CALIBRATED_ENV[self.task]),
+            **dict(self.fields),
+        )
+        return dataclasses.replace(cfg, **overrides)
+
+    def claims_for(self, cfg: ExperimentConfig) -> list[Claim]:
+        """The claims that apply to ``cfg``: those whose rows it trains and whose mixes it has
+        (a negative mix index counts from its last mix), mix labels filled into the text."""
+        out = []
+        n = len(cfg.mixes)
+        for c in self.claims:
+            arms = c.arms()
+            if any(row not in cfg.optimizers for _, row in arms):
+                continue
+            if any(not -n <= i < n for i, _ in arms):
+                continue
+            labels = {f"mix_{k}": cfg.mixes[i].label
+                      for k, (i, _) in zip("ab"[: len(arms)], arms, strict=True)}
+            out.append(dataclasses.replace(c.resolved(n), text=c.text.format(**labels)))
+        return out
+
+    def main(self, argv: Sequence[str] | None = None) -> int:
+        from experiments import cli
+
+        return cli.experiment_main(self, argv)
+
+
+def _secondary(claim: Claim) -> list[Claim]:
+    """The same comparison on the secondary metrics: the success flag at the last step, and
+    offline, validation NLL and mean-action MSE on the held-out expert pairs."""
+    return [dataclasses.replace(claim, text=f"{claim.text} [{metric}]", metric=metric,
+                                family="secondary", central=False)
+            for metric in ("success_last_step", "val_nll", "action_mse")]
+
+
+def _mixed_claims() -> tuple[Claim, ...]:
+    central = Claim("36E+34A: At-Adam λ=0.999 > Adam", (0, "at_adam_0.999"), (0, "adam"),
+                    paper_lines="309", central=True)
+    return (central,
+            Claim("36E+34A: t-Adam > Adam", (0, "t_adam"), (0, "adam"), paper_lines="309"),
+            Claim("36E+34A: At-Adam λ=0.9 > Adam", (0, "at_adam_0.9"), (0, "adam"),
+                  paper_lines="309"),
+            *_secondary(central))
+
+
+def _advantage_claims() -> tuple[Claim, ...]:
+    return (
+        Claim("At-Adam λ=0.999 gains from amateur data: {mix_a} > {mix_b}",
+              (-1, "at_adam_0.999"), (0, "at_adam_0.999"), paper_lines="311", central=True),
+        Claim("t-Adam gains from amateur data: {mix_a} > {mix_b}", (-1, "t_adam"), (0, "t_adam"),
+              paper_lines="311"),
+    )
+
+
+def _clean_claims() -> tuple[Claim, ...]:
+    central = Claim("clean data, η=0: At-Adam λ=0.999 > Adam", (0, "at_adam_0.999"), (0, "adam"),
+                    paper_lines="322", central=True)
+    return (
+        Claim("clean data, η=0: Adam > t-Adam", (0, "adam"), (0, "t_adam"), paper_lines="320"),
+        central,
+        Claim("clean data, η=0: At-Adam λ=0.999 > t-Adam", (0, "at_adam_0.999"), (0, "t_adam"),
+              paper_lines="322"),
+        *_secondary(central),
+    )
+
+
+def _dof_claims() -> tuple[Claim, ...]:
+    return (
+        Claim("{mix_a}: At-Adam λ=0.999's median k > 1", (0, "at_adam_0.999"), None,
+              metric="median_k", reference=1.0, paper_lines="322", central=True),
+        Claim("control, clean data {mix_a}: At-Adam λ=0.999's median k > 1",
+              (1, "at_adam_0.999"), None, metric="median_k", reference=1.0, paper_lines="322",
+              family="secondary"),
+    )
+
+
+def _dclaw_mix_claims() -> tuple[Claim, ...]:
+    return (
+        Claim("At-Adam λ=0.999 holds with half the amateur data: {mix_a} ≈ {mix_b}",
+              (1, "at_adam_0.999"), (0, "at_adam_0.999"), kind="equivalent", paper_lines="353",
+              central=True),
+        Claim("At-Adam λ=0.999 deteriorates with all amateur data: {mix_a} > {mix_b}",
+              (0, "at_adam_0.999"), (2, "at_adam_0.999"), paper_lines="353", central=True),
+        Claim("Adam falls with amateur data: {mix_a} > {mix_b}", (0, "adam"), (2, "adam"),
+              paper_lines="352"),
+        Claim("At-Adam λ=0.9 falls with amateur data: {mix_a} > {mix_b}", (0, "at_adam_0.9"),
+              (2, "at_adam_0.9"), paper_lines="352"),
+        Claim("t-Adam rises with amateur data: {mix_a} > {mix_b}", (2, "t_adam"), (0, "t_adam"),
+              paper_lines="354"),
+    )
+
+
+def _dclaw_amateur_claims() -> tuple[Claim, ...]:
+    central = Claim("amateur data only, {mix_a}: At-Adam λ=0.999 > Adam", (1, "at_adam_0.999"),
+                    (1, "adam"), paper_lines="364", central=True)
+    return (
+        central,
+        Claim("amateur data only, {mix_a}: At-Adam λ=0.999 > t-Adam", (1, "at_adam_0.999"),
+              (1, "t_adam"), paper_lines="364"),
+        Claim("At-Adam λ=0.999 on amateur data only does better: {mix_a} > {mix_b}",
+              (1, "at_adam_0.999"), (2, "at_adam_0.999"), paper_lines="365", central=True),
+        *_secondary(central),
+    )
+
+
+# The learning-rate sensitivity experiments: the paper's four rows at three rates, one mix per task.
+LEARNING_RATES = (3e-4, 1e-3, 3e-3)
+
+
+def _lr_rows() -> tuple[str, ...]:
+    from experiments.rows import with_learning_rate
+
+    return tuple(with_learning_rate(r, lr) for lr in LEARNING_RATES for r in PAPER_FOUR)
+
+
+def _lr_claims() -> tuple[Claim, ...]:
+    # Not the paper's: whether its central comparison on mixed data depends on the one learning
+    # rate (1e-3) every row trains with elsewhere.
+    from experiments.rows import with_learning_rate
+
+    return tuple(
+        Claim(f"{{mix_a}}, lr {lr:g} for both: At-Adam λ=0.999 > Adam",
+              (0, with_learning_rate("at_adam_0.999", lr)), (0, with_learning_rate("adam", lr)),
+              family="secondary")
+        for lr in LEARNING_RATES)
+
+
+SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
+    ExperimentSpec(
+        "qbchain_mix", "qbchain pick-and-drop, 36 expert + 34 amateur demos (eta = 0.03)",
+        "qbchain, mixed dataset: 36 expert + 34 amateur episodes, eta = 0.03 (Fig. sr1).",
+        "qbchain", (Mix(36, 34),), PAPER_FOUR, 10, 10, 0.03, _mixed_claims()),
+    ExperimentSpec(
+        "qbchain_amateur_advantage",
+        "qbchain pick-and-drop, 15 expert + n amateur demos (eta = 0.03)",
+        "qbchain, amateur advantage: 15 expert episodes plus 0..34 amateur ones (Fig. sr2).",
+        "qbchain", tuple(Mix(15, n) for n in (0, 8, 17, 25, 34)), THREE, 5, 5, 0.03,
+        _advantage_claims(), quick_mixes=tuple(Mix(15, n) for n in (0, 17, 34))),
+    ExperimentSpec(
+        "qbchain_clean", "qbchain pick-and-drop, 36 expert demos only (eta = 0)",
+        "qbchain, clean data: 36 expert episodes only, eta = 0 (Fig. sr3).",
+        "qbchain", (Mix(36, 0),), THREE, 5, 5, 0.0, _clean_claims()),
+    ExperimentSpec(
+        "qbchain_dof", "qbchain, At-Adam λ=0.999's dof factor k (eta = 0.03)",
+        "qbchain, At-Adam's degrees of freedom: the median over seeds of every leaf's k "
+        "(Fig. kdofs), on the mixed and, as a control, the clean expert set.",
+        "qbchain", (Mix(36, 34), Mix(36, 0)), ("at_adam_0.999",), 5, 5, 0.03, _dof_claims(),
+        fields=(("record_dof", True),)),
+    ExperimentSpec(
+        "dclaw_mix", "D'Claw turn, 10 expert + n amateur demos",
+        "D'Claw valve turning: 10 expert episodes plus 0, 7 or 14 amateur ones (Fig. dclaw_sr1).",
+        "dclaw", (Mix(10, 0), Mix(10, 7), Mix(10, 14)), PAPER_FOUR, 5, 10, 0.0,
+        _dclaw_mix_claims()),
+    ExperimentSpec(
+        "dclaw_amateur_only", "D'Claw turn, amateur demos only (and 10E+14A for comparison)",
+        "D'Claw valve turning from amateur data only: 7 or 14 amateur episodes (Fig. dclaw_sr2), "
+        "beside 10 expert + 14 amateur.",
+        "dclaw", (Mix(0, 7), Mix(0, 14), Mix(10, 14)), THREE, 5, 10, 0.0,
+        _dclaw_amateur_claims()),
+    ExperimentSpec(
+        "qbchain_lr", "qbchain, 36 expert + 34 amateur demos, learning rates 3e-4, 1e-3, 3e-3",
+        "qbchain, learning-rate sensitivity: the paper's four rows at 3e-4, 1e-3 and 3e-3 on "
+        "36 expert + 34 amateur episodes, eta = 0.03.",
+        "qbchain", (Mix(36, 34),), _lr_rows(), 5, 5, 0.03, _lr_claims()),
+    ExperimentSpec(
+        "dclaw_lr", "D'Claw turn, 10 expert + 14 amateur demos, learning rates 3e-4, 1e-3, 3e-3",
+        "D'Claw, learning-rate sensitivity: the paper's four rows at 3e-4, 1e-3 and 3e-3 on "
+        "10 expert + 14 amateur episodes.",
+        "dclaw", (Mix(10, 14),), _lr_rows(), 5, 10, 0.0, _lr_claims()),
+)}

@@ -1,0 +1,214 @@
+"""Training one row of an experiment: its TrainConfig, the tiled pairs, BC or BCND over seeds.
+
+``train_row(cfg, row, data, seeds, mesh) -> RowResult`` is what the runner calls for one chunk of
+seeds; the row's ``TrainConfig`` is built once (:func:`train_config`) and recorded as trained.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from experiments import rows as rowtable
+from experiments.config import ExperimentConfig
+
+
+def train_config(cfg: ExperimentConfig, row: rowtable.Row):
+    """The ``atmom.bc.train.TrainConfig`` of ``row`` under this experiment: its optimizer and
+    kwargs, and the experiment's learning rate, steps, batch, noise and validation, the same for
+    every row."""
+    # Ten validation points over training; the dof is recorded dof_records times.
+    eval_every = cfg.steps // 10 if cfg.steps % 10 == 0 else cfg.steps
+    log_every = eval_every
+    if cfg.record_dof:
+        per_block = max(1, cfg.dof_records // (cfg.steps // eval_every))
+        while eval_every % per_block:
+            per_block -= 1
+        log_every = eval_every // per_block
+    return rowtable.train_config(
+        row,
+        learning_rate=float(cfg.learning_rate),
+        num_steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        obs_noise=float(cfg.obs_noise),
+        eval_every=eval_every,
+        log_dof_every=log_every,
+        chunk_size=cfg.steps,
+    )
+
+
+def tile_pairs(data, n_rows: int, seed: int):
+    """The mix with its training pairs repeated to exactly ``n_rows`` rows.
+
+    Each of the ``n`` pairs appears ``q = n_rows // n`` times, and ``n_rows - q n`` of them, drawn
+    without replacement by ``seed``, once more; the rows are then shuffled. Uniform minibatch
+    sampling from the tiled array thus weights a pair by ``q/n_rows`` or ``(q+1)/n_rows``, at most
+    ``1/q`` off uniform (q >= 27 for the paper's largest mixes at 2**17 rows), the same for every
+    optimizer. What it buys: all mixes of a task have the same array shapes, so training compiles
+    once per optimizer and the compilation cache serves every later mix.
+    """
+    n = data.num_pairs
+    if n_rows < n:
+        raise ValueError(f"fixed_pairs={n_rows} is below the mix's {n} training pairs")
+    rng = np.random.default_rng(seed)
+    q, r = divmod(n_rows, n)
+    idx = np.concatenate([np.tile(np.arange(n), q), rng.choice(n, r, replace=False)])
+    idx = idx[rng.permutation(n_rows)]
+    return dataclasses.replace(
+        data,
+        obs=data.obs[idx],
+        actions=data.actions[idx],
+        is_amateur=data.is_amateur[idx],
+        deviation=data.deviation[idx],
+        episode_index=data.episode_index[idx],
+    )
+
+
+def dataset_filename(generator) -> str:
+    """``<task>_seed<N>.hdf5`` for the task's paper sizes and defaults, else with a config hash."""
+    from envs.demos import GeneratorConfig
+
+    short = generator.task.split("_")[0]
+    default = GeneratorConfig(generator.task, seed=generator.seed)
+    if generator == default:
+        return f"{short}_seed{generator.seed}.hdf5"
+    digest = hashlib.sha256(
+        json.dumps(generator.to_dict(), sort_keys=True).encode()).hexdigest()[:10]
+    return f"{short}_seed{generator.seed}_{digest}.hdf5"
+
+
+class RowResult(NamedTuple):
+    """One trained row (one chunk of seeds) of one mix, whatever the method."""
+
+    params: Any  # stacked over seeds, the evaluator's layout
+    best_params: Any
+    val_nll: dict  # the JSON "val_nll" section
+    train_config: dict
+    dof: Any  # (dof_step, dof pytree) or None
+    extra: dict  # method-specific JSON fields
+
+
+def seed_mesh(cfg: ExperimentConfig):
+    """The mesh over the first ``cfg.devices`` devices, or None for one device."""
+    if cfg.devices == 1:
+        return None
+    import jax
+
+    from atmom.bc import sharding
+
+    return sharding.seed_mesh(jax.devices()[: cfg.devices])
+
+
+def finite_or_none(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def _val_section(steps, per_seed, best, best_step) -> dict:
+    return {
+        "step": np.asarray(steps).tolist(),
+        "per_seed": [[finite_or_none(v) for v in row] for row in np.asarray(per_seed)],
+        "best": [finite_or_none(v) for v in np.asarray(best)],
+        "best_step": np.asarray(best_step).tolist(),
+    }
+
+
+def train_row(cfg: ExperimentConfig, row: rowtable.Row, data, seeds: list[int], mesh,
+              tc=None) -> RowResult:
+    """All ``seeds`` of ``row``: plain BC (``atmom.bc.fit.fit``) or BCND (``atmom.bc.bcnd``),
+    with the row's ``TrainConfig`` ``tc`` (built by :func:`train_config` when not given)."""
+    tc = train_config(cfg, row) if tc is None else tc
+    if row.method == "bcnd":
+        return _train_bcnd(cfg, tc, data, seeds, mesh)
+    from atmom.bc import fit as atfit
+
+    result = atfit.fit(tc, data, seeds, progress=False, mesh=mesh)
+    val = _val_section(result.metrics.step[0], result.metrics.val_nll, result.best_val_nll,
+                       result.best_step)
+    dof = None if result.dof is None else (result.dof_step[0], result.dof)
+    return RowResult(result.params, result.best_params, val, tc.to_dict(), dof, {})
+
+
+def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh) -> RowResult:
+    import jax
+
+    from atmom.bc import bcnd
+    from atmom.bc import train as attrain
+
+    bc = bcnd.BCNDConfig(rounds=cfg.bcnd_rounds, train=tc)
+    if mesh is None:
+        res = bcnd.fit_bcnd(bc, data, seeds)
+    else:
+        from atmom.bc import sharding
+
+        res = sharding.sharded_vmap(bcnd.make_train(bc, data), mesh)(attrain.seed_keys(seeds))
+    res = jax.device_get(res)
+    curve = np.asarray(res.val_nll)[:, -1]  # the last round's curve: its policy is evaluated
+    steps = np.arange(1, curve.shape[1] + 1) * tc.eval_every
+    # BCND keeps the first strictly lowest finite NLL (a NaN never wins), as atmom.bc.train does;
+    # with none finite the initial parameters stay, reported as step 0 like atmom.bc.train.
+    finite = np.where(np.isfinite(curve), curve, np.inf)
+    best_step = np.where(np.isfinite(finite).any(axis=1), steps[np.argmin(finite, axis=1)], 0)
+    val = _val_section(steps, curve, np.asarray(res.best_val_nll)[:, -1], best_step)
+    amateur = np.asarray(data.is_amateur, bool)
+    weights = np.concatenate([np.asarray(res.weights), np.asarray(res.next_weights)[:, None]],
+                             axis=1)  # (seeds, rounds + 1, N): what each round saw, then next
+
+    def mean_weight(mask):
+        return weights[..., mask].mean(axis=-1).tolist() if mask.any() else None
+
+    extra = {"bcnd": {
+        "rounds": cfg.bcnd_rounds,
+        "best_val_nll_per_round": np.asarray(res.best_val_nll).tolist(),
+        "ess_per_round": np.asarray(res.ess).tolist(),
+        "mean_weight_amateur": mean_weight(amateur),
+        "mean_weight_expert": mean_weight(~amateur),
+        "weights_note": "per seed, the weights of rounds 0..R-1 and then those a further round "
+                        "would use; pairs weighted by the tiled rows",
+    }}
+    return RowResult(res.params, res.best_params, val, {"method": "bcnd", **bc.to_dict()}, None,
+                     extra)
+
+
+def action_mse(policy, params, obs, actions) -> list[float | None]:
+    """Per model (leading axis of ``params``), the mean over held-out pairs and action dimensions
+    of the squared error of the policy's mean action against the expert's action."""
+    import jax
+    import jax.numpy as jnp
+
+    obs, actions = jnp.asarray(obs), jnp.asarray(actions)
+
+    def one(p):
+        return jnp.mean((policy.act(p, obs) - actions) ** 2)
+
+    return [finite_or_none(v) for v in np.asarray(jax.jit(jax.vmap(one))(params))]
+
+
+def leaf_names(tree) -> list[str]:
+    import jax
+
+    paths, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return [jax.tree_util.keystr(p) for p, _ in paths]
+
+
+def dof_section(dof) -> dict:
+    """The JSON ``dof`` section of a row: every leaf's k per seed and record, its median over
+    seeds, and per seed the median over leaves of the last record (the dof claims' metric)."""
+    import jax
+
+    dof_step, dof_tree = dof
+    names = leaf_names(dof_tree)
+    leaves = [np.asarray(x) for x in jax.tree.leaves(dof_tree)]  # each (seeds, records)
+    last = np.stack([x[:, -1] for x in leaves], axis=1)  # (seeds, leaves)
+    return {
+        "step": np.asarray(dof_step).tolist(),
+        "leaves": {
+            n: {"median_over_seeds": np.median(x, axis=0).tolist(), "per_seed": x.tolist()}
+            for n, x in zip(names, leaves, strict=True)
+        },
+        "median_k_last_per_seed": np.median(last, axis=1).tolist(),
+    }
