@@ -7,19 +7,23 @@ renamed over it with ``os.replace``; any exception on the way, Ctrl-C and SIGTER
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
+from collections.abc import Iterator
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mode: int = 0o644) -> None:
-    """Write ``data`` to ``path`` atomically, creating its folder if needed."""
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, *, suffix: str = "", mode: int = 0o644) -> Iterator[str]:
+    """A temporary path beside ``path`` for a writer that wants a file name (h5py, imageio):
+    renamed over ``path`` when the block ends normally, removed when it raises."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=folder)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        yield tmp
         # mkstemp creates the file 0600; a result file is meant to be read by others too.
         os.chmod(tmp, mode)
         os.replace(tmp, path)
@@ -27,6 +31,12 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mode: int = 0o64
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mode: int = 0o644) -> None:
+    """Write ``data`` to ``path`` atomically, creating its folder if needed."""
+    with atomic_path(path, mode=mode) as tmp, open(tmp, "wb") as f:
+        f.write(data)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str, *, encoding: str = "utf-8",

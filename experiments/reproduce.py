@@ -201,8 +201,8 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.summary_only:
         _summary_only(parser, args)
     else:
+        cli.require_extra(parser, "experiments.reproduce")  # before the output folder exists
         configs = cli.configs_from_args(parser, args, [(n, SPECS[n].config) for n in names])
-        cli.require_extra(parser, "experiments.reproduce")
         cli.enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
         cache = runner.Cache()
         if args.preset == "decisive":
