@@ -12,6 +12,7 @@ import dataclasses
 from collections.abc import Sequence
 
 from experiments import config as cfglib
+from experiments import rows as rowtable
 from experiments.claims import Claim
 from experiments.config import ExperimentConfig, Mix
 
@@ -70,7 +71,9 @@ class ExperimentSpec:
 
     def claims_for(self, cfg: ExperimentConfig) -> list[Claim]:
         """The claims that apply to ``cfg``: those whose rows it trains and whose mixes it has
-        (a negative mix index counts from its last mix), mix labels filled into the text."""
+        (a negative mix index counts from its last mix), with the rows' labels (``{a}``,
+        ``{b}``, from :mod:`experiments.rows`) and mix labels (``{mix_a}``, ``{mix_b}``) filled
+        into the text."""
         out = []
         n = len(cfg.mixes)
         for c in self.claims:
@@ -79,8 +82,9 @@ class ExperimentSpec:
                 continue
             if any(not -n <= i < n for i, _ in arms):
                 continue
-            labels = {f"mix_{k}": cfg.mixes[i].label
-                      for k, (i, _) in zip("ab"[: len(arms)], arms, strict=True)}
+            labels = {}
+            for k, (i, row) in zip("ab", arms, strict=False):
+                labels[k], labels[f"mix_{k}"] = rowtable.label(row), cfg.mixes[i].label
             out.append(dataclasses.replace(c.resolved(n), text=c.text.format(**labels)))
         return out
 
@@ -99,31 +103,31 @@ def _secondary(claim: Claim) -> list[Claim]:
 
 
 def _mixed_claims() -> tuple[Claim, ...]:
-    central = Claim("36E+34A: At-Adam λ=0.999 > Adam", (0, "at_adam_0.999"), (0, "adam"),
+    central = Claim("{mix_a}: {a} > {b}", (0, "at_adam_0.999"), (0, "adam"),
                     paper_lines="309", central=True)
     return (central,
-            Claim("36E+34A: t-Adam > Adam", (0, "t_adam"), (0, "adam"), paper_lines="309"),
-            Claim("36E+34A: At-Adam λ=0.9 > Adam", (0, "at_adam_0.9"), (0, "adam"),
+            Claim("{mix_a}: {a} > {b}", (0, "t_adam"), (0, "adam"), paper_lines="309"),
+            Claim("{mix_a}: {a} > {b}", (0, "at_adam_0.9"), (0, "adam"),
                   paper_lines="309"),
             *_secondary(central))
 
 
 def _advantage_claims() -> tuple[Claim, ...]:
     return (
-        Claim("At-Adam λ=0.999 gains from amateur data: {mix_a} > {mix_b}",
+        Claim("{a} gains from amateur data: {mix_a} > {mix_b}",
               (-1, "at_adam_0.999"), (0, "at_adam_0.999"), paper_lines="311", central=True),
-        Claim("t-Adam gains from amateur data: {mix_a} > {mix_b}", (-1, "t_adam"), (0, "t_adam"),
+        Claim("{a} gains from amateur data: {mix_a} > {mix_b}", (-1, "t_adam"), (0, "t_adam"),
               paper_lines="311"),
     )
 
 
 def _clean_claims() -> tuple[Claim, ...]:
-    central = Claim("clean data, η=0: At-Adam λ=0.999 > Adam", (0, "at_adam_0.999"), (0, "adam"),
+    central = Claim("clean data, η=0: {a} > {b}", (0, "at_adam_0.999"), (0, "adam"),
                     paper_lines="322", central=True)
     return (
-        Claim("clean data, η=0: Adam > t-Adam", (0, "adam"), (0, "t_adam"), paper_lines="320"),
+        Claim("clean data, η=0: {a} > {b}", (0, "adam"), (0, "t_adam"), paper_lines="320"),
         central,
-        Claim("clean data, η=0: At-Adam λ=0.999 > t-Adam", (0, "at_adam_0.999"), (0, "t_adam"),
+        Claim("clean data, η=0: {a} > {b}", (0, "at_adam_0.999"), (0, "t_adam"),
               paper_lines="322"),
         *_secondary(central),
     )
@@ -131,9 +135,9 @@ def _clean_claims() -> tuple[Claim, ...]:
 
 def _dof_claims() -> tuple[Claim, ...]:
     return (
-        Claim("{mix_a}: At-Adam λ=0.999's median k > 1", (0, "at_adam_0.999"), None,
+        Claim("{mix_a}: {a}'s median k > 1", (0, "at_adam_0.999"), None,
               metric="median_k", reference=1.0, paper_lines="322", central=True),
-        Claim("control, clean data {mix_a}: At-Adam λ=0.999's median k > 1",
+        Claim("control, clean data {mix_a}: {a}'s median k > 1",
               (1, "at_adam_0.999"), None, metric="median_k", reference=1.0, paper_lines="322",
               family="secondary"),
     )
@@ -141,28 +145,28 @@ def _dof_claims() -> tuple[Claim, ...]:
 
 def _dclaw_mix_claims() -> tuple[Claim, ...]:
     return (
-        Claim("At-Adam λ=0.999 holds with half the amateur data: {mix_a} ≈ {mix_b}",
+        Claim("{a} holds with half the amateur data: {mix_a} ≈ {mix_b}",
               (1, "at_adam_0.999"), (0, "at_adam_0.999"), kind="equivalent", paper_lines="353",
               central=True),
-        Claim("At-Adam λ=0.999 deteriorates with all amateur data: {mix_a} > {mix_b}",
+        Claim("{a} deteriorates with all amateur data: {mix_a} > {mix_b}",
               (0, "at_adam_0.999"), (2, "at_adam_0.999"), paper_lines="353", central=True),
-        Claim("Adam falls with amateur data: {mix_a} > {mix_b}", (0, "adam"), (2, "adam"),
+        Claim("{a} falls with amateur data: {mix_a} > {mix_b}", (0, "adam"), (2, "adam"),
               paper_lines="352"),
-        Claim("At-Adam λ=0.9 falls with amateur data: {mix_a} > {mix_b}", (0, "at_adam_0.9"),
+        Claim("{a} falls with amateur data: {mix_a} > {mix_b}", (0, "at_adam_0.9"),
               (2, "at_adam_0.9"), paper_lines="352"),
-        Claim("t-Adam rises with amateur data: {mix_a} > {mix_b}", (2, "t_adam"), (0, "t_adam"),
+        Claim("{a} rises with amateur data: {mix_a} > {mix_b}", (2, "t_adam"), (0, "t_adam"),
               paper_lines="354"),
     )
 
 
 def _dclaw_amateur_claims() -> tuple[Claim, ...]:
-    central = Claim("amateur data only, {mix_a}: At-Adam λ=0.999 > Adam", (1, "at_adam_0.999"),
+    central = Claim("amateur data only, {mix_a}: {a} > {b}", (1, "at_adam_0.999"),
                     (1, "adam"), paper_lines="364", central=True)
     return (
         central,
-        Claim("amateur data only, {mix_a}: At-Adam λ=0.999 > t-Adam", (1, "at_adam_0.999"),
+        Claim("amateur data only, {mix_a}: {a} > {b}", (1, "at_adam_0.999"),
               (1, "t_adam"), paper_lines="364"),
-        Claim("At-Adam λ=0.999 on amateur data only does better: {mix_a} > {mix_b}",
+        Claim("{a} on amateur data only does better: {mix_a} > {mix_b}",
               (1, "at_adam_0.999"), (2, "at_adam_0.999"), paper_lines="365", central=True),
         *_secondary(central),
     )
@@ -184,7 +188,7 @@ def _lr_claims() -> tuple[Claim, ...]:
     from experiments.rows import with_learning_rate
 
     return tuple(
-        Claim(f"{{mix_a}}, lr {lr:g} for both: At-Adam λ=0.999 > Adam",
+        Claim("{mix_a}: {a} > {b}",
               (0, with_learning_rate("at_adam_0.999", lr)), (0, with_learning_rate("adam", lr)),
               family="secondary")
         for lr in LEARNING_RATES)

@@ -257,11 +257,13 @@ def test_claim_validation_and_spec_claims():
     texts = {c.text: c for c in SPECS["dclaw_mix"].claims_for(cfg)}
     hold = texts["At-Adam λ=0.999 holds with half the amateur data: 10E+7A ≈ 10E+0A"]
     assert hold.kind == "equivalent" and hold.paper_lines == "353" and hold.central
-    assert "t-Adam rises with amateur data: 10E+14A > 10E+0A" in texts
+    assert "t-Adam (k=1) rises with amateur data: 10E+14A > 10E+0A" in texts
     assert "Adam falls with amateur data: 10E+0A > 10E+14A" in texts
     assert "at_adam_0.9" in cfg.optimizers
     clean = [c.text for c in SPECS["qbchain_clean"].claims_for(SPECS["qbchain_clean"].config())]
-    assert "clean data, η=0: Adam > t-Adam" in clean
+    assert "clean data, η=0: Adam > t-Adam (k=1)" in clean
+    lr = SPECS["qbchain_lr"].claims_for(SPECS["qbchain_lr"].config())
+    assert lr[0].text == "36E+34A: At-Adam λ=0.999, lr 0.0003 > Adam, lr 0.0003"
 
 
 # --------------------------------------------------------------------------- sizing
