@@ -307,8 +307,8 @@ def test_decisive_study_end_to_end(tmp_path, monkeypatch):
     rows = sorted(os.listdir(out / "qbchain_clean" / "rows"))
     assert rows == sorted(f"2E+0A__{k}__seeds{s}.json" for k in ("adam", "t_adam", "at_adam_0.999")
                           for s in ("1-2", "3-3"))
-    for j in r["claims"]:
-        assert j["half_width"] > 0 and j["n_models"] >= 2
+    for j in r["claims"]:  # (a half-width is 0 where every model of both arms scored alike)
+        assert j["half_width"] >= 0 and j["n_models"] == 3
     # Resumed: every row is on disk, nothing trains again, the same numbers come back.
     monkeypatch.setattr(runner, "compute_row", lambda *a: pytest.fail("recomputed a row"))
     again = study.run_study([(SPECS["qbchain_clean"], cfg)], progress=False, max_models=3)
