@@ -149,6 +149,12 @@ class Context:
 
         return episode_budget(self.cache.env(self.cfg.task, self.cfg.dataset.env_config))
 
+    @property
+    def success_rule(self) -> str:
+        from atmom.bc.evaluate import success_rule_of
+
+        return success_rule_of(self.cache.env(self.cfg.task, self.cfg.dataset.env_config))
+
     def policy(self, env):
         if self._policy is None:
             tc = next(iter(self.train_configs.values()))  # every row trains the same network
@@ -183,6 +189,8 @@ class Context:
             "seeds": list(seeds),
             "runs": cfg.runs,
             "budget": self.budget,
+            # What "success" means (envs.tasks): rows judged under another rule are recomputed.
+            "success_rule": self.success_rule,
             "params": cfg.params,
             "record_dof": cfg.record_dof,
             "impl": cfg.impl,
@@ -252,12 +260,17 @@ def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int])
 def success_flags(rollouts) -> dict[str, np.ndarray]:
     """Per (model, run) flags of the two success metrics; a run with non-finite physics fails.
 
-    ``success_last_step`` is the task's success flag at the end of the budget. ``success`` is the
-    primary metric; until the task registry of ``envs`` defines its own, it is the same flag (the
-    one place to switch it over).
+    ``success`` is the task's primary rule (``envs.tasks``: both tasks judge success as the paper
+    does, reached at some step within the budget; :func:`atmom.bc.evaluate.score`);
+    ``success_last_step`` is the success flag at the end of the budget, the secondary metric.
     """
-    last = np.asarray(rollouts.success, bool)
-    return {"success": last, "success_last_step": last}
+    primary = np.asarray(rollouts.success, bool)
+    if rollouts.success_last_step is None:  # an env without a rule: judged at the last step
+        return {"success": primary, "success_last_step": primary}
+    last = np.asarray(rollouts.success_last_step, bool)
+    if rollouts.nonfinite is not None:
+        last = last & ~np.asarray(rollouts.nonfinite, bool)
+    return {"success": primary, "success_last_step": last}
 
 
 def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, int]]],

@@ -212,11 +212,15 @@ def test_lower_is_better_metrics_are_negated():
 
 
 def test_reference_claim_and_arm_lengths():
-    conds = _conditions({"1E+0A/at_adam_0.999": [3.0, 5.0, 4.0, 6.0, 2.5],
+    conds = _conditions({"1E+0A/at_adam_0.999": [3.0, 5.0, 4.0, 6.0, 2.5] * 2,
                          "1E+0A/adam": [0.0, 1.0, 0.0]})
     k = Claim("k > 1", (0, "at_adam_0.999"), None, metric="median_k", reference=1.0)
     (j,) = claimlib.verdicts([claimlib.compare(k, MIXES, conds)])
-    assert j["verdict"] == "reproduced" and j["b"] is None and j["n_models"] == 5
+    assert j["verdict"] == "reproduced" and j["b"] is None and j["n_models"] == 10
+    # Five models are too few for any verdict (atmom.bc.stats.MIN_MODELS).
+    few = _conditions({"1E+0A/at_adam_0.999": [3.0, 5.0, 4.0, 6.0, 2.5]})
+    (j,) = claimlib.verdicts([claimlib.compare(k, MIXES, few)])
+    assert j["verdict"] == "inconclusive" and j["n_models"] == 5
     # Arms of different lengths (a decisive study extends some) pair over the common seeds.
     c = claimlib.compare(Claim("x", (0, "at_adam_0.999"), (0, "adam")), MIXES, conds)
     assert c["n_models"] == 3

@@ -107,6 +107,17 @@ def test_holm_makes_a_study_more_careful():
     assert stats.verdicts([alone, *nulls])[0] == "inconclusive"
 
 
+def test_too_few_models_are_inconclusive():
+    # Two models, all at 100 % in both arms: the tests decide exactly, the verdict does not.
+    c = stats.paired_comparison([1.0, 1.0], [1.0, 1.0], margin=0.05)
+    assert c.p_equiv == 0.0
+    assert stats.verdicts([c], kinds=["equivalent"]) == ["inconclusive"]
+    assert stats.verdicts([c], kinds=["equivalent"], min_models=2) == ["reproduced"]
+    big = stats.paired_comparison(np.ones(9), np.zeros(9))
+    assert stats.verdicts([big]) == ["inconclusive"]
+    assert stats.verdicts([big], min_models=9) == ["reproduced"]
+
+
 def test_verdicts_reject_bad_kinds():
     c = stats.Comparison(0.1, 0.05, 0.15, 0.01, None, 10)
     with pytest.raises(ValueError, match="unknown claim kind"):

@@ -37,6 +37,10 @@ import numpy as np
 # margin). Verdicts, study-wide: reproduced, contradicted, equivalent, inconclusive.
 KINDS = ("greater", "equivalent")
 VERDICTS = ("reproduced", "contradicted", "equivalent", "inconclusive")
+# Fewest seeds for a verdict other than inconclusive. With a handful of models the tests below
+# rest on a variance they cannot estimate: every model of both arms at 0 % (or 100 %) gives
+# constant differences, decided exactly, and would read "equivalent" from two models.
+MIN_MODELS = 10
 
 
 class Comparison(NamedTuple):
@@ -125,7 +129,7 @@ def holm(p_values: Sequence[float]) -> np.ndarray:
 
 
 def verdicts(comparisons: Sequence[Comparison], *, kinds: Sequence[str] | None = None,
-             alpha: float = 0.05) -> list[str]:
+             alpha: float = 0.05, min_models: int = MIN_MODELS) -> list[str]:
     """The verdict of each claim of a study, Holm-corrected across all of them.
 
     ``kinds[i]`` (default all ``"greater"``) says what claim ``i`` asserts of its comparison
@@ -134,7 +138,9 @@ def verdicts(comparisons: Sequence[Comparison], *, kinds: Sequence[str] | None =
     the adjusted difference test rejects and ``point > 0``, *contradicted* when it rejects and
     ``point < 0``, else *equivalent* when the adjusted equivalence test rejects (the rows differ by
     less than the margin), else *inconclusive*. For an ``"equivalent"`` claim: *reproduced* when
-    equivalence is shown, *contradicted* when a difference is, else *inconclusive*.
+    equivalence is shown, *contradicted* when a difference is, else *inconclusive*. A
+    comparison of fewer than ``min_models`` seeds is *inconclusive* whatever its tests say (it
+    still takes its place in the Holm families).
     """
     if not 0 < alpha < 1:
         raise ValueError(f"alpha must be in (0, 1), got {alpha}")
@@ -150,6 +156,9 @@ def verdicts(comparisons: Sequence[Comparison], *, kinds: Sequence[str] | None =
     p_eq[with_margin] = holm([comparisons[i].p_equiv for i in with_margin])
     out = []
     for c, kind, pd, pe in zip(comparisons, kinds, p_diff, p_eq, strict=True):
+        if c.n < min_models:
+            out.append("inconclusive")
+            continue
         differs, same = pd < alpha and c.point != 0, pe < alpha
         if kind == "greater":
             out.append("reproduced" if differs and c.point > 0 else
@@ -176,5 +185,5 @@ def models_needed(sd_of_differences: float, *, half_width: float = 0.05,
     return max(int(minimum), math.ceil((z * sd_of_differences / half_width) ** 2))
 
 
-__all__ = ["KINDS", "VERDICTS", "Comparison", "holm", "models_needed", "paired_comparison",
+__all__ = ["KINDS", "MIN_MODELS", "VERDICTS", "Comparison", "holm", "models_needed", "paired_comparison",
            "verdicts"]
