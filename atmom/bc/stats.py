@@ -185,5 +185,5 @@ def models_needed(sd_of_differences: float, *, half_width: float = 0.05,
     return max(int(minimum), math.ceil((z * sd_of_differences / half_width) ** 2))
 
 
-__all__ = ["KINDS", "MIN_MODELS", "VERDICTS", "Comparison", "holm", "models_needed", "paired_comparison",
-           "verdicts"]
+__all__ = ["KINDS", "MIN_MODELS", "VERDICTS", "Comparison", "holm", "models_needed",
+           "paired_comparison", "verdicts"]
