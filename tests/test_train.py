@@ -169,6 +169,53 @@ def test_make_train_many_equals_separate_runs(adam_run, data):
     assert not np.allclose(many[0].metrics.val_nll, many[1].metrics.val_nll)
 
 
+def _reference_steps(cfg, data, key, n_steps):
+    """The training recipe of the module docstring written out plainly, one model and one step
+    at a time: what the scan's shared batches and loop structure must reproduce."""
+    policy = cfg.policy(12, 4)
+    tx = cfg.make_optimizer()
+    mean, std = normalization_stats(data.obs)
+    obs_all, act_all = jnp.asarray(data.obs), jnp.asarray(data.actions)
+    net = policy.init_net(jax.random.fold_in(key, 0))
+    opt_state = tx.init(net)
+    data_key = jax.random.fold_in(key, 1)
+
+    def loss_fn(net, obs, actions):
+        return policy.nll({"net": net, "obs_mean": mean, "obs_std": std}, obs, actions)
+
+    @jax.jit
+    def step(net, opt_state, t):
+        idx_key, noise_key = jax.random.split(jax.random.fold_in(data_key, t))
+        idx = jax.random.randint(idx_key, (cfg.batch_size,), 0, obs_all.shape[0])
+        obs = obs_all[idx] + cfg.obs_noise * jax.random.normal(noise_key, (cfg.batch_size, 12))
+        loss, grads = jax.value_and_grad(loss_fn)(net, obs, act_all[idx])
+        updates, opt_state = tx.update(grads, opt_state, net)
+        return optax.apply_updates(net, updates), opt_state, loss
+
+    losses = []
+    for t in range(n_steps):
+        net, opt_state, loss = step(net, opt_state, t)
+        losses.append(loss)
+    return net, np.asarray(losses)
+
+
+def test_grid_matches_the_plain_recipe_for_every_paper_optimizer(data):
+    """The paper's four optimizers in one scan (shared mini-batches) give, seed by seed, the
+    parameters and losses of the recipe run one model at a time."""
+    small = {**TINY, "num_steps": 20, "eval_every": 10, "log_dof_every": 5}
+    configs = [paper_config(name, **small) for name in PAPER_OPTIMIZERS]
+    seeds = (3, 7)
+    results = jax.jit(jax.vmap(make_train_many(configs, data)))(seed_keys(seeds))
+    for cfg, res in zip(configs, results, strict=True):
+        for i, key in enumerate(seed_keys(seeds)):
+            net, losses = _reference_steps(cfg, data, key, small["num_steps"])
+            for a, b in zip(jax.tree.leaves(res.params["net"]), jax.tree.leaves(net),
+                            strict=True):
+                np.testing.assert_allclose(a[i], b, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(res.metrics.train_loss[i],
+                                       losses.reshape(2, 10).mean(axis=1), rtol=1e-5)
+
+
 @pytest.mark.parametrize(
     "configs, match",
     [

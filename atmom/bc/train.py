@@ -125,7 +125,8 @@ class TrainConfig:
       chunk_size: steps per jitted call in ``fit`` (progress and checkpoints happen between
         chunks); a multiple of ``eval_every``. The last chunk may be shorter.
       val_batch_size: validation samples per forward pass; bounds memory when many seeds are
-        vmapped over a large validation set.
+        vmapped over a large validation set (passes never exceed 512 samples, which run faster
+        on a CPU; see ``_VAL_PASS``).
       hidden_sizes, log_std_min, log_std_max: the policy network (see ``atmom.bc.policy``).
       fused_step: run each optimizer step (forward, NLL, backward and update) as Pallas kernels
         that keep the gradients on chip (:mod:`atmom.bc.fused_step`) instead of XLA's ops: on a
@@ -297,6 +298,13 @@ def _check_seeds(seeds: Sequence[int]) -> list[int]:
 # ------------------------------------------------------------------------------------------ data
 
 
+# Most validation samples per forward pass. XLA's CPU backend hands a pass of a few thousand
+# samples of many vmapped models to one library call for the whole network, which ran 3x slower
+# than passes of 128-1000 samples (50 models, 2 000 samples: 2.3 s against 0.7-0.8 s); the
+# passes give the same per-sample NLL to float32 rounding.
+_VAL_PASS = 512
+
+
 class _Arrays(NamedTuple):
     obs: jax.Array
     actions: jax.Array
@@ -427,29 +435,56 @@ class _Program(NamedTuple):
     policy: Policy
     arrays: _Arrays
     init: Callable  # key -> TrainState
-    step: Callable  # (_Arrays, TrainState) -> (TrainState, loss): one optimizer step
+    sample: Callable  # (_Arrays, TrainState) -> (obs, actions): the mini-batch of this step
+    update: Callable  # (_Arrays, TrainState, obs, actions) -> (TrainState, loss)
     record: Callable  # TrainState -> dof pytree or None
     validate: Callable  # (_Arrays, TrainState, loss sums, dof) -> (TrainState, _Chunk)
     finish: Callable  # (TrainState, _Chunk over all blocks, _Arrays) -> TrainResult
+
+    @property
+    def batch_source(self) -> tuple:
+        """What the mini-batch of a step depends on besides the state's key and step: programs
+        equal in this, stepped in lockstep from the same key, draw the same batches."""
+        return (self.config.batch_size, float(self.config.obs_noise))
+
+    def step(self, arr: _Arrays, state: TrainState):
+        """One optimizer step: ``(TrainState, loss)``."""
+        obs, actions = self.sample(arr, state)
+        return self.update(arr, state, obs, actions)
 
     def run_blocks(self, state: TrainState, arr: _Arrays, n_blocks: int):
         (state,), (chunk,) = _run_blocks((self,), (state,), (arr,), n_blocks)
         return state, chunk
 
 
-def _run_blocks(progs: Sequence[_Program], states: tuple, arrs: tuple, n_blocks: int):
+def _batch_groups(progs: Sequence[_Program]) -> tuple[int, ...]:
+    """For each program, the index of the first program that draws the same mini-batches."""
+    first: dict = {}
+    return tuple(first.setdefault(p.batch_source, i) for i, p in enumerate(progs))
+
+
+def _run_blocks(progs: Sequence[_Program], states: tuple, arrs: tuple, n_blocks: int,
+                share_batches: bool = False):
     """Run ``n_blocks`` validation blocks of every program in one ``lax.scan``.
 
     Each iteration of the innermost scan steps every program's model once, so several configs'
     independent work sits side by side in one loop body, where the runtime can overlap it. All
     programs share ``eval_every`` and ``log_dof_every`` (checked by the callers). Returns the
     final states and one ``_Chunk`` per program, each with a leading ``n_blocks`` axis.
+
+    ``share_batches`` is the caller's promise that every state started from the same key and the
+    arrays hold the same data (``make_train_many``): programs of equal ``batch_source`` then
+    draw identical mini-batches, so each distinct one is sampled once per step and handed to
+    all of them (the same numbers, computed once instead of once per config).
     """
     cfg = progs[0].config
     records_per_block = cfg.eval_every // cfg.log_dof_every
+    groups = _batch_groups(progs) if share_batches else tuple(range(len(progs)))
 
     def one(states, _):
-        out = [p.step(a, s) for p, a, s in zip(progs, arrs, states, strict=True)]
+        batches = {g: progs[g].sample(arrs[g], states[g]) for g in sorted(set(groups))}
+        out = [p.update(a, s, *batches[g])
+               for p, a, s, g in zip(progs, arrs, states, groups, strict=True)]
         return tuple(s for s, _ in out), tuple(loss for _, loss in out)
 
     def record(states, _):
@@ -468,12 +503,14 @@ def _run_blocks(progs: Sequence[_Program], states: tuple, arrs: tuple, n_blocks:
     return jax.lax.scan(block, tuple(states), None, length=n_blocks)
 
 
-def _program(config: TrainConfig, data) -> _Program:
+def _program(config: TrainConfig, data, arrays: _Arrays | None = None) -> _Program:
+    """The pieces of ``config``'s run on ``data``; ``arrays`` are ``_device_arrays(data)`` when
+    the caller already made them (several programs on one dataset then share one copy)."""
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
     obs_dim, action_dim = check_data(data)
     policy = config.policy(obs_dim, action_dim)
-    arrays = _device_arrays(data)
+    arrays = _device_arrays(data) if arrays is None else arrays
     tx = config.make_optimizer()
     net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
     dof_fn = _dof_fn(tx, net_shapes)
@@ -495,9 +532,11 @@ def _program(config: TrainConfig, data) -> _Program:
             mean, log_std = policy.distribution(full(net, arr), obs)
             return gaussian_nll(mean, log_std, actions)
 
-        # val_batch_size samples per vmapped forward pass bound the memory; the ragged last
-        # batch is lax.map's own remainder vmap (a second, cheap trace of the MLP).
-        nll = jax.lax.map(one, (arr.val_obs, arr.val_actions), batch_size=config.val_batch_size)
+        # val_batch_size samples per vmapped forward pass bound the memory, and passes of at
+        # most _VAL_PASS keep them fast; the ragged last batch is lax.map's own remainder vmap
+        # (a second, cheap trace of the MLP).
+        nll = jax.lax.map(one, (arr.val_obs, arr.val_actions),
+                          batch_size=min(config.val_batch_size, _VAL_PASS))
         return jnp.mean(nll)
 
     def init(key: jax.Array) -> TrainState:
@@ -514,13 +553,16 @@ def _program(config: TrainConfig, data) -> _Program:
             best_step=jnp.zeros((), jnp.int32),
         )
 
-    def step(arr: _Arrays, state: TrainState):
+    def sample(arr: _Arrays, state: TrainState):
         key = jax.random.fold_in(state.data_key, state.step)
         idx_key, noise_key = jax.random.split(key)
         idx = jax.random.randint(idx_key, (batch,), 0, arr.obs.shape[0])
         obs, actions = arr.obs[idx], arr.actions[idx]
         if eta > 0:
             obs = obs + eta * jax.random.normal(noise_key, obs.shape, obs.dtype)
+        return obs, actions
+
+    def update(arr: _Arrays, state: TrainState, obs, actions):
         if fused is not None:
             obs = policy.normalize(full(state.net, arr), obs)
             net, opt_state, loss = fused(state.net, state.opt_state, obs, actions)
@@ -563,7 +605,7 @@ def _program(config: TrainConfig, data) -> _Program:
             dof=dof,
         )
 
-    return _Program(config, policy, arrays, init, step, record, validate, finish)
+    return _Program(config, policy, arrays, init, sample, update, record, validate, finish)
 
 
 def make_train(config: TrainConfig, data) -> Callable[[jax.Array], TrainResult]:
@@ -618,13 +660,15 @@ def make_train_many(
                     f"configs must share {name}: configs[0] has {getattr(configs[0], name)}, "
                     f"configs[{i}] has {getattr(c, name)}"
                 )
-    progs = tuple(_program(c, data) for c in configs)
+    check_data(data)
+    shared = _device_arrays(data)
+    progs = tuple(_program(c, data, shared) for c in configs)
     n_blocks = configs[0].num_steps // configs[0].eval_every
     arrays = tuple(p.arrays for p in progs)
 
     def train(key: jax.Array) -> tuple[TrainResult, ...]:
         states = tuple(p.init(key) for p in progs)
-        states, chunks = _run_blocks(progs, states, arrays, n_blocks)
+        states, chunks = _run_blocks(progs, states, arrays, n_blocks, share_batches=True)
         return tuple(
             p.finish(s, c, a) for p, s, c, a in zip(progs, states, chunks, arrays, strict=True)
         )
