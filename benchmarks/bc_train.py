@@ -8,6 +8,8 @@ the whole run in one ``lax.scan``; the PyTorch side is the usual Python loop wit
 
     python benchmarks/bc_train.py                          # CPU: 1, 10 and 4 x 10 = 40 models
     python benchmarks/bc_train.py --seeds 1000 4000 --grid-seeds 1000 --steps 5000 --no-torch
+    python benchmarks/bc_train.py --seeds --grid-seeds 50 --grid-cases scan --steps 500 \
+        --eval-every 500 --repeats 1 --torch-steps 500     # CPU: the 4 x 50 grid vs TAdam
 
 Cases:
   * ``seeds``: N models of one optimizer (``--scale-optimizer``, At-Adam lambda=0.999 by default,
@@ -17,9 +19,13 @@ Cases:
     (``atmom.bc.train.make_train_many``);
   * ``torch``: one model, PyTorch CPU loop with ``TAdam`` (and with ``torch.optim.Adam``).
 
+``--grid-cases`` picks which of the three grid variants run (default all).
+
 Timings exclude compilation (reported separately) and are the best of ``--repeats`` runs.
-Targets: >= 8x the PyTorch figure for the 40-model grid on a CPU; >= 1.5e6 model-steps/s on
-one H100 at 1000+ seeds.
+Targets: >= 20x the PyTorch TAdam figure of the same run for the 4 x >= 50-model grid in one scan
+on a CPU (earlier: >= 8x at 4 x 10); >= 1.5e6 model-steps/s on one H100 at 1000+ seeds. On a
+shared machine compare ratios of one run, and ``cores`` (CPU seconds per wall second) beside
+them: the two sides get different shares of the cores under load.
 """
 
 from __future__ import annotations
@@ -122,42 +128,29 @@ def bench_grid(args, data) -> list[dict]:
     trains = [jax.vmap(make_train(c, data)) for c in configs]
     total_models = n * len(trains)
     rows = []
-    compile_s, run_s, cores = 0.0, 0.0, []
-    for train in trains:
-        c, r, u = _time(jax.jit(train), (keys,), args.repeats)
-        compile_s, run_s = compile_s + c, run_s + r
-        cores.append(u)
-    rows.append(
-        dict(
-            case="grid: 4 jits",
-            optimizer="+".join(PAPER_OPTIMIZERS),
-            models=total_models,
-            steps=args.steps,
-            compile_s=compile_s,
-            run_s=run_s,
-            cores_used=float(np.mean(cores)),
-            model_steps_per_s=total_models * args.steps / run_s,
-        )
-    )
-    _print(rows[-1])
-    many = jax.vmap(make_train_many(configs, data))
-    for case, fn in (
+    base = dict(optimizer="+".join(PAPER_OPTIMIZERS), models=total_models, steps=args.steps)
+    if "jits" in args.grid_cases:
+        compile_s, run_s, cores = 0.0, 0.0, []
+        for train in trains:
+            c, r, u = _time(jax.jit(train), (keys,), args.repeats)
+            compile_s, run_s = compile_s + c, run_s + r
+            cores.append(u)
+        rows.append(dict(base, case="grid: 4 jits", compile_s=compile_s, run_s=run_s,
+                         cores_used=float(np.mean(cores)),
+                         model_steps_per_s=total_models * args.steps / run_s))
+        _print(rows[-1])
+    cases = {
         # Four scans in one program, run one after the other ...
-        ("grid: 1 jit", jax.jit(lambda k: tuple(t(k) for t in trains))),
+        "jit": ("grid: 1 jit", lambda: jax.jit(lambda k: tuple(t(k) for t in trains))),
         # ... and one scan whose body steps all four optimizers' models side by side.
-        ("grid: 1 scan", jax.jit(many)),
-    ):
-        compile_s, run_s, cores = _time(fn, (keys,), args.repeats)
-        rows.append(
-            dict(
-                rows[-1],
-                case=case,
-                compile_s=compile_s,
-                run_s=run_s,
-                cores_used=cores,
-                model_steps_per_s=total_models * args.steps / run_s,
-            )
-        )
+        "scan": ("grid: 1 scan", lambda: jax.jit(jax.vmap(make_train_many(configs, data)))),
+    }
+    for name, (case, build) in cases.items():
+        if name not in args.grid_cases:
+            continue
+        compile_s, run_s, cores = _time(build(), (keys,), args.repeats)
+        rows.append(dict(base, case=case, compile_s=compile_s, run_s=run_s, cores_used=cores,
+                         model_steps_per_s=total_models * args.steps / run_s))
         _print(rows[-1])
     return rows
 
@@ -250,6 +243,9 @@ def parse_args(argv=None):
                    help="model counts for the one-optimizer scaling case")
     p.add_argument("--grid-seeds", type=int, default=10,
                    help="seeds per optimizer in the 4-optimizer grid (0 skips it)")
+    p.add_argument("--grid-cases", nargs="+", choices=["jits", "jit", "scan"],
+                   default=["jits", "jit", "scan"],
+                   help="which ways of running the grid to time (default: all three)")
     p.add_argument("--scale-optimizer", default="at_adam_0.999", choices=list(PAPER_OPTIMIZERS))
     p.add_argument("--steps", type=int, default=2000, help="training steps per timed run")
     p.add_argument("--eval-every", type=int, default=500)
@@ -297,7 +293,10 @@ def main(argv=None) -> None:
         for r in rows:
             r["vs_torch_tadam"] = r["model_steps_per_s"] / torch_tadam["model_steps_per_s"]
             if r["case"].startswith("grid"):
-                print(f"{r['case']}: {r['vs_torch_tadam']:.1f}x PyTorch TAdam (target >= 8x)")
+                per_cpu = (r["vs_torch_tadam"] * torch_tadam["cores_used"]
+                           / max(r["cores_used"], 1e-9))
+                print(f"{r['case']}: {r['vs_torch_tadam']:.1f}x PyTorch TAdam "
+                      f"({per_cpu:.1f}x per CPU second; target >= 20x at 4 x >= 50 models)")
     if args.out:
         report = dict(
             date=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
