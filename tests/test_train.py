@@ -199,6 +199,7 @@ def _reference_steps(cfg, data, key, n_steps):
     return net, np.asarray(losses)
 
 
+@pytest.mark.slow
 def test_grid_matches_the_plain_recipe_for_every_paper_optimizer(data):
     """The paper's four optimizers in one scan (shared mini-batches) give, seed by seed, the
     parameters and losses of the recipe run one model at a time."""
