@@ -38,15 +38,16 @@ PAPER_STEPS = {"qbchain": 20_000, "dclaw": 20_000}
 # at least this many evaluation runs per model.
 DECISIVE_PILOT = 32
 DECISIVE_MIN_RUNS = 10
-# Task variants fixed by the calibration pilot with plain Adam only (docs/experiments.md):
-# qbchain's observation (joint angles, velocities, efforts) does not show the cube, so a cube placed
-# at random is invisible to the policy and BC failed every run; the cube is put at its nominal pose
-# (the arm's start stays randomized). D'Claw keeps its default randomization.
-CALIBRATED_ENV = {
-    "qbchain": {"cube_radius_range": (0.215, 0.215), "cube_angle_range": (0.0, 0.0),
-                "cube_yaw_range": 0.0},
-    "dclaw": {},
-}
+
+
+def calibrated_env(task: str) -> dict:
+    """The env config the task's experiments use: its ``envs.tasks`` entry's
+    ``calibrated_env_config``, fixed by the calibration pilot with plain Adam only
+    (docs/experiments.md; qbchain's cube at its nominal pose, D'Claw's default randomization).
+    Read lazily: importing this module stays free of JAX and MuJoCo."""
+    from envs.tasks import get
+
+    return dict(get(task).calibrated_env_config)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -64,7 +64,7 @@ class ExperimentSpec:
             name=self.name, task=self.task, preset=preset, mixes=mixes, optimizers=self.rows,
             seeds=seeds, runs=runs, steps=steps, batch_size=32, obs_noise=self.obs_noise,
             # The paper's dataset sizes in every preset: one file per task serves all experiments.
-            dataset=GeneratorConfig(self.task, seed=0, env_config=cfglib.CALIBRATED_ENV[self.task]),
+            dataset=GeneratorConfig(self.task, seed=0, env_config=cfglib.calibrated_env(self.task)),
             **dict(self.fields),
         )
         return dataclasses.replace(cfg, **overrides)

@@ -78,11 +78,11 @@ def run(task: str, seeds: int, steps: int, eval_every: int, out: str, data_dir: 
     from atmom.bc.train import make_train_many, seed_keys
     from envs import demos
     from experiments import rows
-    from experiments.config import CALIBRATED_ENV
+    from experiments.config import calibrated_env
     from experiments.training import dataset_filename, tile_pairs
 
     n_expert, n_amateur, eta = MIXES[task]
-    generator = demos.GeneratorConfig(task, seed=0, env_config=CALIBRATED_ENV[task])
+    generator = demos.GeneratorConfig(task, seed=0, env_config=calibrated_env(task))
     path = os.path.join(data_dir, dataset_filename(generator))
     os.makedirs(data_dir, exist_ok=True)
     dataset = demos.load_or_generate(path, generator, progress=True)
