@@ -23,6 +23,8 @@ from pathlib import Path  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from atmom._io import atomic_path  # noqa: E402
+
 VIDEO_SUFFIXES = (".gif", ".mp4")
 # What a machine without an offscreen GL library lacks, in the words a reader can act on.
 NO_GL = "no offscreen OpenGL (apt-get install libosmesa6, or MUJOCO_GL=egl with a GPU)"
@@ -143,8 +145,8 @@ def write_video(frames, path, fps: float = 10.0) -> Path:
         raise ValueError(f"write_video: fps must be positive, got {fps}")
     if not path.parent.is_dir():
         raise ValueError(f"write_video: folder {str(path.parent)!r} does not exist")
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{suffix}")
-    try:
+    # Written under a temporary name beside it and renamed when complete (atmom._io).
+    with atomic_path(path, suffix=suffix) as tmp:
         if suffix == ".gif":
             from atmom._extras import needs_extra
 
@@ -164,10 +166,6 @@ def write_video(frames, path, fps: float = 10.0) -> Path:
                                    ) from err
             imageio.mimwrite(tmp, list(frames), fps=fps, format="FFMPEG", codec="libx264",
                              macro_block_size=1)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 

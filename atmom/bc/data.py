@@ -41,13 +41,13 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from atmom._extras import needs_extra
+from atmom._io import atomic_path
 from atmom.cli import check_terminated
 
 with needs_extra("bc", __name__):
@@ -348,13 +348,8 @@ def write(
     masks.update(_robomimic_masks(masks))
     bounds = np.cumsum([0] + [w for _, w in keys])
 
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".hdf5", dir=folder)
-    os.close(fd)
-    try:
-        # mkstemp makes the file private; a dataset is meant to be shared.
-        os.chmod(tmp, 0o644)
+    # Never leave a half-written file behind, whatever interrupts the write (atmom._io).
+    with atomic_path(path, suffix=".hdf5") as tmp:
         with h5py.File(tmp, "w", libver=_LIBVER) as f:
             f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
             f.attrs["task"] = task
@@ -393,12 +388,6 @@ def write(
                 names = np.array([_demo_name(i).encode() for i in masks[key]], dtype="S16")
                 mask.create_dataset(key, data=names, **_DSET)
         check_terminated()
-        os.replace(tmp, path)
-    except BaseException:
-        # Never leave a half-written file behind, whatever interrupted us.
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def from_arrays(
