@@ -10,6 +10,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 import pytest
+from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc import checkpoint as ckpt
 from atmom.bc.fit import fit
@@ -28,18 +29,8 @@ TINY = dict(
 
 
 def synthetic(n_train=300, n_val=60, seed=1):
-    """A noisy nonlinear map from 12-d states to 4-d actions."""
-    rng = np.random.default_rng(seed)
-    w = rng.normal(size=(12, 4)) / 3
-
-    def draw(n):
-        obs = 2.0 * rng.normal(size=(n, 12))
-        actions = np.tanh(obs @ w) + 0.05 * rng.normal(size=(n, 4))
-        return obs.astype(np.float32), actions.astype(np.float32)
-
-    obs, actions = draw(n_train)
-    val_obs, val_actions = draw(n_val)
-    return types.SimpleNamespace(obs=obs, actions=actions, val_obs=val_obs, val_actions=val_actions)
+    """12-d states to 4-d actions."""
+    return synthetic_bc(n_train, n_val, seed=seed, scale=2.0)
 
 
 class Pair(NamedTuple):

@@ -17,7 +17,6 @@ import os
 import socket
 import subprocess
 import sys
-import types
 from typing import NamedTuple
 
 import jax
@@ -25,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.envs.base import Env, State
+from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc import sharding as shd
 from atmom.bc.fit import fit
@@ -49,18 +49,8 @@ EVAL_RUNS, EVAL_BUDGET = 3, 4
 
 
 def synthetic(n_train=120, n_val=30, seed=0):
-    """Noisy tanh of a linear map, 6-d states to 2-d actions."""
-    rng = np.random.default_rng(seed)
-    w = rng.normal(size=(6, 2)) / 2
-
-    def draw(n):
-        obs = 2.0 + rng.normal(size=(n, 6))
-        actions = np.tanh((obs - 2.0) @ w) + 0.05 * rng.normal(size=(n, 2))
-        return obs.astype(np.float32), actions.astype(np.float32)
-
-    obs, actions = draw(n_train)
-    val_obs, val_actions = draw(n_val)
-    return types.SimpleNamespace(obs=obs, actions=actions, val_obs=val_obs, val_actions=val_actions)
+    """6-d states to 2-d actions (also built in the subprocesses below)."""
+    return synthetic_bc(n_train, n_val, seed=seed, obs_dim=6, act_dim=2, loc=2.0, weight_div=2.0)
 
 
 class _Pipe(NamedTuple):

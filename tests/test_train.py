@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc.policy import normalization_stats
 from atmom.bc.train import (
@@ -34,19 +35,8 @@ TINY = dict(
 
 
 def synthetic(n_train=400, n_val=100, seed=0):
-    """A noisy nonlinear map from 12-d states to 4-d actions, states far from zero mean/unit std
-    so that normalisation matters."""
-    rng = np.random.default_rng(seed)
-    w = rng.normal(size=(12, 4)) / 3
-
-    def draw(n):
-        obs = 5.0 + 3.0 * rng.normal(size=(n, 12))
-        actions = np.tanh((obs - 5.0) @ w) + 0.05 * rng.normal(size=(n, 4))
-        return obs.astype(np.float32), actions.astype(np.float32)
-
-    obs, actions = draw(n_train)
-    val_obs, val_actions = draw(n_val)
-    return types.SimpleNamespace(obs=obs, actions=actions, val_obs=val_obs, val_actions=val_actions)
+    """12-d states far from zero mean/unit std (so normalisation matters) to 4-d actions."""
+    return synthetic_bc(n_train, n_val, seed=seed, loc=5.0, scale=3.0)
 
 
 @pytest.fixture(scope="module")
