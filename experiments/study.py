@@ -24,9 +24,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from experiments import claims as claimlib
-from experiments import runner
+from experiments import results, runner
 from experiments.claims import Claim
-from experiments.config import ExperimentConfig
+from experiments.config import ExperimentConfig, condition_key
 
 # The budget cap's default: models per arm.
 MAX_MODELS = 256
@@ -114,3 +114,104 @@ def run_study(items: Sequence[tuple[object, ExperimentConfig]], *, progress: boo
         payloads[name] = runner.assemble(ctx, spec.claims_for(ctx.cfg), spec.title,
                                          timers[name](), extra=extra)
     return payloads
+
+
+# ------------------------------------------------------------------------------ interim report
+
+
+def load_rows(ctx: runner.Context) -> int:
+    """Load into ``ctx.done`` every row file of ``ctx``'s experiment that was computed under its
+    current identity (nothing is trained); returns how many were loaded."""
+    import glob
+    import os
+    import re
+
+    n = 0
+    for i, mix in enumerate(ctx.cfg.mixes):
+        for row in ctx.cfg.rows:
+            prefix = os.path.join(ctx.cfg.out, ctx.cfg.name, "rows",
+                                  f"{mix.label}__{row.key}__seeds")
+            for path in glob.glob(glob.escape(prefix) + "*.json"):
+                m = re.fullmatch(r"(\d+)-(\d+)\.json", path[len(prefix):])
+                if m is None:
+                    continue
+                seeds = (int(m[1]), int(m[2]))
+                entry = results.load_row(path, ctx.identity(i, row, seeds))
+                if entry is not None:
+                    ctx.done.setdefault((i, row.key), {})[seeds] = entry
+                    n += 1
+    return n
+
+
+def interim(items: Sequence[tuple[object, ExperimentConfig]],
+            cache: runner.Cache | None = None) -> list[dict]:
+    """The claims of a study whose arms have rows on disk, judged on the seeds both arms share,
+    Holm across the judged claims only; claims whose arms are missing are listed as not run.
+    For a study stopped (or still running) part way: what it can say so far."""
+    cache = runner.Cache() if cache is None else cache
+    judged, pending = [], []
+    for spec, cfg in items:
+        ctx = runner.Context(cfg, cache, progress=False, force=False)
+        load_rows(ctx)
+        conds = runner.conditions(ctx)
+        for claim in spec.claims_for(cfg):
+            keys = [condition_key(cfg.mixes[i].label, r) for i, r in claim.arms()]
+            if all(k in conds for k in keys):
+                judged.append(dict(claimlib.compare(claim, cfg.mixes, conds),
+                                   experiment=cfg.name))
+            else:
+                pending.append({"experiment": cfg.name, "text": claim.text,
+                                "family": claim.family, "missing": [k for k in keys
+                                                                    if k not in conds]})
+    verdicts = claimlib.verdicts(judged, scope="interim") if judged else []
+    return [*verdicts, *({**p, "verdict": "not run"} for p in pending)]
+
+
+def interim_markdown(rows: Sequence[dict]) -> str:
+    lines = ["| experiment | claim | family | A − B (95 % CI) | half-width | models | verdict |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["verdict"] == "not run":
+            lines.append(f"| {r['experiment']} | {r['text']} | {r['family']} | – | – | – | "
+                         f"not run (missing {', '.join(r['missing'])}) |")
+            continue
+        lo, hi = r["ci_95"]
+        scale = 100 if r["metric"].startswith("success") else 1  # success in points
+        lines.append(f"| {r['experiment']} | {r['text']} | {r['family']} | "
+                     f"{scale * r['difference']:+.3g} ({scale * lo:+.3g}, {scale * hi:+.3g}) | "
+                     f"{scale * r['half_width']:.3g} | {r['n_models']} | **{r['verdict']}** |")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m experiments.study --out DIR [--only NAME ...]``: the interim report of a
+    decisive study in ``DIR`` (written to ``DIR/interim.md`` and ``DIR/interim.json``)."""
+    import argparse
+    import json
+    import os
+
+    from atmom._io import atomic_write_text
+    from experiments import ALL_NAMES
+    from experiments.specs import SPECS
+
+    p = argparse.ArgumentParser(prog="python -m experiments.study",
+                                description="Judge what a decisive study has computed so far.")
+    p.add_argument("--out", required=True, help="the study's result folder")
+    p.add_argument("--only", nargs="+", choices=ALL_NAMES, default=list(ALL_NAMES))
+    args = p.parse_args(argv)
+    if not os.path.isdir(args.out):
+        p.error(f"--out {args.out} does not exist")
+    items = [(SPECS[n], SPECS[n].config("decisive", out=args.out)) for n in args.only]
+    rows = interim(items)
+    atomic_write_text(os.path.join(args.out, "interim.json"),
+                      json.dumps(rows, indent=1, default=float))
+    text = interim_markdown(rows)
+    atomic_write_text(os.path.join(args.out, "interim.md"), text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

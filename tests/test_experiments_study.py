@@ -321,3 +321,13 @@ def test_decisive_study_end_to_end(tmp_path, monkeypatch):
 
     md = reproduce.summary_markdown(again, wall_s=1.0)
     assert "## Decisive preset: models per arm" in md and "| qbchain_clean |" in md
+    # The interim report reads the same rows (nothing trains) and judges every claim alike.
+    report = study.interim([(SPECS["qbchain_clean"], cfg)])
+    assert [(j["text"], j["difference"], j["verdict"]) for j in report] == [
+        (j["text"], j["difference"], j["verdict"]) for j in r["claims"]]
+    # A study missing an arm lists its claims as not run.
+    for f in (out / "qbchain_clean" / "rows").glob("2E+0A__adam__*.json"):
+        f.unlink()
+    report = study.interim([(SPECS["qbchain_clean"], cfg)])
+    assert any(j["verdict"] == "not run" and "2E+0A/adam" in j["missing"] for j in report)
+    assert "not run (missing 2E+0A/adam)" in study.interim_markdown(report)
