@@ -52,8 +52,9 @@ def modules(package: str = PACKAGE) -> list[str]:
     """
     pkg = importlib.import_module(package)
     listed = set(getattr(pkg, "__all__", ()))
-    subs = [m.name for m in pkgutil.walk_packages(pkg.__path__, package + ".")
-            if not any(part.startswith("_") for part in m.name.split("."))
+    # Subpackages without an __all__ (atmom.bc, atmom.optim) bring their submodules along.
+    subs = [m.name for m in pkgutil.iter_modules(pkg.__path__, package + ".")
+            if not m.name.rpartition(".")[2].startswith("_")
             and m.name.removeprefix(package + ".") not in listed]
     return [package, *sorted(subs)]
 

@@ -405,14 +405,34 @@ def test_sigterm_during_a_dataset_write_leaves_no_temp_file(tmp_path):
     assert out.read_bytes() == b"previous dataset"
 
 
-def _interrupt(cmd, cwd, after_s: float) -> subprocess.CompletedProcess:
+def _interrupt(cmd, cwd, after_s: float, ready: str | None = None) -> subprocess.CompletedProcess:
+    """Run ``cmd``, send SIGINT ``after_s`` seconds in (counted from when ``ready`` first shows
+    on its stderr, if given: on a loaded machine the imports alone can take longer than any fixed
+    delay, and a Ctrl-C during Python's imports is not the case under test), return it."""
+    import threading
+
     proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
+    err_parts: list[str] = []
+    seen = threading.Event()
+
+    def pump():
+        for chunk in iter(lambda: proc.stderr.read(1), ""):
+            err_parts.append(chunk)
+            if ready is not None and not seen.is_set() and ready in "".join(err_parts[-400:]):
+                seen.set()
+
+    reader = threading.Thread(target=pump, daemon=True)
+    reader.start()
+    if ready is not None:
+        assert seen.wait(timeout=600), f"{ready!r} never appeared: {''.join(err_parts)[-500:]}"
     time.sleep(after_s)
     assert proc.poll() is None, "finished before the interrupt"
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=300)
-    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+    out = proc.stdout.read()
+    proc.wait(timeout=300)
+    reader.join(timeout=60)
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, "".join(err_parts))
 
 
 @pytest.mark.slow
@@ -420,7 +440,8 @@ def test_ctrl_c_on_demos_is_one_line(tmp_path):
     out = tmp_path / "d.hdf5"
     cmd = [sys.executable, "-m", "envs.demos", "--task", "qbchain", "--out", str(out),
            "--expert", "4", "--amateur", "4", "--batch-size", "4"]
-    res = _interrupt(cmd, ROOT, 15)
+    # The progress bar shows once generation has started (under atmom.cli.guarded).
+    res = _interrupt(cmd, ROOT, 2, ready="qbchain_pick_drop")
     assert res.returncode == 130, res.stderr[-2000:]
     last = res.stderr.strip().splitlines()[-1]
     assert "interrupted (Ctrl-C)" in last and "Traceback" not in res.stderr

@@ -327,8 +327,9 @@ def test_api_reference_builds_without_warnings(tmp_path):
     index = (tmp_path / "atmom.html").read_text()
     for name in ("at_adam", "t_adam", "dof_factors", "scale_by_at_adam"):
         assert f'id="{name}"' in index, name
-    for module in ("optimizers", "tmomentum", "family", "adaterm", "train", "policy", "data",
-                   "checkpoint", "evaluate", "bcnd", "sharding"):
+    for module in ("optim/optimizers", "optim/tmomentum", "optim/family", "optim/adaterm",
+                   "bc/train", "bc/fit", "bc/policy", "bc/data", "bc/checkpoint", "bc/evaluate",
+                   "bc/stats", "bc/bcnd", "bc/sharding", "bc/export"):
         assert (tmp_path / "atmom" / f"{module}.html").is_file(), module
     assert not (tmp_path / "atmom" / "_extras.html").exists()
 
