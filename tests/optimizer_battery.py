@@ -360,9 +360,19 @@ def regression_errors(tx, n_seeds=6, steps=2000) -> dict[str, np.ndarray]:
 # -------------------------------------------------------------------------- the test functions
 
 
-def battery_tests(cases: Mapping[str, Case]) -> dict[str, Callable]:
-    """Test functions of the battery, each parametrized over ``cases`` (name -> Case)."""
-    names = sorted(cases)
+def battery_tests(cases: Mapping[str, Case], fast: tuple[str, ...] | None = None,
+                  ) -> dict[str, Callable]:
+    """Test functions of the battery, each parametrized over ``cases`` (name -> Case).
+
+    ``fast`` names the cases that run in the fast tier (``-m "not slow"``); the others are marked
+    ``slow`` and run in the full suite. Choose at least one case per code path of the module
+    under test, so that the fast tier still covers it; ``None`` puts every case in the fast tier.
+    """
+    unknown = sorted(set(fast or ()) - set(cases))
+    if unknown:
+        raise ValueError(f"fast names cases that do not exist: {unknown}")
+    names = [n if fast is None or n in fast else pytest.param(n, marks=pytest.mark.slow)
+             for n in sorted(cases)]
     over = pytest.mark.parametrize("name", names)
 
     @over

@@ -31,7 +31,7 @@ CASES = {
 }
 
 # Defines test_battery_* here, each parametrized over CASES (see optimizer_battery.py).
-globals().update(battery_tests(CASES))
+globals().update(battery_tests(CASES, fast=("adaterm",)))
 
 
 # --------------------------------------------------------------- float64 NumPy transcription

@@ -29,7 +29,9 @@ CASES = {
 }
 
 # Defines test_battery_* here, each parametrized over CASES (see optimizer_battery.py).
-globals().update(battery_tests(CASES))
+# One fixed-k and one adaptive variant in the fast tier (family.py is one code path for all four
+# bases); the other six in the full suite.
+globals().update(battery_tests(CASES, fast=("t_sgd", "at_yogi")))
 
 
 # ---------------------------------------------------------------------------- optax equivalence

@@ -36,7 +36,8 @@ CASES = {
 # MultiSteps, map_params, abstract init, vmap = loop, convergence on optax's test problems,
 # finite state under any finite gradient, apply_if_finite, NaN propagation), parametrized over
 # CASES; see optimizer_battery.py.
-globals().update(battery_tests(CASES))
+# t_adam and at_adam in the fast tier; the AdamW variants (same code, plus decay) in the full one.
+globals().update(battery_tests(CASES, fast=("t_adam", "at_adam")))
 
 
 # ----------------------------------------------------------------------- Adam equivalence
