@@ -113,6 +113,57 @@ def test_bad_step_is_rejected(tmp_path):
         ckpt.save(tmp_path, -1, _tree(), {})
 
 
+def test_checkpointer_keeps_one_manager_for_saves_and_restores(tmp_path, monkeypatch):
+    made = []
+    real = ckpt._manager
+    monkeypatch.setattr(ckpt, "_manager", lambda *a, **k: made.append(1) or real(*a, **k))
+    with ckpt.Checkpointer(tmp_path / "c") as c:
+        for step in (10, 20, 30):
+            c.save(step, _tree()._replace(a=np.full((2, 3), step, np.float32)), {"x": step})
+        assert c.all_steps() == [20, 30] and c.latest_step() == 30  # the latest two are kept
+        tree, meta = c.restore(_tree(), step=20)
+        np.testing.assert_array_equal(tree.a, 20.0)
+        assert tree.b["n"] is None and meta["x"] == 20
+        moved = c.quarantine(30)
+        assert c.latest_step() == 20 and os.path.isdir(moved)
+    assert len(made) == 1
+    with pytest.raises(ckpt.CheckpointError, match="is closed"):
+        c.save(40, _tree(), {})
+    c.close()  # closing twice is harmless
+    with pytest.raises(ckpt.CheckpointError, match="no checkpoint directory"):
+        ckpt.Checkpointer(tmp_path / "missing", create=False)
+
+
+def test_tree_is_stored_by_path_and_checked_before_reading(tmp_path):
+    tree = {"a": np.ones(3, np.float32), "b": np.zeros(2, np.int32)}
+    ckpt.save(tmp_path, 1, tree, {})
+    # Orbax's own metadata names the arrays by their place in the tree.
+    stored = json.loads((tmp_path / "1" / "arrays" / "_METADATA").read_text())["tree_metadata"]
+    assert set(stored) == {"('a',)", "('b',)"}
+    meta = json.loads((tmp_path / "1" / "meta" / "metadata").read_text())
+    assert meta["array_paths"] == ["['a']", "['b']"]
+    assert meta["array_specs"] == [["float32", [3]], ["int32", [2]]]
+    renamed = {"a": tree["a"], "c": tree["b"]}
+    with pytest.raises(ckpt.CheckpointError, match=r"array 1 is \"\['b'\]\" there"):
+        ckpt.restore(tmp_path, renamed)
+
+
+def test_format_2_flat_steps_are_still_read(tmp_path):
+    """Steps written before the tree was stored as it is (flat ``leaf_00000`` ... dicts)."""
+    import orbax.checkpoint as ocp
+
+    leaves = jax.tree.leaves(_tree())
+    flat = {f"leaf_{i:05d}": x for i, x in enumerate(leaves)}
+    meta = {"format_version": 2, "step": 5, "fingerprint": "old",
+            "array_sha256": [ckpt.array_digest(x) for x in leaves]}
+    with ckpt._manager(tmp_path, create=True) as mngr:
+        mngr.save(5, args=ocp.args.Composite(arrays=ocp.args.StandardSave(flat),
+                                             meta=ocp.args.JsonSave(meta)))
+    tree, back = ckpt.restore(tmp_path, _tree(), expect={"fingerprint": "old"})
+    _assert_trees_equal(tree, _tree())
+    assert back["format_version"] == 2
+
+
 # ------------------------------------------------------------------------------ fit and resume
 
 
@@ -193,3 +244,45 @@ def test_fit_argument_errors(config, data, tmp_path):
         fit(config, data, [])
     with pytest.raises(ValueError, match="max_chunks"):
         fit(config, data, SEEDS, max_chunks=0)
+
+
+@pytest.mark.slow
+def test_fit_keeps_one_manager_and_closes_it_however_it_ends(config, data, tmp_path, monkeypatch):
+    opened, closed = [], []
+
+    class Counting(ckpt.Checkpointer):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            opened.append(self)
+
+        def close(self):
+            closed.append(self)
+            super().close()
+
+    monkeypatch.setattr(ckpt, "Checkpointer", Counting)
+    d = tmp_path / "run"
+    assert fit(config, data, SEEDS, progress=False, checkpoint_dir=str(d), max_chunks=2) is None
+    assert len(opened) == 1 and closed == opened  # two saves, one manager, closed at the end
+
+    def interrupted(self, step, tree, meta):
+        raise KeyboardInterrupt  # Ctrl-C while the resumed run saves its next chunk
+
+    monkeypatch.setattr(Counting, "save", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        fit(config, data, SEEDS, progress=False, checkpoint_dir=str(d), resume=True)
+    assert len(opened) == 2 and closed == opened
+    monkeypatch.undo()
+    assert ckpt.all_steps(d) == [100, 200]
+
+
+def test_documented_checkpointer_example_runs(tmp_path, monkeypatch, capsys):
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "training.md").read_text()
+    (code,) = [b for b in re.findall(r"```python\n(.*?)```", doc, flags=re.S)
+               if "Checkpointer(" in b]
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "docs/training.md", "exec"), {})  # the documented code itself
+    assert capsys.readouterr().out.split() == ["500", "mine", "5.0"]
+    assert ckpt.all_steps(tmp_path / "ckpt") == [400, 500]

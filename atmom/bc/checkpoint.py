@@ -1,11 +1,16 @@
 """Checkpoints of training runs with orbax: a pytree of arrays plus JSON metadata per step.
 
-Layout: ``<directory>/<step>/{arrays,meta}``, managed by ``orbax.checkpoint.CheckpointManager``.
-Orbax writes each step into a temporary directory and renames it when complete, so a crash mid-write
-never leaves a step that looks finished. The tree is stored flat (``leaf_00000`` ...), and restored
-into the structure of a caller-given ``like`` tree after checking the leaf count, shapes and dtypes;
-``expect`` entries are compared with the stored metadata. Any mismatch, a missing step or an
-unreadable checkpoint raises one clear error.
+Layout: ``<directory>/<step>/{arrays,meta}``, managed by one ``orbax.checkpoint.CheckpointManager``
+per folder: :class:`Checkpointer` keeps it open for a run's lifetime (``fit`` makes one, saves
+every chunk through it and closes it at the end, also on an exception or Ctrl-C); the module
+functions :func:`save`, :func:`restore`, :func:`latest_step` and :func:`all_steps` open one for a
+single call. Orbax writes each step into a temporary directory and renames it when complete, so a
+crash mid-write never leaves a step that looks finished. The tree is stored as it is
+(``ocp.args.StandardSave``, arrays named by their path in the tree) and restored with
+``ocp.args.StandardRestore`` into the structure of a caller-given ``like`` tree (arrays or
+shape-dtype structs), after the leaf count, paths, shapes and dtypes recorded in the step's
+metadata are checked against it; ``expect`` entries are compared with the stored metadata. Any
+mismatch, a missing step or an unreadable checkpoint raises one clear error.
 
 Orbax does not notice a changed byte: a flipped bit in an array file restores as a wrong value. So
 each step's metadata holds the SHA-256 of every array (checked after reading them), and once the
@@ -32,9 +37,10 @@ from atmom._extras import needs_extra
 with needs_extra("bc", __name__):
     import orbax.checkpoint as ocp
 
-# 2: per-array SHA-256 in the metadata. Format 1 steps (no digests) are still read.
-FORMAT_VERSION = 2
-_READABLE = (1, 2)
+# 3: the tree as it is (arrays named by their paths), with each array's path, dtype and shape in
+# the metadata. 2: a flat tree (leaf_00000 ...) with per-array SHA-256. 1: no digests. All read.
+FORMAT_VERSION = 3
+_READABLE = (1, 2, 3)
 MANIFEST = "files.sha256.json"
 # Older steps are only a fallback: keep the latest two.
 _MAX_TO_KEEP = 2
@@ -67,25 +73,90 @@ def _manager(directory: str | os.PathLike, *, create: bool) -> ocp.CheckpointMan
     )
 
 
+class Checkpointer:
+    """The checkpoints of one folder through one orbax ``CheckpointManager``, open until
+    :meth:`close` (or the end of a ``with`` block): a run saves every chunk through the same
+    manager instead of setting one up per save.
+
+    ``create=False`` opens an existing folder only (:class:`CheckpointError` if it is missing).
+    Steps moved in or out of the folder by anything else than this object are seen after
+    :meth:`reload`.
+    """
+
+    def __init__(self, directory: str | os.PathLike, *, create: bool = True):
+        self.directory = os.path.abspath(os.fspath(directory))
+        if not create and not os.path.isdir(self.directory):
+            raise CheckpointError(f"no checkpoint directory {os.fspath(directory)}")
+        self._mngr: ocp.CheckpointManager | None = _manager(self.directory, create=create)
+
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the manager (idempotent)."""
+        if self._mngr is not None:
+            mngr, self._mngr = self._mngr, None
+            mngr.close()
+
+    @property
+    def manager(self) -> ocp.CheckpointManager:
+        if self._mngr is None:
+            raise CheckpointError(f"the checkpointer of {self.directory} is closed")
+        return self._mngr
+
+    def reload(self) -> None:
+        """Re-read the folder's steps (after another process or :func:`quarantine` moved some)."""
+        self.manager.reload()
+
+    def latest_step(self) -> int | None:
+        """The newest complete step, or None when there is none."""
+        return self.manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        """Every complete step, oldest first."""
+        return sorted(self.manager.all_steps())
+
+    def save(self, step: int, tree, meta: Mapping[str, Any]) -> None:
+        """Write ``tree`` (a pytree of arrays; None leaves are kept as None) and ``meta``
+        (JSON-able) as step ``step``; returns once it is on disk with its manifest."""
+        _save(self.manager, self.directory, step, tree, meta)
+
+    def restore(
+        self,
+        like,
+        *,
+        expect: Mapping[str, Any] | None = None,
+        step: int | None = None,
+        check: Callable[[Mapping[str, Any]], str | None] | None = None,
+        fallback: bool = False,
+    ) -> tuple[Any, dict[str, Any]]:
+        """As the module function :func:`restore`, through this object's manager."""
+        return _restore(self.manager, self.directory, like, expect, step, check, fallback)
+
+    def quarantine(self, step: int) -> str:
+        """As the module function :func:`quarantine`; the manager then forgets the step."""
+        dst = quarantine(self.directory, step)
+        self.reload()
+        return dst
+
+
 def latest_step(directory: str | os.PathLike) -> int | None:
     """The newest complete step in ``directory``, or None when there is none (or no directory)."""
     if not os.path.isdir(directory):
         return None
-    with _manager(directory, create=False) as mngr:
-        return mngr.latest_step()
+    with Checkpointer(directory, create=False) as c:
+        return c.latest_step()
 
 
 def all_steps(directory: str | os.PathLike) -> list[int]:
     """Every complete step in ``directory``, oldest first (none when there is no directory)."""
     if not os.path.isdir(directory):
         return []
-    with _manager(directory, create=False) as mngr:
-        return sorted(mngr.all_steps())
-
-
-def _flat(tree) -> dict[str, np.ndarray]:
-    leaves = jax.tree.leaves(jax.device_get(tree))
-    return {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves)}
+    with Checkpointer(directory, create=False) as c:
+        return c.all_steps()
 
 
 def array_digest(x: np.ndarray) -> str:
@@ -150,30 +221,46 @@ def _manifest_problem(step_dir: str) -> str | None:
     return None
 
 
+
+def _leaf_paths(tree) -> list[str]:
+    return [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
 def save(directory: str | os.PathLike, step: int, tree, meta: Mapping[str, Any]) -> None:
-    """Write ``tree`` (arrays) and ``meta`` (JSON-able) as checkpoint ``step``."""
-    if not isinstance(step, int) or step < 0:
+    """Write ``tree`` (arrays) and ``meta`` (JSON-able) as checkpoint ``step`` (a manager for this
+    call only; a run saving often keeps a :class:`Checkpointer`)."""
+    with Checkpointer(directory, create=True) as c:
+        c.save(step, tree, meta)
+
+
+def _save(mngr, directory: str, step: int, tree, meta: Mapping[str, Any]) -> None:
+    if not _is_step(step):
         raise ValueError(f"step must be a non-negative int, got {step!r}")
-    flat = _flat(tree)
+    host = jax.tree.map(np.asarray, jax.device_get(tree))
+    leaves = jax.tree.leaves(host)
     meta = {
         **meta,
         "format_version": FORMAT_VERSION,
         "step": step,
-        "array_sha256": [array_digest(flat[k]) for k in sorted(flat)],
+        "array_sha256": [array_digest(x) for x in leaves],
+        # What a restore checks its ``like`` tree against before orbax reads any array.
+        "array_paths": _leaf_paths(host),
+        "array_specs": [[_dtype_name(x), list(x.shape)] for x in leaves],
     }
-    with _manager(directory, create=True) as mngr:
-        mngr.save(
-            step,
-            args=ocp.args.Composite(
-                arrays=ocp.args.StandardSave(flat), meta=ocp.args.JsonSave(meta)
-            ),
-            force=True,
-        )
-        mngr.wait_until_finished()
+    mngr.save(
+        step,
+        args=ocp.args.Composite(arrays=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)),
+        force=True,
+    )
+    mngr.wait_until_finished()
     # Every process of a multi-process run calls save (orbax's save is collective) and all see
     # the same files: one manifest, from the primary process, as orbax writes its metadata.
     if jax.process_index() == 0:
-        _write_manifest(os.path.join(os.path.abspath(directory), str(step)))
+        _write_manifest(os.path.join(directory, str(step)))
+
+
+def _is_step(step) -> bool:
+    return isinstance(step, int) and not isinstance(step, bool) and step >= 0
 
 
 def _first_line(e: BaseException, limit: int = 160) -> str:
@@ -203,39 +290,40 @@ def restore(
     :class:`DamagedCheckpointError` naming the newest intact older step; with ``fallback=True``
     that step is restored instead (still raising when there is none).
     """
-    path = os.fspath(directory)
-    if not os.path.isdir(path):
-        raise CheckpointError(f"no checkpoint directory {path}")
-    with _manager(path, create=False) as mngr:
-        steps = sorted(mngr.all_steps())
-        if step is None:
-            step = steps[-1] if steps else None
-        if step is None or step not in steps:
-            raise CheckpointError(f"no checkpoint step {step} in {path}")
-        try:
-            return _restore_step(mngr, path, step, like, expect, check)
-        except _Damage as damage:
-            intact = None
-            for older in reversed([s for s in steps if s < step]):
-                try:
-                    result = _restore_step(mngr, path, older, like, expect, check)
-                except (_Damage, CheckpointError):
-                    continue
-                if fallback:
-                    return result
-                intact = older
-                break
-            if intact is None:
-                hint = "no older step is intact"
-            else:
-                hint = f"newest intact step: {intact} (fallback=True resumes from it)"
-            raise DamagedCheckpointError(
-                f"checkpoint {path} step {step} is damaged: {damage}; {hint}", step, intact
-            ) from None
+    with Checkpointer(directory, create=False) as c:
+        return c.restore(like, expect=expect, step=step, check=check, fallback=fallback)
+
+
+def _restore(mngr, path: str, like, expect, step, check, fallback) -> tuple[Any, dict[str, Any]]:
+    steps = sorted(mngr.all_steps())
+    if step is None:
+        step = steps[-1] if steps else None
+    if step is None or step not in steps:
+        raise CheckpointError(f"no checkpoint step {step} in {path}")
+    try:
+        return _restore_step(mngr, path, step, like, expect, check)
+    except _Damage as damage:
+        intact = None
+        for older in reversed([s for s in steps if s < step]):
+            try:
+                result = _restore_step(mngr, path, older, like, expect, check)
+            except (_Damage, CheckpointError):
+                continue
+            if fallback:
+                return result
+            intact = older
+            break
+        if intact is None:
+            hint = "no older step is intact"
+        else:
+            hint = f"newest intact step: {intact} (fallback=True resumes from it)"
+        raise DamagedCheckpointError(
+            f"checkpoint {path} step {step} is damaged: {damage}; {hint}", step, intact
+        ) from None
 
 
 def _restore_step(mngr, path: str, step: int, like, expect, check) -> tuple[Any, dict[str, Any]]:
-    problem = _manifest_problem(os.path.join(os.path.abspath(path), str(step)))
+    problem = _manifest_problem(os.path.join(path, str(step)))
     if problem:
         raise _Damage(problem)
     try:
@@ -243,10 +331,10 @@ def _restore_step(mngr, path: str, step: int, like, expect, check) -> tuple[Any,
                     ["meta"])
     except Exception as e:  # noqa: BLE001 - any read failure means the same to the caller
         raise _Damage(f"its metadata is unreadable ({_first_line(e)})") from None
-    if meta.get("format_version") not in _READABLE:
+    version = meta.get("format_version")
+    if version not in _READABLE:
         raise CheckpointError(
-            f"checkpoint {path} step {step} has format {meta.get('format_version')!r}, "
-            f"expected one of {_READABLE}"
+            f"checkpoint {path} step {step} has format {version!r}, expected one of {_READABLE}"
         )
     for key, value in (expect or {}).items():
         if meta.get(key) != value:
@@ -262,12 +350,66 @@ def _restore_step(mngr, path: str, step: int, like, expect, check) -> tuple[Any,
             )
     leaves, treedef = jax.tree.flatten(like)
     digests = meta.get("array_sha256")
-    if meta["format_version"] >= 2 and not isinstance(digests, list):
+    if version >= 2 and not isinstance(digests, list):
         raise _Damage("its metadata lacks the arrays' digests")
     if digests is not None and len(digests) != len(leaves):
         raise CheckpointError(
             f"checkpoint {path} step {step} has {len(digests)} arrays, this run has {len(leaves)}"
         )
+    where = f"checkpoint {path} step {step}"
+    if version >= 3:
+        _check_specs(where, meta, like, leaves)
+        # The stored tree restored into ``like``'s structure (numpy arrays, as they were saved).
+        target = jax.tree.unflatten(treedef, [
+            jax.ShapeDtypeStruct(tuple(x.shape), np.dtype(x.dtype)) for x in leaves])
+        try:
+            tree = mngr.restore(
+                step, args=ocp.args.Composite(arrays=ocp.args.StandardRestore(target)))["arrays"]
+        except Exception as e:  # noqa: BLE001
+            raise _Damage(f"its arrays are unreadable ({_first_line(e)})") from None
+        out = [np.asarray(x) for x in jax.tree.leaves(tree)]
+        if len(out) != len(leaves):
+            raise _Damage(f"{len(out)} arrays were read, {len(leaves)} were written")
+    else:
+        out = _read_flat(mngr, where, step, leaves)
+    for i, (ref, x) in enumerate(zip(leaves, out, strict=True)):
+        _check_array(where, i, x.dtype, x.shape, ref)
+        if digests is not None and array_digest(x) != digests[i]:
+            raise _Damage(f"array {i} differs from what was written (SHA-256 mismatch)")
+    return jax.tree.unflatten(treedef, out), meta
+
+
+def _check_array(where: str, i: int, dtype, shape, ref) -> None:
+    # By name: bfloat16 and the other ml_dtypes have no distinct numpy type string.
+    stored, ours = str(np.dtype(dtype)) if not isinstance(dtype, str) else dtype, _dtype_name(ref)
+    if tuple(shape) != tuple(ref.shape) or stored != ours:
+        raise CheckpointError(
+            f"{where}: array {i} is {stored}{list(shape)}, this run "
+            f"expects {ours}{list(ref.shape)}"
+        )
+
+
+def _dtype_name(x) -> str:
+    return str(np.dtype(x.dtype))
+
+
+def _check_specs(where: str, meta: Mapping[str, Any], like, leaves) -> None:
+    """Compare the stored arrays' paths, dtypes and shapes with ``like``'s before reading any."""
+    paths, specs = meta.get("array_paths"), meta.get("array_specs")
+    if not isinstance(paths, list) or not isinstance(specs, list) or len(specs) != len(leaves):
+        raise _Damage("its metadata lacks the arrays' paths or shapes")
+    for i, (ref, (dtype, shape)) in enumerate(zip(leaves, specs, strict=True)):
+        _check_array(where, i, dtype, shape, ref)
+    ours = _leaf_paths(like)
+    for i, (stored, mine) in enumerate(zip(paths, ours, strict=True)):
+        if stored != mine:
+            raise CheckpointError(
+                f"{where}: array {i} is {_short(stored)} there, {_short(mine)} in this run's tree"
+            )
+
+
+def _read_flat(mngr, where: str, step: int, leaves) -> list[np.ndarray]:
+    """Arrays of a format 1 or 2 step: a flat dict ``leaf_00000`` ... in ``like``'s leaf order."""
     try:
         flat = mngr.restore(step, args=ocp.args.Composite(arrays=ocp.args.StandardRestore()))[
             "arrays"
@@ -275,21 +417,8 @@ def _restore_step(mngr, path: str, step: int, like, expect, check) -> tuple[Any,
     except Exception as e:  # noqa: BLE001
         raise _Damage(f"its arrays are unreadable ({_first_line(e)})") from None
     if len(flat) != len(leaves):
-        raise CheckpointError(
-            f"checkpoint {path} step {step} has {len(flat)} arrays, this run has {len(leaves)}"
-        )
-    out = []
-    for i, ref in enumerate(leaves):
-        x = np.asarray(flat[f"leaf_{i:05d}"])
-        if x.shape != tuple(ref.shape) or x.dtype != np.dtype(ref.dtype):
-            raise CheckpointError(
-                f"checkpoint {path} step {step}: array {i} is {x.dtype}{list(x.shape)}, this run "
-                f"expects {np.dtype(ref.dtype)}{list(ref.shape)}"
-            )
-        if digests is not None and array_digest(x) != digests[i]:
-            raise _Damage(f"array {i} differs from what was written (SHA-256 mismatch)")
-        out.append(x)
-    return jax.tree.unflatten(treedef, out), meta
+        raise CheckpointError(f"{where} has {len(flat)} arrays, this run has {len(leaves)}")
+    return [np.asarray(flat[f"leaf_{i:05d}"]) for i in range(len(leaves))]
 
 
 def quarantine(directory: str | os.PathLike, step: int) -> str:

@@ -162,9 +162,27 @@ def fit(
         raise ValueError("resume=True needs a checkpoint_dir")
     if not isinstance(fallback, bool) or (fallback and not resume):
         raise ValueError(f"fallback must be a bool and needs resume=True, got {fallback!r}")
+    checkpointer = None
     if checkpoint_dir is not None:
-        # A resumed run's folder must exist already (a missing one is reported below).
+        # A resumed run's folder must exist already.
         check_checkpoint_dir(checkpoint_dir, create=not resume)
+        if resume and not os.path.isdir(checkpoint_dir):
+            raise FileNotFoundError(f"resume=True but {checkpoint_dir} holds no checkpoint")
+        # One orbax manager for the whole run: every chunk's save (and the resume's restore) goes
+        # through it, and it is closed however the run ends (finished, max_chunks, an exception,
+        # Ctrl-C), so no writer thread or open handle outlives the call.
+        checkpointer = ckpt.Checkpointer(checkpoint_dir, create=True)
+    try:
+        return _fit(config, data, seeds, progress, checkpointer, resume, max_chunks, mesh,
+                    fallback)
+    finally:
+        if checkpointer is not None:
+            checkpointer.close()
+
+
+def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpointer, resume: bool,
+         max_chunks: int | None, mesh, fallback: bool) -> TrainResult | None:
+    """:func:`fit` after its arguments are checked, saving through ``checkpointer`` (or not)."""
     prog = _program(config, data)
     arrays = prog.arrays
     n_seeds = len(seeds)
@@ -197,13 +215,14 @@ def fit(
         "eval_every": config.eval_every,
     }
     accepted = (meta["fingerprint"],)
-    if checkpoint_dir is not None:
-        existing = ckpt.latest_step(checkpoint_dir)
+    if checkpointer is not None:
+        existing = checkpointer.latest_step()
         if resume:
             if existing is None:
-                raise FileNotFoundError(f"resume=True but {checkpoint_dir} holds no checkpoint")
-            restored, stored = ckpt.restore(
-                checkpoint_dir,
+                raise FileNotFoundError(
+                    f"resume=True but {checkpointer.directory} holds no checkpoint")
+            # The abstract state (shapes and dtypes from eval_shape) is orbax's restore target.
+            restored, stored = checkpointer.restore(
                 {"state": state_shape, "history": history},
                 expect={"seeds": seeds},
                 check=lambda m: _run_mismatch(m, accepted, run),
@@ -213,9 +232,9 @@ def fit(
             if stored["step"] != existing:
                 # Resumed from an older intact step: the damaged newer ones move aside, so the
                 # run can write their step numbers again.
-                for newer in ckpt.all_steps(checkpoint_dir):
+                for newer in checkpointer.all_steps():
                     if newer > stored["step"]:
-                        ckpt.quarantine(checkpoint_dir, newer)
+                        checkpointer.quarantine(newer)
                 existing = stored["step"]
             if existing % config.eval_every:
                 raise ValueError(
@@ -227,8 +246,8 @@ def fit(
             done_blocks = existing // config.eval_every
         elif existing is not None:
             raise ValueError(
-                f"{checkpoint_dir} already holds checkpoints (latest step {existing}); pass "
-                "resume=True to continue that run or choose an empty directory"
+                f"{checkpointer.directory} already holds checkpoints (latest step {existing}); "
+                "pass resume=True to continue that run or choose an empty directory"
             )
     # From here on the curves hold the padded rows too; checkpoints and the result drop them.
     history = place.pad(history)
@@ -276,9 +295,9 @@ def fit(
             done_blocks += n
             chunks_run += 1
             step = done_blocks * config.eval_every
-            if checkpoint_dir is not None:
+            if checkpointer is not None:
                 tree = {"state": place.to_host(state), "history": history}
-                ckpt.save(checkpoint_dir, step, place.unpad(tree), meta)
+                checkpointer.save(step, place.unpad(tree), meta)
             if bar is not None:
                 bar.update(n * config.eval_every)
                 bar.set_postfix(
