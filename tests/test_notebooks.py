@@ -1,20 +1,25 @@
-"""The notebooks in notebooks/: committed without outputs, and each runs top to bottom.
+"""The notebooks in notebooks/: committed executed (small), and each runs top to bottom.
 
-Each notebook is executed headless with nbclient in a fresh kernel of *this* interpreter (a kernel
-spec written to a temporary folder, so no user-installed "python3" kernel can be picked up) with
-``ATMOM_QUICK=1``, which makes it choose small sizes. A failing cell, including the notebooks' own
-checks of their claims, fails the test with the cell's traceback.
+The committed notebooks are executed in full mode on the committed results (so a code host shows
+their figures and printed tables), with figures as PNG at a modest dpi and without volatile
+metadata, so re-executing them changes a diff only where a number or a figure changed:
 
-Stripping outputs before committing:
+    python tests/test_notebooks.py --execute notebooks/*.ipynb
 
-    python tests/test_notebooks.py --strip notebooks/*.ipynb
+The tests execute each notebook again, headless with nbclient in a fresh kernel of *this*
+interpreter (a kernel spec written to a temporary folder, so no user-installed "python3" kernel
+can be picked up) with ``ATMOM_QUICK=1``, which makes it choose small sizes, on a copy in memory:
+the committed files are only read. A failing cell, including the notebooks' own checks of their
+claims, fails the test with the cell's traceback.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -28,35 +33,51 @@ NOTEBOOKS = ("01_at_momentum.ipynb", "02_envs_and_demos.ipynb", "03_results.ipyn
 RENDERING = ("02_envs_and_demos.ipynb",)
 CELL_TIMEOUT_S = 900  # per cell; quick mode needs a few minutes per notebook on 2 slow cores
 KERNEL_NAME = "atmom-notebook-test"
+# A committed notebook must stay readable on a code host and cheap to clone.
+MAX_NOTEBOOK_BYTES = 300_000
+# Figures in the committed notebooks: PNG at this dpi (matplotlib's default is 100).
+FIGURE_DPI = 72
+# Cell metadata that changes on every execution (nbclient's timestamps) or with the viewer.
+VOLATILE_CELL_METADATA = ("execution", "collapsed", "scrolled")
 
 
-def strip_outputs(nb) -> bool:
-    """Remove outputs and execution counts from an nbformat notebook in place; True if changed."""
-    changed = False
+def normalize(nb) -> None:
+    """Drop what changes on every execution without changing what a reader sees: the cells'
+    execution timestamps, and of the kernel's language_info all but its name."""
     for cell in nb.cells:
-        if cell.cell_type != "code":
-            continue
-        if cell.get("outputs") or cell.get("execution_count") is not None:
-            changed = True
-        cell.outputs = []
-        cell.execution_count = None
-        for key in ("execution", "collapsed", "scrolled"):
-            if key in cell.metadata:
-                del cell.metadata[key]
-                changed = True
-    return changed
+        for key in VOLATILE_CELL_METADATA:
+            cell.metadata.pop(key, None)
+    nb.metadata["language_info"] = {"name": "python"}
+    nb.metadata.pop("widgets", None)
 
 
-def strip_file(path: Path) -> bool:
-    """Strip a notebook file in place (atomic rename); True if it changed."""
+def shrink_figures(nb, colors: int = 128) -> None:
+    """Re-encode each PNG figure with a palette of ``colors`` (no dithering), where that is
+    smaller: a matplotlib figure has few distinct colours, and its antialiased edges make a
+    truecolour PNG several times larger than it needs to be."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    for cell in nb.cells:
+        for out in cell.get("outputs", []):
+            data = out.get("data", {})
+            if "image/png" not in data:
+                continue
+            raw = base64.b64decode(data["image/png"])
+            with Image.open(io.BytesIO(raw)) as im:
+                small = im.convert("RGB").quantize(
+                    colors=colors, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+            buf = io.BytesIO()
+            small.save(buf, "PNG", optimize=True)
+            if buf.tell() < len(raw):
+                data["image/png"] = base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _write_atomic(nb, path: Path) -> None:
     import nbformat
 
-    path = Path(path)
-    if path.suffix != ".ipynb" or not path.is_file():
-        raise ValueError(f"not a notebook file: {path}")
-    nb = nbformat.read(path, as_version=4)
-    if not strip_outputs(nb):
-        return False
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         nbformat.write(nb, tmp)
@@ -64,15 +85,66 @@ def strip_file(path: Path) -> bool:
     finally:
         if tmp.exists():
             tmp.unlink()
-    return True
 
 
-def _kernel_env(results_dir: Path) -> dict[str, str]:
+def _kernel_spec(folder: Path) -> Path:
+    """A kernel spec running this interpreter in ``folder``; returns ``folder``."""
+    spec = folder / KERNEL_NAME
+    spec.mkdir(parents=True, exist_ok=True)
+    argv = [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"]
+    (spec / "kernel.json").write_text(
+        json.dumps({"argv": argv, "display_name": "atmom tests", "language": "python"}))
+    return folder
+
+
+def _execute(nb, kernel_dir: Path, env: dict[str, str]) -> None:
+    """Run every cell of ``nb`` in place (outputs filled in), with cwd notebooks/."""
+    import nbclient
+    from jupyter_client.kernelspec import KernelSpecManager
+    from jupyter_client.manager import AsyncKernelManager
+
+    ksm = KernelSpecManager(kernel_dirs=[str(kernel_dir)])
+    km = AsyncKernelManager(kernel_name=KERNEL_NAME, kernel_spec_manager=ksm)
+    client = nbclient.NotebookClient(
+        nb, km=km, timeout=CELL_TIMEOUT_S, kernel_name=KERNEL_NAME,
+        resources={"metadata": {"path": str(NOTEBOOK_DIR)}},
+    )
+    client.execute(env=env)
+
+
+def execute_file(path: Path) -> int:
+    """Execute a notebook in full mode (reading the committed results) and write it back
+    normalized, atomically; returns its size in bytes. A failing cell raises, and leaves the
+    file as it was."""
+    import nbformat
+
+    path = Path(path)
+    if path.suffix != ".ipynb" or not path.is_file():
+        raise ValueError(f"not a notebook file: {path}")
+    if path.name in RENDERING:
+        from envs.render import gl_unavailable
+
+        no_gl = gl_unavailable()
+        if no_gl:  # committed without its frames, the notebook would show only "skipped"
+            raise RuntimeError(f"{path.name} renders frames, but {no_gl}")
+    nb = nbformat.read(path, as_version=4)
+    with tempfile.TemporaryDirectory(prefix="atmom_nb_") as folder:
+        folder = Path(folder)
+        # Figures at a modest dpi keep the file small; the reader's own matplotlibrc is not read.
+        (folder / "matplotlibrc").write_text(f"figure.dpi: {FIGURE_DPI}\n")
+        env = _base_env()
+        env.pop("ATMOM_QUICK", None)
+        env.pop("ATMOM_RESULTS_DIR", None)
+        env["MATPLOTLIBRC"] = str(folder / "matplotlibrc")
+        _execute(nb, _kernel_spec(folder / "kernels"), env)
+    normalize(nb)
+    shrink_figures(nb)
+    _write_atomic(nb, path)
+    return path.stat().st_size
+
+
+def _base_env() -> dict[str, str]:
     env = dict(os.environ)
-    env["ATMOM_QUICK"] = "1"
-    # An empty folder: 03_results then runs its tiny experiment instead of reading whatever a
-    # developer's results/ holds, so the test is the same everywhere.
-    env["ATMOM_RESULTS_DIR"] = str(results_dir)
     env.setdefault("JAX_PLATFORMS", "cpu")
     env.setdefault("MUJOCO_GL", "osmesa")
     env.setdefault("PYOPENGL_PLATFORM", "osmesa")
@@ -83,17 +155,36 @@ def _kernel_env(results_dir: Path) -> dict[str, str]:
     return env
 
 
+def _kernel_env(results_dir: Path) -> dict[str, str]:
+    env = _base_env()
+    env["ATMOM_QUICK"] = "1"
+    # A folder without experiment results: 03_results then runs its tiny experiment instead of
+    # reading whatever a developer's results hold, so the test is the same everywhere.
+    env["ATMOM_RESULTS_DIR"] = str(results_dir)
+    return env
+
+
+def _quick_results_dir(folder: Path) -> Path:
+    """``folder`` with copies of the committed studies that 03 reads beside the experiments'
+    JSON files (decisive/, training_length/), so the test runs those cells on real files."""
+    for sub in ("decisive", "training_length"):
+        shutil.copytree(ROOT / "docs" / "results" / sub, folder / sub)
+    return folder
+
+
+def strip_outputs(nb) -> None:
+    """Remove outputs and execution counts from an nbformat notebook in place."""
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            cell.outputs = []
+            cell.execution_count = None
+
+
 @pytest.fixture(scope="module")
 def kernel_dir(tmp_path_factory) -> Path:
     """A kernel spec running this interpreter, in a folder of its own."""
     pytest.importorskip("ipykernel")
-    base = tmp_path_factory.mktemp("kernels")
-    spec = base / KERNEL_NAME
-    spec.mkdir()
-    argv = [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"]
-    (spec / "kernel.json").write_text(
-        json.dumps({"argv": argv, "display_name": "atmom tests", "language": "python"}))
-    return base
+    return _kernel_spec(tmp_path_factory.mktemp("kernels"))
 
 
 def _read(name: str):
@@ -107,14 +198,40 @@ def _read(name: str):
     return nb
 
 
+def _text(output) -> str:
+    if output.output_type == "stream":
+        return output.text
+    return output.get("data", {}).get("text/plain", "")
+
+
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_committed_without_outputs(name):
+def test_committed_executed_and_small(name):
     pytest.importorskip("nbformat")
     nb = _read(name)
-    dirty = [i for i, c in enumerate(nb.cells)
-             if c.cell_type == "code" and (c.outputs or c.execution_count is not None)]
-    assert not dirty, (f"{name}: cells {dirty} have outputs; run "
-                       f"python tests/test_notebooks.py --strip notebooks/{name}")
+    fix = f"run python tests/test_notebooks.py --execute notebooks/{name}"
+    size = (NOTEBOOK_DIR / name).stat().st_size
+    assert size < MAX_NOTEBOOK_BYTES, f"{name}: {size} bytes, over {MAX_NOTEBOOK_BYTES}"
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    # One run, top to bottom: counts 1, 2, 3, ... in cell order.
+    counts = [c.execution_count for c in code]
+    assert counts == list(range(1, len(code) + 1)), f"{name}: execution counts {counts}; {fix}"
+    outputs = [o for c in code for o in c.outputs]
+    errors = [o for o in outputs if o.output_type == "error"]
+    assert not errors, f"{name}: committed with an error ({errors[0].ename}); {fix}"
+    first = "".join(_text(o) for o in code[0].outputs)
+    assert "QUICK=False" in first, f"{name}: not executed in full mode ({first[:80]!r}); {fix}"
+    figures = [o for o in outputs if o.output_type in ("display_data", "execute_result")
+               and any(k.startswith("image/") for k in o.get("data", {}))]
+    assert figures, f"{name}: no figure in the committed outputs; {fix}"
+    kinds = {k for o in figures for k in o.data if k.startswith("image/")}
+    assert kinds == {"image/png"}, f"{name}: figures as {sorted(kinds)}, expected PNG only"
+    if name in RENDERING:
+        skipped = [o for o in outputs if "skipped" in _text(o)]
+        assert not skipped, f"{name}: committed with its rendering cells skipped; {fix}"
+    volatile = [i for i, c in enumerate(nb.cells)
+                if any(k in c.metadata for k in VOLATILE_CELL_METADATA)]
+    assert not volatile, f"{name}: cells {volatile} carry execution timestamps; {fix}"
+    assert nb.metadata.get("language_info") == {"name": "python"}, f"{name}: {fix}"
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
@@ -125,29 +242,27 @@ def test_has_quick_switch(name):
         f"{name}: the first code cell must define QUICK from ATMOM_QUICK")
 
 
-def test_strip_outputs_roundtrip(tmp_path):
+def test_normalize_drops_only_volatile_metadata():
     nbformat = pytest.importorskip("nbformat")
     nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell("print(1)")])
     nb.cells[0].outputs = [nbformat.v4.new_output("stream", name="stdout", text="1\n")]
-    nb.cells[0].execution_count = 3
-    path = tmp_path / "x.ipynb"
-    nbformat.write(nb, path)
-    assert strip_file(path)
-    back = nbformat.read(path, as_version=4)
-    assert back.cells[0].outputs == [] and back.cells[0].execution_count is None
-    assert back.cells[0].source == "print(1)"
-    assert not strip_file(path)  # already clean: untouched
+    nb.cells[0].execution_count = 1
+    nb.cells[0].metadata["execution"] = {"iopub.execute_input": "2026-12-18T14:00:00Z"}
+    nb.cells[0].metadata["tags"] = ["keep"]
+    nb.metadata["language_info"] = {"name": "python", "version": "3.11.9"}
+    normalize(nb)
+    assert nb.cells[0].metadata == {"tags": ["keep"]}
+    assert nb.metadata["language_info"] == {"name": "python"}
+    assert nb.cells[0].outputs[0].text == "1\n" and nb.cells[0].execution_count == 1
     with pytest.raises(ValueError, match="not a notebook"):
-        strip_file(tmp_path / "missing.ipynb")
+        execute_file(Path("missing.ipynb"))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_runs(name, kernel_dir, tmp_path):
-    nbclient = pytest.importorskip("nbclient")
+    pytest.importorskip("nbclient")
     nbformat = pytest.importorskip("nbformat")
-    from jupyter_client.kernelspec import KernelSpecManager
-    from jupyter_client.manager import AsyncKernelManager
 
     no_gl = None
     if name in RENDERING:
@@ -156,20 +271,16 @@ def test_notebook_runs(name, kernel_dir, tmp_path):
         no_gl = gl_unavailable()
         if no_gl and gl_required():  # CI: fail now rather than pass without the frames
             pytest.fail(f"{name} renders; {REQUIRE_ENV}=1 but {no_gl}", pytrace=False)
+    committed = (NOTEBOOK_DIR / name).read_bytes()
     nb = _read(name)
-    ksm = KernelSpecManager(kernel_dirs=[str(kernel_dir)])
-    km = AsyncKernelManager(kernel_name=KERNEL_NAME, kernel_spec_manager=ksm)
-    client = nbclient.NotebookClient(
-        nb, km=km, timeout=CELL_TIMEOUT_S, kernel_name=KERNEL_NAME,
-        resources={"metadata": {"path": str(NOTEBOOK_DIR)}},
-    )
+    strip_outputs(nb)  # the committed outputs must not pass for this run's
     try:
-        results_dir = tmp_path / "results"
-        results_dir.mkdir()
-        client.execute(env=_kernel_env(results_dir))
+        results_dir = _quick_results_dir(tmp_path / "results")
+        _execute(nb, kernel_dir, _kernel_env(results_dir))
     finally:
         # Kept for inspection when a cell fails (pytest keeps the last few tmp folders).
         nbformat.write(nb, tmp_path / name)
+    assert (NOTEBOOK_DIR / name).read_bytes() == committed, f"the test changed {name}"
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
               if o.output_type == "error"]
     assert not errors, f"{name}: {errors[0].ename}: {errors[0].evalue}"
@@ -178,11 +289,14 @@ def test_notebook_runs(name, kernel_dir, tmp_path):
 
 
 def main(argv: list[str]) -> int:
-    if len(argv) < 2 or argv[0] != "--strip":
-        print("usage: python tests/test_notebooks.py --strip NOTEBOOK.ipynb ...", file=sys.stderr)
+    if len(argv) < 2 or argv[0] != "--execute":
+        print("usage: python tests/test_notebooks.py --execute NOTEBOOK.ipynb ...",
+              file=sys.stderr)
         return 2
+    if str(ROOT) not in sys.path:  # envs.render, from this checkout even when not installed
+        sys.path.insert(0, str(ROOT))
     for arg in argv[1:]:
-        print(f"{arg}: {'stripped' if strip_file(Path(arg)) else 'clean'}")
+        print(f"{arg}: executed, {execute_file(Path(arg)) / 1000:.0f} kB", flush=True)
     return 0
 
 
