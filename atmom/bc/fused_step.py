@@ -20,7 +20,11 @@ It computes the same mathematics as ``atmom.bc.train``'s XLA step with the same 
 and writing the same ``net`` and optax state, so checkpoints, ``atmom.dof_factors`` and every
 other tool see no difference. Results agree to float32 rounding, not bit for bit: sums run in
 another order, and on a GPU the matmuls run on tensor cores in TF32 as XLA's default precision
-does. The optimizer's update is written out here, so only the optimizers below are supported:
+does. Each leaf's update calls the elementwise functions of :mod:`atmom.optim.tmomentum`
+(``mahalanobis_terms``, ``aeschliman_step``, ``student_t_weight``, ``momentum_coefficients``,
+``mix_moment``) and Adam's of :mod:`atmom.optim.optimizers` (``adam_second_moment``,
+``adam_direction``), as the XLA step does, but their sequence over tiles is the kernels' own, so
+only the optimizers below are supported:
 
 * ``"adam"`` (optax's), with ``b1``, ``b2``, ``eps``;
 * ``"t_adam"`` and ``"at_adam"`` (:mod:`atmom.optim.optimizers`), with ``b1``, ``b2``, ``eps``,
@@ -46,6 +50,7 @@ Algorithm 1) and Kingma & Ba (2015); LayerNorm as in flax (``epsilon = 1e-6``, v
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import inspect
 import math
@@ -54,14 +59,13 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from atmom.bc.policy import Policy
 from atmom.optim import tmomentum
-from atmom.optim.optimizers import optimizer_by_name
+from atmom.optim.optimizers import adam_direction, adam_second_moment, optimizer_by_name
 
 FUSED_OPTIMIZERS = ("adam", "t_adam", "at_adam")
 _ALLOWED_KWARGS = {
@@ -73,7 +77,6 @@ _ALLOWED_KWARGS = {
 _LN_EPS = 1e-6
 # Triton's dot needs every tile dimension >= 16.
 _MIN_TILE = 16
-_F32_MAX = float(np.finfo(np.float32).max)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # Rows of a weight's gradient built and applied at a time in the backward pass.
 _ROW_CHUNK = 32
@@ -95,28 +98,90 @@ class _Hyper(NamedTuple):
     weight_rule: str
 
 
-class _Chunks(NamedTuple):
-    """``count`` tiles of one leaf, the ``c``-th given by ``piece(c) -> (tile, grad)`` for a
-    traced ``c``: walked by a loop in the kernel rather than unrolled."""
-    count: int
-    piece: Callable
-
-
-def _fold(pieces, body, carry):
-    """``body(carry, tile, grad) -> carry`` over a leaf's gradient tiles: unrolled for a list of
-    ``(tile, grad_fn)``, a ``fori_loop`` for :class:`_Chunks`. Triton's coalescing pass grows
-    much faster than linearly with the number of loads and stores in a straight-line kernel
-    (it walks the dependence slice of each one), so the weights' row chunks stay a loop."""
-    if isinstance(pieces, _Chunks):
-        return jax.lax.fori_loop(0, pieces.count,
-                                 lambda c, acc: body(acc, *pieces.piece(c)), carry)
-    for tile, grad in pieces:
-        carry = body(carry, tile, grad())
-    return carry
-
-
 def _pow2(n: int) -> int:
     return max(_MIN_TILE, 1 << (int(n) - 1).bit_length())
+
+
+def _dense(layer: int, name: str) -> tuple[str, str]:
+    return (f"Dense_{layer}", name)
+
+
+def _norm(layer: int, name: str) -> tuple[str, str]:
+    return (f"LayerNorm_{layer}", name)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Layout:
+    """Everything static about one fused step: the optimizer's hyperparameters, the network's
+    leaves and natural dimensions, and the power-of-two tiles they are padded to on chip. The
+    kernels and the wrapper are plain functions of it."""
+
+    hp: _Hyper
+    # Leaf keys ``(module, name)`` in ``jax.tree.leaves`` order: a leaf's entry in the optimizer's
+    # per-leaf statistics vectors, with its size d and psi_1(d / 2).
+    leaves: tuple[tuple[str, str], ...]
+    sizes: tuple[float, ...]
+    trigamma: tuple[float, ...]
+    dims: tuple[int, ...]  # (obs_dim, *hidden_sizes)
+    action_dim: int
+    batch: int
+    log_std_min: float
+    log_std_max: float
+
+    @property
+    def n_hidden(self) -> int:
+        return len(self.dims) - 1
+
+    @property
+    def pads(self) -> tuple[int, ...]:
+        return tuple(_pow2(d) for d in self.dims)
+
+    @property
+    def action_pad(self) -> int:
+        return _pow2(self.action_dim)
+
+    @property
+    def batch_pad(self) -> int:
+        return _pow2(self.batch)
+
+    @property
+    def stats_pad(self) -> int:
+        return _pow2(len(self.leaves))
+
+    @property
+    def acts_width(self) -> int:
+        return max(self.pads[1:])
+
+    @property
+    def t_family(self) -> bool:
+        return self.hp.name != "adam"
+
+    @property
+    def adaptive(self) -> bool:
+        return self.hp.dof_decay is not None
+
+    @property
+    def stat_names(self) -> tuple[str, ...]:
+        """The per-leaf vectors of the optimizer's state that the kernels carry, by field name
+        (t-Adam's fixed k is read from the state as optax does)."""
+        if self.adaptive:
+            return ("weight_sum", "z_mean", "z_var", "k")
+        return ("weight_sum", "k") if self.t_family else ()
+
+    @property
+    def head(self) -> tuple[tuple[str, str], tuple[str, str]]:
+        return _dense(self.n_hidden, "kernel"), _dense(self.n_hidden, "bias")
+
+    def layer_keys(self, layer: int) -> tuple[tuple[str, str], ...]:
+        return (_dense(layer, "kernel"), _dense(layer, "bias"),
+                _norm(layer, "scale"), _norm(layer, "bias"))
+
+    @property
+    def order(self) -> list[tuple[str, str]]:
+        """Leaves in the kernels' order: per hidden layer kernel, bias, LN scale, LN bias; then
+        the head."""
+        return ([key for layer in range(self.n_hidden) for key in self.layer_keys(layer)]
+                + list(self.head))
 
 
 def unsupported_reason(optimizer: Any, optimizer_kwargs: Mapping[str, Any]) -> str | None:
@@ -146,9 +211,43 @@ def _hyper(optimizer: str, optimizer_kwargs: Mapping[str, Any], lr: float) -> _H
                   kw.get("weight_rule", tmomentum.WEIGHT_RULES[0]))
 
 
-def _leaf_index(net: dict) -> dict[tuple[str, str], int]:
-    paths = jax.tree_util.tree_flatten_with_path(net)[0]
-    return {(p[0].key, p[1].key): i for i, (p, _) in enumerate(paths)}
+def _layout(policy: Policy, hp: _Hyper, batch_size: int) -> _Layout:
+    net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
+    paths = jax.tree_util.tree_flatten_with_path(net_shapes)[0]
+    sizes = tmomentum.leaf_sizes(jax.tree.leaves(net_shapes))
+    return _Layout(
+        hp=hp, leaves=tuple((p[0].key, p[1].key) for p, _ in paths),
+        sizes=tuple(float(d) for d in sizes),
+        trigamma=tuple(float(t) for t in tmomentum.trigamma_half(sizes)),
+        dims=(policy.obs_dim, *policy.hidden_sizes), action_dim=policy.action_dim,
+        batch=batch_size, log_std_min=policy.log_std_min, log_std_max=policy.log_std_max)
+
+
+# --- Tiles: masked loads and stores of leaves padded to power-of-two shapes ----------------------
+
+
+class _Chunks(NamedTuple):
+    """``count`` tiles of one leaf, the ``c``-th given by ``piece(c) -> (tile, grad)`` for a
+    traced ``c``: walked by a loop in the kernel rather than unrolled."""
+    count: int
+    piece: Callable
+
+
+def _fold(pieces, body, carry):
+    """``body(carry, tile, grad) -> carry`` over a leaf's gradient tiles: unrolled for a list of
+    ``(tile, grad_fn)``, a ``fori_loop`` for :class:`_Chunks`. Triton's coalescing pass grows
+    much faster than linearly with the number of loads and stores in a straight-line kernel
+    (it walks the dependence slice of each one), so the weights' row chunks stay a loop."""
+    if isinstance(pieces, _Chunks):
+        return jax.lax.fori_loop(0, pieces.count,
+                                 lambda c, acc: body(acc, *pieces.piece(c)), carry)
+    for tile, grad in pieces:
+        carry = body(carry, tile, grad())
+    return carry
+
+
+def _const(g):
+    return lambda: g
 
 
 def _first_row(start, size: int, dim: int):
@@ -193,12 +292,16 @@ def _store(ref, tile, value):
     plgpu.store(ref.at[idx], value, mask=mask)
 
 
-def _dense(layer: int, name: str) -> tuple[str, str]:
-    return (f"Dense_{layer}", name)
+def _dense_tiles(lay: _Layout, layer: int):
+    """The tiles of hidden layer ``layer``'s weight and of its bias (also the LayerNorm's)."""
+    dims, pads = lay.dims, lay.pads
+    shape = (dims[layer], dims[layer + 1])
+    return (_grid_tile(shape, (pads[layer], pads[layer + 1])),
+            _grid_tile((dims[layer + 1],), (pads[layer + 1],)))
 
 
-def _norm(layer: int, name: str) -> tuple[str, str]:
-    return (f"LayerNorm_{layer}", name)
+def _stat_tile(lay: _Layout):
+    return _grid_tile((len(lay.leaves),), (lay.stats_pad,))
 
 
 def _pick(vec, i):
@@ -211,6 +314,318 @@ def _put(vec, i, value):
     return jnp.where(jnp.arange(vec.shape[0]) == i, value, vec)
 
 
+# --- The optimizer step of one leaf, inside a kernel --------------------------------------------
+
+
+def _begin(lay: _Layout, ins):
+    """The bias corrections and the per-leaf statistics, as every kernel starts."""
+    bc_vec = plgpu.load(ins["bc"].at[pl.ds(0, 2)])
+    stats = {name: _load(ins[name], _stat_tile(lay)) for name in lay.stat_names}
+    return (_pick(bc_vec, 0), _pick(bc_vec, 1)), stats
+
+
+def _finish(lay: _Layout, outs, stats):
+    for name, vec in stats.items():
+        _store(outs[name], _stat_tile(lay), vec)
+
+
+def _t_coefficients(lay: _Layout, li: int, pieces, moments, stats):
+    """``(beta, one_minus_beta, stats)`` of leaf ``li``'s t-momentum: its ``D`` over every
+    gradient tile (``moments(tile) -> (m, v)``), then the elementwise maths of
+    :mod:`atmom.optim.tmomentum` on its scalars, so the two backends cannot drift apart."""
+    hp = lay.hp
+
+    def add_dist(dist, tile, g):
+        m, v = moments(tile)
+        return dist + jnp.sum(tmomentum.mahalanobis_terms(g, m, v, hp.eps))
+
+    dist = tmomentum.saturate(_fold(pieces, add_dist, jnp.float32(0.0)))
+    weight_sum = _pick(stats["weight_sum"], li)
+    if lay.adaptive:
+        z_mean, z_var = _pick(stats["z_mean"], li), _pick(stats["z_var"], li)
+        z_mean, z_var, k = tmomentum.aeschliman_step(
+            z_mean, z_var, dist, lay.trigamma[li], hp.dof_decay, hp.eps)
+    else:
+        k = _pick(stats["k"], li)
+    w = tmomentum.student_t_weight(dist, k, lay.sizes[li])
+    beta, one_minus, new_w = tmomentum.momentum_coefficients(
+        weight_sum, w, k, hp.b1, hp.weight_rule)
+    new = {"weight_sum": new_w}
+    if lay.adaptive:
+        new.update(z_mean=z_mean, z_var=z_var, k=k)
+    return beta, one_minus, {**stats, **{name: _put(stats[name], li, value)
+                                         for name, value in new.items()}}
+
+
+def _update_leaf(lay: _Layout, ins, outs, bc, key, pieces, stats, p=None):
+    """Optimizer step of one leaf from its gradient tiles (``[(tile, grad_fn), ...]`` or
+    :class:`_Chunks`); returns the new per-leaf statistics. t-momentum's ``D`` needs the whole
+    leaf before any tile can move, and recomputing a tile is cheaper than keeping them all live.
+    A leaf of one tile keeps its gradient and moments from the first pass, and its parameter
+    ``p`` when the caller has it loaded."""
+    hp, (bc1, bc2) = lay.hp, bc
+    m_ref, v_ref, p_ref = ins[("m", key)], ins[("v", key)], ins[("p", key)]
+    if isinstance(pieces, list) and len(pieces) == 1:
+        tile, grad = pieces[0]
+        g, m_old, v_old = grad(), _load(m_ref, tile), _load(v_ref, tile)
+        pieces = [(tile, _const(g))]
+
+        def moments(tile):
+            return m_old, v_old
+    else:
+        # A chunk's m and v are read again in the second pass rather than kept from the first:
+        # fewer live tiles, and the second read comes from the cache.
+        def moments(tile):
+            return _load(m_ref, tile), _load(v_ref, tile)
+
+    if lay.t_family:
+        beta, one_minus, stats = _t_coefficients(lay, lay.leaves.index(key), pieces, moments,
+                                                 stats)
+    else:
+        beta, one_minus = hp.b1, 1.0 - hp.b1
+
+    def apply(carry, tile, g):
+        m_prev, v_prev = moments(tile)
+        p_prev = _load(p_ref, tile) if p is None else p
+        m = tmomentum.mix_moment(g, m_prev, beta, one_minus)
+        v = adam_second_moment(g, v_prev, hp.b2)
+        _store(outs[("p", key)], tile, p_prev - hp.lr * adam_direction(m, v, bc1, bc2, hp.eps))
+        _store(outs[("m", key)], tile, m)
+        _store(outs[("v", key)], tile, v)
+        return carry
+
+    _fold(pieces, apply, jnp.int32(0))
+    return stats
+
+
+# --- The kernels ---------------------------------------------------------------------------------
+
+
+def _hidden_forward(lay: _Layout, ins, outs):
+    """The hidden layers' forward pass from the observations; each layer's normalised
+    pre-activation and inverse std go to memory for the backward kernels. Returns the last
+    hidden activation."""
+    dims, pads, bp = lay.dims, lay.pads, lay.batch_pad
+    x = _load(ins["x"], _grid_tile((lay.batch, dims[0]), (bp, pads[0])))
+    for layer in range(lay.n_hidden):
+        w_tile, b_tile = _dense_tiles(lay, layer)
+        kernel_k, bias_k, scale_k, shift_k = lay.layer_keys(layer)
+        width = float(dims[layer + 1])
+        cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
+        h = plgpu.dot(x, _load(ins[("p", kernel_k)], w_tile))
+        h = h + _load(ins[("p", bias_k)], b_tile)[None, :]
+        mean = jnp.sum(h, axis=1) / width
+        var = jnp.maximum(jnp.sum(h * h, axis=1) / width - mean * mean, 0.0)
+        rstd = jax.lax.rsqrt(var + _LN_EPS)
+        xhat = jnp.where(cols, (h - mean[:, None]) * rstd[:, None], 0.0)
+        plgpu.store(outs["acts"].at[jnp.int32(layer), pl.ds(0, bp), pl.ds(0, pads[layer + 1])],
+                    xhat)
+        plgpu.store(outs["rstd"].at[jnp.int32(layer), pl.ds(0, bp)], rstd)
+        scale = _load(ins[("p", scale_k)], b_tile)
+        shift = _load(ins[("p", shift_k)], b_tile)
+        x = jnp.maximum(xhat * scale[None, :] + shift[None, :], 0.0)
+    return x
+
+
+def _forward_kernel(lay: _Layout, ins, outs):
+    """The forward pass, the NLL, the head's gradients and update, and the gradient that
+    reaches the last hidden layer."""
+    bc, stats = _begin(lay, ins)
+    update = functools.partial(_update_leaf, lay, ins, outs, bc)
+    x = _hidden_forward(lay, ins, outs)
+    # Head: mean and bounded log-std from two column windows of the last Dense.
+    head_k, head_b = lay.head
+    da, ap, bp, hpad = lay.action_dim, lay.action_pad, lay.batch_pad, lay.pads[-1]
+    km_tile = _grid_tile((lay.dims[-1], da), (hpad, ap), part=0)
+    ks_tile = _grid_tile((lay.dims[-1], da), (hpad, ap), part=1)
+    bm_tile = _grid_tile((da,), (ap,), part=0)
+    bs_tile = _grid_tile((da,), (ap,), part=1)
+    w_mean, w_ls = _load(ins[("p", head_k)], km_tile), _load(ins[("p", head_k)], ks_tile)
+    mean = plgpu.dot(x, w_mean) + _load(ins[("p", head_b)], bm_tile)[None, :]
+    raw = plgpu.dot(x, w_ls) + _load(ins[("p", head_b)], bs_tile)[None, :]
+    act_tile = _grid_tile((lay.batch, da), (bp, ap))
+    actions = _load(ins["a"], act_tile)
+    valid = act_tile[1]
+    span = lay.log_std_max - lay.log_std_min
+    t = jnp.tanh(raw)
+    log_std = lay.log_std_min + 0.5 * span * (t + 1.0)
+    inv_std = jnp.exp(-log_std)
+    z = (actions - mean) * inv_std
+    nll = jnp.where(valid, 0.5 * z * z + log_std + _HALF_LOG_2PI, 0.0)
+    loss = jnp.sum(nll) / lay.batch
+    plgpu.store(outs["loss"].at[pl.ds(0, 1)], jnp.full((1,), loss, jnp.float32))
+    d_mean = jnp.where(valid, -(z * inv_std) / lay.batch, 0.0)
+    d_raw = jnp.where(valid, (1.0 - z * z) / lay.batch * (0.5 * span) * (1.0 - t * t), 0.0)
+    dx = (plgpu.dot(d_mean, w_mean, trans_b=True)
+          + plgpu.dot(d_raw, w_ls, trans_b=True))
+    plgpu.store(outs["dx"].at[pl.ds(0, bp), pl.ds(0, hpad)], dx)
+    stats = update(head_k, [(km_tile, _const(plgpu.dot(x, d_mean, trans_a=True))),
+                            (ks_tile, _const(plgpu.dot(x, d_raw, trans_a=True)))], stats)
+    stats = update(head_b, [(bm_tile, _const(jnp.sum(d_mean, axis=0))),
+                            (bs_tile, _const(jnp.sum(d_raw, axis=0)))], stats)
+    _finish(lay, outs, stats)
+
+
+def _layer_input(lay: _Layout, layer: int, ins, start, rows: int):
+    """Columns ``start:`` of hidden layer ``layer``'s input in a window of ``rows`` (as the rows
+    of its weight's tile from :func:`_grid_tile`, masked alike): the observations, or the ReLU
+    of the LayerNorm below (its parameters not yet updated) from the stored normalised
+    activations."""
+    dims, bp = lay.dims, lay.batch_pad
+    first = _first_row(start, rows, dims[layer])
+    if layer == 0:
+        r = jnp.arange(bp)[:, None]
+        c = first + jnp.arange(rows)[None, :]
+        return _load(ins["x"], ((pl.ds(0, bp), pl.ds(first, rows)),
+                                (r < lay.batch) & (c >= start) & (c < dims[0])))
+    # Masked entries of the LayerNorm's scale and shift zero the columns outside.
+    window = _grid_tile((dims[layer],), (rows,), start=start)
+    below_scale = _load(ins[("below", _norm(layer - 1, "scale"))], window)
+    below_shift = _load(ins[("below", _norm(layer - 1, "bias"))], window)
+    below = plgpu.load(ins["acts"].at[jnp.int32(layer - 1), pl.ds(0, bp), pl.ds(first, rows)])
+    return jnp.maximum(below * below_scale[None, :] + below_shift[None, :], 0.0)
+
+
+def _layer_kernel(lay: _Layout, layer: int, ins, outs):
+    """Backward through hidden layer ``layer`` (its ReLU, LayerNorm and Dense) from the
+    gradient at its output, the update of its four leaves, and the gradient at its input."""
+    dims, pads, bp = lay.dims, lay.pads, lay.batch_pad
+    bc, stats = _begin(lay, ins)
+    update = functools.partial(_update_leaf, lay, ins, outs, bc)
+    w_tile, b_tile = _dense_tiles(lay, layer)
+    kernel_k, bias_k, scale_k, shift_k = lay.layer_keys(layer)
+    width = float(dims[layer + 1])
+    cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
+    scale = _load(ins[("p", scale_k)], b_tile)
+    shift = _load(ins[("p", shift_k)], b_tile)
+    here = (jnp.int32(layer), pl.ds(0, bp))
+    xhat = plgpu.load(ins["acts"].at[(*here, pl.ds(0, pads[layer + 1]))])
+    rstd = plgpu.load(ins["rstd"].at[here])[:, None]
+    dx = plgpu.load(ins["dx"].at[pl.ds(0, bp), pl.ds(0, pads[layer + 1])])
+    y = xhat * scale[None, :] + shift[None, :]
+    dy = jnp.where(y > 0.0, dx, 0.0)
+    d_xhat = dy * scale[None, :]
+    d_h = rstd * (d_xhat - jnp.sum(d_xhat, axis=1, keepdims=True) / width
+                  - xhat * (jnp.sum(d_xhat * xhat, axis=1, keepdims=True) / width))
+    d_h = jnp.where(cols, d_h, 0.0)
+    if layer > 0:
+        plgpu.store(outs["dx_below"].at[pl.ds(0, bp), pl.ds(0, pads[layer])],
+                    plgpu.dot(d_h, _load(ins[("p", kernel_k)], w_tile), trans_b=True))
+    stats = update(scale_k, [(b_tile, _const(jnp.sum(dy * xhat, axis=0)))], stats, p=scale)
+    stats = update(shift_k, [(b_tile, _const(jnp.sum(dy, axis=0)))], stats, p=shift)
+    rows = min(_ROW_CHUNK, pads[layer])
+
+    def chunk(c):
+        start = c * rows
+        tile = _grid_tile((dims[layer], dims[layer + 1]), (rows, pads[layer + 1]), start=start)
+        return tile, plgpu.dot(_layer_input(lay, layer, ins, start, rows), d_h, trans_a=True)
+
+    stats = update(kernel_k, _Chunks(-(-dims[layer] // rows), chunk), stats)
+    stats = update(bias_k, [(b_tile, _const(jnp.sum(d_h, axis=0)))], stats)
+    _finish(lay, outs, stats)
+
+
+# --- The step: the kernels' calls and the optax state around them -------------------------------
+
+
+def _call(body, name, inputs, outputs, interpreted, warps):
+    """One ``pallas_call`` of ``body(ins, outs)`` over dicts of named refs; outputs named like an
+    input update it in place."""
+    in_names, out_names = list(inputs), list(outputs)
+
+    def kernel(*refs):
+        body(dict(zip(in_names, refs[:len(in_names)], strict=True)),
+             dict(zip(out_names, refs[len(in_names):], strict=True)))
+
+    aliases = {in_names.index(n): i for i, n in enumerate(out_names) if n in inputs}
+    results = pl.pallas_call(
+        kernel,
+        out_shape=[outputs[n] for n in out_names],
+        input_output_aliases=aliases,
+        interpret=interpreted,
+        compiler_params=plgpu.CompilerParams(num_warps=warps, num_stages=1),
+        name=name,
+    )(*[inputs[n] for n in in_names])
+    return dict(zip(out_names, results, strict=True))
+
+
+def _like(a):
+    return jax.ShapeDtypeStruct(a.shape, a.dtype)
+
+
+def _f32(shape):
+    return jax.ShapeDtypeStruct(shape, jnp.float32)
+
+
+def _own_leaves(leaves, keys):
+    return {(kind, key): leaves[(kind, key)] for key in keys for kind in "pmv"}
+
+
+def _forward_call(lay: _Layout, leaves, stats, bc, obs, actions, interpreted):
+    head = lay.head
+    own = _own_leaves(leaves, head)
+    inputs = {"x": obs, "a": actions.astype(jnp.float32), "bc": bc, **stats,
+              **{("p", key): leaves[("p", key)] for key in lay.order if key not in head}, **own}
+    outputs = {"loss": _f32((1,)), **{n: _like(a) for n, a in stats.items()},
+               **{n: _like(a) for n, a in own.items()},
+               "acts": _f32((lay.n_hidden, lay.batch_pad, lay.acts_width)),
+               "rstd": _f32((lay.n_hidden, lay.batch_pad)),
+               "dx": _f32((lay.batch_pad, lay.pads[-1]))}
+    return _call(functools.partial(_forward_kernel, lay), "bc_step_forward", inputs, outputs,
+                 interpreted, FORWARD_WARPS), own
+
+
+def _layer_call(lay: _Layout, layer, leaves, stats, bc, obs, fwd, dx, interpreted):
+    own = _own_leaves(leaves, lay.layer_keys(layer))
+    inputs = {"bc": bc, **stats, "dx": dx, "acts": fwd["acts"], "rstd": fwd["rstd"], **own}
+    outputs = {**{n: _like(a) for n, a in stats.items()}, **{n: _like(a) for n, a in own.items()}}
+    if layer > 0:
+        inputs.update({("below", key): leaves[("p", key)]
+                       for key in lay.layer_keys(layer - 1)[2:]})
+        outputs["dx_below"] = _f32((lay.batch_pad, lay.pads[layer]))
+    else:
+        inputs["x"] = obs
+    return _call(functools.partial(_layer_kernel, lay, layer), f"bc_step_layer{layer}", inputs,
+                 outputs, interpreted, LAYER_WARPS), own
+
+
+def _step(lay: _Layout, interpret: bool | None, net, opt_state, obs, actions):
+    hp, head, da = lay.hp, lay.head, lay.action_dim
+    inner = opt_state[0]
+    count = optax.safe_increment(inner.count)
+    bc = jnp.stack([1 - hp.b1 ** count, 1 - hp.b2 ** count]).astype(jnp.float32)
+    stats = {name: getattr(inner, name) for name in lay.stat_names}
+
+    def view(key, x):
+        # The head's columns are [mean | log-std]; a (..., 2, da) view lets the kernel load each
+        # half as a tile that starts at 0.
+        return x.reshape(*x.shape[:-1], 2, da) if key in head else x
+
+    trees = zip("pmv", (net, inner.mu, inner.nu), strict=True)
+    leaves = {(kind, key): view(key, tree[key[0]][key[1]])
+              for kind, tree in trees for key in lay.order}
+    obs = obs.astype(jnp.float32)
+    interpreted = jax.default_backend() != "gpu" if interpret is None else interpret
+    out, own = _forward_call(lay, leaves, stats, bc, obs, actions, interpreted)
+    loss, dx = out["loss"][0], out["dx"]
+    leaves.update({n: out[n] for n in own})
+    stats = {n: out[n] for n in stats}
+    fwd = out
+    for layer in reversed(range(lay.n_hidden)):
+        out, own = _layer_call(lay, layer, leaves, stats, bc, obs, fwd, dx, interpreted)
+        dx = out.get("dx_below")
+        leaves.update({n: out[n] for n in own})
+        stats = {n: out[n] for n in stats}
+
+    new_net = jax.tree.map(lambda x: x, net)
+    mu = jax.tree.map(lambda x: x, inner.mu)
+    nu = jax.tree.map(lambda x: x, inner.nu)
+    for key in lay.order:
+        for kind, tree in zip("pmv", (new_net, mu, nu), strict=True):
+            tree[key[0]][key[1]] = leaves[(kind, key)].reshape(tree[key[0]][key[1]].shape)
+    return new_net, (inner._replace(count=count, mu=mu, nu=nu, **stats), *opt_state[1:]), loss
+
+
 def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[str, Any],
                     learning_rate: float, batch_size: int, *,
                     interpret: bool | None = None) -> Callable:
@@ -221,315 +636,12 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
     forces the kernel, e.g. to lower it for a GPU on a machine without one.
 
     ``opt_state`` is the state of ``atmom.bc.train``'s optimizer for the same name and kwargs
-    (optax's
-    ``adam`` or ``atmom.t_adam`` / ``atmom.at_adam``, chained with the learning rate). Raises
-    ``ValueError`` when the optimizer is not one the kernel implements.
+    (optax's ``adam`` or ``atmom.t_adam`` / ``atmom.at_adam``, chained with the learning rate).
+    Raises ``ValueError`` when the optimizer is not one the kernel implements.
     """
     reason = unsupported_reason(optimizer, optimizer_kwargs)
     if reason is not None:
         raise ValueError(reason)
     hp = _hyper(optimizer, optimizer_kwargs, learning_rate)
     tmomentum.check_weight_rule(hp.weight_rule)
-    t_family = optimizer != "adam"
-    adaptive = hp.dof_decay is not None
-    hidden = tuple(policy.hidden_sizes)
-    n_hidden = len(hidden)
-    ds, da = policy.obs_dim, policy.action_dim
-    net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
-    where = _leaf_index(net_shapes)
-    n_leaves = len(where)
-    n_stats = _pow2(n_leaves)
-    sizes = tmomentum.leaf_sizes(jax.tree.leaves(net_shapes))
-    trigamma = tmomentum.trigamma_half(sizes)
-    bp = _pow2(batch_size)
-    dims = (ds, *hidden)
-    pads = tuple(_pow2(d) for d in dims)
-    ap = _pow2(da)
-    span = policy.log_std_max - policy.log_std_min
-    head_k, head_b = _dense(n_hidden, "kernel"), _dense(n_hidden, "bias")
-    head = (head_k, head_b)
-    acts_width = max(pads[1:])
-
-    def layer_keys(layer):
-        return (_dense(layer, "kernel"), _dense(layer, "bias"),
-                _norm(layer, "scale"), _norm(layer, "bias"))
-
-    # Leaves in the kernels' order: per hidden layer kernel, bias, LN scale, LN bias; then the head.
-    order = [key for layer in range(n_hidden) for key in layer_keys(layer)] + list(head)
-    # The per-leaf vectors of the optimizer's state that the kernels carry, by field name (t-Adam's
-    # fixed k is read from the state as optax does).
-    stat_names = (("weight_sum", "z_mean", "z_var", "k") if adaptive
-                  else ("weight_sum", "k") if t_family else ())
-
-    def dense_tiles(layer):
-        shape = (dims[layer], dims[layer + 1])
-        return (_grid_tile(shape, (pads[layer], pads[layer + 1])),
-                _grid_tile((dims[layer + 1],), (pads[layer + 1],)))
-
-    def const(g):
-        return lambda: g
-
-    def begin(ins):
-        """The bias corrections and the per-leaf statistics, as every kernel starts."""
-        bc_vec = plgpu.load(ins["bc"].at[pl.ds(0, 2)])
-        stats = {name: _load(ins[name], stat_tile()) for name in stat_names}
-        return _pick(bc_vec, 0), _pick(bc_vec, 1), stats
-
-    def stat_tile():
-        return _grid_tile((n_leaves,), (n_stats,))
-
-    def finish(outs, stats):
-        for name, vec in stats.items():
-            _store(outs[name], stat_tile(), vec)
-
-    def updater(ins, outs, bc1, bc2):
-        def update(key, pieces, stats, p=None):
-            """Optimizer step of one leaf from its gradient tiles (``[(tile, grad_fn), ...]``
-            or :class:`_Chunks`): t-momentum's ``D`` needs the whole leaf before any tile can
-            move, and recomputing a tile is cheaper than keeping them all live. A leaf of one
-            tile keeps its gradient and moments from the first pass, and its parameter ``p``
-            when the caller has it loaded."""
-            li = where[key]
-            m_ref, v_ref, p_ref = ins[("m", key)], ins[("v", key)], ins[("p", key)]
-            single = isinstance(pieces, list) and len(pieces) == 1
-            if single:
-                tile, grad = pieces[0]
-                g, m_old, v_old = grad(), _load(m_ref, tile), _load(v_ref, tile)
-                pieces = [(tile, const(g))]
-            if t_family:
-                def add_dist(dist, tile, g):
-                    m, v = (m_old, v_old) if single else (_load(m_ref, tile), _load(v_ref, tile))
-                    return dist + jnp.sum(tmomentum.mahalanobis_terms(g, m, v, hp.eps))
-
-                dist = jnp.minimum(_fold(pieces, add_dist, jnp.float32(0.0)), _F32_MAX)
-                weight_sum = _pick(stats["weight_sum"], li)
-                # The elementwise maths of atmom.optim.tmomentum on this leaf's scalars, so the two
-                # backends cannot drift apart.
-                if adaptive:
-                    z_mean, z_var = _pick(stats["z_mean"], li), _pick(stats["z_var"], li)
-                    z_mean, z_var, k = tmomentum.aeschliman_step(
-                        z_mean, z_var, dist, float(trigamma[li]), hp.dof_decay, hp.eps)
-                else:
-                    k = _pick(stats["k"], li)
-                w = tmomentum.student_t_weight(dist, k, float(sizes[li]))
-                beta, one_minus, new_w = tmomentum.momentum_coefficients(
-                    weight_sum, w, k, hp.b1, hp.weight_rule)
-                new = {"weight_sum": new_w}
-                if adaptive:
-                    new.update(z_mean=z_mean, z_var=z_var, k=k)
-                stats = {**stats, **{name: _put(stats[name], li, value)
-                                     for name, value in new.items()}}
-            else:
-                beta, one_minus = hp.b1, 1.0 - hp.b1
-
-            # A chunk's m and v are read again rather than kept from the sums above: fewer
-            # live tiles, and the second read comes from the cache.
-            def apply(carry, tile, g):
-                m_prev = m_old if single else _load(m_ref, tile)
-                v_prev = v_old if single else _load(v_ref, tile)
-                p_prev = _load(p_ref, tile) if p is None else p
-                m = one_minus * g + beta * m_prev
-                v = jnp.minimum((1.0 - hp.b2) * (g * g) + hp.b2 * v_prev, _F32_MAX)
-                step = (m / bc1) / (jnp.sqrt(v / bc2) + hp.eps)
-                _store(outs[("p", key)], tile, p_prev - hp.lr * step)
-                _store(outs[("m", key)], tile, m)
-                _store(outs[("v", key)], tile, v)
-                return carry
-
-            _fold(pieces, apply, jnp.int32(0))
-            return stats
-
-        return update
-
-    def forward_kernel(ins, outs):
-        """The forward pass, the NLL, the head's gradients and update, and the gradient that
-        reaches the last hidden layer. Each layer's normalised pre-activation and inverse std go
-        to memory for the backward kernels."""
-        bc1, bc2, stats = begin(ins)
-        update = updater(ins, outs, bc1, bc2)
-        x = _load(ins["x"], _grid_tile((batch_size, ds), (bp, pads[0])))
-        for layer in range(n_hidden):
-            w_tile, b_tile = dense_tiles(layer)
-            kernel_k, bias_k, scale_k, shift_k = layer_keys(layer)
-            width = float(dims[layer + 1])
-            cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
-            h = plgpu.dot(x, _load(ins[("p", kernel_k)], w_tile))
-            h = h + _load(ins[("p", bias_k)], b_tile)[None, :]
-            mean = jnp.sum(h, axis=1) / width
-            var = jnp.maximum(jnp.sum(h * h, axis=1) / width - mean * mean, 0.0)
-            rstd = jax.lax.rsqrt(var + _LN_EPS)
-            xhat = jnp.where(cols, (h - mean[:, None]) * rstd[:, None], 0.0)
-            plgpu.store(outs["acts"].at[jnp.int32(layer), pl.ds(0, bp), pl.ds(0, pads[layer + 1])],
-                        xhat)
-            plgpu.store(outs["rstd"].at[jnp.int32(layer), pl.ds(0, bp)], rstd)
-            scale = _load(ins[("p", scale_k)], b_tile)
-            shift = _load(ins[("p", shift_k)], b_tile)
-            x = jnp.maximum(xhat * scale[None, :] + shift[None, :], 0.0)
-
-        # Head: mean and bounded log-std from two column windows of the last Dense.
-        hpad = pads[-1]
-        km_tile = _grid_tile((dims[-1], da), (hpad, ap), part=0)
-        ks_tile = _grid_tile((dims[-1], da), (hpad, ap), part=1)
-        bm_tile = _grid_tile((da,), (ap,), part=0)
-        bs_tile = _grid_tile((da,), (ap,), part=1)
-        w_mean, w_ls = _load(ins[("p", head_k)], km_tile), _load(ins[("p", head_k)], ks_tile)
-        mean = plgpu.dot(x, w_mean) + _load(ins[("p", head_b)], bm_tile)[None, :]
-        raw = plgpu.dot(x, w_ls) + _load(ins[("p", head_b)], bs_tile)[None, :]
-        act_tile = _grid_tile((batch_size, da), (bp, ap))
-        actions = _load(ins["a"], act_tile)
-        valid = act_tile[1]
-        t = jnp.tanh(raw)
-        log_std = policy.log_std_min + 0.5 * span * (t + 1.0)
-        inv_std = jnp.exp(-log_std)
-        z = (actions - mean) * inv_std
-        nll = jnp.where(valid, 0.5 * z * z + log_std + _HALF_LOG_2PI, 0.0)
-        loss = jnp.sum(nll) / batch_size
-        plgpu.store(outs["loss"].at[pl.ds(0, 1)], jnp.full((1,), loss, jnp.float32))
-        d_mean = jnp.where(valid, -(z * inv_std) / batch_size, 0.0)
-        d_raw = jnp.where(valid, (1.0 - z * z) / batch_size * (0.5 * span) * (1.0 - t * t), 0.0)
-        dx = (plgpu.dot(d_mean, w_mean, trans_b=True)
-              + plgpu.dot(d_raw, w_ls, trans_b=True))
-        plgpu.store(outs["dx"].at[pl.ds(0, bp), pl.ds(0, hpad)], dx)
-        stats = update(head_k, [(km_tile, const(plgpu.dot(x, d_mean, trans_a=True))),
-                                (ks_tile, const(plgpu.dot(x, d_raw, trans_a=True)))], stats)
-        stats = update(head_b, [(bm_tile, const(jnp.sum(d_mean, axis=0))),
-                                (bs_tile, const(jnp.sum(d_raw, axis=0)))], stats)
-        finish(outs, stats)
-
-    def layer_kernel(layer, ins, outs):
-        """Backward through hidden layer ``layer`` (its ReLU, LayerNorm and Dense) from the
-        gradient at its output, the update of its four leaves, and the gradient at its input."""
-        bc1, bc2, stats = begin(ins)
-        update = updater(ins, outs, bc1, bc2)
-        w_tile, b_tile = dense_tiles(layer)
-        kernel_k, bias_k, scale_k, shift_k = layer_keys(layer)
-        width = float(dims[layer + 1])
-        cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
-        scale = _load(ins[("p", scale_k)], b_tile)
-        shift = _load(ins[("p", shift_k)], b_tile)
-        here = (jnp.int32(layer), pl.ds(0, bp))
-        xhat = plgpu.load(ins["acts"].at[(*here, pl.ds(0, pads[layer + 1]))])
-        rstd = plgpu.load(ins["rstd"].at[here])[:, None]
-        dx = plgpu.load(ins["dx"].at[pl.ds(0, bp), pl.ds(0, pads[layer + 1])])
-        y = xhat * scale[None, :] + shift[None, :]
-        dy = jnp.where(y > 0.0, dx, 0.0)
-        d_xhat = dy * scale[None, :]
-        d_h = rstd * (d_xhat - jnp.sum(d_xhat, axis=1, keepdims=True) / width
-                      - xhat * (jnp.sum(d_xhat * xhat, axis=1, keepdims=True) / width))
-        d_h = jnp.where(cols, d_h, 0.0)
-        if layer > 0:
-            plgpu.store(outs["dx_below"].at[pl.ds(0, bp), pl.ds(0, pads[layer])],
-                        plgpu.dot(d_h, _load(ins[("p", kernel_k)], w_tile), trans_b=True))
-        stats = update(scale_k, [(b_tile, const(jnp.sum(dy * xhat, axis=0)))], stats, p=scale)
-        stats = update(shift_k, [(b_tile, const(jnp.sum(dy, axis=0)))], stats, p=shift)
-
-        def layer_input(start, rows):
-            """Columns ``start:`` of the layer's input in a window of ``rows`` (as the rows of
-            its weight's tile from :func:`_grid_tile`, masked alike): the observations, or the
-            ReLU of the LayerNorm below (its parameters not yet updated) from the stored
-            normalised activations."""
-            first = _first_row(start, rows, dims[layer])
-            if layer == 0:
-                r = jnp.arange(bp)[:, None]
-                c = first + jnp.arange(rows)[None, :]
-                return _load(ins["x"], ((pl.ds(0, bp), pl.ds(first, rows)),
-                                        (r < batch_size) & (c >= start) & (c < ds)))
-            # Masked entries of the LayerNorm's scale and shift zero the columns outside.
-            window = _grid_tile((dims[layer],), (rows,), start=start)
-            below_scale = _load(ins[("below", _norm(layer - 1, "scale"))], window)
-            below_shift = _load(ins[("below", _norm(layer - 1, "bias"))], window)
-            below = plgpu.load(ins["acts"].at[jnp.int32(layer - 1), pl.ds(0, bp),
-                                              pl.ds(first, rows)])
-            return jnp.maximum(below * below_scale[None, :] + below_shift[None, :], 0.0)
-
-        rows = min(_ROW_CHUNK, pads[layer])
-
-        def chunk(c):
-            start = c * rows
-            tile = _grid_tile((dims[layer], dims[layer + 1]), (rows, pads[layer + 1]), start=start)
-            return tile, plgpu.dot(layer_input(start, rows), d_h, trans_a=True)
-
-        stats = update(kernel_k, _Chunks(-(-dims[layer] // rows), chunk), stats)
-        stats = update(bias_k, [(b_tile, const(jnp.sum(d_h, axis=0)))], stats)
-        finish(outs, stats)
-
-    def view(key, x):
-        # The head's columns are [mean | log-std]; a (..., 2, da) view lets the kernel load each
-        # half as a tile that starts at 0.
-        return x.reshape(*x.shape[:-1], 2, da) if key in head else x
-
-    def call(body, name, inputs, outputs, interpreted, warps):
-        """One ``pallas_call`` of ``body(ins, outs)`` over dicts of named refs; outputs named
-        like an input update it in place."""
-        in_names, out_names = list(inputs), list(outputs)
-
-        def kernel(*refs):
-            body(dict(zip(in_names, refs[:len(in_names)], strict=True)),
-                 dict(zip(out_names, refs[len(in_names):], strict=True)))
-
-        aliases = {in_names.index(n): i for i, n in enumerate(out_names) if n in inputs}
-        results = pl.pallas_call(
-            kernel,
-            out_shape=[outputs[n] for n in out_names],
-            input_output_aliases=aliases,
-            interpret=interpreted,
-            compiler_params=plgpu.CompilerParams(num_warps=warps, num_stages=1),
-            name=name,
-        )(*[inputs[n] for n in in_names])
-        return dict(zip(out_names, results, strict=True))
-
-    def like(a):
-        return jax.ShapeDtypeStruct(a.shape, a.dtype)
-
-    def step(net, opt_state, obs, actions):
-        inner = opt_state[0]
-        count = optax.safe_increment(inner.count)
-        bc = jnp.stack([1 - hp.b1 ** count, 1 - hp.b2 ** count]).astype(jnp.float32)
-        stats = {name: getattr(inner, name) for name in stat_names}
-        trees = zip("pmv", (net, inner.mu, inner.nu), strict=True)
-        leaves = {(kind, key): view(key, tree[key[0]][key[1]])
-                  for kind, tree in trees for key in order}
-        obs = obs.astype(jnp.float32)
-        interpreted = jax.default_backend() != "gpu" if interpret is None else interpret
-        f32 = functools.partial(jax.ShapeDtypeStruct, dtype=jnp.float32)
-
-        def own_leaves(keys):
-            return {(kind, key): leaves[(kind, key)] for key in keys for kind in "pmv"}
-
-        own = own_leaves(head)
-        inputs = {"x": obs, "a": actions.astype(jnp.float32), "bc": bc, **stats,
-                  **{("p", key): leaves[("p", key)] for key in order if key not in head}, **own}
-        out = call(forward_kernel, "bc_step_forward", inputs,
-                   {"loss": f32((1,)), **{n: like(a) for n, a in stats.items()},
-                    **{n: like(a) for n, a in own.items()},
-                    "acts": f32((n_hidden, bp, acts_width)), "rstd": f32((n_hidden, bp)),
-                    "dx": f32((bp, pads[-1]))}, interpreted, FORWARD_WARPS)
-        loss, acts, rstd, dx = out["loss"][0], out["acts"], out["rstd"], out["dx"]
-        leaves.update({n: out[n] for n in own})
-        stats = {n: out[n] for n in stats}
-        for layer in reversed(range(n_hidden)):
-            own = own_leaves(layer_keys(layer))
-            inputs = {"bc": bc, **stats, "dx": dx, "acts": acts, "rstd": rstd, **own}
-            outputs = {**{n: like(a) for n, a in stats.items()},
-                       **{n: like(a) for n, a in own.items()}}
-            if layer > 0:
-                inputs.update({("below", key): leaves[("p", key)]
-                               for key in layer_keys(layer - 1)[2:]})
-                outputs["dx_below"] = f32((bp, pads[layer]))
-            else:
-                inputs["x"] = obs
-            out = call(functools.partial(layer_kernel, layer), f"bc_step_layer{layer}", inputs,
-                       outputs, interpreted, LAYER_WARPS)
-            dx = out.get("dx_below")
-            leaves.update({n: out[n] for n in own})
-            stats = {n: out[n] for n in stats}
-
-        new_net = jax.tree.map(lambda x: x, net)
-        mu = jax.tree.map(lambda x: x, inner.mu)
-        nu = jax.tree.map(lambda x: x, inner.nu)
-        for key in order:
-            for kind, tree in zip("pmv", (new_net, mu, nu), strict=True):
-                tree[key[0]][key[1]] = leaves[(kind, key)].reshape(tree[key[0]][key[1]].shape)
-        return new_net, (inner._replace(count=count, mu=mu, nu=nu, **stats), *opt_state[1:]), loss
-
-    return step
+    return functools.partial(_step, _layout(policy, hp, batch_size), interpret)

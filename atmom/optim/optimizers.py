@@ -49,7 +49,6 @@ from atmom.optim._common import (
     _check_common,
     _dof_args,
     _Rule,
-    _saturate,
     _t_momentum_transform,
     _with_lr,
 )
@@ -90,16 +89,32 @@ class ScaleByAtAdamState(NamedTuple):
 _T_STATES = (ScaleByTAdamState, ScaleByAtAdamState)
 
 
+def adam_second_moment(g: jax.Array, v: jax.Array, b2: Any) -> jax.Array:
+    """Adam's :math:`v \\leftarrow (1 - \\beta_2) g^2 + \\beta_2 v` of one leaf, elementwise, in
+    the operations of ``optax.scale_by_adam``, saturating at the largest value of ``v``'s dtype
+    (shared by the optax rule here and the fused BC step's kernels)."""
+    return jnp.minimum((1 - b2) * (g * g) + b2 * v, jnp.finfo(v.dtype).max)
+
+
+def adam_direction(m: jax.Array, v: jax.Array, bc1: jax.Array, bc2: jax.Array,
+                   eps: Any) -> jax.Array:
+    """Adam's update direction :math:`\\hat m / (\\sqrt{\\hat v} + \\epsilon)` of one leaf,
+    elementwise, with the bias corrections ``bc1 = 1 - b1**t`` and ``bc2 = 1 - b2**t`` divided
+    out in the moments' dtypes as ``optax.tree.bias_correction`` does."""
+    m_hat = m / jnp.asarray(bc1).astype(m.dtype)
+    v_hat = v / jnp.asarray(bc2).astype(v.dtype)
+    return m_hat / (jnp.sqrt(v_hat) + eps)
+
+
 def _adam_rule(b1: Any, b2: Any, eps: Any) -> _Rule:
     def finish(g, mu, old_mu, nu, count):
         del old_mu
-        # Written as optax.scale_by_adam, so k = inf is bit-identical. Saturating before the
-        # update too (m / sqrt(inf) = 0 otherwise) keeps a huge gradient's step from freezing.
-        nu = _saturate(optax.tree.update_moment_per_elem_norm(g, nu, b2, 2))
+        # The operations of optax.scale_by_adam, so k = inf is bit-identical. Saturating before
+        # the update too (m / sqrt(inf) = 0 otherwise) keeps a huge gradient's step from freezing.
+        nu = jax.tree.map(lambda g_leaf, v: adam_second_moment(g_leaf, v, b2), g, nu)
         count_inc = optax.safe_increment(count)
-        mu_hat = optax.tree.bias_correction(mu, b1, count_inc)
-        nu_hat = optax.tree.bias_correction(nu, b2, count_inc)
-        out = jax.tree.map(lambda m, v: m / (jnp.sqrt(v) + eps), mu_hat, nu_hat)
+        bc1, bc2 = 1 - b1**count_inc, 1 - b2**count_inc
+        out = jax.tree.map(lambda m, v: adam_direction(m, v, bc1, bc2, eps), mu, nu)
         return out, nu, count_inc
 
     return _Rule(optax.tree.zeros_like, finish, eps_terms=(("eps", eps),))

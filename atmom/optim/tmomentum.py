@@ -191,6 +191,12 @@ def init_stats(
     return TMomentumStats(weight_sum=weight_sum, z_mean=z_mean, z_var=z_var, k=k_vec)
 
 
+def saturate(x: jax.Array) -> jax.Array:
+    """``x`` capped at the largest float32, where :math:`D` saturates instead of overflowing to
+    infinity (NaN stays NaN)."""
+    return jnp.minimum(x, _F32_MAX)
+
+
 def mahalanobis_terms(
     g: jax.Array, m: jax.Array, sigma2: jax.Array, eps: jax.typing.ArrayLike
 ) -> jax.Array:
@@ -205,7 +211,7 @@ def mahalanobis_sq(
 ) -> jax.Array:
     """:math:`D = \\sum_j (g_j - m_j)^2 / (\\sigma^2_j + \\epsilon)` in float32, saturating at the
     largest float32 instead of overflowing to infinity (NaN inputs still give NaN)."""
-    return jnp.minimum(jnp.sum(mahalanobis_terms(g, m, sigma2, eps)), _F32_MAX)
+    return saturate(jnp.sum(mahalanobis_terms(g, m, sigma2, eps)))
 
 
 def _rows_per_leaf(sizes: np.ndarray, chunk: int) -> np.ndarray:
@@ -285,7 +291,7 @@ def fused_mahalanobis_sq(
     ])
     for idx in _segment_plan(rows, _SEGMENT_WIDTH):
         sums = jnp.concatenate([sums, jnp.zeros((1,), _F32)])[idx].sum(axis=-1)
-    return jnp.minimum(sums, _F32_MAX)
+    return saturate(sums)
 
 
 def leaf_mahalanobis_sq(
@@ -413,6 +419,16 @@ def momentum_coefficients(
     return beta, one_minus, new_weight_sum
 
 
+def mix_moment(
+    g: jax.Array, m: jax.Array, beta: jax.typing.ArrayLike, one_minus: jax.typing.ArrayLike
+) -> jax.Array:
+    """The new first moment ``one_minus * g + beta * m`` (lines 9-10 of Algorithm 1) from the
+    coefficients of :func:`momentum_coefficients`, elementwise, each product in the dtype of its
+    leaf."""
+    return (jnp.asarray(one_minus).astype(g.dtype) * g
+            + jnp.asarray(beta).astype(m.dtype) * m)
+
+
 def t_momentum(
     grads: Sequence[jax.Array],
     mu: Sequence[jax.Array],
@@ -467,7 +483,7 @@ def t_momentum(
     w = student_t_weight(dist, k, sizes)
     beta, one_minus, weight_sum = momentum_coefficients(stats.weight_sum, w, k, b1, weight_rule)
     new_mu = [
-        one_minus[i].astype(g.dtype) * g + beta[i].astype(m.dtype) * m
+        mix_moment(g, m, beta[i], one_minus[i])
         for i, (g, m) in enumerate(zip(grads, mu, strict=True))
     ]
     new_stats = TMomentumStats(weight_sum=weight_sum, z_mean=z_mean, z_var=z_var, k=k)
