@@ -156,3 +156,27 @@ def test_batched_nll_equals_one_pass(problem):
     # the log-likelihood's magnitude on the near-zero weights.
     np.testing.assert_allclose(small.next_weights, whole.next_weights, rtol=1e-3, atol=1e-6)
     assert problem[0].obs.shape[0] % 3 and problem[0].val_obs.shape[0] % 3
+
+
+def test_a_round_is_the_train_loop_with_weights(problem):
+    # Round r trains with atmom.bc.train's own loop from fold_in(key, r): round 0's weights are
+    # all ones, so its policy is plain BC's from that key, bit for bit.
+    tc = TrainConfig(hidden_sizes=(8,), num_steps=20, batch_size=8, eval_every=10,
+                     log_dof_every=10, chunk_size=20, obs_noise=0.05)
+    key = seed_keys([5])[0]
+    res = jax.jit(bcnd.make_train(bcnd.BCNDConfig(rounds=1, train=tc), problem[0]))(key)
+    plain = jax.jit(make_train(tc, problem[0]))(jax.random.fold_in(key, 0))
+    jax.tree.map(np.testing.assert_array_equal, res.best_params, plain.best_params)
+    np.testing.assert_array_equal(res.val_nll[0], plain.metrics.val_nll)
+
+
+def test_weighted_nll():
+    policy = TrainConfig(hidden_sizes=(8,)).policy(3, 2)
+    params = {"net": policy.init_net(jax.random.PRNGKey(0)), "obs_mean": jnp.zeros(3),
+              "obs_std": jnp.ones(3)}
+    obs, actions = jnp.ones((4, 3)), jnp.zeros((4, 2))
+    w = jnp.asarray([0.0, 1.0, 2.0, 1.0])
+    per_sample = policy.nll(params, obs[:1], actions[:1])  # all four samples are the same
+    np.testing.assert_allclose(policy.nll(params, obs, actions, w), per_sample, rtol=1e-6)
+    np.testing.assert_array_equal(policy.nll(params, obs, actions, jnp.ones(4)),
+                                  policy.nll(params, obs, actions))

@@ -25,10 +25,9 @@ fixed number of rounds.
 
 ``make_train(config, data) -> train(key)`` is pure and vmaps over seeds like
 :func:`atmom.bc.train.make_train`; ``fit_bcnd(config, data, seeds)`` runs it jitted and vmapped.
-:mod:`atmom.bc.train` has no per-sample weight hook, so the weighted loop lives here, built from
-:mod:`atmom.bc.policy` and the public pieces of :mod:`atmom.bc.train` (``TrainConfig``,
-``seed_keys``,
-``check_data``).
+Each round is :mod:`atmom.bc.train`'s own loop with per-sample weights on its NLL
+(``Policy.nll(..., weights)``), so BCND and plain BC share every step but the weights. The
+fused step (``fused_step=True``) has no weights: BCND runs XLA's step whatever the config says.
 
 Reference:
     Sasaki, Yamashina, "Behavioral cloning from noisy demonstrations", ICLR 2021.
@@ -43,13 +42,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
-from atmom.bc.policy import gaussian_nll, normalization_stats
-from atmom.bc.train import TrainConfig, check_data, seed_keys
-
-# Purposes folded into each round's key, so rounds and purposes never share a stream.
-_INIT, _DATA = 0, 1
+from atmom.bc.policy import gaussian_nll
+from atmom.bc.train import TrainConfig, _program, seed_keys
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +55,8 @@ class BCNDConfig:
         rounds: number of policies trained in sequence (>= 1); round 0 is plain BC, so
             ``rounds=1`` is plain BC.
         train: the BC settings of every round (optimizer, steps, batch, network, noise,
-            validation interval). ``log_dof_every`` and ``chunk_size`` are not used.
+            validation interval). ``chunk_size`` is not used (each round is one scan), nor the
+            dof trace that ``log_dof_every`` sets.
     """
 
     rounds: int = 3
@@ -117,80 +113,43 @@ def make_train(config: BCNDConfig, data) -> Callable[[jax.Array], BCNDResult]:
     """
     if not isinstance(config, BCNDConfig):
         raise ValueError(f"config must be a BCNDConfig, got {type(config).__name__}")
-    tc = config.train
-    obs_dim, action_dim = check_data(data)
-    policy = tc.policy(obs_dim, action_dim)
-    tx = tc.make_optimizer()
-    obs_mean, obs_std = (jnp.asarray(x) for x in normalization_stats(data.obs))
-    obs = jnp.asarray(data.obs, jnp.float32)
-    actions = jnp.asarray(data.actions, jnp.float32)
-    val_obs = jnp.asarray(data.val_obs, jnp.float32)
-    val_actions = jnp.asarray(data.val_actions, jnp.float32)
-    n = obs.shape[0]
-    batch, eta = tc.batch_size, float(tc.obs_noise)
+    # The fused step has no per-sample weights: every round runs XLA's step.
+    tc = dataclasses.replace(config.train, fused_step=False)
+    prog = _program(tc, data)
+    arrays = prog.arrays
+    n = arrays.obs.shape[0]
     n_blocks = tc.num_steps // tc.eval_every
 
-    def full(net):
-        return {"net": net, "obs_mean": obs_mean, "obs_std": obs_std}
+    def log_likelihood(params):
+        # tc.val_batch_size samples per vmapped forward pass bound the memory.
+        def one(sample):
+            mean, log_std = prog.policy.distribution(params, sample[0])
+            return -gaussian_nll(mean, log_std, sample[1])
 
-    def per_sample_nll(net, o, a):
-        mean, log_std = policy.distribution(full(net), o)
-        return gaussian_nll(mean, log_std, a)
-
-    def batched_nll(net, o, a):
-        # tc.val_batch_size samples per vmapped forward pass bound the memory (per_sample_nll of
-        # one sample, vmapped by lax.map).
-        return jax.lax.map(lambda oa: per_sample_nll(net, *oa), (o, a),
-                           batch_size=tc.val_batch_size)
-
-    def val_nll(net):
-        return jnp.mean(batched_nll(net, val_obs, val_actions))
-
-    def weighted_loss(net, o, a, w):
-        return jnp.mean(w * per_sample_nll(net, o, a))
+        return jax.lax.map(one, (arrays.obs, arrays.actions), batch_size=tc.val_batch_size)
 
     def one_round(key, weights):
-        init_key, data_key = jax.random.fold_in(key, _INIT), jax.random.fold_in(key, _DATA)
-        net = policy.init_net(init_key)
-
-        def step(carry, t):
-            net, opt_state = carry
-            idx_key, noise_key = jax.random.split(jax.random.fold_in(data_key, t))
-            idx = jax.random.randint(idx_key, (batch,), 0, n)
-            o, a = obs[idx], actions[idx]
-            if eta > 0:
-                o = o + eta * jax.random.normal(noise_key, o.shape, o.dtype)
-            grads = jax.grad(weighted_loss)(net, o, a, weights[idx])
-            updates, opt_state = tx.update(grads, opt_state, net)
-            return (optax.apply_updates(net, updates), opt_state), None
-
-        def block(carry, b):
-            net, opt_state, best, best_nll = carry
-            steps = b * tc.eval_every + jnp.arange(tc.eval_every)
-            (net, opt_state), _ = jax.lax.scan(step, (net, opt_state), steps)
-            v = val_nll(net)
-            # NaN never compares smaller, so a diverged network never becomes the best one.
-            better = v < best_nll
-            best = jax.tree.map(lambda x, y: jnp.where(better, y, x), best, net)
-            return (net, opt_state, best, jnp.where(better, v, best_nll)), v
-
-        init = (net, tx.init(net), net, jnp.asarray(jnp.inf, jnp.float32))
-        (net, _, best, best_nll), curve = jax.lax.scan(block, init, jnp.arange(n_blocks))
-        log_lik = -batched_nll(best, obs, actions)
-        return net, best, best_nll, curve, normalized_weights(log_lik)
+        # atmom.bc.train's loop (sampling, noise, step, validation, best-model selection) on the
+        # weighted NLL; the round's best policy gives the next weights, on the clean observations.
+        state, chunk = prog.run_blocks(prog.init(key), arrays._replace(weights=weights),
+                                       n_blocks)
+        result = prog.finish(state, chunk, arrays)
+        next_weights = normalized_weights(log_likelihood(result.best_params))
+        return (result.params, result.best_params, result.best_val_nll, result.metrics.val_nll,
+                next_weights)
 
     def train(key: jax.Array) -> BCNDResult:
         def round_body(weights, r):
-            net, best, best_nll, curve, new_w = one_round(jax.random.fold_in(key, r), weights)
-            return new_w, (net, best, best_nll, curve, weights)
+            params, best, best_nll, curve, new_w = one_round(jax.random.fold_in(key, r), weights)
+            return new_w, (params, best, best_nll, curve, weights)
 
-        last_w, (nets, bests, best_nll, curves, used) = jax.lax.scan(
+        last_w, (params, bests, best_nll, curves, used) = jax.lax.scan(
             round_body, jnp.ones((n,), jnp.float32), jnp.arange(config.rounds))
         ess = jnp.sum(used, axis=1) ** 2 / (n * jnp.sum(used * used, axis=1))
         last = lambda tree: jax.tree.map(lambda x: x[-1], tree)
         return BCNDResult(
-            params=full(last(nets)),
-            best_params=full(last(bests)),
+            params=last(params),
+            best_params=last(bests),
             best_val_nll=best_nll,
             weights=used,
             next_weights=last_w,

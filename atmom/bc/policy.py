@@ -126,10 +126,15 @@ class Policy:
         self._check_obs(obs)
         return self.module.apply({"params": params["net"]}, self.normalize(params, obs))
 
-    def nll(self, params: dict, obs: jax.Array, actions: jax.Array) -> jax.Array:
-        """Mean over the batch of the per-sample negative log-likelihood of ``actions``."""
+    def nll(self, params: dict, obs: jax.Array, actions: jax.Array,
+            weights: jax.Array | None = None) -> jax.Array:
+        """Mean over the batch of the per-sample negative log-likelihood of ``actions``; with
+        ``weights`` (one per sample) the mean of each sample's NLL times its weight."""
         mean, log_std = self.distribution(params, obs)
-        return jnp.mean(gaussian_nll(mean, log_std, actions))
+        per_sample = gaussian_nll(mean, log_std, actions)
+        if weights is not None:
+            per_sample = weights * per_sample
+        return jnp.mean(per_sample)
 
     def act(self, params: dict, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
         """The mean action, or a sample from the Gaussian when ``key`` is given."""

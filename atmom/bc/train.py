@@ -227,6 +227,9 @@ class _Arrays(NamedTuple):
     val_actions: jax.Array
     obs_mean: jax.Array
     obs_std: jax.Array
+    # Per-sample weights (N,) of the training NLL, or None for the plain mean; atmom.bc.bcnd
+    # sets them between its rounds.
+    weights: jax.Array | None = None
 
 
 def check_data(data) -> tuple[int, int]:
@@ -350,8 +353,10 @@ class _Program(NamedTuple):
     policy: Policy
     arrays: _Arrays
     init: Callable  # key -> TrainState
-    sample: Callable  # (_Arrays, TrainState) -> (obs, actions): the mini-batch of this step
-    update: Callable  # (_Arrays, TrainState, obs, actions) -> (TrainState, loss)
+    # (_Arrays, TrainState) -> (obs, actions[, weights]): the mini-batch of this step, with its
+    # samples' weights when the arrays carry some.
+    sample: Callable
+    update: Callable  # (_Arrays, TrainState, obs, actions[, weights]) -> (TrainState, loss)
     record: Callable  # TrainState -> dof pytree or None
     validate: Callable  # (_Arrays, TrainState, loss sums, dof) -> (TrainState, _Chunk)
     finish: Callable  # (TrainState, _Chunk over all blocks, _Arrays) -> TrainResult
@@ -364,8 +369,7 @@ class _Program(NamedTuple):
 
     def step(self, arr: _Arrays, state: TrainState):
         """One optimizer step: ``(TrainState, loss)``."""
-        obs, actions = self.sample(arr, state)
-        return self.update(arr, state, obs, actions)
+        return self.update(arr, state, *self.sample(arr, state))
 
     def run_blocks(self, state: TrainState, arr: _Arrays, n_blocks: int):
         (state,), (chunk,) = _run_blocks((self,), (state,), (arr,), n_blocks)
@@ -438,8 +442,8 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None) -> _Progr
     def full(net, arr: _Arrays) -> dict:
         return {"net": net, "obs_mean": arr.obs_mean, "obs_std": arr.obs_std}
 
-    def loss_fn(net, arr, obs, actions):
-        return policy.nll(full(net, arr), obs, actions)
+    def loss_fn(net, arr, obs, actions, weights):
+        return policy.nll(full(net, arr), obs, actions, weights)
 
     def val_nll(net, arr: _Arrays) -> jax.Array:
         def one(sample):
@@ -475,14 +479,16 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None) -> _Progr
         obs, actions = arr.obs[idx], arr.actions[idx]
         if eta > 0:
             obs = obs + eta * jax.random.normal(noise_key, obs.shape, obs.dtype)
-        return obs, actions
+        return (obs, actions) if arr.weights is None else (obs, actions, arr.weights[idx])
 
-    def update(arr: _Arrays, state: TrainState, obs, actions):
+    def update(arr: _Arrays, state: TrainState, obs, actions, weights=None):
         if fused is not None:
+            if weights is not None:
+                raise ValueError("fused_step=True has no per-sample weights; use fused_step=False")
             obs = policy.normalize(full(state.net, arr), obs)
             net, opt_state, loss = fused(state.net, state.opt_state, obs, actions)
         else:
-            loss, grads = jax.value_and_grad(loss_fn)(state.net, arr, obs, actions)
+            loss, grads = jax.value_and_grad(loss_fn)(state.net, arr, obs, actions, weights)
             updates, opt_state = tx.update(grads, state.opt_state, state.net)
             net = optax.apply_updates(state.net, updates)
         return state._replace(net=net, opt_state=opt_state, step=state.step + 1), loss
