@@ -1,8 +1,8 @@
 """Behavioral cloning with the optimizers of :mod:`atmom.optim` (needs ``atmom[bc]``).
 
 - :mod:`atmom.bc.policy`: the paper's Gaussian MLP policy and its negative log-likelihood.
-- :mod:`atmom.bc.data`: demonstration datasets (HDF5, robomimic's layout), splits and
-  normalisation.
+- :mod:`atmom.bc.data`: demonstration datasets (in memory; HDF5 files in robomimic's layout),
+  splits and the training mix.
 - :mod:`atmom.bc.export`: a dataset file as a Minari dataset (needs ``atmom[minari]``).
 - :mod:`atmom.bc.train`: ``make_train(config, data)`` -> a pure ``train(key)``; many seeds in one
 jit.

@@ -1,0 +1,414 @@
+"""The dataset file: :func:`write` and :func:`read` of atmom's HDF5 file in robomimic's layout
+(the layout, its versions and checksums are described in :mod:`atmom.bc.data`)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from atmom._extras import needs_extra
+from atmom._io import atomic_path
+from atmom.bc.data.episodes import (
+    MASK_KEYS,
+    TASK_DIMS,
+    Dataset,
+    DatasetError,
+    Episode,
+    _check_shapes,
+    canonical_task,
+    make_masks,
+)
+from atmom.cli import check_terminated
+
+with needs_extra("bc", "atmom.bc.data"):
+    import h5py
+
+SCHEMA_VERSION = 2
+# Versions this reader understands (1: the flat ``obs`` array of the first format).
+READABLE_VERSIONS = (1, 2)
+# robomimic's conventional split names (its ``train.hdf5_filter_key`` / validation filter key).
+ROBOMIMIC_MASK_KEYS = ("train", "valid")
+# Pinned so the bytes do not depend on the HDF5 library's default format version.
+_LIBVER = ("v110", "v110")
+# Fletcher-32 checksums on every array, so a damaged file fails to read instead of loading noise
+# (the v110 format already checksums its metadata); no timestamps, so bytes are reproducible.
+_DSET = {"track_times": False, "fletcher32": True}
+# The named slices of each task's observation vector, in order: (key, width). They follow the
+# envs' ``_obs`` (envs/qbchain.py: qpos[:4], qvel[:4], actuator_force[:4]; envs/dclaw.py: the 9
+# finger qpos and qvel, then target, cos, sin; valve angle, cos, sin; valve velocity; the success
+# flag; the signed angle error). Kept here so this module needs no physics import.
+OBS_KEYS = {
+    "qbchain_pick_drop": (("joint_pos", 4), ("joint_vel", 4), ("actuator_force", 4)),
+    "dclaw_turn": (
+        ("joint_pos", 9),
+        ("joint_vel", 9),
+        ("valve_target", 3),
+        ("valve_angle", 3),
+        ("valve_vel", 1),
+        ("valve_success", 1),
+        ("angle_error", 1),
+    ),
+}
+# robomimic's ``env_args["type"]`` for the project's tasks: MJX/Brax envs, none of robomimic's own
+# env types, so robomimic trains on the file with rollouts off; ``envs.make(env_name,
+# **env_kwargs)`` (or Brax's ``get_environment``) builds the env.
+ENV_TYPE = "brax"
+# How to make a file of the current version from an old one.
+_REGENERATE = "regenerate it with `python -m envs.demos --task TASK --out PATH`"
+
+
+def _demo_name(i: int) -> str:
+    return f"demo_{i}"
+
+
+def _robomimic_masks(masks: Mapping[str, tuple[int, ...]]) -> dict[str, tuple[int, ...]]:
+    """robomimic's ``train`` (every demo a model may train on) and ``valid`` splits."""
+    return {
+        "train": tuple(sorted(masks["train_expert"] + masks["amateur"])),
+        "valid": tuple(masks["valid_expert"]),
+    }
+
+
+def obs_keys_for(task: str, obs_dim: int) -> tuple[tuple[str, int], ...]:
+    """The named obs slices a file of ``task`` gets: :data:`OBS_KEYS`, else one key ``obs``."""
+    keys = OBS_KEYS.get(canonical_task(task))
+    if keys is not None and sum(w for _, w in keys) == obs_dim:
+        return keys
+    return (("obs", obs_dim),)
+
+
+def _check_obs_keys(obs_keys, obs_dim: int) -> tuple[tuple[str, int], ...]:
+    try:
+        keys = tuple((str(k), int(w)) for k, w in obs_keys)
+    except (TypeError, ValueError):
+        raise DatasetError(f"obs_keys must be (name, width) pairs, got {obs_keys!r}") from None
+    names = [k for k, _ in keys]
+    if not keys or len(set(names)) != len(names) or any(not k or "/" in k for k in names):
+        raise DatasetError(f"obs_keys need distinct non-empty names without '/', got {names}")
+    if any(w < 1 for _, w in keys) or sum(w for _, w in keys) != obs_dim:
+        raise DatasetError(
+            f"obs_keys widths {[w for _, w in keys]} must be positive and add up to the "
+            f"observation dim {obs_dim}"
+        )
+    return keys
+
+
+def _default_env_args(task: str, metadata: Mapping[str, Any]) -> dict[str, Any]:
+    """robomimic's env description: for the project's tasks, ``envs.make(env_name, **env_kwargs)``
+    with the keyword arguments the generator passed (its metadata's ``generator.env_config``)."""
+    if canonical_task(task) not in TASK_DIMS:
+        return {"env_name": task, "type": None, "env_kwargs": {}}
+    generator = metadata.get("generator")
+    kwargs = generator.get("env_config") if isinstance(generator, Mapping) else None
+    return {
+        "env_name": canonical_task(task),
+        "type": ENV_TYPE,
+        "env_kwargs": dict(kwargs) if isinstance(kwargs, Mapping) else {},
+    }
+
+
+def _env_args_json(env_args: Mapping[str, Any]) -> str:
+    if not isinstance(env_args, Mapping) or not isinstance(env_args.get("env_name"), str):
+        raise DatasetError(f"env_args must be a mapping with a string env_name, got {env_args!r}")
+    if "type" not in env_args or not isinstance(env_args.get("env_kwargs"), Mapping):
+        raise DatasetError("env_args needs 'type' and an 'env_kwargs' mapping (robomimic's keys)")
+    try:
+        return json.dumps(dict(env_args), sort_keys=True)
+    except TypeError as err:
+        raise DatasetError(f"env_args is not JSON-serialisable: {err}") from None
+
+
+def write(
+    path: str | os.PathLike,
+    episodes: Sequence[Episode],
+    metadata: Mapping[str, Any],
+    *,
+    n_valid_expert: int = 0,
+    obs_keys: Sequence[tuple[str, int]] | None = None,
+    env_args: Mapping[str, Any] | None = None,
+) -> None:
+    """Write ``episodes`` to ``path`` atomically (temporary file in the same folder, then rename).
+
+    Args:
+      path: destination ``.hdf5`` file; an existing file is replaced only once the new one is
+        complete.
+      episodes: the demonstrations, in the order they get numbered.
+      metadata: JSON-serialisable; must contain ``task`` (str).
+      n_valid_expert: how many expert episodes (the last ones) form the validation split.
+      obs_keys: ``(name, width)`` slices of the observation, stored as ``obs/<name>``; default
+        :func:`obs_keys_for` the task.
+      env_args: robomimic's ``{"env_name", "type", "env_kwargs"}``; default: the task with
+        ``type`` :data:`ENV_TYPE` and the generator's env config (project tasks), else
+        ``type`` ``None``.
+    """
+    episodes = tuple(episodes)
+    if "task" not in metadata or not isinstance(metadata["task"], str):
+        raise DatasetError("metadata must contain 'task' (a string)")
+    task = metadata["task"]
+    _check_shapes(episodes, task=task)
+    try:
+        meta_json = json.dumps(dict(metadata), sort_keys=True)
+    except TypeError as err:
+        raise DatasetError(f"metadata is not JSON-serialisable: {err}") from None
+    ds = episodes[0].obs.shape[1]
+    keys = _check_obs_keys(obs_keys_for(task, ds) if obs_keys is None else obs_keys, ds)
+    env_json = _env_args_json(_default_env_args(task, metadata) if env_args is None else env_args)
+    masks = make_masks(episodes, n_valid_expert)
+    masks.update(_robomimic_masks(masks))
+    bounds = np.cumsum([0] + [w for _, w in keys])
+
+    # Never leave a half-written file behind, whatever interrupts the write (atmom._io).
+    with atomic_path(path, suffix=".hdf5") as tmp:
+        with h5py.File(tmp, "w", libver=_LIBVER) as f:
+            f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
+            f.attrs["task"] = task
+            f.attrs["metadata"] = meta_json
+            # Root attributes escape HDF5's own checksums; guard the metadata ourselves.
+            f.attrs["metadata_sha256"] = hashlib.sha256(meta_json.encode()).hexdigest()
+            data = f.create_group("data")
+            data.attrs["total"] = np.int64(sum(e.num_samples for e in episodes))
+            data.attrs["num_episodes"] = np.int64(len(episodes))
+            data.attrs["env_args"] = env_json
+            data.attrs["obs_keys"] = json.dumps([k for k, _ in keys])
+            for i, e in enumerate(episodes):
+                # A SIGTERM whose exception Python dropped (see atmom.cli) still stops the write.
+                check_terminated()
+                g = data.create_group(_demo_name(i))
+                for group, x in (("obs", e.obs), ("next_obs", e.next_obs)):
+                    if x is None:
+                        continue
+                    og = g.create_group(group)
+                    for j, (k, _) in enumerate(keys):
+                        og.create_dataset(k, data=x[:, bounds[j] : bounds[j + 1]], **_DSET)
+                g.create_dataset("actions", data=e.actions, **_DSET)
+                if e.rewards is not None:
+                    g.create_dataset("rewards", data=e.rewards, **_DSET)
+                dones = np.zeros(e.num_samples, np.int64)
+                dones[-1] = 1
+                g.create_dataset("dones", data=dones, **_DSET)
+                g.create_dataset("deviation", data=e.deviation, **_DSET)
+                if e.states is not None:
+                    g.create_dataset("states", data=e.states, **_DSET)
+                g.attrs["num_samples"] = np.int64(e.num_samples)
+                g.attrs["success"] = np.bool_(e.success)
+                g.attrs["operator"] = e.operator
+            mask = f.create_group("mask")
+            for key in (*MASK_KEYS, *ROBOMIMIC_MASK_KEYS):
+                names = np.array([_demo_name(i).encode() for i in masks[key]], dtype="S16")
+                mask.create_dataset(key, data=names, **_DSET)
+        check_terminated()
+
+
+def _get(node, key: str, path: str):
+    if key not in node:
+        raise DatasetError(f"{path}: missing {node.name.rstrip('/')}/{key}")
+    return node[key]
+
+
+def _attr(node, key: str, path: str):
+    if key not in node.attrs:
+        raise DatasetError(f"{path}: {node.name} is missing attribute {key!r}")
+    value = node.attrs[key]
+    return value.decode() if isinstance(value, bytes) else value
+
+
+def _open(path: str | os.PathLike):
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise DatasetError(f"{path}: no such dataset file")
+    try:
+        return path, h5py.File(path, "r")
+    except OSError as err:
+        raise DatasetError(
+            f"{path}: not a readable HDF5 file (truncated or corrupt?): {err}"
+        ) from None
+
+
+def _guarded(path: str, f, fn):
+    try:
+        with f:
+            return fn()
+    except DatasetError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as err:
+        # h5py raises these when a chunk of an otherwise opened file is damaged.
+        raise DatasetError(f"{path}: corrupt dataset: {err}") from None
+
+
+def read(path: str | os.PathLike, task: str | None = None) -> Dataset:
+    """Read and validate a dataset file; ``task`` (if given) must match the file's task.
+
+    Files of schema version 1 (flat ``obs``) read too.
+
+    Raises:
+      DatasetError: the file is missing, truncated or corrupt, has an unknown schema version,
+        lacks a key, has inconsistent shapes, or belongs to another task.
+    """
+    path, f = _open(path)
+    return _guarded(path, f, lambda: _read_open(f, path, task))
+
+
+def _is_flag(x) -> bool:
+    """A bool, or 0/1 stored as integers (what other HDF5 writers make of booleans)."""
+    x = np.asarray(x)
+    if x.dtype == np.bool_:
+        return True
+    return np.issubdtype(x.dtype, np.integer) and bool(np.all((x == 0) | (x == 1)))
+
+
+def _check_raw(arrays: Mapping[str, np.ndarray], success, operator) -> None:
+    """What Episode's conversions would hide: strings or complex numbers parsed as floats, a 0.3
+    flag becoming True."""
+    for name in ("obs", "actions", "states", "rewards", "next_obs"):
+        if name in arrays and not np.issubdtype(np.asarray(arrays[name]).dtype, np.floating):
+            raise DatasetError(f"{name} must be floating point, got dtype {arrays[name].dtype}")
+    if not _is_flag(arrays["deviation"]):
+        raise DatasetError(
+            f"deviation must be booleans, got dtype {np.asarray(arrays['deviation']).dtype}"
+        )
+    if np.ndim(success) != 0 or not _is_flag(success):
+        raise DatasetError(f"attribute success must be a boolean, got {success!r}")
+    if not isinstance(operator, str):
+        raise DatasetError(f"attribute operator must be a string, got {operator!r}")
+
+
+def _concat_obs(g, group: str, keys: Sequence[str], path: str) -> np.ndarray:
+    """The observation vector of ``g/<group>/<key>...`` in ``keys`` order, each key (T,) or
+    (T, w); the arrays' dtype is kept so that a non-float key is caught by ``_check_raw``."""
+    og = _get(g, group, path)
+    if not isinstance(og, h5py.Group):
+        raise DatasetError(f"{path}: {og.name} must be a group of obs keys")
+    parts = []
+    for k in keys:
+        x = _get(og, k, path)[()]
+        if x.ndim == 1:
+            x = x[:, None]
+        if x.ndim != 2:
+            raise DatasetError(
+                f"{path}: {og.name}/{k} has shape {x.shape}; only (T,) or (T, w) keys are read "
+                "(choose low-dimensional obs keys)"
+            )
+        if parts and x.shape[0] != parts[0].shape[0]:
+            raise DatasetError(f"{path}: {og.name}/{k} has {x.shape[0]} steps, not {len(parts[0])}")
+        parts.append(x)
+    if any(not np.issubdtype(x.dtype, np.floating) for x in parts):
+        bad = next(x.dtype for x in parts if not np.issubdtype(x.dtype, np.floating))
+        raise DatasetError(f"{path}: {og.name}: {group} must be floating point, got dtype {bad}")
+    return np.concatenate(parts, axis=1)
+
+
+def _read_obs_keys(data, path: str) -> list[str]:
+    raw = _attr(data, "obs_keys", path)
+    try:
+        keys = json.loads(raw)
+    except (json.JSONDecodeError, TypeError):
+        raise DatasetError(f"{path}: /data attribute obs_keys is not a JSON list") from None
+    if not (isinstance(keys, list) and keys and all(isinstance(k, str) for k in keys)):
+        raise DatasetError(f"{path}: /data attribute obs_keys must list the obs key names")
+    return keys
+
+
+def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
+    version = _attr(f, "schema_version", path)
+    if int(version) not in READABLE_VERSIONS:
+        raise DatasetError(
+            f"{path}: schema version {int(version)} not supported (this reader: "
+            f"{', '.join(map(str, READABLE_VERSIONS))}); {_REGENERATE}"
+        )
+    version = int(version)
+    file_task = str(_attr(f, "task", path))
+    if task is not None and canonical_task(task) != file_task:
+        raise DatasetError(f"{path}: dataset is for task {file_task!r}, expected {task!r}")
+    meta_json = _attr(f, "metadata", path)
+    if hashlib.sha256(meta_json.encode()).hexdigest() != _attr(f, "metadata_sha256", path):
+        raise DatasetError(f"{path}: metadata does not match its checksum (corrupt file)")
+    try:
+        metadata = json.loads(meta_json)
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"{path}: metadata attribute is not valid JSON: {err}") from None
+    if not isinstance(metadata, dict) or metadata.get("task") != file_task:
+        raise DatasetError(f"{path}: task attribute {file_task!r} disagrees with the metadata")
+    data = _get(f, "data", path)
+    n = int(_attr(data, "num_episodes", path))
+    obs_keys = None
+    if version >= 2:
+        obs_keys = _read_obs_keys(data, path)
+        try:
+            env_args = json.loads(_attr(data, "env_args", path))
+        except (json.JSONDecodeError, TypeError):
+            raise DatasetError(f"{path}: /data attribute env_args is not valid JSON") from None
+        if not isinstance(env_args, dict) or env_args.get("env_name") != canonical_task(
+            file_task
+        ):
+            raise DatasetError(f"{path}: /data env_args do not name the file's task {file_task!r}")
+    episodes = []
+    for i in range(n):
+        g = _get(data, _demo_name(i), path)
+        # Fetched outside the try below: their errors already name the file.
+        arrays = {k: _get(g, k, path)[()] for k in ("actions", "deviation")}
+        if version == 1:
+            arrays["obs"] = _get(g, "obs", path)[()]
+        else:
+            arrays["obs"] = _concat_obs(g, "obs", obs_keys, path)
+            if set(_get(g, "obs", path)) != set(obs_keys):
+                raise DatasetError(f"{path}: {g.name}/obs keys differ from /data obs_keys")
+            if "next_obs" in g:
+                arrays["next_obs"] = _concat_obs(g, "next_obs", obs_keys, path)
+            if "rewards" in g:
+                arrays["rewards"] = g["rewards"][()]
+            dones = _get(g, "dones", path)[()]
+            want = np.zeros(len(dones), np.int64)
+            want[-1:] = 1
+            if dones.shape != (len(arrays["actions"]),) or not np.array_equal(dones, want):
+                raise DatasetError(f"{path}: {g.name}/dones must be 0 except 1 at the last step")
+        if "states" in g:
+            arrays["states"] = g["states"][()]
+        success, operator = _attr(g, "success", path), _attr(g, "operator", path)
+        try:
+            _check_raw(arrays, success, operator)
+            e = Episode(
+                obs=arrays["obs"],
+                actions=arrays["actions"],
+                deviation=arrays["deviation"],
+                success=bool(success),
+                operator=operator,
+                states=arrays.get("states"),
+                rewards=arrays.get("rewards"),
+                next_obs=arrays.get("next_obs"),
+            )
+        except DatasetError as err:
+            raise DatasetError(f"{path}: {g.name}: {err}") from None
+        if int(_attr(g, "num_samples", path)) != e.num_samples:
+            raise DatasetError(f"{path}: {g.name} num_samples disagrees with its arrays")
+        episodes.append(e)
+    _check_shapes(episodes, path, file_task)
+    if int(_attr(data, "total", path)) != sum(e.num_samples for e in episodes):
+        raise DatasetError(f"{path}: /data total disagrees with the episodes")
+    mask_group = _get(f, "mask", path)
+    masks = {}
+    for key in MASK_KEYS + (ROBOMIMIC_MASK_KEYS if version >= 2 else ()):
+        masks[key] = _mask_indices(mask_group, key, {_demo_name(j): j for j in range(n)}, path)
+    for key, kind in (("expert", "expert"), ("amateur", "amateur")):
+        if any(episodes[j].operator != kind for j in masks[key]):
+            raise DatasetError(f"{path}: mask/{key} lists a non-{kind} episode")
+    if set(masks["train_expert"]) | set(masks["valid_expert"]) != set(masks["expert"]):
+        raise DatasetError(f"{path}: train_expert and valid_expert do not cover mask/expert")
+    if set(masks["train_expert"]) & set(masks["valid_expert"]):
+        raise DatasetError(f"{path}: train_expert and valid_expert overlap")
+    if version >= 2:
+        for key, want in _robomimic_masks(masks).items():
+            if masks.pop(key) != want:
+                raise DatasetError(f"{path}: mask/{key} disagrees with the atmom splits")
+    return Dataset(task=file_task, metadata=metadata, episodes=tuple(episodes), masks=masks)
+
+
+def _mask_indices(mask_group, key: str, index: Mapping[str, int], path: str) -> tuple[int, ...]:
+    names = [s.decode() for s in _get(mask_group, key, path)[()]]
+    if any(s not in index for s in names):
+        raise DatasetError(f"{path}: mask/{key} names an episode that does not exist")
+    return tuple(index[s] for s in names)

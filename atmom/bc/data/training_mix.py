@@ -1,0 +1,134 @@
+"""The training mix of an experiment: the flat (s, a) pairs of chosen expert and amateur
+episodes and the expert validation pairs (:func:`mix`, :class:`TrainingMix`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from atmom.bc.data.episodes import Dataset, DatasetError, Episode
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingMix:
+    """The flat (s, a) pairs of one experiment's training set, and the expert validation set.
+
+    ``alpha`` is the amateur share of training pairs (the paper's contamination ratio).
+    ``obs_mean``/``obs_std``/``act_mean``/``act_std`` are statistics of the training pairs for
+    normalisation (std floored so constant features do not blow up).
+    """
+
+    task: str
+    obs: np.ndarray
+    actions: np.ndarray
+    val_obs: np.ndarray
+    val_actions: np.ndarray
+    is_amateur: np.ndarray
+    deviation: np.ndarray
+    episode_index: np.ndarray
+    alpha: float
+    n_expert: int
+    n_amateur: int
+    n_valid: int
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+    act_mean: np.ndarray
+    act_std: np.ndarray
+
+    def __post_init__(self):
+        n = self.obs.shape[0]
+        per_pair = ("actions", "is_amateur", "deviation", "episode_index")
+        bad = [k for k in per_pair if getattr(self, k).shape[0] != n]
+        if self.obs.ndim != 2 or self.actions.ndim != 2 or bad:
+            raise ValueError(f"TrainingMix arrays disagree with obs {self.obs.shape}: {bad}")
+        if self.val_obs.shape[0] != self.val_actions.shape[0]:
+            raise ValueError(
+                f"val_obs has {self.val_obs.shape[0]} rows, val_actions {self.val_actions.shape[0]}"
+            )
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
+
+    @property
+    def num_pairs(self) -> int:
+        return int(self.obs.shape[0])
+
+
+def _flatten(episodes: Sequence[Episode], dims: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    if not episodes:
+        return np.zeros((0, dims[0]), np.float32), np.zeros((0, dims[1]), np.float32)
+    return (
+        np.concatenate([e.obs for e in episodes]),
+        np.concatenate([e.actions for e in episodes]),
+    )
+
+
+def mix(
+    dataset: Dataset,
+    n_expert: int,
+    n_amateur: int,
+    *,
+    seed: int = 0,
+    n_valid: int | None = None,
+) -> TrainingMix:
+    """Build the training mix: the first ``n_expert`` train-expert and first ``n_amateur`` amateur
+    episodes, flattened to (s, a) pairs, plus the first ``n_valid`` (default: all) validation
+    episodes.
+
+    The training pairs are permuted with ``seed`` (so any prefix is a fair sample of the mix); the
+    episodes chosen do not depend on it.
+    """
+    if not isinstance(dataset, Dataset):
+        raise TypeError(
+            f"mix needs a Dataset (from atmom.bc.data.read), got {type(dataset).__name__}"
+        )
+    train_expert, amateur = dataset.split("train_expert"), dataset.split("amateur")
+    valid = dataset.split("valid_expert")
+    n_valid = len(valid) if n_valid is None else n_valid
+    for name, want, have in (
+        ("n_expert", n_expert, len(train_expert)),
+        ("n_amateur", n_amateur, len(amateur)),
+        ("n_valid", n_valid, len(valid)),
+    ):
+        if not isinstance(want, int | np.integer) or not 0 <= want <= have:
+            raise ValueError(f"{name}={want!r} must be an integer in [0, {have}] for this dataset")
+    if n_expert + n_amateur == 0:
+        raise ValueError("the mix needs at least one episode (n_expert + n_amateur > 0)")
+    chosen_idx = dataset.masks["train_expert"][:n_expert] + dataset.masks["amateur"][:n_amateur]
+    chosen = [dataset.episodes[i] for i in chosen_idx]
+    dims = (chosen[0].obs.shape[1], chosen[0].actions.shape[1])
+    obs, actions = _flatten(chosen, dims)
+    is_amateur = np.concatenate([np.full(e.num_samples, e.operator == "amateur") for e in chosen])
+    deviation = np.concatenate([e.deviation for e in chosen])
+    episode_index = np.concatenate(
+        [np.full(e.num_samples, i, np.int32) for i, e in zip(chosen_idx, chosen, strict=True)]
+    )
+    perm = np.random.default_rng(seed).permutation(obs.shape[0])
+    val_obs, val_actions = _flatten(valid[:n_valid], dims)
+    # In float64: float32 sums of squares overflow long before the values do.
+    stats = {}
+    for name, x in (("obs", obs), ("act", actions)):
+        x64 = x.astype(np.float64)
+        stats[name] = (x64.mean(0).astype(np.float32),
+                       np.maximum(x64.std(0), 1e-6).astype(np.float32))
+        if not all(np.all(np.isfinite(v)) for v in stats[name]):
+            raise DatasetError(f"the mix's {name} statistics are not finite in float32")
+    return TrainingMix(
+        task=dataset.task,
+        obs=obs[perm],
+        actions=actions[perm],
+        val_obs=val_obs,
+        val_actions=val_actions,
+        is_amateur=is_amateur[perm],
+        deviation=deviation[perm],
+        episode_index=episode_index[perm],
+        alpha=float(is_amateur.mean()),
+        n_expert=n_expert,
+        n_amateur=n_amateur,
+        n_valid=n_valid,
+        obs_mean=stats["obs"][0],
+        obs_std=stats["obs"][1],
+        act_mean=stats["act"][0],
+        act_std=stats["act"][1],
+    )
