@@ -225,7 +225,6 @@ def test_mix_sizes_alpha_and_flags(written):
     # Pairs are permuted, but the multiset of pairs is exactly the chosen episodes'.
     want = np.concatenate([episodes[i].obs for i in (0, 1, 5, 6, 7)])
     np.testing.assert_array_equal(np.sort(m.obs, axis=0), np.sort(want, axis=0))
-    np.testing.assert_allclose(m.obs_mean, want.mean(0), rtol=1e-5)
     assert (m.n_expert, m.n_amateur, m.n_valid) == (2, 3, 2)
 
 

@@ -394,8 +394,7 @@ def test_tile_pairs():
         task="t", obs=np.arange(n, dtype=np.float32)[:, None], actions=np.zeros((n, 1)),
         val_obs=np.zeros((1, 1)), val_actions=np.zeros((1, 1)), is_amateur=np.zeros(n, bool),
         deviation=np.zeros(n, bool), episode_index=np.zeros(n, np.int32), alpha=0.0,
-        n_expert=1, n_amateur=0, n_valid=1, obs_mean=np.zeros(1), obs_std=np.ones(1),
-        act_mean=np.zeros(1), act_std=np.ones(1))
+        n_expert=1, n_amateur=0, n_valid=1)
     tiled = training.tile_pairs(mixed, 100, seed=0)
     assert tiled.obs.shape == (100, 1) and tiled.actions.shape == (100, 1)
     counts = np.bincount(tiled.obs[:, 0].astype(int), minlength=n)

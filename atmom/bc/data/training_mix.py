@@ -8,16 +8,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from atmom.bc.data.episodes import Dataset, DatasetError, Episode
+from atmom.bc.data.episodes import Dataset, Episode
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainingMix:
     """The flat (s, a) pairs of one experiment's training set, and the expert validation set.
 
-    ``alpha`` is the amateur share of training pairs (the paper's contamination ratio).
-    ``obs_mean``/``obs_std``/``act_mean``/``act_std`` are statistics of the training pairs for
-    normalisation (std floored so constant features do not blow up).
+    ``alpha`` is the amateur share of training pairs (the paper's contamination ratio). The
+    normalisation statistics are the trainer's (``atmom.bc.policy.normalization_stats`` of
+    ``obs``), stored with each policy's parameters.
     """
 
     task: str
@@ -32,10 +32,6 @@ class TrainingMix:
     n_expert: int
     n_amateur: int
     n_valid: int
-    obs_mean: np.ndarray
-    obs_std: np.ndarray
-    act_mean: np.ndarray
-    act_std: np.ndarray
 
     def __post_init__(self):
         n = self.obs.shape[0]
@@ -106,14 +102,6 @@ def mix(
     )
     perm = np.random.default_rng(seed).permutation(obs.shape[0])
     val_obs, val_actions = _flatten(valid[:n_valid], dims)
-    # In float64: float32 sums of squares overflow long before the values do.
-    stats = {}
-    for name, x in (("obs", obs), ("act", actions)):
-        x64 = x.astype(np.float64)
-        stats[name] = (x64.mean(0).astype(np.float32),
-                       np.maximum(x64.std(0), 1e-6).astype(np.float32))
-        if not all(np.all(np.isfinite(v)) for v in stats[name]):
-            raise DatasetError(f"the mix's {name} statistics are not finite in float32")
     return TrainingMix(
         task=dataset.task,
         obs=obs[perm],
@@ -127,8 +115,4 @@ def mix(
         n_expert=n_expert,
         n_amateur=n_amateur,
         n_valid=n_valid,
-        obs_mean=stats["obs"][0],
-        obs_std=stats["obs"][1],
-        act_mean=stats["act"][0],
-        act_std=stats["act"][1],
     )
