@@ -55,6 +55,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from atmom.bc.sharding import leading_size
+
 # Root of the evaluation PRNG stream; distinct from the training roots so that evaluation starts
 # never coincide with demonstration starts drawn from the same integer seeds.
 EVAL_ROOT = 20_211_004
@@ -138,19 +140,6 @@ def _nonfinite(state) -> jax.Array:
     return ~jnp.all(jnp.isfinite(state.obs))
 
 
-def _num_models(policy_params) -> int:
-    leaves = jax.tree.leaves(policy_params)
-    if not leaves:
-        raise ValueError("policy_params has no array leaves")
-    sizes = {np.shape(x)[0] if np.ndim(x) else None for x in leaves}
-    if None in sizes or len(sizes) != 1:
-        raise ValueError(
-            "policy_params must be stacked: every leaf needs the same leading (model) axis, "
-            f"got leading sizes {sorted(s for s in sizes if s is not None)}"
-        )
-    return sizes.pop()
-
-
 def map_in_groups(fn: Callable, xs, group: int):
     """``fn`` on every row of ``xs`` (a tree with one leading axis), ``group`` rows at a time:
     ``jax.lax.map(fn, xs, batch_size=group)``, i.e. a ``lax.scan`` over groups, each group one
@@ -160,10 +149,7 @@ def map_in_groups(fn: Callable, xs, group: int):
     The rows are first padded to a multiple of ``group`` with copies of the last row, whose
     results are dropped: on a ragged axis ``lax.map`` traces and compiles ``fn`` a second time,
     for the remainder's own ``vmap``, and for an MJX rollout that doubles the compile time."""
-    n_rows = {np.shape(x)[0] for x in jax.tree.leaves(xs)}
-    if len(n_rows) != 1:
-        raise ValueError(f"map_in_groups needs one leading axis size, got {sorted(n_rows)}")
-    (m,) = n_rows
+    m = leading_size(xs)
     if group >= m:  # one group: a plain vmap, no scan around it
         return jax.vmap(fn)(xs)
     pad = -m % group
@@ -243,7 +229,7 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
     per_model = jax.vmap(rollout, in_axes=(None, 0))
 
     def grouped(stacked_params, starts):
-        m, r = _num_models(stacked_params), starts.obs.shape[0]
+        m, r = leading_size(stacked_params), starts.obs.shape[0]
         group = m if max_envs is None else max(1, min(m, max_envs // r))
         return map_in_groups(lambda p: per_model(p, starts), stacked_params, group)
 
@@ -286,7 +272,7 @@ def evaluate(
     Returns:
       :class:`Rollouts` with ``success`` (the task's primary rule) of shape ``[M, R]``.
     """
-    _num_models(policy_params)
+    leading_size(policy_params)  # stacked, or a one-line error before any compile
     keys = eval_keys(eval_seeds)
     fn = make_evaluate(env, act_fn, budget=budget, record_qpos=record_qpos, max_envs=max_envs,
                        success_rule=success_rule)
