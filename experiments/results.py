@@ -13,11 +13,13 @@ Every file lands by an atomic rename (:mod:`atmom._io`). Importing this module d
 from __future__ import annotations
 
 import functools
+import glob
 import hashlib
 import importlib.metadata
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 
@@ -63,6 +65,18 @@ def fingerprint(identity: dict) -> str:
 
 def row_path(out: str, name: str, mix_label: str, row: str, first: int, last: int) -> str:
     return os.path.join(out, name, "rows", f"{mix_label}__{row}__seeds{first}-{last}.json")
+
+
+def stored_seed_ranges(out: str, name: str, mix_label: str, row: str) -> list[tuple[int, int]]:
+    """The ``(first, last)`` seed ranges of the files of one row that :func:`row_path` names and
+    that exist, sorted."""
+    prefix = row_path(out, name, mix_label, row, 0, 0).removesuffix("0-0.json")
+    found = []
+    for path in glob.glob(glob.escape(prefix) + "*.json"):
+        m = re.fullmatch(r"(\d+)-(\d+)\.json", path[len(prefix):])
+        if m is not None:
+            found.append((int(m[1]), int(m[2])))
+    return sorted(found)
 
 
 def load_row(path: str, identity: dict) -> dict | None:

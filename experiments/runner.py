@@ -201,6 +201,14 @@ class Context:
         return results.row_path(self.cfg.out, self.cfg.name, self.cfg.mixes[i].label, row.key,
                                 *seeds)
 
+    def load_stored(self, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> bool:
+        """Put the unit's stored entry into ``done`` if its file was computed under the unit's
+        current identity; whether it was."""
+        entry = results.load_row(self.row_file(i, row, seeds), self.identity(i, row, seeds))
+        if entry is not None:
+            self.done.setdefault((i, row.key), {})[seeds] = entry
+        return entry is not None
+
 
 def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> dict:
     """Train and evaluate one chunk of one row: its raw per-seed, per-run JSON entry."""
@@ -279,14 +287,8 @@ def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, 
     a stored row with the same fingerprint is loaded (unless ``ctx.force``), any other is
     computed and stored at once. One line tells how many were already complete; a tqdm bar with
     an ETA follows the rest."""
-    todo = []
-    for i, row, seeds in units:
-        identity = ctx.identity(i, row, seeds)
-        entry = None if ctx.force else results.load_row(ctx.row_file(i, row, seeds), identity)
-        if entry is None:
-            todo.append((i, row, seeds, identity))
-        else:
-            ctx.done.setdefault((i, row.key), {})[seeds] = entry
+    todo = [(i, row, seeds, ctx.identity(i, row, seeds)) for i, row, seeds in units
+            if ctx.force or not ctx.load_stored(i, row, seeds)]
     name = desc or ctx.cfg.name
     skipped = len(units) - len(todo)
     if skipped:

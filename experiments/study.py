@@ -122,24 +122,11 @@ def run_study(items: Sequence[tuple[object, ExperimentConfig]], *, progress: boo
 def load_rows(ctx: runner.Context) -> int:
     """Load into ``ctx.done`` every row file of ``ctx``'s experiment that was computed under its
     current identity (nothing is trained); returns how many were loaded."""
-    import glob
-    import os
-    import re
-
     n = 0
     for i, mix in enumerate(ctx.cfg.mixes):
         for row in ctx.cfg.rows:
-            prefix = os.path.join(ctx.cfg.out, ctx.cfg.name, "rows",
-                                  f"{mix.label}__{row.key}__seeds")
-            for path in glob.glob(glob.escape(prefix) + "*.json"):
-                m = re.fullmatch(r"(\d+)-(\d+)\.json", path[len(prefix):])
-                if m is None:
-                    continue
-                seeds = (int(m[1]), int(m[2]))
-                entry = results.load_row(path, ctx.identity(i, row, seeds))
-                if entry is not None:
-                    ctx.done.setdefault((i, row.key), {})[seeds] = entry
-                    n += 1
+            stored = results.stored_seed_ranges(ctx.cfg.out, ctx.cfg.name, mix.label, row.key)
+            n += sum(ctx.load_stored(i, row, seeds) for seeds in stored)
     return n
 
 
