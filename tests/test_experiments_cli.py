@@ -1,0 +1,156 @@
+"""The experiment CLIs' errors, the presets and configs, and the runner's small pieces (no
+experiment runs here; the end-to-end runs are tests/test_experiments.py)."""
+
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pytest
+
+from experiments import config as cfglib
+from experiments import reproduce, runner, training
+from experiments.config import Mix
+from experiments.specs import SPECS
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--preset", "huge"], "unknown preset 'huge'"),
+        (["--seeds", "0"], "--seeds must be positive"),
+        (["--runs", "-3"], "--runs must be positive"),
+        (["--steps", "0"], "--steps must be positive"),
+        (["--seeds", "two"], "invalid int value"),
+        (["--video", "7"], "--video model index 7"),
+    ],
+)
+def test_cli_bad_flags(argv, message, capsys, tmp_path):
+    from experiments import qbchain_mix
+
+    with pytest.raises(SystemExit) as exc:
+        qbchain_mix.main([*argv, "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert message in err[-1]
+
+
+def test_cli_unwritable_out(capsys, tmp_path):
+    from experiments import dclaw_mix
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(SystemExit) as exc:
+        dclaw_mix.main(["--out", str(blocker / "sub")])
+    assert exc.value.code == 2
+    assert "cannot create output folder" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+def test_reproduce_bad_flags(capsys, tmp_path):
+    for argv, message in ((["--preset", "x"], "unknown preset"),
+                          (["--only", "nope"], "unknown experiment"),
+                          (["--runs", "0"], "--runs must be positive"),
+                          (["--max-models", "9"], "--max-models only applies to --preset decisive"),
+                          (["--learning-rate", "-1"], "--learning-rate must be a positive")):
+        with pytest.raises(SystemExit) as exc:
+            reproduce.main([*argv, "--out", str(tmp_path)])
+        assert exc.value.code == 2
+        assert message in capsys.readouterr().err
+
+
+def test_presets_valid_and_deterministic():
+    from experiments import ALL_NAMES
+
+    for name in ALL_NAMES:
+        mod = importlib.import_module(f"experiments.{name}")
+        assert mod.SPEC is SPECS[name] and mod.NAME == name
+        for preset in cfglib.PRESETS:
+            cfg = mod.config(preset)
+            assert cfg == mod.config(preset)
+            assert cfg.training_seeds == list(range(1, cfg.seeds + 1))
+            assert cfg.eval_seeds == list(range(1, cfg.runs + 1))
+            if preset == "decisive":
+                assert cfg.runs >= 10 and cfg.seeds == cfglib.DECISIVE_PILOT
+            # Every claim of the spec applies to its own presets.
+            assert len(mod.claims(cfg)) == len(SPECS[name].claims)
+            for claim in mod.claims(cfg):
+                for i, opt in claim.arms():
+                    assert 0 <= i < len(cfg.mixes) and opt in cfg.optimizers
+    paper = importlib.import_module("experiments.qbchain_mix").config("paper")
+    assert (paper.seeds, paper.runs, paper.mixes) == (10, 10, (Mix(36, 34),))
+    assert importlib.import_module("experiments.dclaw_mix").config("paper").runs == 10
+
+
+def test_config_errors():
+    from experiments import qbchain_mix
+
+    with pytest.raises(ValueError, match="more episodes than the dataset"):
+        qbchain_mix.config("quick", mixes=(Mix(40, 0),))
+    with pytest.raises(ValueError, match="unknown optimizer"):
+        qbchain_mix.config("quick", optimizers=("sgd",))  # a registry name, not a paper row
+    with pytest.raises(ValueError, match="unknown extra optimizer 'lion'"):
+        qbchain_mix.config("quick", extra_optimizers=("lion",))
+    with pytest.raises(ValueError, match="listed twice"):
+        qbchain_mix.config("quick", extra_optimizers=("adam",))
+    with pytest.raises(ValueError, match="unknown method 'dagger'"):
+        qbchain_mix.config("quick", methods=("bc", "dagger"))
+    with pytest.raises(ValueError, match="methods must hold 'bc'"):
+        qbchain_mix.config("quick", methods=("bcnd",))
+    with pytest.raises(ValueError, match="bcnd_rounds must be a positive int"):
+        qbchain_mix.config("quick", bcnd_rounds=0)
+    with pytest.raises(ValueError, match="devices=64 but JAX sees"):
+        qbchain_mix.config("quick", devices=64)
+    with pytest.raises(ValueError, match="seeds must be a positive int"):
+        qbchain_mix.config("quick", seeds=0)
+    with pytest.raises(ValueError, match="unknown preset"):
+        qbchain_mix.config("medium")
+    with pytest.raises(ValueError, match="at least one episode"):
+        Mix(0, 0)
+
+
+def test_learning_rate_applies_to_every_row():
+    cfg = SPECS["qbchain_mix"].config("quick", learning_rate=3e-4)
+    assert {training.train_config(cfg, r).learning_rate for r in cfg.rows} == {3e-4}
+    lr = SPECS["qbchain_lr"].config("quick")
+    rates = [training.train_config(lr, r).learning_rate for r in lr.rows]
+    assert sorted(set(rates)) == [3e-4, 1e-3, 3e-3] and len(rates) == 12
+    with pytest.raises(ValueError, match="learning_rate must be positive"):
+        SPECS["qbchain_mix"].config("quick", learning_rate=0.0)
+    with pytest.raises(ValueError, match="impl must be one of"):
+        SPECS["qbchain_mix"].config("quick", impl="mjwarp")
+
+
+def test_cpu_evaluator_caps_envs_per_step(monkeypatch):
+    # On a CPU backend the cached evaluator steps at most CPU_MAX_ENVS envs at once (XLA's CPU
+    # runtime can stall on >= 1024 vmapped qbchain envs); elsewhere it steps them all.
+    import atmom.bc.evaluate
+
+    seen = []
+    monkeypatch.setattr(atmom.bc.evaluate, "make_evaluate",
+                        lambda env, act, **kw: seen.append(kw) or (lambda p, k: None))
+    from atmom.bc.policy import Policy
+
+    cache, cpu_env, gpu_env, policy = runner.Cache(), object(), object(), Policy(3, 2, (4,))
+    cache.evaluator(cpu_env, policy, 40)
+    monkeypatch.setattr("jax.default_backend", lambda: "gpu")
+    cache.evaluator(gpu_env, policy, 40)
+    assert [kw["max_envs"] for kw in seen] == [runner.CPU_MAX_ENVS, None]
+    assert runner.CPU_MAX_ENVS <= 512
+
+
+def test_tile_pairs():
+    from atmom.bc import data as atdata
+
+    n = 7
+    mixed = atdata.TrainingMix(
+        task="t", obs=np.arange(n, dtype=np.float32)[:, None], actions=np.zeros((n, 1)),
+        val_obs=np.zeros((1, 1)), val_actions=np.zeros((1, 1)), is_amateur=np.zeros(n, bool),
+        deviation=np.zeros(n, bool), episode_index=np.zeros(n, np.int32), alpha=0.0,
+        n_expert=1, n_amateur=0, n_valid=1)
+    tiled = training.tile_pairs(mixed, 100, seed=0)
+    assert tiled.obs.shape == (100, 1) and tiled.actions.shape == (100, 1)
+    counts = np.bincount(tiled.obs[:, 0].astype(int), minlength=n)
+    assert set(counts) <= {14, 15} and counts.sum() == 100
+    np.testing.assert_array_equal(training.tile_pairs(mixed, 100, seed=0).obs, tiled.obs)
+    with pytest.raises(ValueError, match="below the mix"):
+        training.tile_pairs(mixed, 5, seed=0)
