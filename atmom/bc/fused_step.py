@@ -63,6 +63,7 @@ import optax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
+from atmom.bc import _pallas_tiles as tiles
 from atmom.bc.policy import Policy
 from atmom.optim import tmomentum
 from atmom.optim.optimizers import adam_direction, adam_second_moment, optimizer_by_name
@@ -75,8 +76,6 @@ _ALLOWED_KWARGS = {
 }
 # flax.linen.LayerNorm's default.
 _LN_EPS = 1e-6
-# Triton's dot needs every tile dimension >= 16.
-_MIN_TILE = 16
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # Rows of a weight's gradient built and applied at a time in the backward pass.
 _ROW_CHUNK = 32
@@ -96,10 +95,6 @@ class _Hyper(NamedTuple):
     eps: float
     dof_decay: float | None
     weight_rule: str
-
-
-def _pow2(n: int) -> int:
-    return max(_MIN_TILE, 1 << (int(n) - 1).bit_length())
 
 
 def _dense(layer: int, name: str) -> tuple[str, str]:
@@ -134,19 +129,19 @@ class _Layout:
 
     @property
     def pads(self) -> tuple[int, ...]:
-        return tuple(_pow2(d) for d in self.dims)
+        return tuple(tiles.pow2(d) for d in self.dims)
 
     @property
     def action_pad(self) -> int:
-        return _pow2(self.action_dim)
+        return tiles.pow2(self.action_dim)
 
     @property
     def batch_pad(self) -> int:
-        return _pow2(self.batch)
+        return tiles.pow2(self.batch)
 
     @property
     def stats_pad(self) -> int:
-        return _pow2(len(self.leaves))
+        return tiles.pow2(len(self.leaves))
 
     @property
     def acts_width(self) -> int:
@@ -223,95 +218,16 @@ def _layout(policy: Policy, hp: _Hyper, batch_size: int) -> _Layout:
         batch=batch_size, log_std_min=policy.log_std_min, log_std_max=policy.log_std_max)
 
 
-# --- Tiles: masked loads and stores of leaves padded to power-of-two shapes ----------------------
-
-
-class _Chunks(NamedTuple):
-    """``count`` tiles of one leaf, the ``c``-th given by ``piece(c) -> (tile, grad)`` for a
-    traced ``c``: walked by a loop in the kernel rather than unrolled."""
-    count: int
-    piece: Callable
-
-
-def _fold(pieces, body, carry):
-    """``body(carry, tile, grad) -> carry`` over a leaf's gradient tiles: unrolled for a list of
-    ``(tile, grad_fn)``, a ``fori_loop`` for :class:`_Chunks`. Triton's coalescing pass grows
-    much faster than linearly with the number of loads and stores in a straight-line kernel
-    (it walks the dependence slice of each one), so the weights' row chunks stay a loop."""
-    if isinstance(pieces, _Chunks):
-        return jax.lax.fori_loop(0, pieces.count,
-                                 lambda c, acc: body(acc, *pieces.piece(c)), carry)
-    for tile, grad in pieces:
-        carry = body(carry, tile, grad())
-    return carry
-
-
-def _const(g):
-    return lambda: g
-
-
-def _first_row(start, size: int, dim: int):
-    """Where a ``size``-row window that covers rows ``start:`` of ``dim`` begins. A window that
-    would run past the end is moved back to end at ``dim`` (Pallas rejects out-of-bounds slices
-    that do not start at 0, and its interpreter clamps dynamic ones); rows before ``start`` are
-    then masked. ``start`` is a Python int or, inside a chunk loop, a traced one."""
-    if not isinstance(start, int):
-        return jnp.minimum(start, max(dim - size, 0))
-    if start == 0 or start + size <= dim:
-        return start
-    return dim - size
-
-
-def _grid_tile(shape, pad, part=None, start=0):
-    """``(indexer, mask)`` of a masked load of a leaf of natural ``shape`` (1-D or 2-D) as a
-    tile of the power-of-two shape ``pad`` covering the rows (entries) from ``start`` on: a row
-    chunk of a matrix, a window of a vector (see :func:`_first_row`). With ``part = j`` the leaf
-    is viewed as ``(..., 2, n)`` (the head's mean and log-std halves) and the tile is half
-    ``j``. Tiles starting at 0 run past the leaf's end, masked, the usual Pallas-on-Triton way to
-    pad."""
-    first = _first_row(start, pad[0], shape[0])
-    r = first + jnp.arange(pad[0])
-    rows = (r >= start) & (r < shape[0])
-    if len(shape) == 1:
-        idx, mask = (pl.ds(first, pad[0]),), rows
-    else:
-        c = jnp.arange(pad[1])[None, :]
-        idx, mask = (pl.ds(first, pad[0]), pl.ds(0, pad[1])), rows[:, None] & (c < shape[1])
-    if part is not None:
-        idx = (*idx[:-1], jnp.int32(part), idx[-1])
-    return idx, mask
-
-
-def _load(ref, tile):
-    idx, mask = tile
-    return plgpu.load(ref.at[idx], mask=mask, other=0.0)
-
-
-def _store(ref, tile, value):
-    idx, mask = tile
-    plgpu.store(ref.at[idx], value, mask=mask)
-
-
 def _dense_tiles(lay: _Layout, layer: int):
     """The tiles of hidden layer ``layer``'s weight and of its bias (also the LayerNorm's)."""
     dims, pads = lay.dims, lay.pads
     shape = (dims[layer], dims[layer + 1])
-    return (_grid_tile(shape, (pads[layer], pads[layer + 1])),
-            _grid_tile((dims[layer + 1],), (pads[layer + 1],)))
+    return (tiles.grid_tile(shape, (pads[layer], pads[layer + 1])),
+            tiles.grid_tile((dims[layer + 1],), (pads[layer + 1],)))
 
 
 def _stat_tile(lay: _Layout):
-    return _grid_tile((len(lay.leaves),), (lay.stats_pad,))
-
-
-def _pick(vec, i):
-    """Entry ``i`` of a small vector as a scalar (Triton has no dynamic scalar indexing of
-    tensors)."""
-    return jnp.sum(jnp.where(jnp.arange(vec.shape[0]) == i, vec, 0.0))
-
-
-def _put(vec, i, value):
-    return jnp.where(jnp.arange(vec.shape[0]) == i, value, vec)
+    return tiles.grid_tile((len(lay.leaves),), (lay.stats_pad,))
 
 
 # --- The optimizer step of one leaf, inside a kernel --------------------------------------------
@@ -320,13 +236,13 @@ def _put(vec, i, value):
 def _begin(lay: _Layout, ins):
     """The bias corrections and the per-leaf statistics, as every kernel starts."""
     bc_vec = plgpu.load(ins["bc"].at[pl.ds(0, 2)])
-    stats = {name: _load(ins[name], _stat_tile(lay)) for name in lay.stat_names}
-    return (_pick(bc_vec, 0), _pick(bc_vec, 1)), stats
+    stats = {name: tiles.load(ins[name], _stat_tile(lay)) for name in lay.stat_names}
+    return (tiles.pick(bc_vec, 0), tiles.pick(bc_vec, 1)), stats
 
 
 def _finish(lay: _Layout, outs, stats):
     for name, vec in stats.items():
-        _store(outs[name], _stat_tile(lay), vec)
+        tiles.store(outs[name], _stat_tile(lay), vec)
 
 
 def _t_coefficients(lay: _Layout, li: int, pieces, moments, stats):
@@ -339,27 +255,27 @@ def _t_coefficients(lay: _Layout, li: int, pieces, moments, stats):
         m, v = moments(tile)
         return dist + jnp.sum(tmomentum.mahalanobis_terms(g, m, v, hp.eps))
 
-    dist = tmomentum.saturate(_fold(pieces, add_dist, jnp.float32(0.0)))
-    weight_sum = _pick(stats["weight_sum"], li)
+    dist = tmomentum.saturate(tiles.fold(pieces, add_dist, jnp.float32(0.0)))
+    weight_sum = tiles.pick(stats["weight_sum"], li)
     if lay.adaptive:
-        z_mean, z_var = _pick(stats["z_mean"], li), _pick(stats["z_var"], li)
+        z_mean, z_var = tiles.pick(stats["z_mean"], li), tiles.pick(stats["z_var"], li)
         z_mean, z_var, k = tmomentum.aeschliman_step(
             z_mean, z_var, dist, lay.trigamma[li], hp.dof_decay, hp.eps)
     else:
-        k = _pick(stats["k"], li)
+        k = tiles.pick(stats["k"], li)
     w = tmomentum.student_t_weight(dist, k, lay.sizes[li])
     beta, one_minus, new_w = tmomentum.momentum_coefficients(
         weight_sum, w, k, hp.b1, hp.weight_rule)
     new = {"weight_sum": new_w}
     if lay.adaptive:
         new.update(z_mean=z_mean, z_var=z_var, k=k)
-    return beta, one_minus, {**stats, **{name: _put(stats[name], li, value)
+    return beta, one_minus, {**stats, **{name: tiles.put(stats[name], li, value)
                                          for name, value in new.items()}}
 
 
 def _update_leaf(lay: _Layout, ins, outs, bc, key, pieces, stats, p=None):
     """Optimizer step of one leaf from its gradient tiles (``[(tile, grad_fn), ...]`` or
-    :class:`_Chunks`); returns the new per-leaf statistics. t-momentum's ``D`` needs the whole
+    ``tiles.Chunks``); returns the new per-leaf statistics. t-momentum's ``D`` needs the whole
     leaf before any tile can move, and recomputing a tile is cheaper than keeping them all live.
     A leaf of one tile keeps its gradient and moments from the first pass, and its parameter
     ``p`` when the caller has it loaded."""
@@ -367,8 +283,8 @@ def _update_leaf(lay: _Layout, ins, outs, bc, key, pieces, stats, p=None):
     m_ref, v_ref, p_ref = ins[("m", key)], ins[("v", key)], ins[("p", key)]
     if isinstance(pieces, list) and len(pieces) == 1:
         tile, grad = pieces[0]
-        g, m_old, v_old = grad(), _load(m_ref, tile), _load(v_ref, tile)
-        pieces = [(tile, _const(g))]
+        g, m_old, v_old = grad(), tiles.load(m_ref, tile), tiles.load(v_ref, tile)
+        pieces = [(tile, tiles.const(g))]
 
         def moments(tile):
             return m_old, v_old
@@ -376,7 +292,7 @@ def _update_leaf(lay: _Layout, ins, outs, bc, key, pieces, stats, p=None):
         # A chunk's m and v are read again in the second pass rather than kept from the first:
         # fewer live tiles, and the second read comes from the cache.
         def moments(tile):
-            return _load(m_ref, tile), _load(v_ref, tile)
+            return tiles.load(m_ref, tile), tiles.load(v_ref, tile)
 
     if lay.t_family:
         beta, one_minus, stats = _t_coefficients(lay, lay.leaves.index(key), pieces, moments,
@@ -386,15 +302,15 @@ def _update_leaf(lay: _Layout, ins, outs, bc, key, pieces, stats, p=None):
 
     def apply(carry, tile, g):
         m_prev, v_prev = moments(tile)
-        p_prev = _load(p_ref, tile) if p is None else p
+        p_prev = tiles.load(p_ref, tile) if p is None else p
         m = tmomentum.mix_moment(g, m_prev, beta, one_minus)
         v = adam_second_moment(g, v_prev, hp.b2)
-        _store(outs[("p", key)], tile, p_prev - hp.lr * adam_direction(m, v, bc1, bc2, hp.eps))
-        _store(outs[("m", key)], tile, m)
-        _store(outs[("v", key)], tile, v)
+        tiles.store(outs[("p", key)], tile, p_prev - hp.lr * adam_direction(m, v, bc1, bc2, hp.eps))
+        tiles.store(outs[("m", key)], tile, m)
+        tiles.store(outs[("v", key)], tile, v)
         return carry
 
-    _fold(pieces, apply, jnp.int32(0))
+    tiles.fold(pieces, apply, jnp.int32(0))
     return stats
 
 
@@ -406,14 +322,14 @@ def _hidden_forward(lay: _Layout, ins, outs):
     pre-activation and inverse std go to memory for the backward kernels. Returns the last
     hidden activation."""
     dims, pads, bp = lay.dims, lay.pads, lay.batch_pad
-    x = _load(ins["x"], _grid_tile((lay.batch, dims[0]), (bp, pads[0])))
+    x = tiles.load(ins["x"], tiles.grid_tile((lay.batch, dims[0]), (bp, pads[0])))
     for layer in range(lay.n_hidden):
         w_tile, b_tile = _dense_tiles(lay, layer)
         kernel_k, bias_k, scale_k, shift_k = lay.layer_keys(layer)
         width = float(dims[layer + 1])
         cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
-        h = plgpu.dot(x, _load(ins[("p", kernel_k)], w_tile))
-        h = h + _load(ins[("p", bias_k)], b_tile)[None, :]
+        h = plgpu.dot(x, tiles.load(ins[("p", kernel_k)], w_tile))
+        h = h + tiles.load(ins[("p", bias_k)], b_tile)[None, :]
         mean = jnp.sum(h, axis=1) / width
         var = jnp.maximum(jnp.sum(h * h, axis=1) / width - mean * mean, 0.0)
         rstd = jax.lax.rsqrt(var + _LN_EPS)
@@ -421,8 +337,8 @@ def _hidden_forward(lay: _Layout, ins, outs):
         plgpu.store(outs["acts"].at[jnp.int32(layer), pl.ds(0, bp), pl.ds(0, pads[layer + 1])],
                     xhat)
         plgpu.store(outs["rstd"].at[jnp.int32(layer), pl.ds(0, bp)], rstd)
-        scale = _load(ins[("p", scale_k)], b_tile)
-        shift = _load(ins[("p", shift_k)], b_tile)
+        scale = tiles.load(ins[("p", scale_k)], b_tile)
+        shift = tiles.load(ins[("p", shift_k)], b_tile)
         x = jnp.maximum(xhat * scale[None, :] + shift[None, :], 0.0)
     return x
 
@@ -436,15 +352,15 @@ def _forward_kernel(lay: _Layout, ins, outs):
     # Head: mean and bounded log-std from two column windows of the last Dense.
     head_k, head_b = lay.head
     da, ap, bp, hpad = lay.action_dim, lay.action_pad, lay.batch_pad, lay.pads[-1]
-    km_tile = _grid_tile((lay.dims[-1], da), (hpad, ap), part=0)
-    ks_tile = _grid_tile((lay.dims[-1], da), (hpad, ap), part=1)
-    bm_tile = _grid_tile((da,), (ap,), part=0)
-    bs_tile = _grid_tile((da,), (ap,), part=1)
-    w_mean, w_ls = _load(ins[("p", head_k)], km_tile), _load(ins[("p", head_k)], ks_tile)
-    mean = plgpu.dot(x, w_mean) + _load(ins[("p", head_b)], bm_tile)[None, :]
-    raw = plgpu.dot(x, w_ls) + _load(ins[("p", head_b)], bs_tile)[None, :]
-    act_tile = _grid_tile((lay.batch, da), (bp, ap))
-    actions = _load(ins["a"], act_tile)
+    km_tile = tiles.grid_tile((lay.dims[-1], da), (hpad, ap), part=0)
+    ks_tile = tiles.grid_tile((lay.dims[-1], da), (hpad, ap), part=1)
+    bm_tile = tiles.grid_tile((da,), (ap,), part=0)
+    bs_tile = tiles.grid_tile((da,), (ap,), part=1)
+    w_mean, w_ls = tiles.load(ins[("p", head_k)], km_tile), tiles.load(ins[("p", head_k)], ks_tile)
+    mean = plgpu.dot(x, w_mean) + tiles.load(ins[("p", head_b)], bm_tile)[None, :]
+    raw = plgpu.dot(x, w_ls) + tiles.load(ins[("p", head_b)], bs_tile)[None, :]
+    act_tile = tiles.grid_tile((lay.batch, da), (bp, ap))
+    actions = tiles.load(ins["a"], act_tile)
     valid = act_tile[1]
     span = lay.log_std_max - lay.log_std_min
     t = jnp.tanh(raw)
@@ -459,29 +375,29 @@ def _forward_kernel(lay: _Layout, ins, outs):
     dx = (plgpu.dot(d_mean, w_mean, trans_b=True)
           + plgpu.dot(d_raw, w_ls, trans_b=True))
     plgpu.store(outs["dx"].at[pl.ds(0, bp), pl.ds(0, hpad)], dx)
-    stats = update(head_k, [(km_tile, _const(plgpu.dot(x, d_mean, trans_a=True))),
-                            (ks_tile, _const(plgpu.dot(x, d_raw, trans_a=True)))], stats)
-    stats = update(head_b, [(bm_tile, _const(jnp.sum(d_mean, axis=0))),
-                            (bs_tile, _const(jnp.sum(d_raw, axis=0)))], stats)
+    stats = update(head_k, [(km_tile, tiles.const(plgpu.dot(x, d_mean, trans_a=True))),
+                            (ks_tile, tiles.const(plgpu.dot(x, d_raw, trans_a=True)))], stats)
+    stats = update(head_b, [(bm_tile, tiles.const(jnp.sum(d_mean, axis=0))),
+                            (bs_tile, tiles.const(jnp.sum(d_raw, axis=0)))], stats)
     _finish(lay, outs, stats)
 
 
 def _layer_input(lay: _Layout, layer: int, ins, start, rows: int):
     """Columns ``start:`` of hidden layer ``layer``'s input in a window of ``rows`` (as the rows
-    of its weight's tile from :func:`_grid_tile`, masked alike): the observations, or the ReLU
+    of its weight's tile from ``tiles.grid_tile``, masked alike): the observations, or the ReLU
     of the LayerNorm below (its parameters not yet updated) from the stored normalised
     activations."""
     dims, bp = lay.dims, lay.batch_pad
-    first = _first_row(start, rows, dims[layer])
+    first = tiles.first_row(start, rows, dims[layer])
     if layer == 0:
         r = jnp.arange(bp)[:, None]
         c = first + jnp.arange(rows)[None, :]
-        return _load(ins["x"], ((pl.ds(0, bp), pl.ds(first, rows)),
+        return tiles.load(ins["x"], ((pl.ds(0, bp), pl.ds(first, rows)),
                                 (r < lay.batch) & (c >= start) & (c < dims[0])))
     # Masked entries of the LayerNorm's scale and shift zero the columns outside.
-    window = _grid_tile((dims[layer],), (rows,), start=start)
-    below_scale = _load(ins[("below", _norm(layer - 1, "scale"))], window)
-    below_shift = _load(ins[("below", _norm(layer - 1, "bias"))], window)
+    window = tiles.grid_tile((dims[layer],), (rows,), start=start)
+    below_scale = tiles.load(ins[("below", _norm(layer - 1, "scale"))], window)
+    below_shift = tiles.load(ins[("below", _norm(layer - 1, "bias"))], window)
     below = plgpu.load(ins["acts"].at[jnp.int32(layer - 1), pl.ds(0, bp), pl.ds(first, rows)])
     return jnp.maximum(below * below_scale[None, :] + below_shift[None, :], 0.0)
 
@@ -496,8 +412,8 @@ def _layer_kernel(lay: _Layout, layer: int, ins, outs):
     kernel_k, bias_k, scale_k, shift_k = lay.layer_keys(layer)
     width = float(dims[layer + 1])
     cols = jnp.arange(pads[layer + 1])[None, :] < dims[layer + 1]
-    scale = _load(ins[("p", scale_k)], b_tile)
-    shift = _load(ins[("p", shift_k)], b_tile)
+    scale = tiles.load(ins[("p", scale_k)], b_tile)
+    shift = tiles.load(ins[("p", shift_k)], b_tile)
     here = (jnp.int32(layer), pl.ds(0, bp))
     xhat = plgpu.load(ins["acts"].at[(*here, pl.ds(0, pads[layer + 1]))])
     rstd = plgpu.load(ins["rstd"].at[here])[:, None]
@@ -510,18 +426,18 @@ def _layer_kernel(lay: _Layout, layer: int, ins, outs):
     d_h = jnp.where(cols, d_h, 0.0)
     if layer > 0:
         plgpu.store(outs["dx_below"].at[pl.ds(0, bp), pl.ds(0, pads[layer])],
-                    plgpu.dot(d_h, _load(ins[("p", kernel_k)], w_tile), trans_b=True))
-    stats = update(scale_k, [(b_tile, _const(jnp.sum(dy * xhat, axis=0)))], stats, p=scale)
-    stats = update(shift_k, [(b_tile, _const(jnp.sum(dy, axis=0)))], stats, p=shift)
+                    plgpu.dot(d_h, tiles.load(ins[("p", kernel_k)], w_tile), trans_b=True))
+    stats = update(scale_k, [(b_tile, tiles.const(jnp.sum(dy * xhat, axis=0)))], stats, p=scale)
+    stats = update(shift_k, [(b_tile, tiles.const(jnp.sum(dy, axis=0)))], stats, p=shift)
     rows = min(_ROW_CHUNK, pads[layer])
 
     def chunk(c):
         start = c * rows
-        tile = _grid_tile((dims[layer], dims[layer + 1]), (rows, pads[layer + 1]), start=start)
+        tile = tiles.grid_tile((dims[layer], dims[layer + 1]), (rows, pads[layer + 1]), start=start)
         return tile, plgpu.dot(_layer_input(lay, layer, ins, start, rows), d_h, trans_a=True)
 
-    stats = update(kernel_k, _Chunks(-(-dims[layer] // rows), chunk), stats)
-    stats = update(bias_k, [(b_tile, _const(jnp.sum(d_h, axis=0)))], stats)
+    stats = update(kernel_k, tiles.Chunks(-(-dims[layer] // rows), chunk), stats)
+    stats = update(bias_k, [(b_tile, tiles.const(jnp.sum(d_h, axis=0)))], stats)
     _finish(lay, outs, stats)
 
 
