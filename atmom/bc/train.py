@@ -37,7 +37,12 @@ import optax
 from atmom.bc.fused_step import make_fused_step
 from atmom.bc.fused_step import unsupported_reason as fused_unsupported
 from atmom.bc.policy import Policy, gaussian_nll, normalization_stats
-from atmom.optim.optimizers import OPTIMIZER_REGISTRY, dof_factors, optimizer_by_name
+from atmom.optim.optimizers import (
+    OPTIMIZER_REGISTRY,
+    dof_factors,
+    optimizer_by_name,
+    student_t_weights,
+)
 
 # Every name a TrainConfig accepts: the optimizer registry's (optax's and atmom's).
 OPTIMIZER_NAMES = tuple(OPTIMIZER_REGISTRY)
@@ -307,6 +312,32 @@ class Metrics(NamedTuple):
     val_nll: jax.Array
 
 
+class StepTrace(NamedTuple):
+    """What ``make_train(..., trace_steps=True)`` records at every optimizer step (leading axis:
+    the step, 1..num_steps).
+
+    Attributes:
+        loss: the mini-batch NLL the step's gradient came from.
+        n_deviation: how many of the step's ``batch_size`` sampled pairs are flagged
+            ``data.deviation`` (an amateur's deviation from the expert behaviour), with
+            multiplicity (pairs are drawn with replacement).
+        n_amateur: how many are ``data.is_amateur`` (from an amateur's demo), likewise.
+        weight: the Student-t weight :math:`w` of each t-momentum leaf in this step,
+            ``(n_leaves,)`` in ``jax.tree.leaves`` order
+            (:func:`atmom.optim.optimizers.student_t_weights`); None for optimizers without.
+        weight_median: the median of ``weight`` over the leaves; None likewise.
+        k: the dof factor :math:`k` (:math:`\nu = k d`) of each leaf this step's :math:`w`
+            used: At-Adam's new estimate, t-Adam's fixed value; None likewise.
+    """
+
+    loss: jax.Array
+    n_deviation: jax.Array
+    n_amateur: jax.Array
+    weight: jax.Array | None = None
+    weight_median: jax.Array | None = None
+    k: jax.Array | None = None
+
+
 class TrainResult(NamedTuple):
     """Output of ``train(key)`` (and of ``fit``, with a leading seed axis on every leaf).
 
@@ -314,6 +345,8 @@ class TrainResult(NamedTuple):
     ``dof``/``dof_step`` are the per-leaf dof factors k of t-momentum recorded every
     ``log_dof_every`` steps (a pytree of ``(n_records,)`` arrays), None for optimizers without.
     If no validation NLL was finite, ``best_params`` are the initial ones and ``best_step`` is 0.
+    ``trace`` is the :class:`StepTrace` of every step with ``make_train(..., trace_steps=True)``,
+    else None.
     """
 
     params: Any
@@ -323,6 +356,7 @@ class TrainResult(NamedTuple):
     metrics: Metrics
     dof_step: jax.Array | None
     dof: Any
+    trace: StepTrace | None = None
 
 
 class _Chunk(NamedTuple):
@@ -331,6 +365,7 @@ class _Chunk(NamedTuple):
     train_loss: jax.Array  # (blocks,)
     val_nll: jax.Array  # (blocks,)
     dof: Any  # leaves (blocks, records per block) or None
+    trace: Any = None  # StepTrace with leaves (blocks, eval_every, ...), or None
 
 
 def _dof_fn(tx: optax.GradientTransformation, net_shapes) -> Callable | None:
@@ -351,7 +386,8 @@ class _Program(NamedTuple):
     arrays: _Arrays
     init: Callable  # key -> TrainState
     sample: Callable  # (_Arrays, TrainState) -> (obs, actions): the mini-batch of this step
-    update: Callable  # (_Arrays, TrainState, obs, actions) -> (TrainState, loss)
+    # (_Arrays, TrainState, obs, actions) -> (TrainState, loss, StepTrace or None)
+    update: Callable
     record: Callable  # TrainState -> dof pytree or None
     validate: Callable  # (_Arrays, TrainState, loss sums, dof) -> (TrainState, _Chunk)
     finish: Callable  # (TrainState, _Chunk over all blocks, _Arrays) -> TrainResult
@@ -365,7 +401,8 @@ class _Program(NamedTuple):
     def step(self, arr: _Arrays, state: TrainState):
         """One optimizer step: ``(TrainState, loss)``."""
         obs, actions = self.sample(arr, state)
-        return self.update(arr, state, obs, actions)
+        state, loss, _ = self.update(arr, state, obs, actions)
+        return state, loss
 
     def run_blocks(self, state: TrainState, arr: _Arrays, n_blocks: int):
         (state,), (chunk,) = _run_blocks((self,), (state,), (arr,), n_blocks)
@@ -400,35 +437,94 @@ def _run_blocks(progs: Sequence[_Program], states: tuple, arrs: tuple, n_blocks:
         batches = {g: progs[g].sample(arrs[g], states[g]) for g in sorted(set(groups))}
         out = [p.update(a, s, *batches[g])
                for p, a, s, g in zip(progs, arrs, states, groups, strict=True)]
-        return tuple(s for s, _ in out), tuple(loss for _, loss in out)
+        # Traces are None unless requested: an empty output, so the default loop is unchanged.
+        return tuple(s for s, _, _ in out), (tuple(x[1] for x in out), tuple(x[2] for x in out))
 
     def record(states, _):
-        states, losses = jax.lax.scan(one, states, None, length=cfg.log_dof_every)
+        states, (losses, traces) = jax.lax.scan(one, states, None, length=cfg.log_dof_every)
         dofs = tuple(p.record(s) for p, s in zip(progs, states, strict=True))
-        return states, (tuple(jnp.sum(x) for x in losses), dofs)
+        return states, (tuple(jnp.sum(x) for x in losses), dofs, traces)
 
     def block(states, _):
-        states, (loss_sums, dofs) = jax.lax.scan(record, states, None, length=records_per_block)
+        states, (loss_sums, dofs, traces) = jax.lax.scan(record, states, None,
+                                                         length=records_per_block)
         out = [
             p.validate(a, s, ls, d)
             for p, a, s, ls, d in zip(progs, arrs, states, loss_sums, dofs, strict=True)
         ]
-        return tuple(s for s, _ in out), tuple(c for _, c in out)
+        # (records, steps per record, ...) -> (eval_every, ...): the block's steps in order.
+        traces = [jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), t) for t in traces]
+        chunks = tuple(c._replace(trace=t) for (_, c), t in zip(out, traces, strict=True))
+        return tuple(s for s, _ in out), chunks
 
     return jax.lax.scan(block, tuple(states), None, length=n_blocks)
 
 
-def _program(config: TrainConfig, data, arrays: _Arrays | None = None) -> _Program:
+# Named optimizers whose state student_t_weights reads (t-Adam, At-Adam and their AdamW forms).
+_TRACEABLE = ("t_adam", "at_adam", "t_adamw", "at_adamw")
+
+
+def _pair_flags(data, name: str) -> np.ndarray:
+    """``data.<name>`` as a bool vector with one entry per training pair (for step traces)."""
+    if not hasattr(data, name):
+        raise ValueError(f"trace_steps needs data.{name} (one flag per training pair, as a "
+                         "atmom.bc.data.TrainingMix has)")
+    flags = np.asarray(getattr(data, name))
+    n = np.shape(data.obs)[0]
+    if flags.shape != (n,) or flags.dtype != bool:
+        raise ValueError(f"data.{name} must be bools of shape ({n},), got {flags.dtype} "
+                         f"{flags.shape}")
+    return flags
+
+
+def _weight_fn(config: TrainConfig, has_dof: bool) -> Callable | None:
+    """``(grads, old opt state, new opt state) -> w per leaf`` for the step trace, or None for an
+    optimizer without t-momentum."""
+    if not has_dof:
+        return None
+    if not (isinstance(config.optimizer, str) and config.optimizer in _TRACEABLE):
+        name = config.optimizer if isinstance(config.optimizer, str) else "a custom optimizer"
+        raise ValueError(f"trace_steps records the Student-t weight of {', '.join(_TRACEABLE)} "
+                         f"only, not of {name}")
+    eps = config.optimizer_kwargs.get(
+        "eps", inspect.signature(optimizer_by_name(config.optimizer)).parameters["eps"].default)
+    return lambda grads, old, new: student_t_weights(grads, old, new, eps=eps)
+
+
+def _program(config: TrainConfig, data, arrays: _Arrays | None = None,
+             trace_steps: bool = False) -> _Program:
     """The pieces of ``config``'s run on ``data``; ``arrays`` are ``_device_arrays(data)`` when
-    the caller already made them (several programs on one dataset then share one copy)."""
+    the caller already made them (several programs on one dataset then share one copy).
+    ``trace_steps`` makes ``update`` return a :class:`StepTrace` instead of None."""
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
+    if not isinstance(trace_steps, bool):
+        raise ValueError(f"trace_steps must be a bool, got {trace_steps!r}")
     obs_dim, action_dim = check_data(data)
     policy = config.policy(obs_dim, action_dim)
     arrays = _device_arrays(data) if arrays is None else arrays
     tx = config.make_optimizer()
     net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
     dof_fn = _dof_fn(tx, net_shapes)
+    tracer = None
+    if trace_steps:
+        if config.fused_step:
+            raise ValueError("trace_steps needs the gradients, which fused_step=True keeps on "
+                             "chip: use fused_step=False")
+        weight_fn = _weight_fn(config, dof_fn is not None)
+        # Constants of the program; only traced runs carry them.
+        deviation = jnp.asarray(_pair_flags(data, "deviation"))
+        amateur = jnp.asarray(_pair_flags(data, "is_amateur"))
+
+        def tracer(arr, state, new_opt_state, grads, loss) -> StepTrace:
+            # The same indices as sample() draws for this state (same key, same op).
+            idx, _ = batch_indices(arr, state)
+            n_dev = jnp.sum(deviation[idx], dtype=jnp.int32)
+            n_am = jnp.sum(amateur[idx], dtype=jnp.int32)
+            if weight_fn is None:
+                return StepTrace(loss, n_dev, n_am)
+            w = weight_fn(grads, state.opt_state, new_opt_state)
+            return StepTrace(loss, n_dev, n_am, w, jnp.median(w), dof_factors(new_opt_state))
     batch, eta = config.batch_size, float(config.obs_noise)
     fused = None
     if config.fused_step:
@@ -468,16 +564,21 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None) -> _Progr
             best_step=jnp.zeros((), jnp.int32),
         )
 
-    def sample(arr: _Arrays, state: TrainState):
+    def batch_indices(arr: _Arrays, state: TrainState):
+        """The step's pair indices (with replacement) and its noise key."""
         key = jax.random.fold_in(state.data_key, state.step)
         idx_key, noise_key = jax.random.split(key)
-        idx = jax.random.randint(idx_key, (batch,), 0, arr.obs.shape[0])
+        return jax.random.randint(idx_key, (batch,), 0, arr.obs.shape[0]), noise_key
+
+    def sample(arr: _Arrays, state: TrainState):
+        idx, noise_key = batch_indices(arr, state)
         obs, actions = arr.obs[idx], arr.actions[idx]
         if eta > 0:
             obs = obs + eta * jax.random.normal(noise_key, obs.shape, obs.dtype)
         return obs, actions
 
     def update(arr: _Arrays, state: TrainState, obs, actions):
+        trace = None
         if fused is not None:
             obs = policy.normalize(full(state.net, arr), obs)
             net, opt_state, loss = fused(state.net, state.opt_state, obs, actions)
@@ -485,7 +586,9 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None) -> _Progr
             loss, grads = jax.value_and_grad(loss_fn)(state.net, arr, obs, actions)
             updates, opt_state = tx.update(grads, state.opt_state, state.net)
             net = optax.apply_updates(state.net, updates)
-        return state._replace(net=net, opt_state=opt_state, step=state.step + 1), loss
+            if tracer is not None:
+                trace = tracer(arr, state, opt_state, grads, loss)
+        return state._replace(net=net, opt_state=opt_state, step=state.step + 1), loss, trace
 
     def record(state: TrainState):
         return dof_fn(state.opt_state, state.net) if dof_fn is not None else None
@@ -510,6 +613,8 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None) -> _Progr
             dof_step = jnp.arange(1, n_dof + 1, dtype=jnp.int32) * config.log_dof_every
         else:
             dof, dof_step = None, None
+        # (blocks, eval_every, ...) -> (num_steps, ...).
+        trace = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), chunk.trace)
         return TrainResult(
             params=full(state.net, arr),
             best_params=full(state.best_net, arr),
@@ -518,13 +623,21 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None) -> _Progr
             metrics=Metrics(steps, chunk.train_loss, chunk.val_nll),
             dof_step=dof_step,
             dof=dof,
+            trace=trace,
         )
 
     return _Program(config, policy, arrays, init, sample, update, record, validate, finish)
 
 
-def make_train(config: TrainConfig, data) -> Callable[[jax.Array], TrainResult]:
+def make_train(config: TrainConfig, data, *,
+               trace_steps: bool = False) -> Callable[[jax.Array], TrainResult]:
     """Build ``train(key) -> TrainResult``: a pure function, jit- and vmap-able over keys.
+
+    ``trace_steps=True`` also records a :class:`StepTrace` of every step in ``result.trace``:
+    the mini-batch's deviation-flagged and amateur pair counts (``data.deviation`` and
+    ``data.is_amateur`` needed) and, for t-Adam / At-Adam, each leaf's Student-t weight and dof
+    factor. It costs a few small reductions and ``num_steps`` records per model; the training
+    itself is unchanged (the same parameters, bit for bit). Off by default.
 
     ``data`` is any object with numpy-like ``obs (N, ds)``, ``actions (N, da)``, ``val_obs`` and
     ``val_actions`` (e.g. ``atmom.bc.data.TrainingMix``). Typical use::
@@ -532,7 +645,7 @@ def make_train(config: TrainConfig, data) -> Callable[[jax.Array], TrainResult]:
         train = jax.jit(jax.vmap(make_train(config, mix)))
         result = train(seed_keys(range(1, 11)))   # ten models, one compiled program
     """
-    prog = _program(config, data)
+    prog = _program(config, data, trace_steps=trace_steps)
     n_blocks = config.num_steps // config.eval_every
     arrays = prog.arrays
 
@@ -547,7 +660,7 @@ _LOOP_FIELDS = ("num_steps", "eval_every", "log_dof_every")
 
 
 def make_train_many(
-    configs: Sequence[TrainConfig], data
+    configs: Sequence[TrainConfig], data, *, trace_steps: bool = False
 ) -> Callable[[jax.Array], tuple[TrainResult, ...]]:
     """Build ``train(key) -> (TrainResult, ...)``: several configs trained in one ``lax.scan``.
 
@@ -563,6 +676,8 @@ def make_train_many(
 
         train = jax.jit(jax.vmap(make_train_many(configs, mix)))
         results = train(seed_keys(range(1, 11)))   # len(configs) results of ten models each
+
+    ``trace_steps``: a :class:`StepTrace` per config, as in :func:`make_train`.
     """
     configs = tuple(configs) if isinstance(configs, Sequence) else configs
     if not isinstance(configs, tuple) or not configs:
@@ -578,7 +693,7 @@ def make_train_many(
                 )
     check_data(data)
     shared = _device_arrays(data)
-    progs = tuple(_program(c, data, shared) for c in configs)
+    progs = tuple(_program(c, data, shared, trace_steps) for c in configs)
     n_blocks = configs[0].num_steps // configs[0].eval_every
     arrays = tuple(p.arrays for p in progs)
 

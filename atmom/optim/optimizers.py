@@ -359,6 +359,63 @@ def dof_factors(state: optax.OptState, like: Any | None = None) -> Any | None:
     return jax.tree.unflatten(treedef, [k[..., i] for i in range(n)])
 
 
+
+def student_t_weights(
+    grads: Any,
+    state: optax.OptState,
+    new_state: optax.OptState,
+    *,
+    eps: float | jax.Array = 1e-8,
+    reduction: tmomentum.Reduction = "auto",
+) -> jax.Array:
+    r"""The Student-t weights :math:`w` per leaf that a t-Adam or At-Adam step gave ``grads``.
+
+    A pure recompute, for diagnostics: the state keeps :math:`W, \bar z, \tilde z, k` but not
+    the step's :math:`w`. From the state before the step (its :math:`m_{t-1}` and, as
+    :math:`\sigma^2_{t-1}`, Adam's not bias-corrected :math:`v_{t-1}`) and ``grads``,
+
+    .. math::
+
+        D = \sum_j \frac{(g_j - m_{t-1,j})^2}{v_{t-1,j} + \epsilon}, \qquad
+        w = \frac{\nu_t + d}{\nu_t + D}, \quad \nu_t = k_t d
+
+    (lines 2 and 8 of Algorithm 1 of Ilboudo et al. 2021) with :math:`k_t` read from the state
+    after the step (At-Adam's new estimate; t-Adam's fixed ``k_dof``). It calls the functions the
+    update calls (:mod:`atmom.optim.tmomentum`), so with the optimizer's ``eps`` and
+    ``reduction`` the values are the update's own. Works under ``jit``, ``vmap`` and ``scan``;
+    the states may sit inside any wrapper :func:`dof_factors` sees through.
+
+    Args:
+        grads: the gradients the t-momentum transformation received this step (params-shaped).
+        state: the optimizer state before the step.
+        new_state: the optimizer state after it.
+        eps: the optimizer's ``eps`` (the :math:`\epsilon` of :math:`D`).
+        reduction: the optimizer's ``reduction`` (``"auto"`` for the aliases).
+
+    Returns:
+        A float32 vector, one :math:`w` per leaf in ``jax.tree.leaves`` order (1 where
+        :math:`k = \infty`).
+
+    Raises:
+        ValueError: unless both states hold exactly one t-Adam / At-Adam state (the t-momentum
+            family and AdaTerm measure :math:`D` against other moments).
+    """
+    found = []
+    for name, s in (("state", state), ("new_state", new_state)):
+        states = t_momentum_states(s)
+        if len(states) != 1 or not isinstance(states[0], _T_STATES):
+            raise ValueError(
+                f"student_t_weights needs one t-Adam or At-Adam state in {name}, found "
+                f"{[type(x).__name__ for x in states] or 'none'}"
+            )
+        found.append(states[0])
+    old, new = found
+    g_leaves, treedef = jax.tree.flatten(grads)
+    mu_leaves = treedef.flatten_up_to(old.mu)
+    nu_leaves = treedef.flatten_up_to(old.nu)
+    dist = tmomentum.leaf_mahalanobis_sq(g_leaves, mu_leaves, nu_leaves, eps, reduction)
+    return tmomentum.student_t_weight(dist, new.k, tmomentum.leaf_sizes(g_leaves))
+
 # Every optimizer a config or a command line may name: name -> (module, factory). Each factory
 # takes ``learning_rate`` first. Resolved lazily so that naming one imports only its module.
 OPTIMIZER_REGISTRY: MappingProxyType[str, tuple[str, str]] = MappingProxyType(
