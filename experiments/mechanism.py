@@ -19,7 +19,8 @@ statistic is given for the raw median ``w`` and for its ratio to a running media
 ``WINDOW`` steps (a detrended ``w``), which isolates the step-to-step reaction to the batch.
 
 Writes ``DIR/mechanism_<task>.json`` and ``DIR/figures/mechanism_<task>.png`` (atomically) and
-the raw traces ``DIR/mechanism_<task>_traces.npz``.
+the raw traces ``DIR/mechanism_<task>_traces.npz``; ``--reanalyse`` redoes the statistics and the
+figure from those traces without training.
 """
 
 from __future__ import annotations
@@ -181,6 +182,9 @@ def analyse(traces: dict, counts: np.ndarray, amateur: np.ndarray, batch_size: i
         w = w[:, keep]
         out["rows"][row] = {
             "median_w": float(np.median(w)),
+            # Consistency across models: each seed's own rho (detrended w vs flagged count).
+            "per_seed_spearman_detrended": [float(spearmanr(r, k).statistic)
+                                            for r, k in zip(ratio, c, strict=True)],
             "raw": weight_statistics(w, c),
             "detrended": weight_statistics(ratio, c),
             "per_count_raw": per_count_summary(w, c),
@@ -331,29 +335,59 @@ def run(task: str, seeds: int, steps: int, out: str, data_dir: str, burn_in: int
 
     run_out = train_traces(task, seeds, steps, data_dir, batch_size, learning_rate, progress)
     traces = run_out.pop("traces")
+    payload = {
+        "name": f"mechanism_{task}", "task": task, "rows": list(ROWS), "seeds": seeds,
+        "steps": steps, "batch_size": batch_size, "learning_rate": learning_rate,
+        "burn_in": burn_in, **run_out,
+        "best_val_nll": {r: traces[r]["best_val_nll"].tolist() for r in ROWS},
+        "k_median_last": {r: float(np.median(traces[r]["k"][:, -1])) for r in ROWS},
+        "environment": results.environment_info(),
+    }
+    # The traces first: an interrupted analysis can then be redone with --reanalyse.
+    with atomic_path(traces_path(out, task), suffix=".npz") as tmp:
+        np.savez_compressed(tmp, **{f"{r}/{k}": v for r in ROWS for k, v in traces[r].items()})
+    return finish(out, payload, traces)
+
+
+def traces_path(out: str, task: str) -> str:
+    return os.path.join(out, f"mechanism_{task}_traces.npz")
+
+
+def finish(out: str, payload: dict, traces: dict) -> dict:
+    """Analyse ``traces`` and write the JSON and the figure (both rendered before either lands)."""
+    from experiments import results
+
     counts = traces[ROWS[0]]["n_deviation"]
     amateur = traces[ROWS[0]]["n_amateur"]
     for row in ROWS[1:]:  # shared batches: every row must have seen the same flagged counts
         if not np.array_equal(traces[row]["n_deviation"], counts):
             raise RuntimeError(f"row {row} saw other batches than {ROWS[0]}")
-    payload = {
-        "name": f"mechanism_{task}", "task": task, "rows": list(ROWS), "seeds": seeds,
-        "steps": steps, "batch_size": batch_size, "learning_rate": learning_rate,
-        "burn_in": burn_in, "window": WINDOW, "bootstrap": {"resamples": BOOTSTRAP,
-                                                             "block_steps": BLOCK,
-                                                             "level": CI_LEVEL},
-        **run_out,
-        "best_val_nll": {r: traces[r]["best_val_nll"].tolist() for r in ROWS},
-        "k_median_last": {r: float(np.median(traces[r]["k"][:, -1])) for r in ROWS},
-        "analysis": analyse(traces, counts, amateur, batch_size, burn_in, run_out["leaves"]),
-        "environment": results.environment_info(),
-    }
+    burn_in = payload["burn_in"]
+    # The run's "environment" records the code that trained; this, the code that analysed.
+    payload = {**payload, "analysis_code": results.code_revision(), "window": WINDOW,
+               "bootstrap": {"resamples": BOOTSTRAP, "block_steps": BLOCK, "level": CI_LEVEL},
+               "analysis": analyse(traces, counts, amateur, payload["batch_size"], burn_in,
+                                   payload["leaves"])}
     png = figure_png(payload, traces, counts, burn_in)
     json_path, _ = results.write_result(out, payload["name"], payload, png)
-    with atomic_path(os.path.join(out, f"{payload['name']}_traces.npz"), suffix=".npz") as tmp:
-        np.savez_compressed(tmp, **{f"{r}/{k}": v for r in ROWS for k, v in traces[r].items()})
-    payload["json_path"] = json_path
-    return payload
+    return {**payload, "json_path": json_path}
+
+
+def reanalyse(out: str, task: str) -> dict:
+    """Redo the statistics and the figure of an earlier run under ``out`` from its traces."""
+    import json
+
+    json_path = os.path.join(out, f"mechanism_{task}.json")
+    try:
+        with open(json_path) as f:
+            payload = json.load(f)
+        with np.load(traces_path(out, task)) as z:
+            traces = {r: {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(f"{r}/")}
+                      for r in ROWS}
+    except (OSError, ValueError, KeyError) as err:
+        raise ValueError(f"--reanalyse: no readable run of {task} under {out}: {err}") from None
+    payload.pop("analysis", None)
+    return finish(out, payload, traces)
 
 
 def format_summary(payload: dict) -> str:
@@ -392,6 +426,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/mechanism", help="result folder")
     p.add_argument("--data-dir", default=None,
                    help="where the demo dataset is cached (default: OUT/datasets)")
+    p.add_argument("--reanalyse", action="store_true",
+                   help="train nothing: redo the statistics and figure of the run under --out "
+                        "from its saved traces")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
 
@@ -426,9 +463,15 @@ def main(argv=None) -> int:
 
     def go() -> int:
         cli.enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
-        payload = run(args.task, args.seeds, args.steps, args.out,
-                      args.data_dir or os.path.join(args.out, "datasets"), args.burn_in,
-                      args.batch_size, args.learning_rate, progress=not args.quiet)
+        if args.reanalyse:
+            try:
+                payload = reanalyse(args.out, args.task)
+            except ValueError as err:
+                p.error(str(err))
+        else:
+            payload = run(args.task, args.seeds, args.steps, args.out,
+                          args.data_dir or os.path.join(args.out, "datasets"), args.burn_in,
+                          args.batch_size, args.learning_rate, progress=not args.quiet)
         print(format_summary(payload))
         print(f"wrote {payload['json_path']}")
         return 0
