@@ -333,6 +333,7 @@ def run(task: str, seeds: int, steps: int, out: str, data_dir: str, burn_in: int
     from atmom._io import atomic_path
     from experiments import results
 
+    results.code_revision()  # read once per process: the commit that trains, not a later one
     run_out = train_traces(task, seeds, steps, data_dir, batch_size, learning_rate, progress)
     traces = run_out.pop("traces")
     payload = {

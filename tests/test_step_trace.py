@@ -232,3 +232,13 @@ def test_cli_bad_input_is_one_error_line(argv, message, capsys, tmp_path):
     lines = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]
     assert len(lines) == 1 and message in lines[0]
     assert not (tmp_path / "out").exists()
+
+
+def test_reanalyse_without_a_run_is_one_error_line(capsys, tmp_path):
+    from experiments import mechanism
+
+    with pytest.raises(SystemExit) as err:
+        mechanism.main(["--task", "qbchain", "--reanalyse", "--out", str(tmp_path)])
+    assert err.value.code == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]
+    assert len(lines) == 1 and "--reanalyse: no readable run of qbchain" in lines[0]
