@@ -242,3 +242,36 @@ def test_reanalyse_without_a_run_is_one_error_line(capsys, tmp_path):
     assert err.value.code == 2
     lines = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]
     assert len(lines) == 1 and "--reanalyse: no readable run of qbchain" in lines[0]
+
+
+@pytest.mark.slow
+def test_finish_writes_json_and_figure_and_reanalyse_repeats_it(tmp_path):
+    import json
+
+    from experiments import mechanism
+
+    rng = np.random.default_rng(0)
+    counts = rng.binomial(32, 0.15, size=(2, 600)).astype(np.int32)
+    amateur = np.maximum(counts, rng.binomial(32, 0.5, size=counts.shape)).astype(np.int32)
+    traces = {}
+    for i, row in enumerate(mechanism.ROWS):
+        weight = np.exp(-0.02 * (i + 1) * counts[..., None] + 0.1 * rng.normal(size=(2, 600, 3)))
+        traces[row] = {"weight_median": np.median(weight, -1), "weight": weight,
+                       "k": np.ones_like(weight), "loss": rng.normal(size=(2, 600)),
+                       "n_deviation": counts, "n_amateur": amateur,
+                       "best_val_nll": np.zeros(2)}
+    payload = {"name": "mechanism_qbchain", "task": "qbchain", "seeds": 2, "steps": 600,
+               "batch_size": 32, "burn_in": 100, "leaves": ["a", "b", "c"],
+               "mix": {"label": "36E+34A"}}
+    from atmom._io import atomic_path
+
+    with atomic_path(mechanism.traces_path(str(tmp_path), "qbchain"), suffix=".npz") as tmp:
+        np.savez(tmp, **{f"{r}/{k}": v for r in traces for k, v in traces[r].items()})
+    first = mechanism.finish(str(tmp_path), payload, traces)
+    assert (tmp_path / "figures" / "mechanism_qbchain.png").stat().st_size > 10_000
+    saved = json.loads((tmp_path / "mechanism_qbchain.json").read_text())
+    rows = saved["analysis"]["rows"]
+    assert rows["at_adam_0.999"]["raw"]["log_w_slope_ci"][1] < 0  # the planted fall is found
+    assert saved["analysis"]["flagged_per_batch"]["batches"] == 2 * 500
+    again = mechanism.reanalyse(str(tmp_path), "qbchain")
+    assert again["analysis"] == first["analysis"]
