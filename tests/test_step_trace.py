@@ -191,6 +191,9 @@ def test_trace_refusals():
         make_train(cfg, plain, trace_steps=True)
     with pytest.raises(ValueError, match="Student-t weight of"):
         make_train(TrainConfig(optimizer="at_sgd", **SMALL), data, trace_steps=True)
+    with pytest.raises(ValueError, match="fused_step=True keeps on chip"):
+        make_train(TrainConfig(optimizer="t_adam", fused_step=True, **SMALL), data,
+                   trace_steps=True)
     with pytest.raises(ValueError, match="trace_steps must be a bool"):
         make_train(cfg, data, trace_steps="yes")
 
