@@ -637,7 +637,8 @@ def make_train(config: TrainConfig, data, *,
     the mini-batch's deviation-flagged and amateur pair counts (``data.deviation`` and
     ``data.is_amateur`` needed) and, for t-Adam / At-Adam, each leaf's Student-t weight and dof
     factor. It costs a few small reductions and ``num_steps`` records per model; the training
-    itself is unchanged (the same parameters, bit for bit). Off by default.
+    itself is unchanged (on the CPU the same parameters bit for bit, as the tests check). Off by
+    default.
 
     ``data`` is any object with numpy-like ``obs (N, ds)``, ``actions (N, da)``, ``val_obs`` and
     ``val_actions`` (e.g. ``atmom.bc.data.TrainingMix``). Typical use::
