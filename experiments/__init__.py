@@ -6,7 +6,8 @@ that generates or reuses the demo datasets, trains every row on every mix (all s
 one ``jit(vmap)``), evaluates all models x runs in one batched rollout, stores each row as it is
 done (a rerun resumes), and writes ``<out>/<name>.json`` and ``<out>/figures/<name>.png``.
 Modules: ``rows`` (the row table), ``config``, ``specs``, ``claims``, ``training``, ``runner``,
-``results``, ``figures``, ``cli``, ``study`` (the decisive preset), ``reproduce``, ``plotting``.
+``results``, ``figures``, ``cli``, ``study`` (the decisive preset), ``reproduce``, ``plotting``,
+``dose`` (the dose-response experiments' mixes and data cuts).
 """
 
 # The paper's six figures, in the order reproduce runs them.
@@ -21,6 +22,9 @@ NAMES = (
 # Beyond the paper's figures: the learning-rate sensitivity experiments (part of the decisive
 # preset's study; run them in the other presets with --only).
 EXTRA_NAMES = ("qbchain_lr", "dclaw_lr")
-ALL_NAMES = NAMES + EXTRA_NAMES
+# Exploratory, no claims: the dose-response experiments (experiments.dose), run only with --only
+# in every preset (their size is many times a figure's).
+DOSE_NAMES = ("qbchain_dose", "dclaw_dose")
+ALL_NAMES = NAMES + EXTRA_NAMES + DOSE_NAMES
 
-__all__ = ["ALL_NAMES", "EXTRA_NAMES", "NAMES"]
+__all__ = ["ALL_NAMES", "DOSE_NAMES", "EXTRA_NAMES", "NAMES"]

@@ -22,7 +22,7 @@ _POSITIVE = ("seeds", "runs", "steps", "batch_size", "bcnd_rounds", "devices", "
              "pilot_models")
 # Flags that only matter when experiments run: an error with --summary-only.
 _RUN_FLAGS = ("seeds", "runs", "steps", "batch_size", "learning_rate", "params", "optimizers",
-              "methods", "bcnd_rounds", "devices", "impl", "max_models", "pilot_models")
+              "methods", "bcnd_rounds", "devices", "impl", "max_models", "pilot_models", "skills")
 
 
 def build_parser(prog: str, description: str, *, study: bool = False) -> argparse.ArgumentParser:
@@ -64,6 +64,9 @@ def build_parser(prog: str, description: str, *, study: bool = False) -> argpars
                         f"mix: BCND reweighting with plain Adam, labelled {rowtable.BCND.label!r})")
     p.add_argument("--bcnd-rounds", type=int, default=None, metavar="R",
                    help="BCND's rounds (default 3; round 0 is plain BC)")
+    p.add_argument("--skills", type=float, nargs="+", default=None, metavar="S",
+                   help="dose-response experiments only: the amateur skill levels (severities in "
+                        "(0, 1]) whose shares run, beside the expert-only mix (default 0.25 0.5 1)")
     p.add_argument("--devices", type=int, default=None, metavar="N",
                    help="split training seeds and evaluated models over the first N JAX devices "
                         "(default 1: everything on the default device)")
@@ -107,6 +110,11 @@ def check_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> No
             parser.error(f"--optimizers: unknown optimizer {name!r}; known: {', '.join(known)}")
     if args.methods is not None and "bc" not in args.methods:
         parser.error("--methods must include bc (the optimizers' rows, which the claims compare)")
+    for s in args.skills or ():
+        if not 0 < s <= 1:
+            parser.error(f"--skills: a skill must be in (0, 1], got {s:g}")
+    if args.skills is not None and len(set(args.skills)) != len(args.skills):
+        parser.error("--skills: a skill is listed twice")
     if args.preset != "decisive":
         for flag in ("max_models", "pilot_models"):
             if getattr(args, flag) is not None:
@@ -139,6 +147,13 @@ def overrides(args: argparse.Namespace, base: ExperimentConfig) -> dict:
     for flag in ("bcnd_rounds", "devices"):
         if getattr(args, flag) is not None:
             out[flag] = getattr(args, flag)
+    if getattr(args, "skills", None) is not None:
+        from experiments import dose
+
+        if not dose.is_dose(base.mixes):
+            raise ValueError("--skills only applies to the dose-response experiments "
+                             "(qbchain_dose, dclaw_dose)")
+        out["mixes"] = dose.mixes(base.task, skills=tuple(args.skills))
     return out
 
 

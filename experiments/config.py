@@ -52,10 +52,21 @@ def calibrated_env(task: str) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class Mix:
-    """A training set: the first ``n_expert`` training-expert and ``n_amateur`` amateur episodes."""
+    """A training set: the first ``n_expert`` training-expert and ``n_amateur`` amateur episodes.
+
+    Two optional fields make a dose-response mix (``experiments.dose``):
+
+    * ``amateur_share``: the amateur share of the training pairs, in (0, 1). ``n_amateur`` is then
+      the pool the amateur pairs come from: whole amateur episodes in index order, the last one
+      cut to the exact pair count (:func:`experiments.dose.meet_share`).
+    * ``skill``: the amateur severity of this mix's dataset (``envs.demos.GeneratorConfig.skill``,
+      0 = the expert, 1 = very poor); ``None`` takes the experiment's dataset as it is.
+    """
 
     n_expert: int
     n_amateur: int
+    amateur_share: float | None = None
+    skill: float | None = None
 
     def __post_init__(self):
         for name in ("n_expert", "n_amateur"):
@@ -64,10 +75,25 @@ class Mix:
                 raise ValueError(f"Mix.{name} must be a non-negative int, got {v!r}")
         if self.n_expert + self.n_amateur == 0:
             raise ValueError("a Mix needs at least one episode")
+        share = self.amateur_share
+        if share is not None:
+            if isinstance(share, bool) or not isinstance(share, int | float) or not 0 < share < 1:
+                raise ValueError(f"Mix.amateur_share must be a number in (0, 1), got {share!r}")
+            if self.n_expert == 0 or self.n_amateur == 0:
+                raise ValueError("a Mix with amateur_share needs expert episodes and an amateur "
+                                 f"pool, got {self.n_expert} expert, {self.n_amateur} amateur")
+        skill = self.skill
+        if skill is not None and (isinstance(skill, bool) or not isinstance(skill, int | float)
+                                  or not 0 <= skill <= 1):
+            raise ValueError(f"Mix.skill must be a number in [0, 1], got {skill!r}")
 
     @property
     def label(self) -> str:
-        return f"{self.n_expert}E+{self.n_amateur}A"
+        """``15E+34A``; a dose mix ``15E+25%A``, with its own skill ``15E+25%A@skill0.5``."""
+        amateur = (f"{self.n_amateur}A" if self.amateur_share is None
+                   else f"{100 * self.amateur_share:g}%A")
+        skill = "" if self.skill is None else f"@skill{self.skill:g}"
+        return f"{self.n_expert}E+{amateur}{skill}"
 
 
 def _positive_int(v) -> bool:
@@ -156,6 +182,9 @@ class ExperimentConfig:
             object.__setattr__(self, name, tuple(getattr(self, name)))
         if not self.mixes or not self.optimizers:
             raise ValueError("an experiment needs at least one mix and one optimizer")
+        labels = [m.label for m in self.mixes]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"a mix is listed twice: {', '.join(labels)}")
         for o in self.optimizers:
             if o.split(rowtable.LR_SEP)[0] not in rowtable.PAPER_ROWS:
                 raise ValueError(f"unknown optimizer {o!r}; known: "
@@ -216,6 +245,13 @@ class ExperimentConfig:
                     f"({n_train} training expert, {self.dataset.n_amateur} amateur)"
                 )
 
+    def mix_dataset(self, i: int):
+        """The dataset mix ``i`` is drawn from: ``dataset``, at the mix's own skill if set."""
+        skill = self.mixes[i].skill
+        if skill is None or skill == self.dataset.skill:
+            return self.dataset
+        return dataclasses.replace(self.dataset, skill=float(skill))
+
     @property
     def rows(self) -> tuple[rowtable.Row, ...]:
         """Every trained row per mix, in figure and table order: own, extra, then BCND."""
@@ -234,7 +270,9 @@ class ExperimentConfig:
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        d["mixes"] = [{"n_expert": m.n_expert, "n_amateur": m.n_amateur, "label": m.label}
+        d["mixes"] = [{"n_expert": m.n_expert, "n_amateur": m.n_amateur, "label": m.label,
+                       **({} if m.amateur_share is None else {"amateur_share": m.amateur_share}),
+                       **({} if m.skill is None else {"skill": m.skill})}
                       for m in self.mixes]
         for name in ("optimizers", "extra_optimizers", "methods"):
             d[name] = list(d[name])

@@ -51,3 +51,46 @@ def line_figure(title: str, steps: Sequence[float], series: dict[str, Sequence[f
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     ax.grid(alpha=0.3)
     return _figure_bytes(fig)
+
+
+def dose_figure(title: str, panels: dict, labels: dict[str, str]) -> bytes:
+    """The dose-response figure: one column per amateur skill level, success (top) and best
+    validation NLL (bottom) against the amateur share of the training pairs, one line per row.
+
+    ``panels`` is :func:`experiments.dose.panels`'s: ``{skill: {row: {"success": [(share, mean,
+    lo, hi), ...], "val_nll": [...]}}}``; ``labels`` names the rows.
+    """
+    from matplotlib.figure import Figure
+
+    skills = list(panels)
+    n = max(1, len(skills))
+    fig = Figure(figsize=(3.6 * n + 2.2, 6.4))
+    axes = fig.subplots(2, n, squeeze=False, sharex=True)
+    rows = list(labels)
+    colors = {r: f"C{k % 10}" for k, r in enumerate(rows)}
+    for col, skill in enumerate(skills):
+        for k, row in enumerate(rows):
+            series = panels[skill].get(row, {})
+            for ax, metric, scale in ((axes[0, col], "success", 100.0),
+                                      (axes[1, col], "val_nll", 1.0)):
+                pts = sorted(series.get(metric, []))
+                if not pts:
+                    continue
+                # A small horizontal offset per row keeps overlapping intervals apart.
+                x = [100 * p[0] + (k - (len(rows) - 1) / 2) * 0.8 for p in pts]
+                y = [scale * p[1] for p in pts]
+                err = [[scale * (p[1] - p[2]) for p in pts], [scale * (p[3] - p[1]) for p in pts]]
+                ax.errorbar(x, y, yerr=err, color=colors[row], lw=1.2, ms=3, marker="o",
+                            capsize=2, label=labels[row] if col == 0 and metric == "success"
+                            else None)
+        axes[0, col].set_title(f"amateur skill {skill:g}", fontsize=9)
+        axes[0, col].set_ylim(-3, 103)
+        axes[1, col].set_xlabel("amateur share of training pairs (%)")
+        for ax in axes[:, col]:
+            ax.grid(alpha=0.3)
+            ax.set_xticks([0, 25, 50, 75])
+    axes[0, 0].set_ylabel("success (%)")
+    axes[1, 0].set_ylabel("best validation NLL")
+    fig.suptitle(title, fontsize=9)
+    fig.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.99, 0.9))
+    return _figure_bytes(fig)

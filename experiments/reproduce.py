@@ -4,7 +4,8 @@ CIs next to the paper's claims, each judged with Holm's correction across the wh
 ``python -m experiments.reproduce --preset quick`` (minutes on a CPU), ``--preset paper``, or
 ``--preset decisive`` (models per arm sized by a pilot so that each claim's 95 % interval is about
 ±5 points; hours on a CPU, resumable). ``--only NAME ...`` runs a subset (the learning-rate
-experiments ``qbchain_lr``, ``dclaw_lr`` run by default only in the decisive preset);
+experiments ``qbchain_lr``, ``dclaw_lr`` run by default only in the decisive preset, the
+exploratory dose-response experiments ``qbchain_dose``, ``dclaw_dose`` only when named);
 ``--summary-only`` rebuilds summary.md from the JSON files already in ``--out``. Every other flag
 is an experiment CLI's and applies to every experiment. One process runs everything, so
 datasets, environments and compiled evaluators are shared between the experiments; rows already
@@ -18,7 +19,7 @@ import sys
 import time
 from collections.abc import Sequence
 
-from experiments import ALL_NAMES, NAMES, cli, results, runner
+from experiments import ALL_NAMES, EXTRA_NAMES, NAMES, cli, results, runner
 from experiments import claims as claimlib
 from experiments.specs import SPECS
 
@@ -192,7 +193,7 @@ def _summary_only(parser, args) -> None:
 def _main(argv: Sequence[str] | None) -> int:
     parser = cli.build_parser("python -m experiments.reproduce", __doc__, study=True)
     args = cli.parse_args(parser, argv)
-    default = ALL_NAMES if args.preset == "decisive" else NAMES
+    default = NAMES + EXTRA_NAMES if args.preset == "decisive" else NAMES
     names = tuple(args.only) if args.only else default
     unknown = [n for n in names if n not in ALL_NAMES]
     if unknown:

@@ -3,7 +3,8 @@
 A row is a key (how configs, files and claims name it), the optimizer of
 ``atmom.optim.optimizers.OPTIMIZER_REGISTRY`` with its keyword arguments, and the label figures
 and tables show. :data:`PAPER_ROWS` are the paper's four (Section IV); :data:`EXTRA_ROWS` are
-further rows for comparison, no claim refers to them; :data:`BCND` is BCND's reweighting trained
+further rows for comparison, no claim refers to them (among them :data:`ORACLE`, plain Adam on the
+training pairs without the deviation-flagged ones); :data:`BCND` is BCND's reweighting trained
 with plain Adam. Any bare registry name is a row too (its factory's defaults, its own label).
 
 Every row of an experiment gets the same learning rate and training settings
@@ -19,6 +20,10 @@ from types import MappingProxyType
 # How a row is trained: "bc" is plain BC with the row's optimizer (the paper's method); "bcnd" is
 # BCND's likelihood reweighting (atmom.bc.bcnd) with the row's optimizer.
 METHODS = ("bc", "bcnd")
+# Which training pairs a row sees: "all" of the mix, or "unflagged": the mix without the pairs
+# whose recorded ``deviation`` flag is set (the oracle: it knows which steps deviated, which no
+# optimizer does).
+DATA = ("all", "unflagged")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,11 +38,15 @@ class Row:
     # Only for a learning-rate sweep (key ``<row>@lr<rate>``, see :func:`get`): this row's rate
     # instead of the experiment's. None: the experiment's, the same for every row.
     learning_rate: float | None = None
+    # The training pairs it sees, one of DATA.
+    data: str = "all"
 
     def __post_init__(self):
         object.__setattr__(self, "kwargs", MappingProxyType(dict(sorted(self.kwargs.items()))))
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
+        if self.data not in DATA:
+            raise ValueError(f"unknown row data {self.data!r}; known: {', '.join(DATA)}")
 
     @property
     def base(self) -> str:
@@ -57,11 +66,15 @@ PAPER_ROWS = _rows(
     Row("at_adam_0.9", "at_adam", {"dof_decay": 0.9}, "At-Adam λ=0.9"),
     Row("at_adam_0.999", "at_adam", {"dof_decay": 0.999}, "At-Adam λ=0.999"),
 )
-# Rows beyond the paper's: AdaTerm with its authors' defaults (atmom.optim.adaterm); the
-# t-momentum family's At- variants with the paper's At-Adam setting lambda = 0.999, each beside
-# the plain optax optimizer it robustifies.
+# An upper reference, not a method: plain Adam on the mix with every deviation-flagged pair
+# removed (data filtering; the flags are the demo generator's ground truth).
+ORACLE = Row("oracle", "adam", {}, "Oracle (Adam, flagged pairs dropped)", data="unflagged")
+# Rows beyond the paper's: AdaTerm with its authors' defaults (atmom.optim.adaterm); the oracle;
+# the t-momentum family's At- variants with the paper's At-Adam setting lambda = 0.999, each
+# beside the plain optax optimizer it robustifies.
 EXTRA_ROWS = _rows(
     Row("adaterm", "adaterm", {}, "AdaTerm"),
+    ORACLE,
     Row("radam", "radam", {}, "RAdam"),
     Row("at_radam_0.999", "at_radam", {"dof_decay": 0.999}, "At-RAdam λ=0.999"),
     Row("adabelief", "adabelief", {}, "AdaBelief"),

@@ -4,7 +4,9 @@ A figure of the paper is ``(dataset mixes x rows x seeds) -> train -> evaluate``
 
 1. the demo dataset of the task is generated once per ``(task, seed, generator config)`` and cached
    under ``<out>/datasets/`` (atomically; every experiment of a run reuses it);
-2. for every mix, :func:`atmom.bc.data.mix` builds the flat (s, a) pairs; for every row all seeds
+2. for every mix, :func:`atmom.bc.data.mix` builds the flat (s, a) pairs (a dose mix from its own
+   skill's dataset, cut to its amateur share; the oracle row's without the flagged pairs:
+   :mod:`experiments.dose`); for every row all seeds
    of a chunk train in one ``jit(vmap)`` (:func:`experiments.training.train_row`), split over
    ``devices`` devices when more than one;
 3. the chunk's models x ``R`` runs are rolled out in one batched jit (:mod:`atmom.bc.evaluate`)
@@ -67,6 +69,9 @@ class Cache:
         self.envs: dict[str, Any] = {}
         self.datasets: dict[tuple[str, str], Any] = {}
         self.evaluators: dict[tuple, Callable] = {}
+        # Demo generators by task variant: a dose experiment makes one dataset per amateur skill,
+        # and one generator's compiled rollout serves them all (skill is a traced input).
+        self.generators: dict[str, Any] = {}
 
     def env(self, task: str, env_config: dict | None = None):
         """The task's env, built with ``env_config`` (the demo generator's, same task variant)."""
@@ -86,7 +91,15 @@ class Cache:
         key = (os.path.abspath(path), json.dumps(generator.to_dict(), sort_keys=True))
         if key not in self.datasets:
             os.makedirs(os.path.dirname(path), exist_ok=True)
-            self.datasets[key] = (demos.load_or_generate(path, generator, progress=progress), path)
+            gen = None
+            if not os.path.exists(path):
+                gkey = json.dumps([generator.task, dict(generator.env_config)], sort_keys=True,
+                                  default=str)
+                if gkey not in self.generators:
+                    self.generators[gkey] = demos.Generator(generator.task, generator.env_config)
+                gen = self.generators[gkey]
+            self.datasets[key] = (demos.load_or_generate(path, generator, progress=progress,
+                                                         generator=gen), path)
         return self.datasets[key]
 
     def evaluator(self, env, policy, budget: int, record_qpos: bool = False, mesh=None):
@@ -126,7 +139,7 @@ class Context:
         self.mesh = training.seed_mesh(cfg)
         self.train_configs = {r.key: training.train_config(cfg, r) for r in cfg.rows}
         self.done: dict[tuple[int, str], dict[tuple[int, int], dict]] = {}
-        self._mixes: dict[int, tuple] = {}
+        self._mixes: dict[tuple[int, str], tuple] = {}
         self._policy = None
 
     def env(self, n_models: int | None = None):
@@ -161,29 +174,50 @@ class Context:
             self._policy = tc.policy(env.observation_size, env.action_size)
         return self._policy
 
-    def mix(self, i: int):
-        """``(training pairs, untiled pair count, alpha)`` of mix ``i``."""
-        if i not in self._mixes:
+    def mix_source(self, i: int):
+        """The dataset of mix ``i`` (``cfg.mix_dataset(i)``, cached like the main one)."""
+        generator = self.cfg.mix_dataset(i)
+        if generator == self.cfg.dataset:
+            return self.dataset
+        return self.cache.dataset(self.cfg.out, generator, self.progress)[0]
+
+    def mix(self, i: int, data_filter: str = "all"):
+        """``(training pairs, untiled pair count, alpha)`` of mix ``i`` as a row of
+        ``data_filter`` (``experiments.rows.DATA``) sees it: a dose mix is cut to its amateur
+        share first, the oracle's ``"unflagged"`` then drops the deviation-flagged pairs."""
+        if (i, data_filter) not in self._mixes:
             from atmom.bc import data as atdata
+            from experiments import dose
 
             m = self.cfg.mixes[i]
-            data = atdata.mix(self.dataset, m.n_expert, m.n_amateur, seed=self.cfg.dataset.seed)
+            seed = self.cfg.dataset.seed
+            data = atdata.mix(self.mix_source(i), m.n_expert, m.n_amateur, seed=seed)
+            if m.amateur_share is not None:
+                try:
+                    data = dose.meet_share(data, m.amateur_share, seed)
+                except ValueError as err:
+                    raise ValueError(f"{self.cfg.name}, mix {m.label}: {err}") from None
+            if data_filter == "unflagged":
+                data = dose.drop_flagged(data)
             n_pairs, alpha = data.num_pairs, data.alpha
             if self.cfg.fixed_pairs is not None:
-                data = training.tile_pairs(data, self.cfg.fixed_pairs, self.cfg.dataset.seed)
-            self._mixes[i] = (data, n_pairs, alpha)
-        return self._mixes[i]
+                data = training.tile_pairs(data, self.cfg.fixed_pairs, seed)
+            self._mixes[(i, data_filter)] = (data, n_pairs, alpha)
+        return self._mixes[(i, data_filter)]
 
     def identity(self, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> dict:
         """Everything that determines a row chunk's numbers (its fingerprint's input)."""
         cfg = self.cfg
+        row_id = {"key": row.key, "optimizer": row.optimizer, "kwargs": dict(row.kwargs),
+                  "method": row.method}
+        if row.data != "all":  # only then: the rows stored before the field keep their identity
+            row_id["data"] = row.data
         return {
             "task": cfg.task,
-            "dataset": cfg.dataset.to_dict(),
+            "dataset": cfg.mix_dataset(i).to_dict(),
             "mix": cfg.mixes[i].label,
             "fixed_pairs": cfg.fixed_pairs,
-            "row": {"key": row.key, "optimizer": row.optimizer, "kwargs": dict(row.kwargs),
-                    "method": row.method},
+            "row": row_id,
             "train": self.train_configs[row.key].to_dict(),
             "bcnd_rounds": cfg.bcnd_rounds if row.method == "bcnd" else None,
             "seeds": list(seeds),
@@ -210,7 +244,7 @@ def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int])
 
     cfg = ctx.cfg
     mix = cfg.mixes[i]
-    data, n_pairs, alpha = ctx.mix(i)
+    data, n_pairs, alpha = ctx.mix(i, row.data)
     seed_list = list(range(seeds[0], seeds[1] + 1))
     t = timer()
     result = training.train_row(cfg, row, data, seed_list, ctx.mesh,
@@ -249,6 +283,13 @@ def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int])
         "timings": {"train_s": train_s, "eval_s": eval_s},
         **result.extra,
     }
+    if mix.amateur_share is not None:
+        entry["amateur_share"] = mix.amateur_share
+    if mix.skill is not None:
+        entry["skill"] = mix.skill
+    if row.data != "all":
+        entry["data"] = row.data
+        entry["n_pairs_dropped"] = ctx.mix(i)[1] - n_pairs
     if cfg.record_dof and result.dof is not None:
         entry["dof"] = training.dof_section(result.dof)
     if cfg.video is not None and seeds[0] <= cfg.video + 1 <= seeds[1]:
@@ -400,10 +441,26 @@ def figure(cfg: ExperimentConfig, title: str, conds: dict[str, dict]) -> bytes:
         return figures.line_figure(f"{title}\nmedian over {models} seeds of each leaf's k "
                                    f"({dof[0]})", dof[1]["step"], series, "dof factor k",
                                    logy=True)
+    if any(m.amateur_share is not None for m in cfg.mixes):
+        from experiments import dose
+
+        caption = (f"{title}\n{models} models x {cfg.runs} runs, {cfg.steps} steps; success: "
+                   "95% BCa bootstrap CI over models; NLL: mean +- 1.96 SE over models")
+        return figures.dose_figure(caption, dose.panels(cfg.mixes, [r.key for r in cfg.rows],
+                                                        conds),
+                                   {r.key: r.label for r in cfg.rows})
     caption = (f"{title}\n{models} models x {cfg.runs} runs, {cfg.steps} steps; "
                "bars: 95% BCa bootstrap CI over models")
     return figures.bar_figure(caption, [m.label for m in cfg.mixes], [r.key for r in cfg.rows],
                               {k: c["success"] for k, c in conds.items()})
+
+
+def mix_datasets(cfg: ExperimentConfig) -> dict:
+    """``{"mix_datasets": {mix label: file}}`` for the mixes drawn from another dataset than
+    ``cfg.dataset`` (a dose mix's skill), else nothing."""
+    files = {m.label: os.path.join("datasets", training.dataset_filename(cfg.mix_dataset(i)))
+             for i, m in enumerate(cfg.mixes) if cfg.mix_dataset(i) != cfg.dataset}
+    return {"mix_datasets": files} if files else {}
 
 
 def assemble(ctx: Context, claims: Sequence[claimlib.Claim], title: str, total_s: float,
@@ -430,6 +487,7 @@ def assemble(ctx: Context, claims: Sequence[claimlib.Claim], title: str, total_s
             "path": os.path.relpath(ctx.dataset_path, cfg.out),
             "episodes": len(ctx.dataset.episodes),
             "generator": cfg.dataset.to_dict(),
+            **mix_datasets(cfg),
         },
         "evaluation": {
             "budget": ctx.budget,

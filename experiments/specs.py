@@ -25,7 +25,9 @@ class ExperimentSpec:
     """One experiment: what it trains under the paper's preset, and what it claims.
 
     ``mixes`` are the paper's; ``quick_mixes`` (if given) replace them in the quick preset.
-    ``fields`` are further :class:`ExperimentConfig` fields (e.g. ``record_dof``).
+    ``fields`` are further :class:`ExperimentConfig` fields (e.g. ``record_dof``);
+    ``dataset_fields`` further :class:`envs.demos.GeneratorConfig` fields of its dataset (e.g. a
+    larger amateur pool).
     """
 
     name: str
@@ -40,6 +42,7 @@ class ExperimentSpec:
     claims: tuple[Claim, ...] = ()
     quick_mixes: tuple[Mix, ...] | None = None
     fields: tuple[tuple[str, object], ...] = ()
+    dataset_fields: tuple[tuple[str, object], ...] = ()
 
     def config(self, preset: str = "quick", **overrides) -> ExperimentConfig:
         """The experiment's config under ``preset``, then the caller's ``overrides`` (any field).
@@ -64,7 +67,8 @@ class ExperimentSpec:
             name=self.name, task=self.task, preset=preset, mixes=mixes, optimizers=self.rows,
             seeds=seeds, runs=runs, steps=steps, batch_size=32, obs_noise=self.obs_noise,
             # The paper's dataset sizes in every preset: one file per task serves all experiments.
-            dataset=GeneratorConfig(self.task, seed=0, env_config=cfglib.calibrated_env(self.task)),
+            dataset=GeneratorConfig(self.task, seed=0, env_config=cfglib.calibrated_env(self.task),
+                                    **dict(self.dataset_fields)),
             **dict(self.fields),
         )
         return dataclasses.replace(cfg, **overrides)
@@ -194,6 +198,28 @@ def _lr_claims() -> tuple[Claim, ...]:
         for lr in LEARNING_RATES)
 
 
+def _dose_spec(task: str, paper_seeds: int, paper_runs: int) -> ExperimentSpec:
+    # Exploratory (no claims): the paper states nothing testable about a share of amateur pairs at
+    # a controlled skill (docs/experiments.md, "Dose-response"). The paper's four rows, then
+    # AdaTerm, the oracle and BCND on the same data, seeds and evaluation.
+    from experiments import dose
+
+    n, pool = dose.N_EXPERT[task], dose.N_AMATEUR_POOL[task]
+    shares = "/".join(f"{100 * p:g}" for p in (0.0, *dose.SHARES))
+    skills = "/".join(f"{k:g}" for k in dose.SKILLS)
+    name = "qbchain pick-and-drop" if task == "qbchain" else "D'Claw turn"
+    return ExperimentSpec(
+        f"{task}_dose", f"{name}, dose-response: {n} expert demos + amateur pairs at "
+        f"{shares} % x skill {skills}",
+        f"{task}, dose-response (exploratory): {n} expert episodes, amateur pairs making up "
+        f"{shares} % of the training pairs at amateur skill (severity) {skills}.",
+        task, dose.mixes(task), PAPER_FOUR, paper_seeds, paper_runs,
+        {"qbchain": 0.03, "dclaw": 0.0}[task],  # the paper's eta, as in the task's figures
+        fields=(("extra_optimizers", ("adaterm", rowtable.ORACLE.key)),
+                ("methods", ("bc", "bcnd"))),
+        dataset_fields=(("n_amateur", pool),))
+
+
 SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
     ExperimentSpec(
         "qbchain_mix", "qbchain pick-and-drop, 36 expert + 34 amateur demos (eta = 0.03)",
@@ -236,4 +262,8 @@ SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
         "D'Claw, learning-rate sensitivity: the paper's four rows at 3e-4, 1e-3 and 3e-3 on "
         "10 expert + 14 amateur episodes.",
         "dclaw", (Mix(10, 14),), _lr_rows(), 5, 10, 0.0, _lr_claims()),
+    # The paper preset's counts are those of the paper's figures with the same expert sets
+    # (qbchain Fig. sr2: 5 models x 5 runs; D'Claw Fig. dclaw_sr1: 5 x 10).
+    _dose_spec("qbchain", 5, 5),
+    _dose_spec("dclaw", 5, 10),
 )}

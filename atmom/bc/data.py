@@ -812,6 +812,52 @@ class TrainingMix:
         return int(self.obs.shape[0])
 
 
+def _pair_stats(obs: np.ndarray, actions: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Mean and floored std of the training pairs' observations and actions (float32)."""
+    # In float64: float32 sums of squares overflow long before the values do.
+    stats = {}
+    for name, x in (("obs", obs), ("act", actions)):
+        x64 = x.astype(np.float64)
+        stats[name] = (x64.mean(0).astype(np.float32),
+                       np.maximum(x64.std(0), 1e-6).astype(np.float32))
+        if not all(np.all(np.isfinite(v)) for v in stats[name]):
+            raise DatasetError(f"the mix's {name} statistics are not finite in float32")
+    return stats
+
+
+def select_pairs(data: TrainingMix, keep) -> TrainingMix:
+    """The mix restricted to the training pairs where ``keep`` (a boolean mask over them) holds.
+
+    The kept pairs stay in their (already shuffled) order; ``alpha``, ``n_expert``, ``n_amateur``
+    (episodes with at least one kept pair) and the normalisation statistics are recomputed from
+    them, as if the kept pairs were the whole training set. The validation pairs are unchanged.
+    """
+    keep = np.asarray(keep)
+    if keep.dtype != bool or keep.shape != (data.num_pairs,):
+        raise ValueError(f"keep must be a boolean mask of shape ({data.num_pairs},), got "
+                         f"{keep.dtype} {keep.shape}")
+    if not keep.any():
+        raise ValueError("select_pairs would keep no training pair")
+    obs, actions = data.obs[keep], data.actions[keep]
+    is_amateur, episode_index = data.is_amateur[keep], data.episode_index[keep]
+    stats = _pair_stats(obs, actions)
+    return dataclasses.replace(
+        data,
+        obs=obs,
+        actions=actions,
+        is_amateur=is_amateur,
+        deviation=data.deviation[keep],
+        episode_index=episode_index,
+        alpha=float(is_amateur.mean()),
+        n_expert=int(np.unique(episode_index[~is_amateur]).size),
+        n_amateur=int(np.unique(episode_index[is_amateur]).size),
+        obs_mean=stats["obs"][0],
+        obs_std=stats["obs"][1],
+        act_mean=stats["act"][0],
+        act_std=stats["act"][1],
+    )
+
+
 def _flatten(episodes: Sequence[Episode], dims: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     if not episodes:
         return np.zeros((0, dims[0]), np.float32), np.zeros((0, dims[1]), np.float32)
@@ -863,14 +909,7 @@ def mix(
     )
     perm = np.random.default_rng(seed).permutation(obs.shape[0])
     val_obs, val_actions = _flatten(valid[:n_valid], dims)
-    # In float64: float32 sums of squares overflow long before the values do.
-    stats = {}
-    for name, x in (("obs", obs), ("act", actions)):
-        x64 = x.astype(np.float64)
-        stats[name] = (x64.mean(0).astype(np.float32),
-                       np.maximum(x64.std(0), 1e-6).astype(np.float32))
-        if not all(np.all(np.isfinite(v)) for v in stats[name]):
-            raise DatasetError(f"the mix's {name} statistics are not finite in float32")
+    stats = _pair_stats(obs, actions)
     return TrainingMix(
         task=dataset.task,
         obs=obs[perm],
@@ -911,5 +950,6 @@ __all__ = [
     "obs_keys_for",
     "read",
     "read_robomimic",
+    "select_pairs",
     "write",
 ]
