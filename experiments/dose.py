@@ -30,7 +30,10 @@ SHARES = (0.25, 0.5, 0.75)
 SKILLS = (0.25, 0.5, 1.0)
 N_EXPERT = {"qbchain": 15, "dclaw": 10}
 # Amateur episodes in each dose dataset: enough for the largest share at the mildest skill (whose
-# episodes are the shortest) with a margin; measured on seed 0, see docs/experiments.md.
+# episodes are the shortest) with a margin. qbchain, measured on seed 0: 15 experts give 285
+# pairs, 75 % needs 855 amateur pairs, 50 skill-0.25 episodes have 1069. D'Claw, estimated from
+# the paper-size dataset (skill 0.5): 10 experts ~406 pairs, 75 % needs ~1218, amateur episodes
+# ~50 pairs, so ~25 episodes; a pool too small stops with a one-line error naming the mix.
 N_AMATEUR_POOL = {"qbchain": 50, "dclaw": 40}
 
 

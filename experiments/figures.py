@@ -53,6 +53,24 @@ def line_figure(title: str, steps: Sequence[float], series: dict[str, Sequence[f
     return _figure_bytes(fig)
 
 
+def _robust_limits(values: Sequence[float]) -> tuple[float, float] | None:
+    """Axis limits that show the bulk of ``values`` (median ± 6 IQR, padded), so that one row far
+    off (e.g. a diverged NLL) does not flatten all the others; None if nothing is far off."""
+    import numpy as np
+
+    x = np.asarray(values, float)
+    x = x[np.isfinite(x)]
+    if x.size < 4:
+        return None
+    q1, med, q3 = np.percentile(x, [25, 50, 75])
+    spread = max(q3 - q1, 1e-9)
+    lo, hi = max(x.min(), med - 6 * spread), min(x.max(), med + 6 * spread)
+    if lo == x.min() and hi == x.max():
+        return None
+    pad = 0.1 * (hi - lo)
+    return float(lo - pad), float(hi + pad)
+
+
 def dose_figure(title: str, panels: dict, labels: dict[str, str]) -> bytes:
     """The dose-response figure: one column per amateur skill level, success (top) and best
     validation NLL (bottom) against the amateur share of the training pairs, one line per row.
@@ -64,6 +82,8 @@ def dose_figure(title: str, panels: dict, labels: dict[str, str]) -> bytes:
 
     skills = list(panels)
     n = max(1, len(skills))
+    nll_lim = _robust_limits([p[1] for sk in panels.values() for r in sk.values()
+                              for p in r.get("val_nll", [])])
     fig = Figure(figsize=(3.6 * n + 2.2, 6.4))
     axes = fig.subplots(2, n, squeeze=False, sharex=True)
     rows = list(labels)
@@ -85,6 +105,14 @@ def dose_figure(title: str, panels: dict, labels: dict[str, str]) -> bytes:
                             else None)
         axes[0, col].set_title(f"amateur skill {skill:g}", fontsize=9)
         axes[0, col].set_ylim(-3, 103)
+        if nll_lim is not None:
+            axes[1, col].set_ylim(*nll_lim)
+            off = [labels[r] for r in rows
+                   if any(not nll_lim[0] <= p[1] <= nll_lim[1]
+                          for p in panels[skill].get(r, {}).get("val_nll", []))]
+            if off:
+                axes[1, col].text(0.02, 0.97, "off scale: " + ", ".join(off), fontsize=6,
+                                  va="top", transform=axes[1, col].transAxes)
         axes[1, col].set_xlabel("amateur share of training pairs (%)")
         for ax in axes[:, col]:
             ax.grid(alpha=0.3)

@@ -444,8 +444,10 @@ def figure(cfg: ExperimentConfig, title: str, conds: dict[str, dict]) -> bytes:
     if any(m.amateur_share is not None for m in cfg.mixes):
         from experiments import dose
 
-        caption = (f"{title}\n{models} models x {cfg.runs} runs, {cfg.steps} steps; success: "
-                   "95% BCa bootstrap CI over models; NLL: mean +- 1.96 SE over models")
+        skills = sorted({m.skill for m in cfg.mixes if m.skill is not None})
+        caption = (f"{title}\nskill levels run: {', '.join(f'{k:g}' for k in skills)}; "
+                   f"{models} models x {cfg.runs} runs, {cfg.steps} steps; success: 95% BCa "
+                   "bootstrap CI over models; NLL: mean +- 1.96 SE over models")
         return figures.dose_figure(caption, dose.panels(cfg.mixes, [r.key for r in cfg.rows],
                                                         conds),
                                    {r.key: r.label for r in cfg.rows})

@@ -312,3 +312,12 @@ def test_dose_end_to_end_tiny(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "compute_row", no_compute)
     again = runner.run(cfg, (), title="tiny dose", progress=False)
     assert [c["key"] for c in again["conditions"]] == list(conds)
+
+
+def test_nll_axis_ignores_a_diverged_row():
+    from experiments.figures import _robust_limits
+
+    bulk = [-13.4, -12.6, -11.8, -11.5, -10.0, -9.7, -7.9, -7.5]
+    assert _robust_limits(bulk) is None  # nothing far off: matplotlib's own limits
+    lo, hi = _robust_limits([*bulk, 327.7])
+    assert lo < -13.4 and -7.5 < hi < 327.7
