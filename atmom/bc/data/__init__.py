@@ -67,7 +67,7 @@ from atmom.bc.data.hdf5 import (
     write,
 )
 from atmom.bc.data.robomimic import read_robomimic
-from atmom.bc.data.training_mix import TrainingMix, mix
+from atmom.bc.data.training_mix import TrainingMix, mix, select_pairs
 
 __all__ = [
     "ENV_TYPE",
@@ -91,5 +91,6 @@ __all__ = [
     "obs_keys_for",
     "read",
     "read_robomimic",
+    "select_pairs",
     "write",
 ]

@@ -51,6 +51,34 @@ class TrainingMix:
         return int(self.obs.shape[0])
 
 
+def select_pairs(data: TrainingMix, keep) -> TrainingMix:
+    """The mix restricted to the training pairs where ``keep`` (a boolean mask over them) holds.
+
+    The kept pairs stay in their (already shuffled) order; ``alpha``, ``n_expert`` and
+    ``n_amateur`` (episodes with at least one kept pair) describe the kept pairs, and the trainer
+    computes its normalisation statistics from them, as if they were the whole training set. The
+    validation pairs are unchanged.
+    """
+    keep = np.asarray(keep)
+    if keep.dtype != bool or keep.shape != (data.num_pairs,):
+        raise ValueError(f"keep must be a boolean mask of shape ({data.num_pairs},), got "
+                         f"{keep.dtype} {keep.shape}")
+    if not keep.any():
+        raise ValueError("select_pairs would keep no training pair")
+    is_amateur, episode_index = data.is_amateur[keep], data.episode_index[keep]
+    return dataclasses.replace(
+        data,
+        obs=data.obs[keep],
+        actions=data.actions[keep],
+        is_amateur=is_amateur,
+        deviation=data.deviation[keep],
+        episode_index=episode_index,
+        alpha=float(is_amateur.mean()),
+        n_expert=int(np.unique(episode_index[~is_amateur]).size),
+        n_amateur=int(np.unique(episode_index[is_amateur]).size),
+    )
+
+
 def _flatten(episodes: Sequence[Episode], dims: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     if not episodes:
         return np.zeros((0, dims[0]), np.float32), np.zeros((0, dims[1]), np.float32)
