@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from atmom.bc import data as atdata
+from atmom.bc.policy import normalization_stats
 from experiments import dose, runner
 from experiments import rows as rowtable
 from experiments.config import Mix
@@ -88,8 +89,9 @@ def test_oracle_drops_exactly_the_flagged_pairs():
     np.testing.assert_array_equal(out.obs, data.obs[keep])  # same pairs, same order
     np.testing.assert_array_equal(out.actions, data.actions[keep])
     np.testing.assert_array_equal(out.val_obs, data.val_obs)
-    np.testing.assert_allclose(out.obs_mean, data.obs[keep].astype(np.float64).mean(0),
-                               rtol=1e-6)
+    # The trainer's normalisation comes from the kept pairs only.
+    mean, _ = normalization_stats(out.obs)
+    np.testing.assert_allclose(mean, data.obs[keep].astype(np.float64).mean(0), rtol=1e-6)
     assert out.alpha == pytest.approx(data.is_amateur[keep].mean())
 
 
