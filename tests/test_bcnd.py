@@ -77,6 +77,7 @@ def test_corrupted_samples_lose_weight_after_round_1(problem, runs):
     assert np.all(w[:, 2][:, bad].mean(axis=1) < w[:, 1][:, bad].mean(axis=1))
 
 
+@pytest.mark.slow
 def test_weights_have_mean_one_and_ess_falls(runs):
     w = np.asarray(runs[0].weights)
     np.testing.assert_allclose(w.mean(axis=-1), 1.0, rtol=1e-4)
@@ -89,6 +90,7 @@ def test_weights_have_mean_one_and_ess_falls(runs):
     assert np.all(ess[:, -1] > 0.3), ess
 
 
+@pytest.mark.slow
 def test_bcnd_beats_plain_bc_on_clean_targets(problem, runs):
     _, _, test_obs, test_actions = problem
     ours, plain = runs
@@ -103,6 +105,7 @@ def test_bcnd_beats_plain_bc_on_clean_targets(problem, runs):
     assert np.all(np.diff(np.asarray(ours.best_val_nll), axis=1) < 0)
 
 
+@pytest.mark.slow
 def test_single_round_is_uniform_weights(problem):
     tc = TrainConfig(hidden_sizes=(8,), num_steps=20, batch_size=8, eval_every=10,
                      log_dof_every=10, chunk_size=20)

@@ -216,6 +216,7 @@ def test_bad_config_and_action(env, reset):
         DClawExpert(env, DClawExpertConfig(along_miss=0.09, along_outer=0.085))
 
 
+@pytest.mark.slow
 def test_randomization_ranges(env, vreset):
     keys = jax.random.split(jax.random.PRNGKey(5), 64)
     s = vreset(keys)

@@ -240,6 +240,7 @@ def test_load_or_generate_caches(qbchain, tmp_path):
     assert atdata.read(path).metadata["seed"] == 5
 
 
+@pytest.mark.slow
 def test_cli_end_to_end(qbchain, tmp_path, monkeypatch, capsys):
     gen, *_ = qbchain
     # The CLI's own code path, with the module's already-compiled generator for this task.

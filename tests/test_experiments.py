@@ -144,6 +144,7 @@ def test_result_files_and_schema(results_fx, out_dir, name):
     assert not [f for f in os.listdir(out_dir) if f.startswith(".tmp")]
 
 
+@pytest.mark.slow
 def test_claims_present(results_fx):
     def kinds(name):
         return [(j["metric"], j["kind"], j["family"]) for j in results_fx[name]["claims"]]
@@ -164,6 +165,7 @@ def test_claims_present(results_fx):
         assert all(j["paper_lines"] for j in r["claims"])
 
 
+@pytest.mark.slow
 def test_dof_traces(results_fx):
     c, clean = results_fx["qbchain_dof"]["conditions"]
     assert (c["mix"], clean["mix"]) == ("2E+2A", "2E+0A")
@@ -177,11 +179,13 @@ def test_dof_traces(results_fx):
         np.testing.assert_allclose(med, np.median(np.asarray(v["per_seed"]), axis=0))
 
 
+@pytest.mark.slow
 def test_datasets_cached_once_per_task(results_fx, out_dir):
     files = sorted(os.listdir(os.path.join(out_dir, "datasets")))
     assert len([f for f in files if f.endswith(".hdf5")]) == 2, files
 
 
+@pytest.mark.slow
 def test_same_eval_seeds_same_result(results_fx, out_dir, cache):
     # Re-running one condition reproduces its numbers (training and evaluation are seeded).
     cfg = tiny_config("qbchain_clean", out_dir, name="rerun", optimizers=("adam",))
@@ -192,6 +196,7 @@ def test_same_eval_seeds_same_result(results_fx, out_dir, cache):
     assert c["val_nll"]["per_seed"] == first[c["key"]]["val_nll"]["per_seed"]
 
 
+@pytest.mark.slow
 def test_summary(results_fx, out_dir):
     md = reproduce.summary_markdown(results_fx, wall_s=12.0)
     assert "| qbchain_mix |" in md and "| dclaw_amateur_only |" in md
@@ -214,6 +219,7 @@ def test_summary(results_fx, out_dir):
 # --------------------------------------------------------------------------- atomicity
 
 
+@pytest.mark.slow
 def test_interrupted_run_leaves_no_result(results_fx, out_dir, cache, monkeypatch):
     from atmom.bc import fit as atfit
 
@@ -342,6 +348,7 @@ def test_extra_rows_in_json(extra_rows):
         assert f.read(8) == PNG_SIGNATURE
 
 
+@pytest.mark.slow
 def test_extra_rows_in_summary(extra_rows):
     out, _, _, payload = extra_rows
     assert reproduce.main(["--out", out, "--summary-only", "--quiet"]) == 0

@@ -151,7 +151,9 @@ def test_robust_to_one_sided_outliers(errors, plain, variant):
     assert ratio.mean() < MAX_MEAN_RATIO[plain], (name, ratio)
 
 
-@pytest.mark.parametrize("plain", sorted(PLAIN))
+# t-SGD in the fast tier (the family's one code path); the other bases in the full suite.
+@pytest.mark.parametrize("plain", [p if p == "sgd" else pytest.param(p, marks=pytest.mark.slow)
+                                   for p in sorted(PLAIN)])
 def test_converges_on_clean_data(errors, plain):
     # Measured clean means (plain / t): sgd 0.041 / 0.039, adabelief 0.044 / 0.034, yogi
     # 0.026 / 0.062, radam 0.035 / 0.208 (from an initial error ~3.3). The t-momentum's cold

@@ -490,8 +490,13 @@ def _final_params(tx, params, scales, steps=20):
     return jax.jit(jax.vmap(run))(jnp.asarray(scales, jnp.float32))
 
 
+# One optimizer per module in the fast tier (optimizers, adaterm, family); all in the full one.
+_LOW_PRECISION_FAST = ("at_adam", "adaterm", "at_radam")
+
+
 @pytest.mark.parametrize("dtype", ["float16", "bfloat16"])
-@pytest.mark.parametrize("name", list(_family()))
+@pytest.mark.parametrize("name", [n if n in _LOW_PRECISION_FAST else
+                                  pytest.param(n, marks=pytest.mark.slow) for n in _family()])
 def test_low_precision_params_never_give_silent_nan(name, dtype):
     # A stabilising eps below the dtype's smallest normal number is flushed to zero, so a zero
     # gradient gave 0/0 = NaN params with no error (as optax.adam refuses it). Every optimizer of

@@ -132,6 +132,7 @@ def test_fused_step_lowers_for_cuda_as_one_triton_kernel_per_layer():
     assert text.count("__gpu$xla.gpu.triton") + text.count("triton_kernel_call") == 1 + 2
 
 
+@pytest.mark.slow
 def test_registers_benchmark_reads_every_kernel():
     # benchmarks/fused_step_registers.py takes the Triton IR from a private Pallas hook: a JAX
     # upgrade that moves it should fail here rather than on the next GPU machine.

@@ -257,12 +257,14 @@ def test_fit_on_a_mesh_matches_one_device(multi, label, seeds):
     assert placed["devices"] == [N_DEVICES]
 
 
+@pytest.mark.slow
 def test_seeds_are_really_split_over_the_devices(multi):
     _, info = multi
     assert info["fit_full_mesh"]["shard_rows"] == [1]  # 8 seeds, 8 devices: one seed each
     assert info["train_collectives"] == []
 
 
+@pytest.mark.slow
 def test_padded_run_keeps_the_real_seeds(multi):
     arrays, _ = multi
     # Seeds 1..5 of the 8-seed run are the 5-seed run: padding copies never leak into real rows.
@@ -271,6 +273,7 @@ def test_padded_run_keeps_the_real_seeds(multi):
         np.testing.assert_allclose(x[: len(PADDED)], y, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("label", ["mesh_to_one", "one_to_mesh"])
 def test_checkpoints_move_between_meshes(multi, label):
     arrays, info = multi
@@ -278,6 +281,7 @@ def test_checkpoints_move_between_meshes(multi, label):
     _assert_close(arrays, "fit_padded_one", f"resume_{label}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("m", EVAL_MODELS)
 def test_sharded_evaluation_matches_one_device(multi, m):
     arrays, info = multi
