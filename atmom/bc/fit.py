@@ -180,6 +180,43 @@ def fit(
             checkpointer.close()
 
 
+def _resume(checkpointer, resume: bool, config: TrainConfig, state_shape, history, seeds,
+            check: Callable, fallback: bool):
+    """``(state, history, done blocks)`` of the checkpoint to resume from, or None for a fresh
+    run; refuses a directory that holds another run's checkpoints without ``resume``."""
+    existing = checkpointer.latest_step()
+    if not resume:
+        if existing is not None:
+            raise ValueError(
+                f"{checkpointer.directory} already holds checkpoints (latest step {existing}); "
+                "pass resume=True to continue that run or choose an empty directory"
+            )
+        return None
+    if existing is None:
+        raise FileNotFoundError(f"resume=True but {checkpointer.directory} holds no checkpoint")
+    # The abstract state (shapes and dtypes from eval_shape) is orbax's restore target.
+    restored, stored = checkpointer.restore(
+        {"state": state_shape, "history": history},
+        expect={"seeds": seeds},
+        check=check,
+        step=existing,
+        fallback=fallback,
+    )
+    if stored["step"] != existing:
+        # Resumed from an older intact step: the damaged newer ones move aside, so the run can
+        # write their step numbers again.
+        for newer in checkpointer.all_steps():
+            if newer > stored["step"]:
+                checkpointer.quarantine(newer)
+        existing = stored["step"]
+    if existing % config.eval_every:
+        raise ValueError(
+            f"checkpoint step {existing} is not a multiple of eval_every ({config.eval_every})"
+        )
+    history = jax.tree.map(np.array, restored["history"])
+    return restored["state"], history, existing // config.eval_every
+
+
 def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpointer, resume: bool,
          max_chunks: int | None, mesh, fallback: bool) -> TrainResult | None:
     """:func:`fit` after its arguments are checked, saving through ``checkpointer`` (or not)."""
@@ -216,39 +253,11 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
     }
     accepted = (meta["fingerprint"],)
     if checkpointer is not None:
-        existing = checkpointer.latest_step()
-        if resume:
-            if existing is None:
-                raise FileNotFoundError(
-                    f"resume=True but {checkpointer.directory} holds no checkpoint")
-            # The abstract state (shapes and dtypes from eval_shape) is orbax's restore target.
-            restored, stored = checkpointer.restore(
-                {"state": state_shape, "history": history},
-                expect={"seeds": seeds},
-                check=lambda m: _run_mismatch(m, accepted, run),
-                step=existing,
-                fallback=fallback,
-            )
-            if stored["step"] != existing:
-                # Resumed from an older intact step: the damaged newer ones move aside, so the
-                # run can write their step numbers again.
-                for newer in checkpointer.all_steps():
-                    if newer > stored["step"]:
-                        checkpointer.quarantine(newer)
-                existing = stored["step"]
-            if existing % config.eval_every:
-                raise ValueError(
-                    f"checkpoint step {existing} is not a multiple of eval_every "
-                    f"({config.eval_every})"
-                )
-            state = place.rows(restored["state"])
-            history = jax.tree.map(np.array, restored["history"])
-            done_blocks = existing // config.eval_every
-        elif existing is not None:
-            raise ValueError(
-                f"{checkpointer.directory} already holds checkpoints (latest step {existing}); "
-                "pass resume=True to continue that run or choose an empty directory"
-            )
+        resumed = _resume(checkpointer, resume, config, state_shape, history, seeds,
+                          lambda m: _run_mismatch(m, accepted, run), fallback)
+        if resumed is not None:
+            state, history, done_blocks = resumed
+            state = place.rows(state)
     # From here on the curves hold the padded rows too; checkpoints and the result drop them.
     history = place.pad(history)
     if state is None:

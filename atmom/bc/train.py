@@ -17,6 +17,11 @@ Training step ``t`` (batch ``B``, noise scale ``eta``), after the paper's BC rec
 
 The noise is added in raw observation units (before normalisation), as the paper writes it,
 ``s + eta * N(0, 1)``: eta = 0.03 for qbchain, 0 for D'Claw.
+
+Why one module of over 600 lines: the config, the data checks, the program's pieces and the scan
+loop are one jit program, and a change to any of them (a field of ``TrainConfig``, the sampling,
+the loop's outputs) must change the others with it; what stands apart lives beside it
+(:mod:`atmom.bc.fit` chunks and checkpoints, :mod:`atmom.bc.step_trace` the step traces).
 """
 
 from __future__ import annotations
@@ -37,11 +42,11 @@ import optax
 from atmom.bc.fused_step import make_fused_step
 from atmom.bc.fused_step import unsupported_reason as fused_unsupported
 from atmom.bc.policy import Policy, gaussian_nll, normalization_stats
+from atmom.bc.step_trace import StepTrace, make_tracer  # noqa: F401 (atmom.bc.train.StepTrace)
 from atmom.optim.optimizers import (
     OPTIMIZER_REGISTRY,
     dof_factors,
     optimizer_by_name,
-    student_t_weights,
 )
 
 # Every name a TrainConfig accepts: the optimizer registry's (optax's and atmom's).
@@ -315,32 +320,6 @@ class Metrics(NamedTuple):
     val_nll: jax.Array
 
 
-class StepTrace(NamedTuple):
-    """What ``make_train(..., trace_steps=True)`` records at every optimizer step (leading axis:
-    the step, 1..num_steps).
-
-    Attributes:
-        loss: the mini-batch NLL the step's gradient came from.
-        n_deviation: how many of the step's ``batch_size`` sampled pairs are flagged
-            ``data.deviation`` (an amateur's deviation from the expert behaviour), with
-            multiplicity (pairs are drawn with replacement).
-        n_amateur: how many are ``data.is_amateur`` (from an amateur's demo), likewise.
-        weight: the Student-t weight :math:`w` of each t-momentum leaf in this step,
-            ``(n_leaves,)`` in ``jax.tree.leaves`` order
-            (:func:`atmom.optim.optimizers.student_t_weights`); None for optimizers without.
-        weight_median: the median of ``weight`` over the leaves; None likewise.
-        k: the dof factor :math:`k` (:math:`\nu = k d`) of each leaf this step's :math:`w`
-            used: At-Adam's new estimate, t-Adam's fixed value; None likewise.
-    """
-
-    loss: jax.Array
-    n_deviation: jax.Array
-    n_amateur: jax.Array
-    weight: jax.Array | None = None
-    weight_median: jax.Array | None = None
-    k: jax.Array | None = None
-
-
 class TrainResult(NamedTuple):
     """Output of ``train(key)`` (and of ``fit``, with a leading seed axis on every leaf).
 
@@ -359,7 +338,7 @@ class TrainResult(NamedTuple):
     metrics: Metrics
     dof_step: jax.Array | None
     dof: Any
-    trace: StepTrace | None = None
+    trace: Any = None  # StepTrace or None; Any so that the API reference resolves it
 
 
 class _Chunk(NamedTuple):
@@ -464,42 +443,15 @@ def _run_blocks(progs: Sequence[_Program], states: tuple, arrs: tuple, n_blocks:
     return jax.lax.scan(block, tuple(states), None, length=n_blocks)
 
 
-# Named optimizers whose state student_t_weights reads (t-Adam, At-Adam and their AdamW forms).
-_TRACEABLE = ("t_adam", "at_adam", "t_adamw", "at_adamw")
-
-
-def _pair_flags(data, name: str) -> np.ndarray:
-    """``data.<name>`` as a bool vector with one entry per training pair (for step traces)."""
-    if not hasattr(data, name):
-        raise ValueError(f"trace_steps needs data.{name} (one flag per training pair, as a "
-                         "atmom.bc.data.TrainingMix has)")
-    flags = np.asarray(getattr(data, name))
-    n = np.shape(data.obs)[0]
-    if flags.shape != (n,) or flags.dtype != bool:
-        raise ValueError(f"data.{name} must be bools of shape ({n},), got {flags.dtype} "
-                         f"{flags.shape}")
-    return flags
-
-
-def _weight_fn(config: TrainConfig, has_dof: bool) -> Callable | None:
-    """``(grads, old opt state, new opt state) -> w per leaf`` for the step trace, or None for an
-    optimizer without t-momentum."""
-    if not has_dof:
-        return None
-    if not (isinstance(config.optimizer, str) and config.optimizer in _TRACEABLE):
-        name = config.optimizer if isinstance(config.optimizer, str) else "a custom optimizer"
-        raise ValueError(f"trace_steps records the Student-t weight of {', '.join(_TRACEABLE)} "
-                         f"only, not of {name}")
-    eps = config.optimizer_kwargs.get(
-        "eps", inspect.signature(optimizer_by_name(config.optimizer)).parameters["eps"].default)
-    return lambda grads, old, new: student_t_weights(grads, old, new, eps=eps)
-
-
 def _program(config: TrainConfig, data, arrays: _Arrays | None = None,
              trace_steps: bool = False) -> _Program:
     """The pieces of ``config``'s run on ``data``; ``arrays`` are ``_device_arrays(data)`` when
     the caller already made them (several programs on one dataset then share one copy).
-    ``trace_steps`` makes ``update`` return a :class:`StepTrace` instead of None."""
+    ``trace_steps`` makes ``update`` return a :class:`StepTrace` instead of None.
+
+    Over 120 lines because its pieces (sample, update, validate, finish) are closures over one
+    set of constants (policy, optimizer, batch size, noise), which keeps each of them a pure
+    function of (arrays, state) that ``_run_blocks`` can scan without passing the constants."""
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
     if not isinstance(trace_steps, bool):
@@ -510,25 +462,9 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None,
     tx = config.make_optimizer()
     net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
     dof_fn = _dof_fn(tx, net_shapes)
-    tracer = None
-    if trace_steps:
-        if config.fused_step:
-            raise ValueError("trace_steps needs the gradients, which fused_step=True keeps on "
-                             "chip: use fused_step=False")
-        weight_fn = _weight_fn(config, dof_fn is not None)
-        # Constants of the program; only traced runs carry them.
-        deviation = jnp.asarray(_pair_flags(data, "deviation"))
-        amateur = jnp.asarray(_pair_flags(data, "is_amateur"))
-
-        def tracer(arr, state, new_opt_state, grads, loss) -> StepTrace:
-            # The same indices as sample() draws for this state (same key, same op).
-            idx, _ = batch_indices(arr, state)
-            n_dev = jnp.sum(deviation[idx], dtype=jnp.int32)
-            n_am = jnp.sum(amateur[idx], dtype=jnp.int32)
-            if weight_fn is None:
-                return StepTrace(loss, n_dev, n_am)
-            w = weight_fn(grads, state.opt_state, new_opt_state)
-            return StepTrace(loss, n_dev, n_am, w, jnp.median(w), dof_factors(new_opt_state))
+    if trace_steps and config.fused_step:
+        raise ValueError("trace_steps needs the gradients, which fused_step=True keeps on "
+                         "chip: use fused_step=False")
     batch, eta = config.batch_size, float(config.obs_noise)
     fused = None
     if config.fused_step:
@@ -573,6 +509,8 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None,
         key = jax.random.fold_in(state.data_key, state.step)
         idx_key, noise_key = jax.random.split(key)
         return jax.random.randint(idx_key, (batch,), 0, arr.obs.shape[0]), noise_key
+
+    tracer = make_tracer(config, data, dof_fn is not None, batch_indices) if trace_steps else None
 
     def sample(arr: _Arrays, state: TrainState):
         idx, noise_key = batch_indices(arr, state)

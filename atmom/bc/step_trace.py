@@ -1,0 +1,103 @@
+"""Step traces: what each optimizer step of a BC run saw (``make_train(..., trace_steps=True)``).
+
+Per step, the mini-batch NLL, how many of the batch's pairs are amateur deviations (and amateur
+pairs), and for t-momentum optimizers the Student-t weight :math:`w` of each leaf and its dof
+factor :math:`k`. The weight is recomputed from the gradient and the optimizer states before and
+after the step (:func:`atmom.optim.optimizers.student_t_weights`), so tracing adds no state and
+leaves the trained parameters bit-identical. ``experiments.mechanism`` plots :math:`w` against
+the batch's deviations.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from atmom.optim.optimizers import dof_factors, optimizer_by_name, student_t_weights
+
+if TYPE_CHECKING:
+    from atmom.bc.train import TrainConfig
+
+
+class StepTrace(NamedTuple):
+    r"""What ``make_train(..., trace_steps=True)`` records at every optimizer step (leading axis:
+    the step, 1..num_steps).
+
+    Attributes:
+        loss: the mini-batch NLL the step's gradient came from.
+        n_deviation: how many of the step's ``batch_size`` sampled pairs are flagged
+            ``data.deviation`` (an amateur's deviation from the expert behaviour), with
+            multiplicity (pairs are drawn with replacement).
+        n_amateur: how many are ``data.is_amateur`` (from an amateur's demo), likewise.
+        weight: the Student-t weight :math:`w` of each t-momentum leaf in this step,
+            ``(n_leaves,)`` in ``jax.tree.leaves`` order
+            (:func:`atmom.optim.optimizers.student_t_weights`); None for optimizers without.
+        weight_median: the median of ``weight`` over the leaves; None likewise.
+        k: the dof factor :math:`k` (:math:`\nu = k d`) of each leaf this step's :math:`w`
+            used: At-Adam's new estimate, t-Adam's fixed value; None likewise.
+    """
+
+    loss: jax.Array
+    n_deviation: jax.Array
+    n_amateur: jax.Array
+    weight: jax.Array | None = None
+    weight_median: jax.Array | None = None
+    k: jax.Array | None = None
+
+
+# Named optimizers whose state student_t_weights reads (t-Adam, At-Adam and their AdamW forms).
+_TRACEABLE = ("t_adam", "at_adam", "t_adamw", "at_adamw")
+
+
+def _pair_flags(data, name: str) -> np.ndarray:
+    """``data.<name>`` as a bool vector with one entry per training pair (for step traces)."""
+    if not hasattr(data, name):
+        raise ValueError(f"trace_steps needs data.{name} (one flag per training pair, as a "
+                         "atmom.bc.data.TrainingMix has)")
+    flags = np.asarray(getattr(data, name))
+    n = np.shape(data.obs)[0]
+    if flags.shape != (n,) or flags.dtype != bool:
+        raise ValueError(f"data.{name} must be bools of shape ({n},), got {flags.dtype} "
+                         f"{flags.shape}")
+    return flags
+
+
+def _weight_fn(config: TrainConfig, has_dof: bool) -> Callable | None:
+    """``(grads, old opt state, new opt state) -> w per leaf`` for the step trace, or None for an
+    optimizer without t-momentum."""
+    if not has_dof:
+        return None
+    if not (isinstance(config.optimizer, str) and config.optimizer in _TRACEABLE):
+        name = config.optimizer if isinstance(config.optimizer, str) else "a custom optimizer"
+        raise ValueError(f"trace_steps records the Student-t weight of {', '.join(_TRACEABLE)} "
+                         f"only, not of {name}")
+    eps = config.optimizer_kwargs.get(
+        "eps", inspect.signature(optimizer_by_name(config.optimizer)).parameters["eps"].default)
+    return lambda grads, old, new: student_t_weights(grads, old, new, eps=eps)
+
+
+def make_tracer(config: TrainConfig, data, has_dof: bool, batch_indices: Callable) -> Callable:
+    """``(arrays, old TrainState, new opt state, grads, loss) -> StepTrace`` for ``config``'s run
+    on ``data``; ``batch_indices(arrays, state)`` gives the step's pair indices as the trainer
+    samples them (same key, same op), ``has_dof`` whether the optimizer has t-momentum leaves."""
+    weight_fn = _weight_fn(config, has_dof)
+    # Constants of the program; only traced runs carry them.
+    deviation = jnp.asarray(_pair_flags(data, "deviation"))
+    amateur = jnp.asarray(_pair_flags(data, "is_amateur"))
+
+    def tracer(arr, state, new_opt_state, grads, loss) -> StepTrace:
+        # The same indices as sample() draws for this state (same key, same op).
+        idx, _ = batch_indices(arr, state)
+        n_dev = jnp.sum(deviation[idx], dtype=jnp.int32)
+        n_am = jnp.sum(amateur[idx], dtype=jnp.int32)
+        if weight_fn is None:
+            return StepTrace(loss, n_dev, n_am)
+        w = weight_fn(grads, state.opt_state, new_opt_state)
+        return StepTrace(loss, n_dev, n_am, w, jnp.median(w), dof_factors(new_opt_state))
+
+    return tracer
