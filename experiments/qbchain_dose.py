@@ -6,15 +6,10 @@ The experiment is data: its spec in :mod:`experiments.specs` (mixes, rows, count
 
 from __future__ import annotations
 
-import sys
-
 from experiments.specs import SPECS
 
 SPEC = SPECS["qbchain_dose"]
-NAME, TITLE = SPEC.name, SPEC.title
-config = SPEC.config
-claims = SPEC.claims_for
-main = SPEC.main
+NAME, TITLE, config, claims, main = SPEC.module_api()
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

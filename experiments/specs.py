@@ -97,6 +97,11 @@ class ExperimentSpec:
 
         return cli.experiment_main(self, argv)
 
+    def module_api(self) -> tuple:
+        """``(NAME, TITLE, config, claims, main)``: what each ``experiments.<name>`` module
+        exposes, so that a module is its docstring and one line."""
+        return self.name, self.title, self.config, self.claims_for, self.main
+
 
 def _secondary(claim: Claim) -> list[Claim]:
     """The same comparison on the secondary metrics: the success flag at the last step, and
