@@ -20,7 +20,23 @@ class _Pipe(NamedTuple):
     qpos: jax.Array
 
 
-class PointEnv(Env):
+class _ScalarEnv(Env):
+    """The test envs' shared shape: one observation, one action, no physics backend."""
+
+    @property
+    def observation_size(self):
+        return 1
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def backend(self):
+        return "test"
+
+
+class PointEnv(_ScalarEnv):
     """Test fixture: a 1-D point starting uniformly in [-1, 1]; success when |x| < 0.1.
 
     With ``terminate=True`` the episode ends on success, and later steps would push the point away
@@ -52,18 +68,6 @@ class PointEnv(Env):
             metrics={"success": succ},
             info={"t": jnp.asarray(t, jnp.float32)},
         )
-
-    @property
-    def observation_size(self):
-        return 1
-
-    @property
-    def action_size(self):
-        return 1
-
-    @property
-    def backend(self):
-        return "test"
 
 
 def act(params, obs):
@@ -192,7 +196,7 @@ def test_success_at_end_not_ever(env):
     np.testing.assert_array_equal(ever.success, out.ever_success)
 
 
-class ScriptedEnv(Env):
+class ScriptedEnv(_ScalarEnv):
     """Test fixture: success after step ``t`` is ``script[k, t]``, where ``k`` is the (integer)
     action, so model ``k`` of a stacked policy plays row ``k``; ``broken[k, t]`` turns the physics
     non-finite from step ``t`` on. ``success_rule`` is declared like a task of ``envs`` does."""
@@ -220,18 +224,6 @@ class ScriptedEnv(Env):
                      "nonfinite": jnp.asarray(bad, jnp.float32)},
             info={"t": t, "k": k},
         )
-
-    @property
-    def observation_size(self):
-        return 1
-
-    @property
-    def action_size(self):
-        return 1
-
-    @property
-    def backend(self):
-        return "test"
 
 
 # Rows: reached then lost; reached at the last step only; never; held from step 1; reached at
