@@ -68,11 +68,8 @@ def count_distribution(counts: np.ndarray, batch_size: int) -> dict:
 def running_median_ratio(w: np.ndarray, window: int = WINDOW) -> np.ndarray:
     """``w`` divided by its centred running median over ``window`` steps (per row of ``w``):
     1 where the step's w is typical of its stretch of training, < 1 where it is down-weighted."""
-    from scipy.ndimage import median_filter
-
     logw = np.log(np.maximum(np.asarray(w, np.float64), np.finfo(np.float64).tiny))
-    trend = median_filter(logw, size=(1, window), mode="nearest")
-    return np.exp(logw - trend)
+    return np.exp(running_median_residual(logw, window))
 
 
 def _block_resample(n_steps: int, rng: np.random.Generator, block: int) -> np.ndarray:
