@@ -19,7 +19,9 @@ Cases:
     (``atmom.bc.train.make_train_many``);
   * ``torch``: one model, PyTorch CPU loop with ``TAdam`` (and with ``torch.optim.Adam``).
 
-``--grid-cases`` picks which of the three grid variants run (default all).
+``--grid-cases`` picks which grid variants run (default the three above); ``passes`` adds the
+one-scan grid run over the seeds in passes of ``--pass-seeds`` (``jax.lax.map`` with
+``batch_size``).
 
 Timings exclude compilation (reported separately) and are the best of ``--repeats`` runs.
 Targets: >= 20x the PyTorch TAdam figure of the same run for the 4 x >= 50-model grid in one scan
@@ -146,8 +148,16 @@ def bench_grid(args, data) -> list[dict]:
         # ... and one scan whose body steps all four optimizers' models side by side.
         "scan": ("grid: 1 scan", lambda: jax.jit(jax.vmap(make_train_many(configs, data)))),
     }
+    # The same scan over the seeds in passes of c (lax.map's batching): a smaller working set per
+    # pass, in case the caches, not the op count, bound the CPU (they did not; docs/benchmarks.md).
+    many = make_train_many(configs, data)
+    for c in args.pass_seeds if "passes" in args.grid_cases else ():
+        cases[f"passes{c}"] = (
+            f"grid: 1 scan, passes of {c} seeds",
+            lambda c=c: jax.jit(lambda k: jax.lax.map(many, k, batch_size=c)),
+        )
     for name, (case, build) in cases.items():
-        if name not in args.grid_cases:
+        if name.rstrip("0123456789") not in args.grid_cases:  # "passes10" is the "passes" case
             continue
         compile_s, run_s, cores = _time(build(), (keys,), args.repeats)
         rows.append(dict(base, case=case, compile_s=compile_s, run_s=run_s, cores_used=cores,
@@ -244,9 +254,11 @@ def parse_args(argv=None):
                    help="model counts for the one-optimizer scaling case")
     p.add_argument("--grid-seeds", type=int, default=10,
                    help="seeds per optimizer in the 4-optimizer grid (0 skips it)")
-    p.add_argument("--grid-cases", nargs="+", choices=["jits", "jit", "scan"],
+    p.add_argument("--grid-cases", nargs="+", choices=["jits", "jit", "scan", "passes"],
                    default=["jits", "jit", "scan"],
-                   help="which ways of running the grid to time (default: all three)")
+                   help="which ways of running the grid to time (default: the first three)")
+    p.add_argument("--pass-seeds", type=int, nargs="+", default=[10], metavar="C",
+                   help="the 'passes' case: seeds per pass of the one-scan grid")
     p.add_argument("--scale-optimizer", default="at_adam_0.999", choices=list(PAPER_ROWS))
     p.add_argument("--steps", type=int, default=2000, help="training steps per timed run")
     p.add_argument("--eval-every", type=int, default=500)
@@ -268,6 +280,8 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if any(n < 1 for n in args.seeds) or args.grid_seeds < 0:
         p.error("--seeds must be >= 1 and --grid-seeds >= 0")
+    if any(c < 1 for c in args.pass_seeds):
+        p.error("--pass-seeds must be >= 1")
     if args.steps < 1 or args.steps % args.eval_every or args.eval_every % 5:
         p.error("--steps must be a positive multiple of --eval-every, itself a multiple of 5")
     counts = (args.repeats, args.torch_steps, args.torch_threads, args.train_size, args.val_size)

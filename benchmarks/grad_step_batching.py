@@ -1,0 +1,146 @@
+"""Cost of the policy's gradient step per model against the number of models in one vmapped op.
+
+The network part of a BC step alone: a fixed batch of 32 (no sampling, no validation), Gaussian
+NLL, backward, and a plain SGD update, ``--steps`` times in one ``lax.scan``, for each count of
+``--models`` vmapped together. It separates what the number of models per op costs (working set,
+op count) from the optimizer and the data pipeline, and compares flax's LayerNorm (autodiff) with
+a hand-written LayerNorm+ReLU whose backward pass uses two reductions (``jax.custom_vjp``).
+Reported per process CPU second, so that runs on a shared machine compare.
+
+    python benchmarks/grad_step_batching.py --models 1 10 40 200 --steps 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from atmom.bc.policy import Policy
+
+OBS_DIM, ACT_DIM, BATCH = 12, 4, 32
+_LN_EPS = 1e-6  # flax.linen.LayerNorm's default epsilon
+
+
+@jax.custom_vjp
+def _ln_relu(h, scale, bias):
+    return _ln_relu_fwd(h, scale, bias)[0]
+
+
+def _ln_relu_fwd(h, scale, bias):
+    mu = jnp.mean(h, -1, keepdims=True)
+    var = jnp.maximum(jnp.mean(h * h, -1, keepdims=True) - mu * mu, 0.0)
+    r = jax.lax.rsqrt(var + _LN_EPS)
+    xh = (h - mu) * r
+    out = xh * scale + bias
+    return jnp.maximum(out, 0.0), (xh, r, scale, out > 0)
+
+
+def _ln_relu_bwd(res, g):
+    # d/dh of LayerNorm: r * (g' - mean(g') - xh * mean(g' * xh)), g' = g * scale.
+    xh, r, scale, pos = res
+    g = jnp.where(pos, g, 0.0)
+    gs = g * scale
+    dh = r * (gs - jnp.mean(gs, -1, keepdims=True) - xh * jnp.mean(gs * xh, -1, keepdims=True))
+    return dh, jnp.sum(g * xh, 0), jnp.sum(g, 0)
+
+
+_ln_relu.defvjp(_ln_relu_fwd, _ln_relu_bwd)
+
+
+def _hand_loss(policy: Policy):
+    """The policy's NLL on normalised inputs, its LayerNorm+ReLU blocks hand-differentiated."""
+    n_hidden = len(policy.hidden_sizes)
+    span = policy.log_std_max - policy.log_std_min
+
+    def loss(net, x, y):
+        for i in range(n_hidden):
+            d, ln = net[f"Dense_{i}"], net[f"LayerNorm_{i}"]
+            x = _ln_relu(x @ d["kernel"] + d["bias"], ln["scale"], ln["bias"])
+        head = net[f"Dense_{n_hidden}"]
+        mean, raw = jnp.split(x @ head["kernel"] + head["bias"], 2, -1)
+        log_std = policy.log_std_min + 0.5 * span * (jnp.tanh(raw) + 1.0)
+        z = (y - mean) * jnp.exp(-log_std)
+        return jnp.mean(jnp.sum(0.5 * z * z + log_std + 0.5 * math.log(2 * math.pi), -1))
+
+    return loss
+
+
+def _flax_loss(policy: Policy):
+    def loss(net, x, y):
+        mean, log_std = policy.module.apply({"params": net}, x)
+        z = (y - mean) * jnp.exp(-log_std)
+        return jnp.mean(jnp.sum(0.5 * z * z + log_std + 0.5 * math.log(2 * math.pi), -1))
+
+    return loss
+
+
+def bench(n_models: int, steps: int, repeats: int) -> dict:
+    policy = Policy(OBS_DIM, ACT_DIM)
+    nets = jax.vmap(policy.init_net)(jax.random.split(jax.random.PRNGKey(0), n_models))
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(n_models, BATCH, OBS_DIM)), jnp.float32)
+    y = jnp.asarray(rng.normal(size=(n_models, BATCH, ACT_DIM)), jnp.float32)
+    row = {"models": n_models, "steps": steps}
+    grads = {}
+    for name, make in (("flax", _flax_loss), ("hand_layernorm", _hand_loss)):
+        vg = jax.vmap(jax.value_and_grad(make(policy)))
+        grads[name] = jax.jit(vg)(nets, x, y)[1]
+
+        def run(nets, x, y, vg=vg):
+            def body(n, _):
+                _, g = vg(n, x, y)
+                return jax.tree.map(lambda p, d: p - 1e-4 * d, n, g), None
+
+            return jax.lax.scan(body, nets, None, length=steps)[0]
+
+        fn = jax.jit(run).lower(nets, x, y).compile()
+        jax.block_until_ready(fn(nets, x, y))
+        best = math.inf
+        for _ in range(repeats):
+            c0 = time.process_time()
+            jax.block_until_ready(fn(nets, x, y))
+            best = min(best, time.process_time() - c0)
+        row[f"{name}_model_steps_per_cpu_s"] = n_models * steps / best
+    row["hand_vs_flax_max_rel_grad_diff"] = max(
+        float(jnp.max(jnp.abs(a - b)) / (jnp.max(jnp.abs(b)) + 1e-30))
+        for a, b in zip(jax.tree.leaves(grads["hand_layernorm"]), jax.tree.leaves(grads["flax"]),
+                        strict=True)
+    )
+    return row
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--models", type=int, nargs="+", default=[1, 5, 10, 40, 200])
+    p.add_argument("--steps", type=int, default=200, help="gradient steps per timed run")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = p.parse_args(argv)
+    if min(args.models) < 1 or args.steps < 1 or args.repeats < 1:
+        p.error("--models, --steps and --repeats must be >= 1")
+    rows = []
+    for n in args.models:
+        rows.append(bench(n, args.steps, args.repeats))
+        r = rows[-1]
+        print(f"models {n:5d}  flax {r['flax_model_steps_per_cpu_s']:8.0f}  hand LayerNorm "
+              f"{r['hand_layernorm_model_steps_per_cpu_s']:8.0f} model-steps per CPU second  "
+              f"(grad rel diff {r['hand_vs_flax_max_rel_grad_diff']:.1e})", flush=True)
+    if args.out:
+        folder = os.path.dirname(os.path.abspath(args.out))
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".grad_step.", suffix=".json")
+        with os.fdopen(fd, "w") as f:
+            json.dump({"jax": jax.__version__, "rows": rows}, f, indent=2)
+        os.replace(tmp, args.out)
+
+
+if __name__ == "__main__":
+    main()
