@@ -255,3 +255,44 @@ def experiment_main(spec, argv: Sequence[str] | None = None) -> int:
         return 0
 
     return guarded(prog, go)
+
+
+def tool_parser(prog: str, description: str, *, seeds: int, steps: int,
+                out: str) -> argparse.ArgumentParser:
+    """The flags shared by the study tools beside the experiments (``experiments.mechanism``,
+    ``experiments.training_length``): the task (one of ``training.MAIN_MIXES``), models and
+    steps, the result folder, the dataset cache and ``--quiet``."""
+    from atmom.cli import positive_int
+    from experiments.training import MAIN_MIXES
+
+    p = argparse.ArgumentParser(prog=f"python -m {prog}", description=description)
+    p.add_argument("--task", choices=sorted(MAIN_MIXES), required=True)
+    p.add_argument("--seeds", type=positive_int, default=seeds, help="models per row (seeds 1..N)")
+    p.add_argument("--steps", type=positive_int, default=steps, help="training steps")
+    p.add_argument("--out", default=out, help="result folder")
+    p.add_argument("--data-dir", default=None,
+                   help="where the demo dataset is cached (default: OUT/datasets)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def tool_main(prog: str, parser: argparse.ArgumentParser, args: argparse.Namespace,
+              go: Callable[[], int]) -> int:
+    """Run a study tool's ``go`` after the checks every tool shares (the result folder usable, the
+    ``[experiments]`` extra installed), with the compilation cache under ``--out`` and
+    ``atmom.cli.guarded``'s one-line errors; ``args.data_dir`` defaults to ``OUT/datasets``."""
+    from atmom.cli import guarded
+
+    try:
+        results.check_out_dir(args.out)
+    except ValueError as err:
+        parser.error(str(err))
+    require_extra(parser, prog)
+    if args.data_dir is None:
+        args.data_dir = os.path.join(args.out, "datasets")
+
+    def run() -> int:
+        enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
+        return go()
+
+    return guarded(prog, run)

@@ -33,14 +33,8 @@ import time
 
 import numpy as np
 
-# One mix per task: the paper's main mixed-data condition (qbchain Fig. sr1, 36 expert + 34
-# amateur, eta = 0.03; D'Claw Fig. dclaw_sr1, 10 expert + 14 amateur, eta = 0), as in
-# experiments.training_length.
-MIXES = {"qbchain": (36, 34, 0.03), "dclaw": (10, 14, 0.0)}
 # The robust rows of experiments.rows.PAPER_ROWS (Adam has no Student-t weight).
 ROWS = ("t_adam", "at_adam_0.9", "at_adam_0.999")
-# Training pairs after tiling, as the experiments train (experiments.config.ExperimentConfig).
-FIXED_PAIRS = 2**17
 WINDOW = 501  # steps of the running median that detrends w (odd: centred)
 BOOTSTRAP = 1000  # resamples of every confidence interval
 BLOCK = 100  # steps per bootstrap block: w is autocorrelated from step to step through m and v
@@ -216,20 +210,11 @@ def train_traces(task: str, seeds: int, steps: int, data_dir: str, batch_size: i
     """Train the robust rows on the task's mix with step traces; returns the numpy traces."""
     import jax
 
-    from atmom.bc import data as atdata
     from atmom.bc.train import make_train_many, seed_keys
-    from envs import demos
     from experiments import rows
-    from experiments.config import calibrated_env
-    from experiments.training import dataset_filename, leaf_names, tile_pairs
+    from experiments.training import leaf_names, main_mix
 
-    n_expert, n_amateur, eta = MIXES[task]
-    generator = demos.GeneratorConfig(task, seed=0, env_config=calibrated_env(task))
-    path = os.path.join(data_dir, dataset_filename(generator))
-    os.makedirs(data_dir, exist_ok=True)
-    dataset = demos.load_or_generate(path, generator, progress=progress)
-    mix = atdata.mix(dataset, n_expert, n_amateur, seed=0)
-    data = tile_pairs(mix, FIXED_PAIRS, 0)
+    path, mix, data, eta = main_mix(task, data_dir, progress)
     eval_every = steps // 10 if steps % 10 == 0 else steps
     configs = [rows.train_config(rows.get(r), learning_rate=learning_rate, num_steps=steps,
                                  batch_size=batch_size, eval_every=eval_every,
@@ -255,7 +240,7 @@ def train_traces(task: str, seeds: int, steps: int, data_dir: str, batch_size: i
     return {
         "traces": traces, "train_s": seconds, "dataset": os.path.basename(path),
         "leaves": leaves,
-        "mix": {"label": f"{n_expert}E+{n_amateur}A", "n_pairs": int(mix.num_pairs),
+        "mix": {"label": f"{mix.n_expert}E+{mix.n_amateur}A", "n_pairs": int(mix.num_pairs),
                 "alpha": float(mix.alpha), "deviation_share": float(mix.deviation.mean()),
                 "deviation_share_of_amateur": float(mix.deviation[mix.is_amateur].mean())},
         "obs_noise": eta, "configs": [c.to_dict() for c in configs],
@@ -411,23 +396,17 @@ def format_summary(payload: dict) -> str:
 
 def parser() -> argparse.ArgumentParser:
     from atmom.cli import positive_int
+    from experiments import cli
 
-    p = argparse.ArgumentParser(prog="python -m experiments.mechanism",
-                                description=__doc__.splitlines()[0])
-    p.add_argument("--task", choices=sorted(MIXES), required=True)
-    p.add_argument("--seeds", type=positive_int, default=4, help="models per row (seeds 1..N)")
-    p.add_argument("--steps", type=positive_int, default=20_000, help="training steps")
+    p = cli.tool_parser("experiments.mechanism", __doc__.splitlines()[0], seeds=4, steps=20_000,
+                        out="results/mechanism")
     p.add_argument("--burn-in", type=int, default=None, metavar="STEPS",
                    help="steps left out of the statistics (default: a tenth of --steps)")
     p.add_argument("--batch-size", type=positive_int, default=32, help="minibatch size")
     p.add_argument("--learning-rate", type=float, default=1e-3, metavar="LR")
-    p.add_argument("--out", default="results/mechanism", help="result folder")
-    p.add_argument("--data-dir", default=None,
-                   help="where the demo dataset is cached (default: OUT/datasets)")
     p.add_argument("--reanalyse", action="store_true",
                    help="train nothing: redo the statistics and figure of the run under --out "
                         "from its saved traces")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
 
 
@@ -442,39 +421,30 @@ def check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
                 f"got {args.burn_in}")
     if not 0 < args.learning_rate < float("inf"):
         p.error(f"--learning-rate must be a positive finite number, got {args.learning_rate}")
-    from experiments import results
-
-    try:
-        results.check_out_dir(args.out)
-    except ValueError as err:
-        p.error(str(err))
 
 
 def main(argv=None) -> int:
-    from atmom.cli import guarded
     from experiments import cli
 
     p = parser()
     args = p.parse_args(argv)
     check_args(p, args)
-    cli.require_extra(p, "experiments.mechanism")
 
     def go() -> int:
-        cli.enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
         if args.reanalyse:
             try:
                 payload = reanalyse(args.out, args.task)
             except ValueError as err:
                 p.error(str(err))
         else:
-            payload = run(args.task, args.seeds, args.steps, args.out,
-                          args.data_dir or os.path.join(args.out, "datasets"), args.burn_in,
-                          args.batch_size, args.learning_rate, progress=not args.quiet)
+            payload = run(args.task, args.seeds, args.steps, args.out, args.data_dir,
+                          args.burn_in, args.batch_size, args.learning_rate,
+                          progress=not args.quiet)
         print(format_summary(payload))
         print(f"wrote {payload['json_path']}")
         return 0
 
-    return guarded("experiments.mechanism", go)
+    return cli.tool_main("experiments.mechanism", p, args, go)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -90,6 +91,31 @@ class RowResult(NamedTuple):
     train_config: dict
     dof: Any  # (dof_step, dof pytree) or None
     extra: dict  # method-specific JSON fields
+
+
+# One mix per task for the study tools beside the experiments (experiments.mechanism,
+# experiments.training_length): the paper's main mixed-data condition (qbchain Fig. sr1, 36 expert
+# + 34 amateur, eta = 0.03; D'Claw Fig. dclaw_sr1, 10 expert + 14 amateur, eta = 0).
+MAIN_MIXES = {"qbchain": (36, 34, 0.03), "dclaw": (10, 14, 0.0)}
+# Training pairs after tiling, as the experiments train (experiments.config.ExperimentConfig).
+MAIN_MIX_PAIRS = 2**17
+
+
+def main_mix(task: str, data_dir: str, progress: bool):
+    """``(dataset path, mix, tiled training data, eta)`` of ``task``'s :data:`MAIN_MIXES` entry:
+    the calibrated demo dataset (generated into ``data_dir`` once, then read), mixed with seed 0
+    and tiled to :data:`MAIN_MIX_PAIRS` pairs."""
+    from atmom.bc import data as atdata
+    from envs import demos
+    from experiments.config import calibrated_env
+
+    n_expert, n_amateur, eta = MAIN_MIXES[task]
+    generator = demos.GeneratorConfig(task, seed=0, env_config=calibrated_env(task))
+    path = os.path.join(data_dir, dataset_filename(generator))
+    os.makedirs(data_dir, exist_ok=True)
+    dataset = demos.load_or_generate(path, generator, progress=progress)
+    mix = atdata.mix(dataset, n_expert, n_amateur, seed=0)
+    return path, mix, tile_pairs(mix, MAIN_MIX_PAIRS, 0), eta
 
 
 def seed_mesh(cfg: ExperimentConfig):

@@ -15,7 +15,6 @@ peak before the last quarter (``choose_length``), written with the table to ``DI
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -23,9 +22,6 @@ import time
 
 import numpy as np
 
-# One mix per task: the paper's main mixed-data condition (qbchain Fig. sr1, 36 expert + 34
-# amateur; D'Claw Fig. dclaw_sr1, 10 expert + 14 amateur) with the task's eta.
-MIXES = {"qbchain": (36, 34, 0.03), "dclaw": (10, 14, 0.0)}
 ROWS = ("adam", "t_adam", "at_adam_0.9", "at_adam_0.999")
 PEAK_SHARE = 0.8  # share of models that must peak before the last quarter of the run
 
@@ -70,24 +66,18 @@ def choose_length(table: list[dict], share: float = PEAK_SHARE) -> int | None:
     return None
 
 
-def run(task: str, seeds: int, steps: int, eval_every: int, out: str, data_dir: str) -> dict:
+def run(task: str, seeds: int, steps: int, eval_every: int, out: str, data_dir: str,
+        learning_rate: float = 1e-3, progress: bool = True) -> dict:
     import jax
 
     from atmom._io import atomic_write_bytes
-    from atmom.bc import data as atdata
     from atmom.bc.train import make_train_many, seed_keys
-    from envs import demos
     from experiments import rows
-    from experiments.config import calibrated_env
-    from experiments.training import dataset_filename, tile_pairs
+    from experiments.training import main_mix
 
-    n_expert, n_amateur, eta = MIXES[task]
-    generator = demos.GeneratorConfig(task, seed=0, env_config=calibrated_env(task))
-    path = os.path.join(data_dir, dataset_filename(generator))
-    os.makedirs(data_dir, exist_ok=True)
-    dataset = demos.load_or_generate(path, generator, progress=True)
-    data = tile_pairs(atdata.mix(dataset, n_expert, n_amateur, seed=0), 2**17, 0)
-    configs = [rows.train_config(rows.get(r), num_steps=steps, eval_every=eval_every,
+    _, mix, data, eta = main_mix(task, data_dir, progress)
+    configs = [rows.train_config(rows.get(r), learning_rate=learning_rate, num_steps=steps,
+                                 eval_every=eval_every,
                                  log_dof_every=eval_every, chunk_size=steps, obs_noise=eta)
                for r in ROWS]
     t0 = time.perf_counter()
@@ -104,7 +94,7 @@ def run(task: str, seeds: int, steps: int, eval_every: int, out: str, data_dir: 
                         "val_nll_per_seed": val_nll.tolist()}
     table = horizon_table(val_steps, np.concatenate(pooled), hs)
     payload = {
-        "task": task, "mix": f"{n_expert}E+{n_amateur}A", "obs_noise": eta, "seeds": seeds,
+        "task": task, "mix": f"{mix.n_expert}E+{mix.n_amateur}A", "obs_noise": eta, "seeds": seeds,
         "steps": steps, "eval_every": eval_every, "val_steps": val_steps.tolist(),
         "horizons": table, "rows": per_row, "chosen_length": choose_length(table),
         "peak_share": PEAK_SHARE, "train_s": seconds, "device": str(jax.devices()[0]),
@@ -130,21 +120,25 @@ def format_table(payload: dict) -> str:
 
 def main(argv=None) -> int:
     from atmom.cli import positive_int
+    from experiments import cli
 
-    p = argparse.ArgumentParser(prog="python -m experiments.training_length",
-                                description=__doc__.splitlines()[0])
-    p.add_argument("--task", choices=sorted(MIXES), required=True)
-    p.add_argument("--seeds", type=positive_int, default=16)
-    p.add_argument("--steps", type=positive_int, default=80_000)
-    p.add_argument("--eval-every", type=positive_int, default=1_000)
-    p.add_argument("--out", default="results/training_length")
-    p.add_argument("--data-dir", default="results/datasets")
+    p = cli.tool_parser("experiments.training_length", __doc__.splitlines()[0], seeds=16,
+                        steps=80_000, out="results/training_length")
+    p.add_argument("--eval-every", type=positive_int, default=1_000,
+                   help="steps between validations (the horizons' resolution)")
+    p.add_argument("--learning-rate", type=float, default=1e-3, metavar="LR")
     args = p.parse_args(argv)
     if args.steps % args.eval_every:
         p.error(f"--steps {args.steps} must be a multiple of --eval-every {args.eval_every}")
-    print(format_table(run(args.task, args.seeds, args.steps, args.eval_every, args.out,
-                           args.data_dir)))
-    return 0
+    if not 0 < args.learning_rate < float("inf"):
+        p.error(f"--learning-rate must be a positive finite number, got {args.learning_rate}")
+
+    def go() -> int:
+        print(format_table(run(args.task, args.seeds, args.steps, args.eval_every, args.out,
+                               args.data_dir, args.learning_rate, progress=not args.quiet)))
+        return 0
+
+    return cli.tool_main("experiments.training_length", p, args, go)
 
 
 if __name__ == "__main__":
