@@ -1,6 +1,7 @@
 """experiments.training_length: the horizon table on hand-made validation curves."""
 
 import numpy as np
+import pytest
 
 from experiments import training_length as tl
 
@@ -31,3 +32,28 @@ def test_nan_records_never_win():
     curve = np.array([[np.nan, -1.0, np.nan, -0.5]])
     (row,) = tl.horizon_table(steps, curve, [4_000])
     assert row["median_best_step"] == 2_000 and row["share_peak_before_last_quarter"] == 1.0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "qbchain", "--steps", "1000", "--eval-every", "300"], "multiple of --eval-every"),
+    (["--task", "qbchain", "--learning-rate", "-1"], "--learning-rate must be"),
+    (["--task", "nope"], "--task"),
+    (["--task", "qbchain", "--seeds", "0"], "--seeds"),
+])
+def test_cli_bad_input_is_one_error_line(argv, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as err:
+        tl.main([*argv, "--out", str(tmp_path / "out")])
+    assert err.value.code == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]
+    assert len(lines) == 1 and message in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_out_folder_that_cannot_be_made(capsys, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(SystemExit) as err:
+        tl.main(["--task", "qbchain", "--out", str(blocker / "out")])
+    assert err.value.code == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]
+    assert len(lines) == 1 and "output folder" in lines[0]
