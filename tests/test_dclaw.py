@@ -62,6 +62,8 @@ def test_shapes_and_dtypes(env, reset, step):
     assert int(s2.info["step"]) == 1
     for k in ("success", "valve_angle", "angle_error", "abs_angle_error", "valve_vel"):
         assert s2.metrics[k].shape == ()
+    # Finite physics is not flagged (a NaN action is: tests/test_faults.py).
+    assert float(s.metrics["nonfinite"]) == 0.0 and float(s2.metrics["nonfinite"]) == 0.0
     # Observation layout: q, dq, target (+cos, sin), theta (+cos, sin), dtheta, success, error.
     o, d = np.asarray(s2.obs), s2.pipeline_state
     np.testing.assert_allclose(o[:9], d.qpos[:9], atol=1e-6)

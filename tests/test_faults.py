@@ -301,17 +301,17 @@ def test_nan_action_is_flagged_and_counted_as_failure():
     import envs
     from atmom.bc import evaluate as ev
 
+    # One compiled program (the evaluator; an eager MJX reset or step costs more than compiling
+    # it): a budget of one step, so the NaN action must flag its run at that very step. The
+    # finite reset and step states of the default D'Claw are checked in tests/test_dclaw.py.
     env = envs.make("dclaw", episode_length=3, n_substeps=2)
-    state = env.reset(jax.random.key(0))
-    assert float(state.metrics["nonfinite"]) == 0.0
-    bad = jax.jit(env.step)(state, jnp.full(9, jnp.nan))
-    assert float(bad.metrics["nonfinite"]) == 1.0
+    assert "nonfinite" in jax.eval_shape(env.reset, jax.random.key(0)).metrics
 
     def act(p, obs):  # model 0 acts NaN, model 1 holds zeros
         return jnp.where(p["nan"] > 0, jnp.nan, 0.0) * jnp.ones(9)
 
     stacked = {"nan": jnp.array([1.0, 0.0])}
-    out = ev.evaluate(env, stacked, act, [1, 2], budget=3)
+    out = ev.evaluate(env, stacked, act, [1, 2], budget=1)
     np.testing.assert_array_equal(np.asarray(out.nonfinite), [[True, True], [False, False]])
     assert not np.asarray(out.success)[0].any()
 
@@ -452,8 +452,10 @@ def test_ctrl_c_on_demos_is_one_line(tmp_path):
 def test_ctrl_c_on_an_experiment_is_one_line(tmp_path):
     out = tmp_path / "r"
     cmd = [sys.executable, "-m", "experiments.qbchain_clean", "--out", str(out), "--seeds", "1",
-           "--runs", "1", "--steps", "100", "--quiet"]
-    res = _interrupt(cmd, ROOT, 15)
+           "--runs", "1", "--steps", "100"]
+    # Once its dataset's progress bar shows: a fixed delay from the start lands, on a loaded
+    # machine, in the imports or deep in an XLA compile (which a Ctrl-C waits out).
+    res = _interrupt(cmd, ROOT, 1, ready="qbchain_pick_drop")
     assert res.returncode == 130, res.stderr[-2000:]
     assert "interrupted (Ctrl-C)" in res.stderr and "Traceback" not in res.stderr
     assert not list(out.rglob(".tmp-*")) and not list(out.glob("*.json"))
