@@ -1,5 +1,5 @@
-"""Shared test setup: CPU-only JAX, offscreen MuJoCo rendering, deterministic hypothesis, and a
-persistent XLA compilation cache.
+"""Shared test setup: CPU-only JAX, offscreen MuJoCo rendering, deterministic hypothesis, a
+persistent XLA compilation cache, and what the end-to-end experiment tests share in one process.
 
 Most of the fast tier's time is XLA compiling small programs, and a developer re-runs the tier
 after every change, so compiled executables are kept on disk between runs (``.jax_cache/`` at the
@@ -9,7 +9,10 @@ environment variables also reach the CLIs the tests start as subprocesses.
 """
 
 import os
+import shutil
 from pathlib import Path
+
+import pytest
 
 # Before jax / mujoco are imported by any test module.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -32,3 +35,71 @@ from hypothesis import settings  # noqa: E402
 
 settings.register_profile("ci", deadline=None, derandomize=True, print_blob=True)
 settings.load_profile("ci")
+
+
+# ----------------------------------------------------------------- end-to-end experiment tests
+# test_experiments, test_experiments_study and test_dose run tiny experiments. Most of their time
+# is compiling the same programs (a task's demo rollout, its evaluator, a training run per
+# optimizer), so they share one runner.Cache (envs, demo generators, compiled evaluators) and the
+# tiny datasets, and under pytest-xdist run in one worker (the xdist_group marks below).
+
+
+@pytest.fixture(scope="session")
+def experiment_cache(tmp_path_factory):
+    """The runner.Cache of this process's end-to-end experiment tests, with XLA's persistent
+    cache on (in a folder of its own when the one above is off), which serves a training program
+    again on another same-shaped mix."""
+    from experiments import cli, runner
+
+    cli.enable_compilation_cache(str(tmp_path_factory.mktemp("experiment_jax_cache")))
+    return runner.Cache()
+
+
+@pytest.fixture(scope="session")
+def tiny_datasets(experiment_cache, tmp_path_factory):
+    """``put(task, out)``: the task's tiny dataset (tests/tiny_datasets.py), generated once per
+    process, copied into ``<out>/datasets/`` where an experiment writing to ``out`` looks."""
+    from tiny_datasets import TINY
+
+    folder = str(tmp_path_factory.mktemp("tiny_datasets"))
+
+    def put(task: str, out) -> str:
+        _, path = experiment_cache.dataset(folder, TINY[task], False)
+        dst = os.path.join(str(out), "datasets")
+        os.makedirs(dst, exist_ok=True)
+        return shutil.copy(path, os.path.join(dst, os.path.basename(path)))
+
+    return put
+
+
+# ------------------------------------------------------------------------------ xdist groups
+# The suite runs as `pytest -n 2 --dist loadgroup --no-loadscope-reorder` (README, .ci/run): a
+# worker takes one xdist_group at a time, all its tests together. Each module is one group (as
+# `--dist loadfile` would make it), except the end-to-end experiment modules, one group between
+# them (the session fixtures above), and the notebook executions, one group each (a fresh kernel
+# each, nothing shared). On the workers, the groups are handed out longest first (HEAVY, by
+# measured time on 2 cores; the rest in file order), so the two workers finish close together.
+EXPERIMENT_MODULES = ("test_experiments.py", "test_experiments_study.py", "test_dose.py")
+SPLIT_TESTS = ("tests/test_notebooks.py::test_notebook_runs",)
+HEAVY = ("experiments", "tests/test_notebooks.py::test_notebook_runs[03_results.ipynb]",
+         "test_qbchain.py", "test_mjx_impl.py", "test_faults.py", "test_family.py",
+         "test_dclaw.py", "test_demos.py", "test_train.py", "test_fused_step.py",
+         "tests/test_notebooks.py::test_notebook_runs[01_at_momentum.ipynb]",
+         "test_sharding.py", "test_optimizers.py", "test_tmomentum_fused.py",
+         "tests/test_notebooks.py::test_notebook_runs[02_envs_and_demos.ipynb]")
+
+
+def xdist_group_of(item) -> str:
+    if item.path.name in EXPERIMENT_MODULES:
+        return "experiments"
+    if item.nodeid.startswith(SPLIT_TESTS):
+        return item.nodeid
+    return item.path.name
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(xdist_group_of(item)))
+    if hasattr(config, "workerinput"):  # an xdist worker: every worker sorts alike
+        rank = {g: i for i, g in enumerate(HEAVY)}
+        items.sort(key=lambda item: rank.get(xdist_group_of(item), len(HEAVY)))

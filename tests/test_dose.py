@@ -270,21 +270,21 @@ def test_dose_figure_panels():
 
 
 @pytest.mark.slow
-def test_dose_end_to_end_tiny(tmp_path, monkeypatch):
+def test_dose_end_to_end_tiny(tmp_path, monkeypatch, experiment_cache):
     from envs.demos import GeneratorConfig
-    from experiments import cli
 
     out = str(tmp_path)
-    cli.enable_compilation_cache(os.path.join(out, ".cache", "jax"))
     # The expert-only and one share mix from the base dataset (skill 0.5), one from skill 1's.
     mixes = (Mix(2, 0), Mix(2, 3, amateur_share=0.5, skill=0.5),
              Mix(2, 3, amateur_share=0.25, skill=1.0))
     cfg = SPECS["qbchain_dose"].config(
         "quick", mixes=mixes, optimizers=("adam",), extra_optimizers=("oracle",), methods=("bc",),
+        # Eight episodes per rollout, as tests/tiny_datasets.py: the process's shared cache
+        # (conftest.py) then holds the compiled rollout and evaluator already.
         dataset=GeneratorConfig("qbchain", n_expert=3, n_valid=1, n_amateur=3, seed=0,
-                                batch_size=6, keep_failed=True),
+                                batch_size=8, keep_failed=True),
         seeds=2, runs=2, steps=20, batch_size=8, fixed_pairs=1024, out=out)
-    payload = runner.run(cfg, (), title="tiny dose", progress=False)
+    payload = runner.run(cfg, (), title="tiny dose", progress=False, cache=experiment_cache)
     conds = {c["key"]: c for c in payload["conditions"]}
     assert len(conds) == 6 and payload["claims"] == []
     for m in mixes[1:]:

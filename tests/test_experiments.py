@@ -1,7 +1,8 @@
 """End-to-end tests of the experiment modules on tiny datasets, the CLI's errors, and atomicity.
 
 All six modules run once (module-scoped fixture) with two seeds, two runs, a few training steps
-and a handful of demo episodes, sharing one cache of envs, datasets and compiled evaluators.
+and a handful of demo episodes, sharing one cache of envs, datasets and compiled evaluators with
+the other end-to-end tests of the process (conftest.py: ``experiment_cache``, ``tiny_datasets``).
 Resume, claims and the decisive preset: tests/test_experiments_study.py; the CLIs' errors and the
 presets: tests/test_experiments_cli.py.
 """
@@ -18,9 +19,9 @@ import sys
 
 import numpy as np
 import pytest
+from tiny_datasets import TINY
 
 from atmom.bc.stats import VERDICTS
-from envs.demos import GeneratorConfig
 from experiments import NAMES, cli, reproduce, results, runner
 from experiments import config as cfglib
 from experiments.config import Mix
@@ -28,13 +29,7 @@ from experiments.specs import SPECS
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
-# Tiny datasets: 3 expert (1 for validation) and 2 amateur episodes per task.
-TINY = {
-    "qbchain": GeneratorConfig("qbchain", n_expert=3, n_valid=1, n_amateur=2, seed=0,
-                               batch_size=5, keep_failed=True),
-    "dclaw": GeneratorConfig("dclaw", n_expert=3, n_valid=1, n_amateur=2, seed=0,
-                             batch_size=5, keep_failed=True),
-}
+# Tiny datasets (tests/tiny_datasets.py): 3 expert (1 for validation) and 2 amateur episodes.
 # The modules' mixes scaled to the tiny datasets (same count, so their claims still apply).
 TINY_MIXES = {
     "qbchain_mix": (Mix(2, 2),),
@@ -73,15 +68,16 @@ def tiny_config(module: str, out: str, **overrides) -> cfglib.ExperimentConfig:
 
 
 @pytest.fixture(scope="module")
-def out_dir(tmp_path_factory):
+def out_dir(tmp_path_factory, tiny_datasets):
     out = str(tmp_path_factory.mktemp("results"))
-    cli.enable_compilation_cache(os.path.join(out, ".cache", "jax"))
+    for task in TINY:
+        tiny_datasets(task, out)
     return out
 
 
 @pytest.fixture(scope="module")
-def cache():
-    return runner.Cache()
+def cache(experiment_cache):
+    return experiment_cache
 
 
 def run_tiny(cfg, cache, **kw):
@@ -274,13 +270,6 @@ EXTRA_ARGV = ["--optimizers", "adaterm", "--methods", "bc", "bcnd", "--bcnd-roun
 EXTRA_OWN = ("adam", "at_adam_0.999")
 
 
-def _copy_tiny_dataset(cache, src_out: str, dst_out: str, task: str) -> None:
-    """Put the tiny dataset generated under ``src_out`` into ``dst_out`` (generated once)."""
-    _, path = cache.dataset(src_out, TINY[task], False)
-    os.makedirs(os.path.join(dst_out, "datasets"), exist_ok=True)
-    shutil.copy(path, os.path.join(dst_out, "datasets", os.path.basename(path)))
-
-
 def _parse_tiny(module: str, out: str, argv: list[str], **overrides):
     """A module's CLI flags parsed onto its tiny config (the CLI's own parser and checks)."""
     mod = importlib.import_module(f"experiments.{module}")
@@ -291,9 +280,9 @@ def _parse_tiny(module: str, out: str, argv: list[str], **overrides):
 
 
 @pytest.fixture(scope="module")
-def extra_rows(out_dir, cache, tmp_path_factory):
+def extra_rows(cache, tiny_datasets, tmp_path_factory):
     out = str(tmp_path_factory.mktemp("extra_rows"))
-    _copy_tiny_dataset(cache, out_dir, out, "qbchain")
+    tiny_datasets("qbchain", out)
     mod, cfg = _parse_tiny("qbchain_clean", out, EXTRA_ARGV, optimizers=EXTRA_OWN)
     payload = run_tiny(cfg, cache)
     return out, mod, cfg, payload
@@ -441,9 +430,9 @@ def run_mesh_script(out: str) -> None:
 
 
 @pytest.mark.slow
-def test_devices_flag_matches_one_device(out_dir, cache, tmp_path):
+def test_devices_flag_matches_one_device(tiny_datasets, tmp_path):
     out = str(tmp_path)
-    _copy_tiny_dataset(cache, out_dir, out, "qbchain")
+    tiny_datasets("qbchain", out)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {
         **os.environ,

@@ -22,13 +22,12 @@ from experiments.specs import SPECS
 
 
 def _tiny(out, **kw):
-    from envs.demos import GeneratorConfig
+    from tiny_datasets import TINY
 
-    gen = GeneratorConfig("qbchain", n_expert=3, n_valid=1, n_amateur=2, seed=0, batch_size=5,
-                          keep_failed=True)
     return SPECS["qbchain_clean"].config(
-        "quick", mixes=(Mix(2, 0),), dataset=gen, seeds=2, runs=2, steps=20, batch_size=8,
-        fixed_pairs=1024, budget=10, out=str(out), optimizers=("adam", "t_adam"), **kw)
+        "quick", mixes=(Mix(2, 0),), dataset=TINY["qbchain"], seeds=2, runs=2, steps=20,
+        batch_size=8, fixed_pairs=1024, budget=10, out=str(out), optimizers=("adam", "t_adam"),
+        **kw)
 
 
 @pytest.fixture
@@ -290,14 +289,17 @@ def test_size_claim_from_pilot_sd():
 
 
 @pytest.mark.slow
-def test_decisive_study_end_to_end(tmp_path, monkeypatch):
+def test_decisive_study_end_to_end(tmp_path, monkeypatch, experiment_cache, tiny_datasets):
     """A tiny decisive study of qbchain_clean: a pilot of 2 models per arm, a cap of 3; the
-    central claim's arms get a third model (seeds continue), and a rerun computes nothing."""
+    central claim's arms get a third model (seeds continue), and a rerun computes nothing.
+    (The process's shared cache and tiny dataset: conftest.py; the task's own episode budget, as
+    in tests/test_experiments.py, so the 2-model evaluator is compiled once for both.)"""
     out = tmp_path
     cfg = dataclasses.replace(_tiny(out), optimizers=("adam", "t_adam", "at_adam_0.999"),
-                              preset="decisive", seeds=2)
-    cli.enable_compilation_cache(str(tmp_path / ".cache"))
-    payloads = study.run_study([(SPECS["qbchain_clean"], cfg)], progress=False, max_models=3)
+                              preset="decisive", seeds=2, budget=None)
+    tiny_datasets("qbchain", out)
+    payloads = study.run_study([(SPECS["qbchain_clean"], cfg)], progress=False, max_models=3,
+                               cache=experiment_cache)
     r = payloads["qbchain_clean"]
     counts = {c["key"]: len(c["seeds"]) for c in r["conditions"]}
     sized = r["decisive"]["claims"]
