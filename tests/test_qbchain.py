@@ -75,7 +75,7 @@ def test_vmap_and_brax_wrappers_match_loop(env, reset, step):
 
 
 @pytest.mark.slow
-def test_random_actions_1000_steps_no_nan(env):
+def test_random_actions_1000_steps_no_nan(env, reset):
     lo, hi = env.ctrl_range
 
     def chunk(state, key):
@@ -86,7 +86,8 @@ def test_random_actions_1000_steps_no_nan(env):
 
     run = jax.jit(jax.vmap(chunk))
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
-    state = jax.jit(jax.vmap(env.reset))(keys)
+    # The two resets stacked (the module's compiled reset; vmap's equal is checked above).
+    state = jax.tree.map(lambda *x: jnp.stack(x), *(reset(k) for k in keys))
     for i in range(10):
         state, obs = run(state, jax.random.split(jax.random.PRNGKey(100 + i), 2))
         assert np.all(np.isfinite(obs)), f"non-finite observation in chunk {i}"
