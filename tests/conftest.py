@@ -81,12 +81,15 @@ def tiny_datasets(experiment_cache, tmp_path_factory):
 # measured time on 2 cores; the rest in file order), so the two workers finish close together.
 EXPERIMENT_MODULES = ("test_experiments.py", "test_experiments_study.py", "test_dose.py")
 SPLIT_TESTS = ("tests/test_notebooks.py::test_notebook_runs",)
-HEAVY = ("experiments", "tests/test_notebooks.py::test_notebook_runs[03_results.ipynb]",
-         "test_qbchain.py", "test_mjx_impl.py", "test_faults.py", "test_family.py",
-         "test_dclaw.py", "test_demos.py", "test_train.py", "test_fused_step.py",
+HEAVY = ("experiments", "test_qbchain.py", "test_mjx_impl.py",
+         # After the experiments' first minutes, when the rollouts and evaluator it shares
+         # through the persistent compilation cache are there (tests/tiny_datasets.py).
+         "tests/test_notebooks.py::test_notebook_runs[03_results.ipynb]",
+         "test_faults.py", "test_family.py", "test_dclaw.py", "test_demos.py",
          "tests/test_notebooks.py::test_notebook_runs[01_at_momentum.ipynb]",
-         "test_sharding.py", "test_optimizers.py", "test_tmomentum_fused.py",
-         "tests/test_notebooks.py::test_notebook_runs[02_envs_and_demos.ipynb]")
+         "test_train.py", "test_fused_step.py", "test_sharding.py",
+         "tests/test_notebooks.py::test_notebook_runs[02_envs_and_demos.ipynb]",
+         "test_optimizers.py", "test_tmomentum_fused.py")
 
 
 def xdist_group_of(item) -> str:
