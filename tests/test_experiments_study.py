@@ -290,34 +290,34 @@ def test_size_claim_from_pilot_sd():
 
 @pytest.mark.slow
 def test_decisive_study_end_to_end(tmp_path, monkeypatch, experiment_cache, tiny_datasets):
-    """A tiny decisive study of qbchain_clean: a pilot of 2 models per arm, a cap of 3; the
-    central claim's arms get a third model (seeds continue), and a rerun computes nothing.
-    (The process's shared cache and tiny dataset: conftest.py; the task's own episode budget, as
-    in tests/test_experiments.py, so the 2-model evaluator is compiled once for both.)"""
+    """A tiny decisive study of qbchain_clean: a pilot of 2 models per arm, a cap of 4; the
+    central claim's arms get models 3 and 4 (seeds continue), and a rerun computes nothing.
+    (The process's shared cache and tiny dataset: conftest.py. Chunks of 2 models and the task's
+    own episode budget, as in tests/test_experiments.py: the same compiled programs serve all.)"""
     out = tmp_path
     cfg = dataclasses.replace(_tiny(out), optimizers=("adam", "t_adam", "at_adam_0.999"),
                               preset="decisive", seeds=2, budget=None)
     tiny_datasets("qbchain", out)
-    payloads = study.run_study([(SPECS["qbchain_clean"], cfg)], progress=False, max_models=3,
+    payloads = study.run_study([(SPECS["qbchain_clean"], cfg)], progress=False, max_models=4,
                                cache=experiment_cache)
     r = payloads["qbchain_clean"]
     counts = {c["key"]: len(c["seeds"]) for c in r["conditions"]}
     sized = r["decisive"]["claims"]
     primary = [s for s in sized if s["family"] == "primary"]
     assert sized[0]["central"] and sized[0]["family"] == "primary"  # central claims first
-    # Two pilot models can never give the 10 models_needed asks at least: capped at 3.
+    # Two pilot models can never give the 10 models_needed asks at least: capped at 4.
     assert len(primary) == 3
-    assert all(s["models_needed"] >= 10 and s["models_per_arm"] == 3 and s["capped"]
+    assert all(s["models_needed"] >= 10 and s["models_per_arm"] == 4 and s["capped"]
                for s in primary)
-    assert set(counts.values()) == {3}
+    assert set(counts.values()) == {4}
     rows = sorted(os.listdir(out / "qbchain_clean" / "rows"))
     assert rows == sorted(f"2E+0A__{k}__seeds{s}.json" for k in ("adam", "t_adam", "at_adam_0.999")
-                          for s in ("1-2", "3-3"))
+                          for s in ("1-2", "3-4"))
     for j in r["claims"]:  # (a half-width is 0 where every model of both arms scored alike)
-        assert j["half_width"] >= 0 and j["n_models"] == 3
+        assert j["half_width"] >= 0 and j["n_models"] == 4
     # Resumed: every row is on disk, nothing trains again, the same numbers come back.
     monkeypatch.setattr(runner, "compute_row", lambda *a: pytest.fail("recomputed a row"))
-    again = study.run_study([(SPECS["qbchain_clean"], cfg)], progress=False, max_models=3)
+    again = study.run_study([(SPECS["qbchain_clean"], cfg)], progress=False, max_models=4)
     assert again["qbchain_clean"]["claims"] == r["claims"]
     from experiments import reproduce
 
