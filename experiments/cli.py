@@ -260,8 +260,8 @@ def experiment_main(spec, argv: Sequence[str] | None = None) -> int:
 def tool_parser(prog: str, description: str, *, seeds: int, steps: int,
                 out: str) -> argparse.ArgumentParser:
     """The flags shared by the study tools beside the experiments (``experiments.mechanism``,
-    ``experiments.training_length``): the task (one of ``training.MAIN_MIXES``), models and
-    steps, the result folder, the dataset cache and ``--quiet``."""
+    ``experiments.training_length``): the task (one of ``training.MAIN_MIXES``), models,
+    steps and learning rate, the result folder, the dataset cache and ``--quiet``."""
     from atmom.cli import positive_int
     from experiments.training import MAIN_MIXES
 
@@ -269,6 +269,7 @@ def tool_parser(prog: str, description: str, *, seeds: int, steps: int,
     p.add_argument("--task", choices=sorted(MAIN_MIXES), required=True)
     p.add_argument("--seeds", type=positive_int, default=seeds, help="models per row (seeds 1..N)")
     p.add_argument("--steps", type=positive_int, default=steps, help="training steps")
+    p.add_argument("--learning-rate", type=float, default=1e-3, metavar="LR")
     p.add_argument("--out", default=out, help="result folder")
     p.add_argument("--data-dir", default=None,
                    help="where the demo dataset is cached (default: OUT/datasets)")
@@ -278,11 +279,14 @@ def tool_parser(prog: str, description: str, *, seeds: int, steps: int,
 
 def tool_main(prog: str, parser: argparse.ArgumentParser, args: argparse.Namespace,
               go: Callable[[], int]) -> int:
-    """Run a study tool's ``go`` after the checks every tool shares (the result folder usable, the
-    ``[experiments]`` extra installed), with the compilation cache under ``--out`` and
-    ``atmom.cli.guarded``'s one-line errors; ``args.data_dir`` defaults to ``OUT/datasets``."""
+    """Run a study tool's ``go`` after the checks every tool shares (a positive finite learning
+    rate, the result folder usable, the ``[experiments]`` extra installed), with the compilation
+    cache under ``--out`` and ``atmom.cli.guarded``'s one-line errors; ``args.data_dir``
+    defaults to ``OUT/datasets``."""
     from atmom.cli import guarded
 
+    if not 0 < args.learning_rate < float("inf"):
+        parser.error(f"--learning-rate must be a positive finite number, got {args.learning_rate}")
     try:
         results.check_out_dir(args.out)
     except ValueError as err:

@@ -403,7 +403,6 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--burn-in", type=int, default=None, metavar="STEPS",
                    help="steps left out of the statistics (default: a tenth of --steps)")
     p.add_argument("--batch-size", type=positive_int, default=32, help="minibatch size")
-    p.add_argument("--learning-rate", type=float, default=1e-3, metavar="LR")
     p.add_argument("--reanalyse", action="store_true",
                    help="train nothing: redo the statistics and figure of the run under --out "
                         "from its saved traces")
@@ -419,8 +418,6 @@ def check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     if not 0 <= args.burn_in <= args.steps - 2:
         p.error(f"--burn-in must be in [0, {args.steps - 2}] (steps left to analyse), "
                 f"got {args.burn_in}")
-    if not 0 < args.learning_rate < float("inf"):
-        p.error(f"--learning-rate must be a positive finite number, got {args.learning_rate}")
 
 
 def main(argv=None) -> int:

@@ -126,12 +126,9 @@ def main(argv=None) -> int:
                         steps=80_000, out="results/training_length")
     p.add_argument("--eval-every", type=positive_int, default=1_000,
                    help="steps between validations (the horizons' resolution)")
-    p.add_argument("--learning-rate", type=float, default=1e-3, metavar="LR")
     args = p.parse_args(argv)
     if args.steps % args.eval_every:
         p.error(f"--steps {args.steps} must be a multiple of --eval-every {args.eval_every}")
-    if not 0 < args.learning_rate < float("inf"):
-        p.error(f"--learning-rate must be a positive finite number, got {args.learning_rate}")
 
     def go() -> int:
         print(format_table(run(args.task, args.seeds, args.steps, args.eval_every, args.out,
