@@ -142,22 +142,22 @@ def bench_grid(args, data) -> list[dict]:
                          cores_used=float(np.mean(cores)),
                          model_steps_per_s=total_models * args.steps / run_s))
         _print(rows[-1])
-    cases = {
-        # Four scans in one program, run one after the other ...
-        "jit": ("grid: 1 jit", lambda: jax.jit(lambda k: tuple(t(k) for t in trains))),
-        # ... and one scan whose body steps all four optimizers' models side by side.
-        "scan": ("grid: 1 scan", lambda: jax.jit(jax.vmap(make_train_many(configs, data)))),
-    }
-    # The same scan over the seeds in passes of c (lax.map's batching): a smaller working set per
-    # pass, in case the caches, not the op count, bound the CPU (they did not; docs/benchmarks.md).
     many = make_train_many(configs, data)
-    for c in args.pass_seeds if "passes" in args.grid_cases else ():
-        cases[f"passes{c}"] = (
-            f"grid: 1 scan, passes of {c} seeds",
-            lambda c=c: jax.jit(lambda k: jax.lax.map(many, k, batch_size=c)),
-        )
-    for name, (case, build) in cases.items():
-        if name.rstrip("0123456789") not in args.grid_cases:  # "passes10" is the "passes" case
+    cases = [
+        # Four scans in one program, run one after the other ...
+        ("jit", "grid: 1 jit", lambda: jax.jit(lambda k: tuple(t(k) for t in trains))),
+        # ... and one scan whose body steps all four optimizers' models side by side ...
+        ("scan", "grid: 1 scan", lambda: jax.jit(jax.vmap(many))),
+    ] + [
+        # ... and that scan over the seeds in passes of c (lax.map's batching): a smaller working
+        # set per pass, in case the caches, not the op count, bound the CPU (they did not;
+        # docs/benchmarks.md).
+        ("passes", f"grid: 1 scan, passes of {c} seeds",
+         lambda c=c: jax.jit(lambda k: jax.lax.map(many, k, batch_size=c)))
+        for c in args.pass_seeds
+    ]
+    for name, case, build in cases:
+        if name not in args.grid_cases:
             continue
         compile_s, run_s, cores = _time(build(), (keys,), args.repeats)
         rows.append(dict(base, case=case, compile_s=compile_s, run_s=run_s, cores_used=cores,

@@ -15,15 +15,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import tempfile
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from atmom.bc.policy import Policy
+from atmom._io import atomic_write_bytes
+from atmom.bc.policy import Policy, gaussian_nll
 
 OBS_DIM, ACT_DIM, BATCH = 12, 4, 32
 _LN_EPS = 1e-6  # flax.linen.LayerNorm's default epsilon
@@ -67,17 +66,14 @@ def _hand_loss(policy: Policy):
         head = net[f"Dense_{n_hidden}"]
         mean, raw = jnp.split(x @ head["kernel"] + head["bias"], 2, -1)
         log_std = policy.log_std_min + 0.5 * span * (jnp.tanh(raw) + 1.0)
-        z = (y - mean) * jnp.exp(-log_std)
-        return jnp.mean(jnp.sum(0.5 * z * z + log_std + 0.5 * math.log(2 * math.pi), -1))
+        return jnp.mean(gaussian_nll(mean, log_std, y))
 
     return loss
 
 
 def _flax_loss(policy: Policy):
     def loss(net, x, y):
-        mean, log_std = policy.module.apply({"params": net}, x)
-        z = (y - mean) * jnp.exp(-log_std)
-        return jnp.mean(jnp.sum(0.5 * z * z + log_std + 0.5 * math.log(2 * math.pi), -1))
+        return jnp.mean(gaussian_nll(*policy.module.apply({"params": net}, x), y))
 
     return loss
 
@@ -134,13 +130,8 @@ def main(argv=None) -> None:
               f"{r['hand_layernorm_model_steps_per_cpu_s']:8.0f} model-steps per CPU second  "
               f"(grad rel diff {r['hand_vs_flax_max_rel_grad_diff']:.1e})", flush=True)
     if args.out:
-        folder = os.path.dirname(os.path.abspath(args.out))
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".grad_step.", suffix=".json")
-        with os.fdopen(fd, "w") as f:
-            json.dump({"jax": jax.__version__, "rows": rows}, f, indent=2)
-        os.replace(tmp, args.out)
-
+        atomic_write_bytes(args.out, json.dumps({"jax": jax.__version__, "rows": rows},
+                                                indent=2).encode())
 
 if __name__ == "__main__":
     main()
