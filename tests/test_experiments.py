@@ -408,31 +408,33 @@ def test_row_flags_bad_values(cli, argv, message, capsys, tmp_path):
     assert not os.listdir(tmp_path)  # nothing ran
 
 
+# A row's results depend on its own config, data and seeds only, so these two rows of extra_rows
+# can be compared one for one.
 MESH_ARGV = ["--methods", "bc", "bcnd", "--bcnd-rounds", "2", "--quiet"]
+MESH_OWN = ("adam",)
 
 
 def run_mesh_script(out: str) -> None:
-    """The subprocess side (2 CPU devices): the tiny qbchain_clean with Adam and BCND rows, once
-    with ``--devices 1`` and once with ``--devices 2``, each payload to ``<out>/devices<N>/``."""
+    """The subprocess side (2 CPU devices): two of extra_rows' tiny qbchain_clean rows, Adam and
+    BCND, with ``--devices 2``, written to ``out`` (its dataset there)."""
     import jax
 
     assert jax.device_count() == 2, jax.devices()
-    cache = runner.Cache()
-    for n in (1, 2):
-        sub = os.path.join(out, f"devices{n}")
-        os.makedirs(os.path.join(sub, "datasets"))
-        for f in os.listdir(os.path.join(out, "datasets")):
-            shutil.copy(os.path.join(out, "datasets", f), os.path.join(sub, "datasets", f))
-        mod, cfg = _parse_tiny("qbchain_clean", sub, [*MESH_ARGV, "--devices", str(n)],
-                               optimizers=("adam",), seeds=3)
-        assert cfg.devices == n
-        run_tiny(cfg, cache)
+    _, cfg = _parse_tiny("qbchain_clean", out, [*MESH_ARGV, "--devices", "2"],
+                         optimizers=MESH_OWN)
+    assert cfg.devices == 2
+    run_tiny(cfg, runner.Cache())
 
 
 @pytest.mark.slow
-def test_devices_flag_matches_one_device(tiny_datasets, tmp_path):
-    out = str(tmp_path)
-    tiny_datasets("qbchain", out)
+def test_devices_flag_matches_one_device(extra_rows, tmp_path):
+    """``--devices 2`` in a process with two CPU devices gives extra_rows' one-device rows.
+    Only the two-device run is a subprocess (a CPU process's device count is fixed when jax
+    starts); its one-device twin is the fixture this process ran already. Seed padding (an odd
+    seed count over the devices) is tests/test_sharding.py's."""
+    one = json.loads(json.dumps(extra_rows[3]))
+    sub = str(tmp_path)
+    shutil.copytree(os.path.join(extra_rows[0], "datasets"), os.path.join(sub, "datasets"))
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {
         **os.environ,
@@ -442,27 +444,24 @@ def test_devices_flag_matches_one_device(tiny_datasets, tmp_path):
         # This checkout's packages first, whatever is installed.
         "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).strip(os.pathsep),
     }
-    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "mesh", out], env=env,
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "mesh", sub], env=env,
                           cwd=root, capture_output=True, text=True, timeout=1200)
     if proc.returncode != 0:
         pytest.fail(f"2-device script failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
-    runs = []
-    for n in (1, 2):
-        with open(os.path.join(out, f"devices{n}", "qbchain_clean.json")) as f:
-            runs.append(json.load(f))
-    one, two = runs
+    with open(os.path.join(sub, "qbchain_clean.json")) as f:
+        two = json.load(f)
     assert one["config"]["devices"] == 1 and two["config"]["devices"] == 2
     assert len(two["environment"]["devices"]) == 2
-    assert [c["key"] for c in one["conditions"]] == ["2E+0A/adam", "2E+0A/bcnd"]
-    for a, b in zip(one["conditions"], two["conditions"], strict=True):
-        assert a["key"] == b["key"]
-        # 3 seeds on 2 devices: padded to 4, the copy dropped again.
-        assert np.asarray(b["success_per_run"]).shape == (3, 2)
-        assert a["success_per_run"] == b["success_per_run"]
+    assert [c["key"] for c in two["conditions"]] == ["2E+0A/adam", "2E+0A/bcnd"]
+    ones = {c["key"]: c for c in one["conditions"]}
+    for b in two["conditions"]:
+        a = ones[b["key"]]
+        assert np.asarray(b["success_per_run"]).shape == (2, 2)
+        assert a["success_per_run"] == b["success_per_run"], a["key"]
         np.testing.assert_allclose(a["val_nll"]["per_seed"], b["val_nll"]["per_seed"],
-                                   rtol=1e-4, atol=1e-5)
-        assert a["val_nll"]["best_step"] == b["val_nll"]["best_step"]
-    np.testing.assert_allclose(one["conditions"][1]["bcnd"]["ess_per_round"],
+                                   rtol=1e-4, atol=1e-5, err_msg=a["key"])
+        assert a["val_nll"]["best_step"] == b["val_nll"]["best_step"], a["key"]
+    np.testing.assert_allclose(ones["2E+0A/bcnd"]["bcnd"]["ess_per_round"],
                                two["conditions"][1]["bcnd"]["ess_per_round"], rtol=1e-4)
 
 

@@ -11,11 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc.fused_step import make_fused_step, unsupported_reason
 from atmom.bc.policy import Policy
 from atmom.bc.train import TrainConfig, make_train, seed_keys
-from tests.test_train import synthetic
 
 
 def _xla_step(policy, tx):
@@ -164,7 +164,8 @@ def test_make_train_fused_matches_xla(data):
 
 @pytest.fixture(scope="module")
 def data():
-    return synthetic()
+    # test_train's synthetic data: states far from zero mean and unit std.
+    return synthetic_bc(400, 100, seed=0, loc=5.0, scale=3.0)
 
 
 @pytest.mark.parametrize("optimizer,kwargs,match", [

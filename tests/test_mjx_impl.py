@@ -47,7 +47,10 @@ def _rollout(env, keys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["qbchain", "dclaw"])
+# qbchain's Warp physics against its JAX physics is test_evaluate_warp_matches_jax below (through
+# the evaluator, the path experiments take): a second pair of qbchain programs here would add a
+# minute of compiling and no new check.
+@pytest.mark.parametrize("task", ["dclaw"])
 def test_warp_matches_jax(task):
     pytest.importorskip("warp")
     keys = jax.random.split(jax.random.PRNGKey(0), N_ENVS)

@@ -75,29 +75,22 @@ def test_vmap_and_brax_wrappers_match_loop(env, reset, step):
 
 
 @pytest.mark.slow
-def test_random_actions_1000_steps_no_nan(env, reset):
-    lo, hi = env.ctrl_range
-
-    def chunk(state, key):
-        def body(s, k):
-            s = env.step(s, jax.random.uniform(k, (4,), minval=lo - 0.5, maxval=hi + 0.5))
-            return s, s.obs
-        return jax.lax.scan(body, state, jax.random.split(key, 100))
-
-    run = jax.jit(jax.vmap(chunk))
-    keys = jax.random.split(jax.random.PRNGKey(5), 2)
-    # The two resets stacked (the module's compiled reset; vmap's equal is checked above).
-    state = jax.tree.map(lambda *x: jnp.stack(x), *(reset(k) for k in keys))
-    for i in range(10):
-        state, obs = run(state, jax.random.split(jax.random.PRNGKey(100 + i), 2))
-        assert np.all(np.isfinite(obs)), f"non-finite observation in chunk {i}"
+def test_random_actions_1000_steps_no_nan(env, reset, step):
+    lo, hi = np.asarray(env.ctrl_range[0]), np.asarray(env.ctrl_range[1])
+    rng = np.random.default_rng(5)
+    # The module's compiled step, 1000 times from two starts (no program of its own to compile).
+    for seed in (5, 6):
+        state = reset(jax.random.PRNGKey(seed))
+        for i in range(1000):
+            state = step(state, jnp.asarray(rng.uniform(lo - 0.5, hi + 0.5), jnp.float32))
+            if i % 100 == 99:
+                assert np.all(np.isfinite(state.obs)), f"non-finite observation after {i + 1}"
+                assert np.all(np.isfinite(state.pipeline_state.qpos))
+        assert int(state.info["step"]) == 1000 and float(state.done) == 1.0
+        # The joints stay within their (soft-limited) ranges, up to constraint softness.
         q = np.asarray(state.pipeline_state.qpos)
-        assert np.all(np.isfinite(q))
-    assert np.all(np.asarray(state.info["step"]) == 1000)
-    assert np.all(np.asarray(state.done) == 1.0)
-    # The joints stay within their (soft-limited) ranges, up to constraint softness.
-    rng = env.mj_model.jnt_range[:4]
-    assert np.all(q[:, :4] >= rng[:, 0] - 0.1) and np.all(q[:, :4] <= rng[:, 1] + 0.1)
+        rng_q = env.mj_model.jnt_range[:4]
+        assert np.all(q[:4] >= rng_q[:, 0] - 0.1) and np.all(q[:4] <= rng_q[:, 1] + 0.1)
 
 
 def test_done_at_budget(env, reset, step):
