@@ -90,16 +90,23 @@ def test_determinism_by_seed(reset, step, env):
 
 
 @pytest.mark.slow
-def test_vmap_matches_loop(env, reset, step, vreset):
+def test_vmap_and_brax_wrappers_match_loop(env, reset, step):
+    # Brax's own wrappers do the batching, so one compiled step covers both claims.
+    from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
+
     n, t = 64, 4
+    wrapped = VmapWrapper(EpisodeWrapper(env, episode_length=t, action_repeat=1))
     keys = jax.random.split(jax.random.PRNGKey(7), n)
     lo, hi = env.ctrl_range
     actions = jax.random.uniform(jax.random.PRNGKey(8), (t, n, 9), minval=lo, maxval=hi)
-    vstep = jax.jit(jax.vmap(env.step))
-    sb = vreset(keys)
+    vstep = jax.jit(wrapped.step)
+    sb = jax.jit(wrapped.reset)(keys)
     for i in range(t):
+        np.testing.assert_array_equal(sb.done, np.zeros(n))
         sb = vstep(sb, actions[i])
     assert sb.obs.shape == (n, 27)
+    np.testing.assert_array_equal(sb.done, np.ones(n))  # EpisodeWrapper's budget of t steps
+    np.testing.assert_array_equal(sb.info["steps"], np.full(n, t))
     for j in (0, 17, 63):
         s = reset(keys[j])
         for i in range(t):
@@ -232,26 +239,21 @@ def test_randomization_ranges(env, vreset):
 
 
 @pytest.mark.slow
-def test_brax_registry_wrappers_and_no_randomization():
+def test_brax_registry_and_no_randomization():
     from brax import envs as brax_envs
-    from brax.envs.wrappers.training import EpisodeWrapper
 
     e = brax_envs.get_environment("dclaw_turn", episode_length=3, randomize=False)
     assert isinstance(e, DClawTurn) and e.config.episode_length == 3
     assert isinstance(envs.make("dclaw"), DClawTurn)
-    w = EpisodeWrapper(e, episode_length=3, action_repeat=1)
-    r, st = jax.jit(w.reset), jax.jit(w.step)
+    # Brax's training wrappers over the env: test_vmap_and_brax_wrappers_match_loop (full suite).
+    r = jax.jit(e.reset)
     a, b = r(jax.random.PRNGKey(1)), r(jax.random.PRNGKey(2))
     # Without randomization every seed starts exactly at the reset pose, valve at 0.
     np.testing.assert_array_equal(a.obs, b.obs)
     np.testing.assert_allclose(a.obs[:9], np.tile(RESET_POSE, 3), atol=1e-6)
     assert float(a.info["valve_angle"]) == 0.0
     assert float(a.info["valve_damping"]) == pytest.approx(0.1)
-    s = a
-    for _ in range(3):
-        s = st(s, _hold(e))
-    assert float(s.done) == 1.0 and int(s.info["steps"]) == 3
-    assert s.obs.shape == (27,)
+    assert a.obs.shape == (27,)
 
 
 def test_inverse_kinematics_matches_mujoco(env):

@@ -138,15 +138,17 @@ def test_trace_counts_and_weights_match_a_replay():
         return policy.nll({"net": net, "obs_mean": arr.obs_mean, "obs_std": arr.obs_std}, obs,
                           actions)
 
+    # Jitted, as training runs them: eager, each of their many small ops would compile alone.
+    sample, grad, step = jax.jit(prog.sample), jax.jit(jax.grad(loss)), jax.jit(prog.step)
     grads_seen, n_dev, n_am = [], [], []
     for _ in range(cfg.num_steps):
-        obs, actions = prog.sample(arr, state)
+        obs, actions = sample(arr, state)
         idx = np.asarray(obs[:, 0]).round().astype(int)
         n_dev.append(int(data.deviation[idx].sum()))
         n_am.append(int(data.is_amateur[idx].sum()))
-        grads = jax.grad(loss)(state.net, obs, actions)
+        grads = grad(state.net, obs, actions)
         grads_seen.append([np.asarray(g) for g in jax.tree.leaves(grads)])
-        state, _ = prog.step(arr, state)
+        state, _ = step(arr, state)
     np.testing.assert_array_equal(trace.n_deviation, n_dev)
     np.testing.assert_array_equal(trace.n_amateur, n_am)
     assert 0 < sum(n_dev) < sum(n_am)
