@@ -34,10 +34,14 @@ def _mixed_shapes(n, seed=0):
     return fixed + rest
 
 
-def _both(g, m, v, eps=1e-8):
-    per = tmomentum.leaf_mahalanobis_sq(g, m, v, eps, "per_leaf")
-    fused = tmomentum.leaf_mahalanobis_sq(g, m, v, eps, "fused")
-    return np.asarray(per), np.asarray(fused)
+# Jitted, as the optimizers run them: eager, each leaf shape's few ops would compile one by one
+# (a minute for the 120 mixed leaves below).
+_per_leaf = jax.jit(lambda g, m, v: tmomentum.leaf_mahalanobis_sq(g, m, v, 1e-8, "per_leaf"))
+_fused = jax.jit(lambda g, m, v: tmomentum.leaf_mahalanobis_sq(g, m, v, 1e-8, "fused"))
+
+
+def _both(g, m, v):
+    return np.asarray(_per_leaf(g, m, v)), np.asarray(_fused(g, m, v))
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +53,7 @@ def fused_fn():
 @pytest.mark.slow
 def test_fused_matches_per_leaf_on_many_mixed_leaves(fused_fn):
     g, m, v = _tree(1, _mixed_shapes(120))
-    per = np.asarray(tmomentum.leaf_mahalanobis_sq(g, m, v, 1e-8, "per_leaf"))
+    per = np.asarray(_per_leaf(g, m, v))
     fused = np.asarray(fused_fn(g, m, v))
     assert fused.shape == (120,) and fused.dtype == np.float32
     np.testing.assert_allclose(fused, per, rtol=1e-5)
@@ -60,7 +64,7 @@ def test_fused_matches_per_leaf_on_many_mixed_leaves(fused_fn):
 def test_small_chunks_exercise_several_segment_levels(chunk, group):
     # 5000 / 4 = 1250 rows for one leaf: three levels of width 32 before one entry per leaf.
     g, m, v = _tree(2, [(5000,), (), (7,), (0,), (33, 3), (1,)])
-    per = np.asarray(tmomentum.leaf_mahalanobis_sq(g, m, v, 1e-8, "per_leaf"))
+    per = np.asarray(_per_leaf(g, m, v))
     fused = np.asarray(tmomentum.fused_mahalanobis_sq(g, m, v, 1e-8, chunk=chunk, group=group))
     np.testing.assert_allclose(fused, per, rtol=1e-5)
 
@@ -80,7 +84,7 @@ def test_segment_plan_sums_consecutive_counts():
 def test_low_precision_leaves_sum_in_float32_under_jit(dtype):
     shapes = [(300,), (17, 5), (), (2048,)] * 20
     g, m, v = _tree(4, shapes, dtype)
-    per = np.asarray(tmomentum.leaf_mahalanobis_sq(g, m, v, 1e-8, "per_leaf"))
+    per = np.asarray(_per_leaf(g, m, v))
     fused = np.asarray(jax.jit(lambda *a: tmomentum.fused_mahalanobis_sq(*a, 1e-8))(g, m, v))
     assert fused.dtype == np.float32
     np.testing.assert_allclose(fused, per, rtol=1e-5)
@@ -119,7 +123,7 @@ def test_fused_under_vmap_keeps_examples_apart():
     fused = jax.vmap(lambda g, m, v: tmomentum.fused_mahalanobis_sq(g, m, v, 1e-8))(*stacked)
     assert fused.shape == (seeds, len(shapes))
     for s in range(seeds):
-        per = tmomentum.leaf_mahalanobis_sq(*trees[s], 1e-8, "per_leaf")
+        per = _per_leaf(*trees[s])
         np.testing.assert_allclose(fused[s], per, rtol=1e-5)
 
 
