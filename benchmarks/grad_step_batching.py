@@ -5,7 +5,8 @@ NLL, backward, and a plain SGD update, ``--steps`` times in one ``lax.scan``, fo
 ``--models`` vmapped together. It separates what the number of models per op costs (working set,
 op count) from the optimizer and the data pipeline, and compares flax's LayerNorm (autodiff) with
 a hand-written LayerNorm+ReLU whose backward pass uses two reductions (``jax.custom_vjp``).
-Reported per process CPU second, so that runs on a shared machine compare.
+Reported per process CPU second, so that runs on a shared machine compare; the variants' repeats
+alternate. Other benchmarks time their own variants here through :func:`bench`.
 
     python benchmarks/grad_step_batching.py --models 1 10 40 200 --steps 200
 """
@@ -78,17 +79,35 @@ def _flax_loss(policy: Policy):
     return loss
 
 
-def bench(n_models: int, steps: int, repeats: int) -> dict:
+def flax_value_and_grad(policy: Policy):
+    """``(net, x, y) -> (loss, grads)`` of one model by ``jax.value_and_grad`` of flax's net."""
+    return jax.value_and_grad(_flax_loss(policy))
+
+
+def hand_value_and_grad(policy: Policy):
+    """The same with the hand-differentiated LayerNorm+ReLU blocks."""
+    return jax.value_and_grad(_hand_loss(policy))
+
+
+VARIANTS = {"flax": flax_value_and_grad, "hand_layernorm": hand_value_and_grad}
+
+
+def bench(n_models: int, steps: int, repeats: int, variants=None) -> dict:
+    """Model-steps per CPU second of each variant (``name -> policy -> value_and_grad of one
+    model``, vmapped over ``n_models``; default :data:`VARIANTS`) at ``n_models``, the variants'
+    repeats interleaved so that a change of load hits all of them alike; best of ``repeats``.
+    Also each variant's gradient and loss differences to the first variant's (see below)."""
+    variants = VARIANTS if variants is None else variants
     policy = Policy(OBS_DIM, ACT_DIM)
     nets = jax.vmap(policy.init_net)(jax.random.split(jax.random.PRNGKey(0), n_models))
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(n_models, BATCH, OBS_DIM)), jnp.float32)
     y = jnp.asarray(rng.normal(size=(n_models, BATCH, ACT_DIM)), jnp.float32)
     row = {"models": n_models, "steps": steps}
-    grads = {}
-    for name, make in (("flax", _flax_loss), ("hand_layernorm", _hand_loss)):
-        vg = jax.vmap(jax.value_and_grad(make(policy)))
-        grads[name] = jax.jit(vg)(nets, x, y)[1]
+    outs, fns = {}, {}
+    for name, make in variants.items():
+        vg = jax.vmap(make(policy))
+        outs[name] = jax.jit(vg)(nets, x, y)
 
         def run(nets, x, y, vg=vg):
             def body(n, _):
@@ -97,19 +116,31 @@ def bench(n_models: int, steps: int, repeats: int) -> dict:
 
             return jax.lax.scan(body, nets, None, length=steps)[0]
 
-        fn = jax.jit(run).lower(nets, x, y).compile()
-        jax.block_until_ready(fn(nets, x, y))
-        best = math.inf
-        for _ in range(repeats):
+        fns[name] = jax.jit(run).lower(nets, x, y).compile()
+        jax.block_until_ready(fns[name](nets, x, y))
+    best = dict.fromkeys(fns, math.inf)
+    for _ in range(repeats):
+        for name, fn in fns.items():
             c0 = time.process_time()
             jax.block_until_ready(fn(nets, x, y))
-            best = min(best, time.process_time() - c0)
-        row[f"{name}_model_steps_per_cpu_s"] = n_models * steps / best
-    row["hand_vs_flax_max_rel_grad_diff"] = max(
-        float(jnp.max(jnp.abs(a - b)) / (jnp.max(jnp.abs(b)) + 1e-30))
-        for a, b in zip(jax.tree.leaves(grads["hand_layernorm"]), jax.tree.leaves(grads["flax"]),
-                        strict=True)
-    )
+            best[name] = min(best[name], time.process_time() - c0)
+    for name in fns:
+        row[f"{name}_model_steps_per_cpu_s"] = n_models * steps / best[name]
+    (ref_loss, ref_grads), *_ = outs.values()
+    for name, (loss, grads) in list(outs.items())[1:]:
+        # Per model, the largest difference of each leaf relative to that leaf's largest entry,
+        # worst over the leaves: a model whose pre-activation sits within rounding of ReLU's kink
+        # has a few gradients that differ by more than rounding, and shows up alone here.
+        per_model = np.max([
+            np.max(np.abs(a - b).reshape(n_models, -1), 1)
+            / (np.max(np.abs(b).reshape(n_models, -1), 1) + 1e-30)
+            for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(ref_grads), strict=True)
+        ], axis=0)
+        row[f"{name}_max_rel_grad_diff"] = float(per_model.max())
+        row[f"{name}_median_rel_grad_diff"] = float(np.median(per_model))
+        row[f"{name}_models_over_1e-4"] = int(np.sum(per_model > 1e-4))
+        row[f"{name}_max_rel_loss_diff"] = float(
+            jnp.max(jnp.abs(loss - ref_loss) / jnp.abs(ref_loss)))
     return row
 
 
@@ -128,7 +159,8 @@ def main(argv=None) -> None:
         r = rows[-1]
         print(f"models {n:5d}  flax {r['flax_model_steps_per_cpu_s']:8.0f}  hand LayerNorm "
               f"{r['hand_layernorm_model_steps_per_cpu_s']:8.0f} model-steps per CPU second  "
-              f"(grad rel diff {r['hand_vs_flax_max_rel_grad_diff']:.1e})", flush=True)
+              f"(grad rel diff median {r['hand_layernorm_median_rel_grad_diff']:.1e}, max "
+              f"{r['hand_layernorm_max_rel_grad_diff']:.1e})", flush=True)
     if args.out:
         atomic_write_bytes(args.out, json.dumps({"jax": jax.__version__, "rows": rows},
                                                 indent=2).encode())
