@@ -10,6 +10,8 @@ the whole run in one ``lax.scan``; the PyTorch side is the usual Python loop wit
     python benchmarks/bc_train.py --seeds 1000 4000 --grid-seeds 1000 --steps 5000 --no-torch
     python benchmarks/bc_train.py --seeds --grid-seeds 50 --grid-cases scan --steps 500 \
         --eval-every 500 --repeats 1 --torch-steps 500     # CPU: the 4 x 50 grid vs TAdam
+    python benchmarks/bc_train.py --seeds --grid-seeds 50 --grid-cases scan --steps 500 \
+        --eval-every 500 --repeats 2 --torch-steps 500 --grad-kernel   # ... and with the kernel
 
 Cases:
   * ``seeds``: N models of one optimizer (``--scale-optimizer``, At-Adam lambda=0.999 by default,
@@ -21,7 +23,9 @@ Cases:
 
 ``--grid-cases`` picks which grid variants run (default the three above); ``passes`` adds the
 one-scan grid run over the seeds in passes of ``--pass-seeds`` (``jax.lax.map`` with
-``batch_size``).
+``batch_size``). ``--grad-kernel`` adds each case again with ``TrainConfig(grad_kernel="cpu")``
+(the hand-fused CPU gradient kernel, ``atmom.bc.cpu_grad``; case names end in ", grad kernel"),
+its runs alternating with those of the XLA case.
 
 Timings exclude compilation (reported separately) and are the best of ``--repeats`` runs.
 Targets: >= 20x the PyTorch TAdam figure of the same run for the 4 x >= 50-model grid in one scan
@@ -63,19 +67,31 @@ def _time(fn, args, repeats: int) -> tuple[float, float, float]:
     Cores used is process CPU seconds per wall second over the timed runs: below the machine's
     core count when other work shares it, which slows every case, ours and PyTorch's alike.
     """
-    t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    best, wall, cpu = float("inf"), 0.0, 0.0
+    return _time_many([fn], args, repeats)[0]
+
+
+def _time_many(fns, args, repeats: int) -> list[tuple[float, float, float]]:
+    """:func:`_time` of several jitted functions of the same arguments, their runs alternating
+    (one of each per repeat), so that a change of the machine's load hits all of them alike."""
+    compiled, out = [], []
+    for fn in fns:
+        t0 = time.perf_counter()
+        compiled.append(fn.lower(*args).compile())
+        out.append([time.perf_counter() - t0, float("inf"), 0.0, 0.0])
     for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(compiled(*args))
-        dt = time.perf_counter() - t0
-        best, wall, cpu = min(best, dt), wall + dt, cpu + time.process_time() - c0
-    return compile_s, best, cpu / wall
+        for c, o in zip(compiled, out, strict=True):
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(c(*args))
+            dt = time.perf_counter() - t0
+            o[1], o[2], o[3] = min(o[1], dt), o[2] + dt, o[3] + time.process_time() - c0
+    return [(c, best, cpu / wall) for c, best, wall, cpu in out]
 
 
-def _config(name: str, args) -> object:
+# Case-name suffix of the runs with TrainConfig(grad_kernel="cpu") (--grad-kernel).
+_KERNEL = ", grad kernel"
+
+
+def _config(name: str, args, grad_kernel: str | None = None) -> object:
     cfg = train_config(
         PAPER_ROWS[name],
         num_steps=args.steps,
@@ -84,6 +100,7 @@ def _config(name: str, args) -> object:
         chunk_size=args.steps,
         obs_noise=0.03,
         fused_step=args.fused_step,
+        grad_kernel=grad_kernel,
     )
     if args.mu_dtype is None:
         return cfg
@@ -96,29 +113,33 @@ def bench_seeds(args, data) -> list[dict]:
     from atmom.bc.train import make_train
 
     rows = []
-    train = make_train(_config(args.scale_optimizer, args), data)
+    kernels = [None, "cpu"] if args.grad_kernel else [None]
+    trains = [make_train(_config(args.scale_optimizer, args, k), data) for k in kernels]
+    case = "seeds (fused step)" if args.fused_step else "seeds"
     for n in args.seeds:
         keys = seed_keys(range(1, n + 1))
-        fn = jax.jit(jax.vmap(train))
-        compile_s, run_s, cores = _time(fn, (keys,), args.repeats)
-        if args.profile:
-            # One more run under the profiler (perfetto trace), to see where a step's time goes.
-            with jax.profiler.trace(os.path.join(args.profile, f"seeds{n}"),
-                                    create_perfetto_trace=True):
-                jax.block_until_ready(fn(keys))
-        rows.append(
-            dict(
-                case="seeds (fused step)" if args.fused_step else "seeds",
-                optimizer=args.scale_optimizer,
-                models=n,
-                steps=args.steps,
-                compile_s=compile_s,
-                run_s=run_s,
-                cores_used=cores,
-                model_steps_per_s=n * args.steps / run_s,
+        fns = [jax.jit(jax.vmap(train)) for train in trains]
+        for fn, k, (compile_s, run_s, cores) in zip(
+                fns, kernels, _time_many(fns, (keys,), args.repeats), strict=True):
+            if args.profile:
+                # One more run under the profiler (perfetto trace), to see where a step's time
+                # goes.
+                with jax.profiler.trace(os.path.join(args.profile, f"seeds{n}{k or ''}"),
+                                        create_perfetto_trace=True):
+                    jax.block_until_ready(fn(keys))
+            rows.append(
+                dict(
+                    case=case + (_KERNEL if k else ""),
+                    optimizer=args.scale_optimizer,
+                    models=n,
+                    steps=args.steps,
+                    compile_s=compile_s,
+                    run_s=run_s,
+                    cores_used=cores,
+                    model_steps_per_s=n * args.steps / run_s,
+                )
             )
-        )
-        _print(rows[-1])
+            _print(rows[-1])
     return rows
 
 
@@ -127,42 +148,47 @@ def bench_grid(args, data) -> list[dict]:
 
     n = args.grid_seeds
     keys = seed_keys(range(1, n + 1))
-    configs = [_config(name, args) for name in PAPER_ROWS]
-    trains = [jax.vmap(make_train(c, data)) for c in configs]
-    total_models = n * len(trains)
+    kernels = [None, "cpu"] if args.grad_kernel else [None]
+    configs = {k: [_config(name, args, k) for name in PAPER_ROWS] for k in kernels}
+    trains = {k: [jax.vmap(make_train(c, data)) for c in configs[k]] for k in kernels}
+    total_models = n * len(PAPER_ROWS)
     rows = []
     base = dict(optimizer="+".join(PAPER_ROWS), models=total_models, steps=args.steps)
     if "jits" in args.grid_cases:
-        compile_s, run_s, cores = 0.0, 0.0, []
-        for train in trains:
-            c, r, u = _time(jax.jit(train), (keys,), args.repeats)
-            compile_s, run_s = compile_s + c, run_s + r
-            cores.append(u)
-        rows.append(dict(base, case="grid: 4 jits", compile_s=compile_s, run_s=run_s,
-                         cores_used=float(np.mean(cores)),
-                         model_steps_per_s=total_models * args.steps / run_s))
-        _print(rows[-1])
-    many = make_train_many(configs, data)
+        for k in kernels:
+            compile_s, run_s, cores = 0.0, 0.0, []
+            for train in trains[k]:
+                c, r, u = _time(jax.jit(train), (keys,), args.repeats)
+                compile_s, run_s = compile_s + c, run_s + r
+                cores.append(u)
+            rows.append(dict(base, case="grid: 4 jits" + (_KERNEL if k else ""),
+                             compile_s=compile_s, run_s=run_s, cores_used=float(np.mean(cores)),
+                             model_steps_per_s=total_models * args.steps / run_s))
+            _print(rows[-1])
+    many = {k: make_train_many(configs[k], data) for k in kernels}
     cases = [
         # Four scans in one program, run one after the other ...
-        ("jit", "grid: 1 jit", lambda: jax.jit(lambda k: tuple(t(k) for t in trains))),
+        ("jit", "grid: 1 jit", lambda k: jax.jit(lambda key: tuple(t(key) for t in trains[k]))),
         # ... and one scan whose body steps all four optimizers' models side by side ...
-        ("scan", "grid: 1 scan", lambda: jax.jit(jax.vmap(many))),
+        ("scan", "grid: 1 scan", lambda k: jax.jit(jax.vmap(many[k]))),
     ] + [
         # ... and that scan over the seeds in passes of c (lax.map's batching): a smaller working
         # set per pass, in case the caches, not the op count, bound the CPU (they did not;
         # docs/benchmarks.md).
         ("passes", f"grid: 1 scan, passes of {c} seeds",
-         lambda c=c: jax.jit(lambda k: jax.lax.map(many, k, batch_size=c)))
+         lambda k, c=c: jax.jit(lambda key: jax.lax.map(many[k], key, batch_size=c)))
         for c in args.pass_seeds
     ]
     for name, case, build in cases:
         if name not in args.grid_cases:
             continue
-        compile_s, run_s, cores = _time(build(), (keys,), args.repeats)
-        rows.append(dict(base, case=case, compile_s=compile_s, run_s=run_s, cores_used=cores,
-                         model_steps_per_s=total_models * args.steps / run_s))
-        _print(rows[-1])
+        # With --grad-kernel, the XLA and the kernel program of a case alternate their runs.
+        timed = _time_many([build(k) for k in kernels], (keys,), args.repeats)
+        for k, (compile_s, run_s, cores) in zip(kernels, timed, strict=True):
+            rows.append(dict(base, case=case + (_KERNEL if k else ""), compile_s=compile_s,
+                             run_s=run_s, cores_used=cores,
+                             model_steps_per_s=total_models * args.steps / run_s))
+            _print(rows[-1])
     return rows
 
 
@@ -274,6 +300,9 @@ def parse_args(argv=None):
                    help="dtype of the first moment (default: that of the params, float32)")
     p.add_argument("--fused-step", action="store_true",
                    help="the step as Pallas kernels (TrainConfig.fused_step; GPU)")
+    p.add_argument("--grad-kernel", action="store_true",
+                   help="also time each case with TrainConfig(grad_kernel='cpu') (the hand-fused "
+                        "CPU gradient kernel), its runs alternating with the XLA case's")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="also trace one run of each seeds case into DIR (perfetto JSON)")
     p.add_argument("--out", default=None, help="write the results as JSON here")

@@ -51,6 +51,8 @@ from atmom.optim.optimizers import (
 
 # Every name a TrainConfig accepts: the optimizer registry's (optax's and atmom's).
 OPTIMIZER_NAMES = tuple(OPTIMIZER_REGISTRY)
+# TrainConfig.grad_kernel's values: XLA's autodiff (None) or atmom.bc.cpu_grad's kernel.
+GRAD_KERNELS = (None, "cpu")
 
 # Root of the training PRNG streams; each seed's key is fold_in(root, seed), and each purpose
 # (initialisation, data sampling) folds in its own constant so the streams never overlap.
@@ -92,6 +94,12 @@ class TrainConfig:
         GPU it moves about half the bytes per step. Same state and results to float32
         rounding; only for the named optimizers ``"adam"``, ``"t_adam"`` and ``"at_adam"``. Off
         a GPU it runs in Pallas' interpreter, correct but slow.
+      grad_kernel: ``"cpu"`` computes each step's loss and gradients with a hand-fused C++ kernel
+        (:mod:`atmom.bc.cpu_grad`, one XLA custom call for all vmapped models) instead of XLA's
+        autodiff; the optimizer stays in optax. About twice XLA's speed per CPU second for the
+        network's passes on a CPU; results equal to float32 rounding. Needs JAX's CPU backend, an
+        x86-64 CPU with AVX2 and FMA, and g++, which builds the kernel on first use. Default
+        ``None``: XLA's autodiff.
     """
 
     optimizer: str | optax.GradientTransformation = "adam"
@@ -108,6 +116,7 @@ class TrainConfig:
     log_std_min: float = -5.0
     log_std_max: float = 2.0
     fused_step: bool = False
+    grad_kernel: str | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
@@ -166,6 +175,10 @@ class TrainConfig:
             reason = fused_unsupported(self.optimizer, self.optimizer_kwargs)
             if reason is not None:
                 raise ValueError(reason)
+        if self.grad_kernel not in GRAD_KERNELS:
+            raise ValueError(f"grad_kernel must be one of {GRAD_KERNELS}, got {self.grad_kernel!r}")
+        if self.grad_kernel is not None and self.fused_step:
+            raise ValueError("grad_kernel and fused_step both replace the gradient step: pick one")
         # Policy validates the network fields; build one now so bad ones fail at config time.
         self.policy(1, 1)
         if isinstance(self.optimizer, str):
@@ -190,6 +203,10 @@ class TrainConfig:
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         out["optimizer_kwargs"] = dict(self.optimizer_kwargs)
         out["hidden_sizes"] = list(self.hidden_sizes)
+        if self.grad_kernel is None:
+            # Left out at its default, so that runs described before the field existed keep
+            # their descriptions and fingerprints (atmom.bc.fit, the experiments' stored rows).
+            del out["grad_kernel"]
         if not isinstance(self.optimizer, str):
             out["optimizer"] = f"custom:{type(self.optimizer).__name__}"
         return out
@@ -470,6 +487,11 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None,
     if config.fused_step:
         fused = make_fused_step(policy, config.optimizer, config.optimizer_kwargs,
                                 config.learning_rate, batch)
+    kernel_vg = None
+    if config.grad_kernel == "cpu":
+        from atmom.bc import cpu_grad  # builds the kernel on first use
+
+        kernel_vg = cpu_grad.value_and_grad(policy)
 
     def full(net, arr: _Arrays) -> dict:
         return {"net": net, "obs_mean": arr.obs_mean, "obs_std": arr.obs_std}
@@ -527,7 +549,11 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None,
             obs = policy.normalize(full(state.net, arr), obs)
             net, opt_state, loss = fused(state.net, state.opt_state, obs, actions)
         else:
-            loss, grads = jax.value_and_grad(loss_fn)(state.net, arr, obs, actions, weights)
+            if kernel_vg is not None:
+                obs = policy.normalize(full(state.net, arr), obs)
+                loss, grads = kernel_vg(state.net, obs, actions, weights)
+            else:
+                loss, grads = jax.value_and_grad(loss_fn)(state.net, arr, obs, actions, weights)
             updates, opt_state = tx.update(grads, state.opt_state, state.net)
             net = optax.apply_updates(state.net, updates)
             if tracer is not None:
