@@ -130,3 +130,10 @@ def test_the_source_ships_with_the_package():
     pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
     assert "bc/cpu_grad.cc" in pyproject["tool"]["setuptools"]["package-data"]["atmom"]
     assert cpu_grad.SOURCE.is_file()
+
+
+def test_fit_refuses_to_split_the_kernel_over_devices():
+    from atmom.bc.fit import _fused_mesh_problem
+
+    assert "several devices" in _fused_mesh_problem(TrainConfig(grad_kernel="cpu"), ["cpu"] * 2)
+    assert _fused_mesh_problem(TrainConfig(grad_kernel="cpu"), ["cpu"]) is None

@@ -117,7 +117,12 @@ def check_checkpoint_dir(checkpoint_dir, *, create: bool = True) -> None:
 
 def _fused_mesh_problem(config: TrainConfig, platforms: Sequence[str]) -> str | None:
     """Why ``config`` cannot be split over devices of these platforms, or None. On a GPU the
-    fused step is a Triton custom call that XLA's partitioner cannot split by rows."""
+    fused step is a Triton custom call that XLA's partitioner cannot split by rows; the CPU
+    gradient kernel (``grad_kernel="cpu"``) is a custom call with no partitioning rule either."""
+    if config.grad_kernel is not None and len(platforms) > 1:
+        return (f"grad_kernel={config.grad_kernel!r} does not split over a mesh of several "
+                "devices (XLA cannot partition its custom call); run one fit per device, or "
+                "leave grad_kernel unset")
     on_gpu = any(p.lower() in ("gpu", "cuda", "rocm") for p in platforms)
     if config.fused_step and len(platforms) > 1 and on_gpu:
         return ("fused_step=True does not split over a mesh of several GPUs (XLA cannot partition "
