@@ -144,26 +144,42 @@ def bench(n_models: int, steps: int, repeats: int, variants=None) -> dict:
     return row
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--models", type=int, nargs="+", default=[1, 5, 10, 40, 200])
+def parse_args(description: str, argv, models: list[int], repeats: int) -> argparse.Namespace:
+    """The command line of a :func:`run` benchmark: --models, --steps, --repeats, --out."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--models", type=int, nargs="+", default=models)
     p.add_argument("--steps", type=int, default=200, help="gradient steps per timed run")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=repeats)
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
     if min(args.models) < 1 or args.steps < 1 or args.repeats < 1:
         p.error("--models, --steps and --repeats must be >= 1")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse_args(__doc__.split("\n")[0], argv, [1, 5, 10, 40, 200], 3)
+
+    def line(n, r):
+        return (f"models {n:5d}  flax {r['flax_model_steps_per_cpu_s']:8.0f}  hand LayerNorm "
+                f"{r['hand_layernorm_model_steps_per_cpu_s']:8.0f} model-steps per CPU second  "
+                f"(grad rel diff median {r['hand_layernorm_median_rel_grad_diff']:.1e}, max "
+                f"{r['hand_layernorm_max_rel_grad_diff']:.1e})")
+
+    run(args.models, args.steps, args.repeats, None, line, args.out)
+
+
+def run(models, steps: int, repeats: int, variants, line, out: str | None) -> list[dict]:
+    """:func:`bench` for each model count, printing ``line(n, row)`` after each; the rows also as
+    JSON to ``out`` (when given)."""
     rows = []
-    for n in args.models:
-        rows.append(bench(n, args.steps, args.repeats))
-        r = rows[-1]
-        print(f"models {n:5d}  flax {r['flax_model_steps_per_cpu_s']:8.0f}  hand LayerNorm "
-              f"{r['hand_layernorm_model_steps_per_cpu_s']:8.0f} model-steps per CPU second  "
-              f"(grad rel diff median {r['hand_layernorm_median_rel_grad_diff']:.1e}, max "
-              f"{r['hand_layernorm_max_rel_grad_diff']:.1e})", flush=True)
-    if args.out:
-        atomic_write_bytes(args.out, json.dumps({"jax": jax.__version__, "rows": rows},
-                                                indent=2).encode())
+    for n in models:
+        rows.append(bench(n, steps, repeats, variants))
+        print(line(n, rows[-1]), flush=True)
+    if out:
+        atomic_write_bytes(out, json.dumps({"jax": jax.__version__, "rows": rows},
+                                           indent=2).encode())
+    return rows
 
 if __name__ == "__main__":
     main()
