@@ -17,12 +17,14 @@ from experiments import rows as rowtable
 from experiments.config import ExperimentConfig
 
 # Flags that override config fields of the same name.
-_FIELD_FLAGS = ("seeds", "runs", "steps", "batch_size", "learning_rate", "params", "impl")
+_FIELD_FLAGS = ("seeds", "runs", "steps", "batch_size", "learning_rate", "params", "impl",
+                "grad_kernel")
 _POSITIVE = ("seeds", "runs", "steps", "batch_size", "bcnd_rounds", "devices", "max_models",
              "pilot_models")
 # Flags that only matter when experiments run: an error with --summary-only.
 _RUN_FLAGS = ("seeds", "runs", "steps", "batch_size", "learning_rate", "params", "optimizers",
-              "methods", "bcnd_rounds", "devices", "impl", "max_models", "pilot_models", "skills")
+              "methods", "bcnd_rounds", "devices", "impl", "max_models", "pilot_models", "skills",
+              "grad_kernel")
 
 
 def build_parser(prog: str, description: str, *, study: bool = False) -> argparse.ArgumentParser:
@@ -45,6 +47,10 @@ def build_parser(prog: str, description: str, *, study: bool = False) -> argpars
     p.add_argument("--impl", choices=cfglib.IMPLS, default=None,
                    help="MJX implementation of the evaluation envs "
                         "(default jax; warp: MuJoCo Warp)")
+    p.add_argument("--grad-kernel", choices=("cpu",), default=None,
+                   help="cpu: every row's loss and gradients from the hand-fused C++ kernel "
+                        "(atmom.bc.cpu_grad; needs g++; for a study on a CPU; default XLA's "
+                        "autodiff)")
     p.add_argument("--deterministic", action="store_true",
                    help="ask XLA for deterministic GPU kernels and highest matmul precision "
                         "(set before JAX starts; recorded in the results)")
@@ -108,6 +114,15 @@ def check_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> No
     for name in args.optimizers or ():
         if name not in known:
             parser.error(f"--optimizers: unknown optimizer {name!r}; known: {', '.join(known)}")
+    if args.grad_kernel is not None:
+        from atmom.bc import cpu_grad
+
+        reason = cpu_grad.unavailable_reason()
+        if reason:
+            parser.error(f"--grad-kernel {args.grad_kernel}: {reason}")
+        if args.devices is not None and args.devices > 1:
+            parser.error(f"--grad-kernel {args.grad_kernel} trains on one device: "
+                         "leave out --devices")
     if args.methods is not None and "bc" not in args.methods:
         parser.error("--methods must include bc (the optimizers' rows, which the claims compare)")
     for s in args.skills or ():

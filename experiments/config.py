@@ -16,6 +16,8 @@ from experiments import rows as rowtable
 PRESETS = ("quick", "paper", "decisive")
 TASKS = ("qbchain", "dclaw")
 METHODS = rowtable.METHODS
+# atmom.bc.train.TrainConfig's grad_kernel values (this module imports nothing of the BC stack).
+GRAD_KERNELS = (None, "cpu")
 IMPLS = ("jax", "warp")  # envs.mjx_env.IMPLS, spelled out to stay free of JAX at import
 
 
@@ -137,6 +139,10 @@ class ExperimentConfig:
       impl: MJX implementation of the evaluation envs, ``"jax"`` or ``"warp"`` (MuJoCo Warp).
       deterministic: XLA was asked for deterministic GPU kernels and highest matmul precision
         (``experiments.cli.make_deterministic``); recorded, and part of every row's fingerprint.
+      grad_kernel: ``"cpu"`` trains every row with ``TrainConfig(grad_kernel="cpu")`` (the
+        hand-fused C++ loss-and-gradient kernel, ``atmom.bc.cpu_grad``: for a study on a CPU);
+        ``None`` (the default) with XLA's autodiff. Its numbers equal autodiff's to float32
+        rounding, not bit for bit, so it is part of every row's fingerprint when set.
       out: result folder.
       video: render this model index's first evaluation run of every condition (``None``: none).
     """
@@ -166,6 +172,7 @@ class ExperimentConfig:
     devices: int = 1
     impl: str = "jax"
     deterministic: bool = False
+    grad_kernel: str | None = None
 
     def __post_init__(self):
         from envs.demos import GeneratorConfig, task_name
@@ -225,6 +232,10 @@ class ExperimentConfig:
             raise ValueError(f"impl must be one of {', '.join(IMPLS)}, got {self.impl!r}")
         if not isinstance(self.deterministic, bool):
             raise ValueError(f"deterministic must be a bool, got {self.deterministic!r}")
+        if self.grad_kernel not in GRAD_KERNELS:
+            raise ValueError(f"grad_kernel must be one of {GRAD_KERNELS}, got {self.grad_kernel!r}")
+        if self.grad_kernel is not None and self.devices > 1:
+            raise ValueError("grad_kernel='cpu' trains on one device: leave devices at 1")
         if self.video is not None and not 0 <= self.video < self.seeds:
             raise ValueError(f"--video model index {self.video} not in [0, {self.seeds})")
         if self.devices > 1:

@@ -39,6 +39,7 @@ def train_config(cfg: ExperimentConfig, row: rowtable.Row):
         eval_every=eval_every,
         log_dof_every=log_every,
         chunk_size=cfg.steps,
+        grad_kernel=cfg.grad_kernel,
     )
 
 

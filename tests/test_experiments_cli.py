@@ -120,6 +120,32 @@ def test_learning_rate_applies_to_every_row():
         SPECS["qbchain_mix"].config("quick", impl="mjwarp")
 
 
+def test_grad_kernel_flag_reaches_every_row_and_its_fingerprint(capsys, tmp_path):
+    from atmom.bc import cpu_grad
+    from experiments import cli, qbchain_mix
+
+    parser = cli.build_parser("x", "x")
+    args = parser.parse_args(["--grad-kernel", "cpu"])
+    base = qbchain_mix.config("quick")
+    assert cli.overrides(args, base)["grad_kernel"] == "cpu"
+    cfg = SPECS["qbchain_mix"].config("quick", grad_kernel="cpu")
+    tcs = [training.train_config(cfg, r) for r in cfg.rows]
+    assert {t.grad_kernel for t in tcs} == {"cpu"}
+    assert all(t.to_dict()["grad_kernel"] == "cpu" for t in tcs)
+    # Unset, the rows' identities are those stored before the flag existed.
+    assert all("grad_kernel" not in training.train_config(base, r).to_dict() for r in base.rows)
+    with pytest.raises(ValueError, match="grad_kernel must be one of"):
+        SPECS["qbchain_mix"].config("quick", grad_kernel="gpu")
+    with pytest.raises(SystemExit):
+        qbchain_mix.main(["--grad-kernel", "avx", "--out", str(tmp_path)])
+    assert "invalid choice: 'avx'" in capsys.readouterr().err
+    if cpu_grad.unavailable_reason() is None:
+        with pytest.raises(SystemExit):
+            qbchain_mix.main(["--grad-kernel", "cpu", "--devices", "2", "--out", str(tmp_path)])
+        assert "trains on one device" in capsys.readouterr().err.strip().splitlines()[-1]
+    assert not list(tmp_path.iterdir())  # nothing ran
+
+
 def test_cpu_evaluator_caps_envs_per_step(monkeypatch):
     # On a CPU backend the cached evaluator steps at most CPU_MAX_ENVS envs at once (XLA's CPU
     # runtime can stall on >= 1024 vmapped qbchain envs); elsewhere it steps them all.
