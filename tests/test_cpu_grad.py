@@ -11,12 +11,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc import cpu_grad
 from atmom.bc.policy import Policy
 from atmom.bc.train import TrainConfig, make_train, make_train_many, seed_keys
 from experiments.rows import PAPER_ROWS, train_config
-from tests.test_train import synthetic
+
+
+def synthetic(n_train=400, n_val=100):
+    """test_train's synthetic data: states far from zero mean and unit std."""
+    return synthetic_bc(n_train, n_val, seed=0, loc=5.0, scale=3.0)
+
 
 needs_kernel = pytest.mark.skipif(cpu_grad.unavailable_reason() is not None,
                                   reason=str(cpu_grad.unavailable_reason()))
