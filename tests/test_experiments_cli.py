@@ -121,9 +121,11 @@ def test_learning_rate_applies_to_every_row():
 
 
 def test_grad_kernel_flag_reaches_every_row_and_its_fingerprint(capsys, tmp_path):
-    from atmom.bc import cpu_grad
+    from atmom.bc import cpu_grad, train
     from experiments import cli, qbchain_mix
 
+    # experiments.config spells out TrainConfig's values (it imports nothing of the BC stack).
+    assert cfglib.GRAD_KERNELS == train.GRAD_KERNELS
     parser = cli.build_parser("x", "x")
     args = parser.parse_args(["--grad-kernel", "cpu"])
     base = qbchain_mix.config("quick")
