@@ -155,14 +155,15 @@ def bench_grid(args, data) -> list[dict]:
     rows = []
     base = dict(optimizer="+".join(PAPER_ROWS), models=total_models, steps=args.steps)
     if "jits" in args.grid_cases:
-        for k in kernels:
-            compile_s, run_s, cores = 0.0, 0.0, []
-            for train in trains[k]:
-                c, r, u = _time(jax.jit(train), (keys,), args.repeats)
-                compile_s, run_s = compile_s + c, run_s + r
-                cores.append(u)
+        # Per optimizer, its XLA and kernel programs alternate their runs (with --grad-kernel).
+        timed = [_time_many([jax.jit(trains[k][i]) for k in kernels], (keys,), args.repeats)
+                 for i in range(len(PAPER_ROWS))]
+        for j, k in enumerate(kernels):
+            compile_s = sum(t[j][0] for t in timed)
+            run_s = sum(t[j][1] for t in timed)
             rows.append(dict(base, case="grid: 4 jits" + (_KERNEL if k else ""),
-                             compile_s=compile_s, run_s=run_s, cores_used=float(np.mean(cores)),
+                             compile_s=compile_s, run_s=run_s,
+                             cores_used=float(np.mean([t[j][2] for t in timed])),
                              model_steps_per_s=total_models * args.steps / run_s))
             _print(rows[-1])
     many = {k: make_train_many(configs[k], data) for k in kernels}
