@@ -24,8 +24,10 @@ Cases:
 ``--grid-cases`` picks which grid variants run (default the three above); ``passes`` adds the
 one-scan grid run over the seeds in passes of ``--pass-seeds`` (``jax.lax.map`` with
 ``batch_size``). ``--grad-kernel`` adds each case again with ``TrainConfig(grad_kernel="cpu")``
-(the hand-fused CPU gradient kernel, ``atmom.bc.cpu_grad``; case names end in ", grad kernel"),
-its runs alternating with those of the XLA case.
+(the hand-fused CPU gradient kernel, ``atmom.bc.cpu_grad``; case names end in ", grad kernel")
+and with ``grad_kernel="cpu_step"`` (gradients and optimizer update in one call; ", step
+kernel"), their runs alternating with those of the XLA case; ``--grad-kernel cpu_step`` adds only
+the latter.
 
 Timings exclude compilation (reported separately) and are the best of ``--repeats`` runs.
 Targets: >= 20x the PyTorch TAdam figure of the same run for the 4 x >= 50-model grid in one scan
@@ -87,8 +89,8 @@ def _time_many(fns, args, repeats: int) -> list[tuple[float, float, float]]:
     return [(c, best, cpu / wall) for c, best, wall, cpu in out]
 
 
-# Case-name suffix of the runs with TrainConfig(grad_kernel="cpu") (--grad-kernel).
-_KERNEL = ", grad kernel"
+# Case-name suffixes of the runs with TrainConfig(grad_kernel=...) (--grad-kernel).
+_SUFFIX = {None: "", "cpu": ", grad kernel", "cpu_step": ", step kernel"}
 
 
 def _config(name: str, args, grad_kernel: str | None = None) -> object:
@@ -113,7 +115,7 @@ def bench_seeds(args, data) -> list[dict]:
     from atmom.bc.train import make_train
 
     rows = []
-    kernels = [None, "cpu"] if args.grad_kernel else [None]
+    kernels = [None, *args.grad_kernel]
     trains = [make_train(_config(args.scale_optimizer, args, k), data) for k in kernels]
     case = "seeds (fused step)" if args.fused_step else "seeds"
     for n in args.seeds:
@@ -129,7 +131,7 @@ def bench_seeds(args, data) -> list[dict]:
                     jax.block_until_ready(fn(keys))
             rows.append(
                 dict(
-                    case=case + (_KERNEL if k else ""),
+                    case=case + _SUFFIX[k],
                     optimizer=args.scale_optimizer,
                     models=n,
                     steps=args.steps,
@@ -148,7 +150,7 @@ def bench_grid(args, data) -> list[dict]:
 
     n = args.grid_seeds
     keys = seed_keys(range(1, n + 1))
-    kernels = [None, "cpu"] if args.grad_kernel else [None]
+    kernels = [None, *args.grad_kernel]
     configs = {k: [_config(name, args, k) for name in PAPER_ROWS] for k in kernels}
     trains = {k: [jax.vmap(make_train(c, data)) for c in configs[k]] for k in kernels}
     total_models = n * len(PAPER_ROWS)
@@ -161,7 +163,7 @@ def bench_grid(args, data) -> list[dict]:
         for j, k in enumerate(kernels):
             compile_s = sum(t[j][0] for t in timed)
             run_s = sum(t[j][1] for t in timed)
-            rows.append(dict(base, case="grid: 4 jits" + (_KERNEL if k else ""),
+            rows.append(dict(base, case="grid: 4 jits" + _SUFFIX[k],
                              compile_s=compile_s, run_s=run_s,
                              cores_used=float(np.mean([t[j][2] for t in timed])),
                              model_steps_per_s=total_models * args.steps / run_s))
@@ -186,7 +188,7 @@ def bench_grid(args, data) -> list[dict]:
         # With --grad-kernel, the XLA and the kernel program of a case alternate their runs.
         timed = _time_many([build(k) for k in kernels], (keys,), args.repeats)
         for k, (compile_s, run_s, cores) in zip(kernels, timed, strict=True):
-            rows.append(dict(base, case=case + (_KERNEL if k else ""), compile_s=compile_s,
+            rows.append(dict(base, case=case + _SUFFIX[k], compile_s=compile_s,
                              run_s=run_s, cores_used=cores,
                              model_steps_per_s=total_models * args.steps / run_s))
             _print(rows[-1])
@@ -301,13 +303,21 @@ def parse_args(argv=None):
                    help="dtype of the first moment (default: that of the params, float32)")
     p.add_argument("--fused-step", action="store_true",
                    help="the step as Pallas kernels (TrainConfig.fused_step; GPU)")
-    p.add_argument("--grad-kernel", action="store_true",
-                   help="also time each case with TrainConfig(grad_kernel='cpu') (the hand-fused "
-                        "CPU gradient kernel), its runs alternating with the XLA case's")
+    p.add_argument("--grad-kernel", nargs="*", choices=("cpu", "cpu_step"), default=None,
+                   metavar="KERNEL",
+                   help="also time each case with TrainConfig(grad_kernel=KERNEL): 'cpu' (the "
+                        "hand-fused CPU gradient kernel) and/or 'cpu_step' (gradients and "
+                        "optimizer update in one call); the bare flag times both. Their runs "
+                        "alternate with the XLA case's")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="also trace one run of each seeds case into DIR (perfetto JSON)")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
+    if args.grad_kernel is None:
+        args.grad_kernel = []
+    elif not args.grad_kernel:
+        args.grad_kernel = ["cpu", "cpu_step"]
+    args.grad_kernel = list(dict.fromkeys(args.grad_kernel))
     if any(n < 1 for n in args.seeds) or args.grid_seeds < 0:
         p.error("--seeds must be >= 1 and --grid-seeds >= 0")
     if any(c < 1 for c in args.pass_seeds):

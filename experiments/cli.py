@@ -47,10 +47,11 @@ def build_parser(prog: str, description: str, *, study: bool = False) -> argpars
     p.add_argument("--impl", choices=cfglib.IMPLS, default=None,
                    help="MJX implementation of the evaluation envs "
                         "(default jax; warp: MuJoCo Warp)")
-    p.add_argument("--grad-kernel", choices=("cpu",), default=None,
+    p.add_argument("--grad-kernel", choices=("cpu", "cpu_step"), default=None,
                    help="cpu: every row's loss and gradients from the hand-fused C++ kernel "
-                        "(atmom.bc.cpu_grad; needs g++; for a study on a CPU; default XLA's "
-                        "autodiff)")
+                        "(atmom.bc.cpu_grad; needs g++; for a study on a CPU); cpu_step: also "
+                        "the Adam, t-Adam and At-Adam updates in that kernel (other rows as "
+                        "with cpu). Default: XLA's autodiff")
     p.add_argument("--deterministic", action="store_true",
                    help="ask XLA for deterministic GPU kernels and highest matmul precision "
                         "(set before JAX starts; recorded in the results)")

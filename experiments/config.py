@@ -17,7 +17,7 @@ PRESETS = ("quick", "paper", "decisive")
 TASKS = ("qbchain", "dclaw")
 METHODS = rowtable.METHODS
 # atmom.bc.train.TrainConfig's grad_kernel values (this module imports nothing of the BC stack).
-GRAD_KERNELS = (None, "cpu")
+GRAD_KERNELS = (None, "cpu", "cpu_step")
 IMPLS = ("jax", "warp")  # envs.mjx_env.IMPLS, spelled out to stay free of JAX at import
 
 
@@ -141,8 +141,11 @@ class ExperimentConfig:
         (``experiments.cli.make_deterministic``); recorded, and part of every row's fingerprint.
       grad_kernel: ``"cpu"`` trains every row with ``TrainConfig(grad_kernel="cpu")`` (the
         hand-fused C++ loss-and-gradient kernel, ``atmom.bc.cpu_grad``: for a study on a CPU);
-        ``None`` (the default) with XLA's autodiff. Its numbers equal autodiff's to float32
-        rounding, not bit for bit, so it is part of every row's fingerprint when set.
+        ``"cpu_step"`` the rows of Adam, t-Adam and At-Adam with the kernel that also applies
+        their update (``grad_kernel="cpu_step"``, faster still) and the other rows with
+        ``"cpu"``; ``None`` (the default) with XLA's autodiff. The kernels' numbers equal
+        XLA's to float32 rounding, not bit for bit, so a row's kernel is part of its
+        fingerprint when set.
       out: result folder.
       video: render this model index's first evaluation run of every condition (``None``: none).
     """
@@ -235,7 +238,8 @@ class ExperimentConfig:
         if self.grad_kernel not in GRAD_KERNELS:
             raise ValueError(f"grad_kernel must be one of {GRAD_KERNELS}, got {self.grad_kernel!r}")
         if self.grad_kernel is not None and self.devices > 1:
-            raise ValueError("grad_kernel='cpu' trains on one device: leave devices at 1")
+            raise ValueError(f"grad_kernel={self.grad_kernel!r} trains on one device: leave "
+                             "devices at 1")
         if self.video is not None and not 0 <= self.video < self.seeds:
             raise ValueError(f"--video model index {self.video} not in [0, {self.seeds})")
         if self.devices > 1:

@@ -30,6 +30,13 @@ def train_config(cfg: ExperimentConfig, row: rowtable.Row):
         while eval_every % per_block:
             per_block -= 1
         log_every = eval_every // per_block
+    from atmom.bc.step_optimizers import unsupported_reason as step_unsupported
+
+    grad_kernel = cfg.grad_kernel
+    if grad_kernel == "cpu_step" and step_unsupported(row.optimizer, row.kwargs) is not None:
+        # The step kernel updates Adam, t-Adam and At-Adam itself; other rows (AdaTerm, the
+        # family's other members) keep the gradient kernel and optax's update.
+        grad_kernel = "cpu"
     return rowtable.train_config(
         row,
         learning_rate=float(cfg.learning_rate),
@@ -39,7 +46,7 @@ def train_config(cfg: ExperimentConfig, row: rowtable.Row):
         eval_every=eval_every,
         log_dof_every=log_every,
         chunk_size=cfg.steps,
-        grad_kernel=cfg.grad_kernel,
+        grad_kernel=grad_kernel,
     )
 
 

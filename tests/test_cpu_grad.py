@@ -1,6 +1,7 @@
 """The hand-fused CPU gradient kernel (atmom.bc.cpu_grad, TrainConfig(grad_kernel="cpu")): the loss
-and gradients of jax.value_and_grad to float32 rounding, the XLA path's training run for each of
-the paper's optimizers, and one-line errors where it cannot run. Skipped where g++ or an x86-64
+and gradients of jax.value_and_grad to float32 rounding; its step call (grad_kernel="cpu_step")
+the optax update of Adam, t-Adam and At-Adam; the XLA path's training run for each of the
+paper's optimizers, and one-line errors where it cannot run. Skipped where g++ or an x86-64
 CPU with AVX2 and FMA is missing: the kernel is built from C++ on first use."""
 
 import dataclasses
@@ -10,12 +11,14 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc import cpu_grad
 from atmom.bc.policy import Policy
 from atmom.bc.train import TrainConfig, make_train, make_train_many, seed_keys
+from atmom.optim.optimizers import optimizer_by_name
 from experiments.rows import PAPER_ROWS, train_config
 
 
@@ -75,6 +78,64 @@ def test_loss_and_gradients_equal_autodiff(hidden, batch, weighted):
                   rtol=1e-6)
 
 
+_STEP_CASES = [
+    ("adam", {}),
+    ("t_adam", {"k_dof": 1.0}),
+    ("at_adam", {"dof_decay": 0.9}),
+    ("at_adam", {"dof_decay": 0.999, "weight_rule": "tnnls2020", "b1": 0.8, "eps": 1e-6}),
+]
+
+
+@needs_kernel
+@pytest.mark.parametrize("optimizer,kwargs", _STEP_CASES)
+def test_step_call_equals_the_optax_update(optimizer, kwargs):
+    # Widths off the vector lanes, a padded batch and sample weights; three steps from a state
+    # that optax has already moved, so that m, v, W and the z statistics are not at their
+    # initial values.
+    policy = Policy(12, 4, (16, 24, 9))
+    tx = optimizer_by_name(optimizer)(learning_rate=3e-3, **kwargs)
+    step = cpu_grad.make_step(policy, optimizer, kwargs, 3e-3)
+    vg = _autodiff(policy)
+    n, batch = 4, 12
+    rng = np.random.default_rng(1)
+    obs = jnp.asarray(rng.normal(size=(3, n, batch, 12)), jnp.float32)
+    actions = jnp.asarray(rng.normal(size=(3, n, batch, 4)) * 0.5, jnp.float32)
+    weights = jnp.asarray(rng.uniform(0.2, 2.0, size=(3, n, batch)), jnp.float32)
+
+    def optax_step(net, state, o, a, w):
+        loss, grads = vg(net, o, a, w)
+        updates, state = tx.update(grads, state, net)
+        return optax.apply_updates(net, updates), state, loss
+
+    def run(one_step):
+        def body(carry, batch_):
+            net, state, loss = jax.vmap(one_step)(*carry, *batch_)
+            return (net, state), loss
+        nets = jax.vmap(policy.init_net)(jax.random.split(jax.random.PRNGKey(5), n))
+        carry = (nets, jax.vmap(tx.init)(nets))
+        carry, _ = jax.lax.scan(lambda c, b: body(c, b), carry, (obs[:1], actions[:1],
+                                                                  weights[:1]))
+        return jax.lax.scan(body, carry, (obs[1:], actions[1:], weights[1:]))
+
+    (want_net, want_state), want_loss = jax.jit(lambda: run(optax_step))()
+
+    def mixed(net, state, o, a, w):  # the first step by optax, then the kernel
+        return jax.lax.cond(state[0].count == 0, optax_step, step, net, state, o, a, w)
+
+    (got_net, got_state), got_loss = jax.jit(lambda: run(mixed))()
+    assert got_state[0].count.dtype == want_state[0].count.dtype
+    assert jax.tree.structure(got_state) == jax.tree.structure(want_state)
+    np.testing.assert_allclose(got_loss, want_loss, rtol=1e-5)
+    got = jax.tree.leaves((got_net, got_state))
+    for (path, w), g in zip(jax.tree_util.tree_leaves_with_path((want_net, want_state)), got,
+                            strict=True):
+        where = jax.tree_util.keystr(path)
+        assert g.dtype == w.dtype, where
+        # Float32 rounding of a few Adam-type steps: far below one step's size of 3e-3.
+        scale = np.max(np.abs(w)) + 1e-30
+        assert np.max(np.abs(np.asarray(g) - np.asarray(w))) <= 2e-5 * scale + 1e-7, where
+
+
 @pytest.mark.slow
 @needs_kernel
 def test_training_equals_the_xla_path_for_the_paper_optimizers():
@@ -83,8 +144,13 @@ def test_training_equals_the_xla_path_for_the_paper_optimizers():
                             obs_noise=0.03) for row in PAPER_ROWS.values()]
     keys = seed_keys([1, 2])
     xla = jax.jit(jax.vmap(make_train_many(configs, data)))(keys)
-    kernel_configs = [dataclasses.replace(c, grad_kernel="cpu") for c in configs]
-    kernel = jax.jit(jax.vmap(make_train_many(kernel_configs, data)))(keys)
+    for kernel_name in ("cpu", "cpu_step"):
+        kernel_configs = [dataclasses.replace(c, grad_kernel=kernel_name) for c in configs]
+        kernel = jax.jit(jax.vmap(make_train_many(kernel_configs, data)))(keys)
+        _assert_same_training(xla, kernel)
+
+
+def _assert_same_training(xla, kernel):
     for name, a, b in zip(PAPER_ROWS, xla, kernel, strict=True):
         np.testing.assert_allclose(b.metrics.train_loss, a.metrics.train_loss, rtol=1e-5,
                                    err_msg=name)
@@ -106,6 +172,24 @@ def test_config_checks():
     # Left out of the description at its default: older runs keep their fingerprints.
     assert "grad_kernel" not in TrainConfig().to_dict()
     assert TrainConfig(grad_kernel="cpu").to_dict()["grad_kernel"] == "cpu"
+    # The step call implements three optimizers; the gradient kernel takes any.
+    TrainConfig(optimizer="sgd", grad_kernel="cpu")
+    with pytest.raises(ValueError, match=r"^grad_kernel='cpu_step' supports the optimizers .*"
+                                         r"not 'sgd' \(grad_kernel='cpu' runs any optimizer\)$"):
+        TrainConfig(optimizer="sgd", grad_kernel="cpu_step")
+    with pytest.raises(ValueError, match=r"not \['mu_dtype'\]"):
+        TrainConfig(optimizer="t_adam", optimizer_kwargs={"mu_dtype": "bfloat16"},
+                    grad_kernel="cpu_step")
+    with pytest.raises(ValueError, match="supports the optimizers"):
+        cpu_grad.make_step(Policy(12, 4), "radam", {}, 1e-3)
+
+
+@needs_kernel
+def test_step_traces_need_the_gradient_kernel():
+    cfg = TrainConfig(grad_kernel="cpu_step", num_steps=10, eval_every=10, log_dof_every=5,
+                      chunk_size=10)
+    with pytest.raises(ValueError, match="use grad_kernel='cpu'"):
+        make_train(cfg, synthetic(40, 10), trace_steps=True)
 
 
 def test_a_missing_compiler_is_one_line(monkeypatch):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from experiments import config as cfglib
-from experiments import reproduce, runner, training
+from experiments import reproduce, rows, runner, training
 from experiments.config import Mix
 from experiments.specs import SPECS
 
@@ -136,6 +136,12 @@ def test_grad_kernel_flag_reaches_every_row_and_its_fingerprint(capsys, tmp_path
     assert all(t.to_dict()["grad_kernel"] == "cpu" for t in tcs)
     # Unset, the rows' identities are those stored before the flag existed.
     assert all("grad_kernel" not in training.train_config(base, r).to_dict() for r in base.rows)
+    # cpu_step: the step kernel for Adam, t-Adam and At-Adam, the gradient kernel for the rest.
+    step = SPECS["qbchain_mix"].config("quick", grad_kernel="cpu_step")
+    got = {key: training.train_config(step, rows.get(key)).grad_kernel
+           for key in ("adam", "t_adam", "at_adam_0.9", "adaterm", "bcnd")}
+    assert got == {"adam": "cpu_step", "t_adam": "cpu_step", "at_adam_0.9": "cpu_step",
+                   "adaterm": "cpu", "bcnd": "cpu_step"}
     with pytest.raises(ValueError, match="grad_kernel must be one of"):
         SPECS["qbchain_mix"].config("quick", grad_kernel="gpu")
     with pytest.raises(SystemExit):

@@ -419,6 +419,9 @@ struct Model {
   const float *W[kMaxLayers + 1], *b[kMaxLayers + 1], *scale[kMaxLayers], *beta[kMaxLayers];
   float* loss;
   float *gW[kMaxLayers + 1], *gb[kMaxLayers + 1], *gscale[kMaxLayers], *gbeta[kMaxLayers];
+  // Write the weight gradients with non-temporal stores: they go to the results and are not read
+  // again here. Off for the step call, which reads them right after, from the cache.
+  bool stream_grads = true;
 };
 
 struct Scratch {
@@ -519,7 +522,8 @@ void RunModel(const Net& net, const Model& m, float lo, float hi, float eps, Scr
     for (int b = 0; b < B; b += 8) acc = _mm256_add_ps(acc, _mm256_loadu_ps(s.dout + j * B + b));
     m.gb[L][j] = HSum(acc);
   }
-  MatMul(net.H[L - 1], O, B, s.act[L - 1], B, 1, s.doutT, P, m.gW[L], O, nullptr, pf, true);
+  MatMul(net.H[L - 1], O, B, s.act[L - 1], B, 1, s.doutT, P, m.gW[L], O, nullptr, pf,
+         m.stream_grads);
   MatMul(net.H[L - 1], B, O, m.W[L], O, 1, s.dout, B, s.da, B, nullptr, pf);
   // Backward: the hidden blocks.
   for (int l = L - 1; l >= 0; --l) {
@@ -528,9 +532,134 @@ void RunModel(const Net& net, const Model& m, float lo, float hi, float eps, Scr
                       m.gbeta[l], m.gb[l], s.acc);
     Transpose(Hp, B, s.dh, B, s.dhT, Hp);
     const float* x = l == 0 ? s.xT : s.act[l - 1];
-    MatMul(K, H, B, x, B, 1, s.dhT, Hp, m.gW[l], H, nullptr, pf, true);
+    MatMul(K, H, B, x, B, 1, s.dhT, Hp, m.gW[l], H, nullptr, pf, m.stream_grads);
     if (l > 0) MatMul(K, B, H, m.W[l], H, 1, s.dh, B, s.da, B, nullptr, pf);
   }
+}
+
+// ------------------------------------------------------------------------------ the optimizer
+//
+// The step call applies the optimizer to each model right after its gradients, while they are in
+// the core's caches: per leaf (parameter tensor) of size d, with Adam's m and v of the previous
+// step (atmom.optim.tmomentum and optax.scale_by_adam give the same equations):
+//   t-Adam / At-Adam: D = sum (g - m)^2 / (v + eps), saturated at the largest float;
+//     At-Adam: z = log(D + eps), z_var <- lam z_var + lam (1 - lam)(z - z_mean)^2,
+//     z_mean <- lam z_mean + (1 - lam) z, b = max(eps, z_var - psi_1(d/2)), k = (1 + sqrt(1 + 4b))/b;
+//     w = (k d + d) / (k d + D) (1 where k d is infinite); m <- W/(W+w) m + w/(W+w) g;
+//     W <- b1 (W + w) ("iros2021") or (2 b1 - 1)/b1 W + w ("tnnls2020"), floored at the smallest
+//     normal float;
+//   Adam: m <- (1 - b1) g + b1 m;
+//   all: v <- (1 - b2) g^2 + b2 v (saturated for the t family, as atmom's optimizers do);
+//     theta <- theta - lr (m / bc1) / (sqrt(v / bc2) + eps), bc = 1 - b^t from the caller.
+
+enum OptMode { kAdam = 0, kTAdam = 1, kAtAdam = 2 };
+
+struct Opt {
+  int mode = kAdam;
+  int rule = 0;  // 0: W <- b1 (W + w); 1: W <- (2 b1 - 1) / b1 W + w
+  // one_minus_b1/b2 are 1 - b computed in double and rounded, as optax's Python floats give them.
+  float b1 = 0, b2 = 0, one_minus_b1 = 0, one_minus_b2 = 0, eps = 0, lr = 0, k_dof = 0, decay = 0;
+  const float* trigamma = nullptr;  // psi_1(d/2) per leaf, in the call's leaf order
+};
+
+constexpr float kFloatMax = 3.40282347e38f;
+constexpr float kFloatTiny = 1.17549435e-38f;
+
+// NaN-propagating scalar max / min (jnp.maximum / jnp.minimum).
+inline float MaxNaN(float a, float b) { return std::isnan(a) || a > b ? a : b; }
+inline float MinNaN(float a, float b) { return std::isnan(a) || a < b ? a : b; }
+
+float Mahalanobis(int64_t n, const float* g, const float* m, const float* v, float eps) {
+  const __m256 ve = _mm256_set1_ps(eps);
+  __m256 a0 = _mm256_setzero_ps(), a1 = a0, a2 = a0, a3 = a0;
+  int64_t i = 0;
+  auto term = [&](int64_t j) {
+    const __m256 d = _mm256_sub_ps(_mm256_loadu_ps(g + j), _mm256_loadu_ps(m + j));
+    return _mm256_div_ps(_mm256_mul_ps(d, d), _mm256_add_ps(_mm256_loadu_ps(v + j), ve));
+  };
+  for (; i + 32 <= n; i += 32) {
+    a0 = _mm256_add_ps(a0, term(i));
+    a1 = _mm256_add_ps(a1, term(i + 8));
+    a2 = _mm256_add_ps(a2, term(i + 16));
+    a3 = _mm256_add_ps(a3, term(i + 24));
+  }
+  for (; i + 8 <= n; i += 8) a0 = _mm256_add_ps(a0, term(i));
+  float sum = HSum(_mm256_add_ps(_mm256_add_ps(a0, a1), _mm256_add_ps(a2, a3)));
+  for (; i < n; ++i) {
+    const float d = g[i] - m[i];
+    sum += d * d / (v[i] + eps);
+  }
+  return MinNaN(sum, kFloatMax);
+}
+
+// One leaf: p, m, v are read from *_in and written to *_out (the same buffers when XLA aliases
+// them). beta / omb are the first moment's mixing coefficients; saturate caps v.
+void UpdateLeaf(int64_t n, const float* g, const float* p_in, const float* m_in,
+                const float* v_in, float* p_out, float* m_out, float* v_out, float beta,
+                float omb, const Opt& o, float inv_bc1, float inv_bc2, bool saturate) {
+  const __m256 vb = _mm256_set1_ps(beta), vomb = _mm256_set1_ps(omb);
+  const __m256 vb2 = _mm256_set1_ps(o.b2), vomb2 = _mm256_set1_ps(o.one_minus_b2);
+  const __m256 vi1 = _mm256_set1_ps(inv_bc1), vi2 = _mm256_set1_ps(inv_bc2);
+  const __m256 ve = _mm256_set1_ps(o.eps), vlr = _mm256_set1_ps(-o.lr);
+  const __m256 vmax = _mm256_set1_ps(kFloatMax);
+  int64_t i = 0;
+  for (; i + 8 <= n; i += 8) {
+    const __m256 gi = _mm256_loadu_ps(g + i);
+    const __m256 mi = _mm256_fmadd_ps(vb, _mm256_loadu_ps(m_in + i), _mm256_mul_ps(vomb, gi));
+    __m256 vi = _mm256_fmadd_ps(vb2, _mm256_loadu_ps(v_in + i),
+                                _mm256_mul_ps(vomb2, _mm256_mul_ps(gi, gi)));
+    if (saturate) vi = _mm256_min_ps(vmax, vi);  // MINPS returns its second operand on NaN
+    const __m256 dir = _mm256_div_ps(_mm256_mul_ps(mi, vi1),
+                                     _mm256_add_ps(_mm256_sqrt_ps(_mm256_mul_ps(vi, vi2)), ve));
+    _mm256_storeu_ps(m_out + i, mi);
+    _mm256_storeu_ps(v_out + i, vi);
+    _mm256_storeu_ps(p_out + i, _mm256_fmadd_ps(vlr, dir, _mm256_loadu_ps(p_in + i)));
+  }
+  for (; i < n; ++i) {
+    const float gi = g[i];
+    const float mi = beta * m_in[i] + omb * gi;
+    float vi = o.b2 * v_in[i] + o.one_minus_b2 * (gi * gi);
+    if (saturate) vi = MinNaN(vi, kFloatMax);
+    m_out[i] = mi;
+    v_out[i] = vi;
+    p_out[i] = p_in[i] + -o.lr * ((mi * inv_bc1) / (std::sqrt(vi * inv_bc2) + o.eps));
+  }
+}
+
+// Per-leaf t-momentum statistics of one model (nullptr for those its optimizer does not keep).
+struct Stats {
+  const float *W_in = nullptr, *zm_in = nullptr, *zv_in = nullptr;
+  float *W_out = nullptr, *zm_out = nullptr, *zv_out = nullptr, *k_out = nullptr;
+};
+
+// The mixing coefficients of leaf j (and its new statistics) from its D, as
+// atmom.optim.tmomentum's aeschliman_step, student_t_weight and momentum_coefficients give them.
+void Coefficients(int j, int64_t size, float D, const Opt& o, const Stats& st, float* beta,
+                  float* omb) {
+  float k = o.k_dof;
+  if (o.mode == kAtAdam) {
+    const float z = std::log(D + o.eps);
+    const float dz = z - st.zm_in[j];
+    const float zv = o.decay * st.zv_in[j] + o.decay * (1.0f - o.decay) * (dz * dz);
+    const float zm = o.decay * st.zm_in[j] + (1.0f - o.decay) * z;
+    const float b = MaxNaN(zv - o.trigamma[j], o.eps);
+    k = (1.0f + std::sqrt(1.0f + 4.0f * b)) / b;
+    st.zm_out[j] = zm;
+    st.zv_out[j] = zv;
+    st.k_out[j] = k;
+  }
+  const float d = static_cast<float>(size), nu = k * d, W = st.W_in[j];
+  if (std::isinf(k)) {
+    *beta = o.b1, *omb = o.one_minus_b1;
+    st.W_out[j] = W;
+    return;
+  }
+  const float w = std::isinf(nu) ? 1.0f : (nu + d) / (nu + D);
+  const float total = W + w;
+  *beta = W / total;
+  *omb = w / total;
+  const float grown = o.rule == 0 ? o.b1 * total : (2.0f * o.b1 - 1.0f) / o.b1 * W + w;
+  st.W_out[j] = MaxNaN(grown, kFloatTiny);
 }
 
 // ------------------------------------------------------------------------------------- the call
@@ -544,8 +673,21 @@ struct Buf {
   int64_t per_model = 0;  // elements per model
 };
 
+// Argument and result positions. The gradient call: args x, y, w, params; results loss, grads.
+// The step call: args x, y, w, bc (1 - b1^t, 1 - b2^t), params, m, v, then W (t family) and
+// z_mean, z_var (At-Adam); results loss, params, m, v, then W and z_mean, z_var, k.
+struct Slots {
+  bool step = false;
+  int leaves = 0;
+  size_t params_in = 3, m_in = 0, v_in = 0, stats_in = 0;
+  size_t params_out = 1, m_out = 0, v_out = 0, stats_out = 0;
+  int n_stats_in = 0, n_stats_out = 0;
+};
+
 struct Job {
   Net net;
+  Slots slots;
+  Opt opt;
   float lo = 0, hi = 0, eps = 0;
   int64_t n_models = 0;
   std::vector<Buf> in, out;
@@ -556,23 +698,68 @@ struct Job {
   const float* In(size_t i, int64_t k) const { return in[i].data + k * in[i].per_model; }
   float* Out(size_t i, int64_t k) const { return out[i].data + k * out[i].per_model; }
 
-  void Point(int64_t k, Model& m) const {
+  // Where model k's gradients go: the results (gradient call) or the thread's buffer g (step).
+  void Point(int64_t k, Model& m, float* g) const {
     m.x = In(0, k);
     m.y = In(1, k);
     m.w = In(2, k);
     m.loss = Out(0, k);
+    m.stream_grads = !slots.step;
+    auto grad = [&](int leaf) {
+      if (!slots.step) return Out(slots.params_out + leaf, k);
+      float* q = g;
+      g += (in[slots.params_in + leaf].per_model + 15) & ~int64_t{15};
+      return q;
+    };
     for (int l = 0; l <= net.L; ++l) {
-      const int i = 3 + 4 * l;  // the layer's kernel; its gradient is result i - 2
-      m.W[l] = In(i, k);
-      m.b[l] = In(i + 1, k);
-      m.gW[l] = Out(i - 2, k);
-      m.gb[l] = Out(i - 1, k);
+      const int leaf = 4 * l;  // the layer's kernel; then bias, LayerNorm scale and bias
+      m.W[l] = In(slots.params_in + leaf, k);
+      m.b[l] = In(slots.params_in + leaf + 1, k);
+      m.gW[l] = grad(leaf);
+      m.gb[l] = grad(leaf + 1);
       if (l < net.L) {
-        m.scale[l] = In(i + 2, k);
-        m.beta[l] = In(i + 3, k);
-        m.gscale[l] = Out(i, k);
-        m.gbeta[l] = Out(i + 1, k);
+        m.scale[l] = In(slots.params_in + leaf + 2, k);
+        m.beta[l] = In(slots.params_in + leaf + 3, k);
+        m.gscale[l] = grad(leaf + 2);
+        m.gbeta[l] = grad(leaf + 3);
       }
+    }
+  }
+
+  // Floats of the step call's gradient buffer (each leaf 64-byte aligned).
+  int64_t GradFloats() const {
+    int64_t n = 0;
+    for (int i = 0; i < slots.leaves; ++i) n += (in[slots.params_in + i].per_model + 15) & ~15;
+    return n + 16;
+  }
+
+  // The optimizer on model k, whose gradients Point put at g.
+  void Update(int64_t k, const float* g) const {
+    const float* bc = In(3, k);
+    const float inv_bc1 = 1.0f / bc[0], inv_bc2 = 1.0f / bc[1];
+    Stats st;
+    if (opt.mode != kAdam) {
+      st.W_in = In(slots.stats_in, k);
+      st.W_out = Out(slots.stats_out, k);
+    }
+    if (opt.mode == kAtAdam) {
+      st.zm_in = In(slots.stats_in + 1, k);
+      st.zv_in = In(slots.stats_in + 2, k);
+      st.zm_out = Out(slots.stats_out + 1, k);
+      st.zv_out = Out(slots.stats_out + 2, k);
+      st.k_out = Out(slots.stats_out + 3, k);
+    }
+    for (int j = 0; j < slots.leaves; ++j) {
+      const int64_t n = in[slots.params_in + j].per_model;
+      const float* m_in = In(slots.m_in + j, k);
+      const float* v_in = In(slots.v_in + j, k);
+      float beta = opt.b1, omb = opt.one_minus_b1;
+      if (opt.mode != kAdam)
+        Coefficients(j, n, Mahalanobis(n, g, m_in, v_in, opt.eps), opt, st, &beta, &omb);
+      UpdateLeaf(n, g, In(slots.params_in + j, k), m_in, v_in, Out(slots.params_out + j, k),
+                 Out(slots.m_out + j, k), Out(slots.v_out + j, k), beta, omb, opt, inv_bc1,
+                 inv_bc2, opt.mode != kAdam);
+      g += (n + 15) & ~int64_t{15};
     }
   }
 
@@ -585,7 +772,13 @@ struct Job {
   void Work() {
     if (next.load() >= n_models) return;
     thread_local Scratch scratch;
+    thread_local std::vector<float> grads;
     scratch.Fit(net);
+    float* g = nullptr;
+    if (slots.step) {
+      if (grads.size() < static_cast<size_t>(GradFloats())) grads.assign(GradFloats(), 0.0f);
+      g = grads.data() + ((16 - reinterpret_cast<uintptr_t>(grads.data()) / 4 % 16) % 16);
+    }
     Model m;
     Prefetcher pf;
     int64_t finished = 0;
@@ -594,8 +787,9 @@ struct Job {
       const int64_t after = next.fetch_add(1);
       pf.Clear();
       if (after < n_models) Queue(after, pf);
-      Point(k, m);
+      Point(k, m, g);
       RunModel(net, m, lo, hi, eps, scratch, &pf);
+      if (slots.step) Update(k, g);
       k = after;
     }
     _mm_sfence();  // the non-temporal stores are visible before the models count as done
@@ -606,13 +800,12 @@ struct Job {
   }
 };
 
-ffi::Error GradImpl(ffi::ThreadPool pool, float lo, float hi, float eps, ffi::RemainingArgs args,
-                    ffi::RemainingRets rets) {
+// Checks the buffers against the network and the slots, then runs every model.
+ffi::Error Run(ffi::ThreadPool pool, Slots slots, const Opt& opt, float lo, float hi, float eps,
+               ffi::RemainingArgs args, ffi::RemainingRets rets) {
   const size_t n_args = args.size();
-  if (n_args < 3 + 6 || (n_args - 5) % 4 != 0) return Fail("wrong number of arguments");
-  const int L = static_cast<int>((n_args - 5) / 4);
+  const int L = (slots.leaves - 2) / 4;
   if (L > kMaxLayers) return Fail("too many hidden layers");
-  if (rets.size() != n_args - 2) return Fail("wrong number of results");
 
   auto x_or = args.get<ffi::AnyBuffer>(0);
   if (!x_or.has_value()) return x_or.error();
@@ -651,19 +844,33 @@ ffi::Error GradImpl(ffi::ThreadPool pool, float lo, float hi, float eps, ffi::Re
   const int64_t B = net.B;
   if (in[1].per_model % B || in[2].per_model != B) return Fail("y or w has the wrong shape");
   net.A = static_cast<int>(in[1].per_model / B);
-  for (int l = 0; l < L; ++l) net.H[l] = static_cast<int>(in[3 + 4 * l + 2].per_model);
+  const size_t P = slots.params_in;
+  for (int l = 0; l < L; ++l) net.H[l] = static_cast<int>(in[P + 4 * l + 2].per_model);
   net.H[L] = 2 * net.A;
   for (int l = 0; l <= L; ++l) {
     const int64_t width = net.H[l], fan_in = l == 0 ? net.D : net.H[l - 1];
-    const int base = 3 + 4 * l;
+    const size_t base = P + 4 * l;
     const bool ok = in[base].per_model == fan_in * width && in[base + 1].per_model == width &&
                     (l == L || (in[base + 2].per_model == width &&
                                 in[base + 3].per_model == width));
     if (!ok || width < 1) return Fail("layer " + std::to_string(l) + " has the wrong shape");
   }
-  for (size_t i = 3; i < n_args; ++i)
-    if (out[i - 2].per_model != in[i].per_model) return Fail("a gradient has the wrong shape");
   if (out[0].per_model != 1) return Fail("the loss must have one element per model");
+  for (int j = 0; j < slots.leaves; ++j) {
+    const int64_t n = in[P + j].per_model;
+    bool ok = out[slots.params_out + j].per_model == n;
+    if (slots.step)
+      ok = ok && in[slots.m_in + j].per_model == n && in[slots.v_in + j].per_model == n &&
+           out[slots.m_out + j].per_model == n && out[slots.v_out + j].per_model == n;
+    if (!ok) return Fail("leaf " + std::to_string(j) + " has a result of the wrong shape");
+  }
+  if (slots.step) {
+    if (in[3].per_model != 2) return Fail("bc must hold 2 numbers per model");
+    for (int i = 0; i < slots.n_stats_in; ++i)
+      if (in[slots.stats_in + i].per_model != slots.leaves) return Fail("a statistic per leaf");
+    for (int i = 0; i < slots.n_stats_out; ++i)
+      if (out[slots.stats_out + i].per_model != slots.leaves) return Fail("a statistic per leaf");
+  }
   if (n_models == 0) return ffi::Error::Success();
 
   // Workers take models one at a time from a shared counter; the calling thread works too and
@@ -671,6 +878,8 @@ ffi::Error GradImpl(ffi::ThreadPool pool, float lo, float hi, float eps, ffi::Re
   // returns (the job is shared, so it outlives this call for such a worker).
   auto job = std::make_shared<Job>();
   job->net = net;
+  job->slots = slots;
+  job->opt = opt;
   job->lo = lo;
   job->hi = hi;
   job->eps = eps;
@@ -685,6 +894,48 @@ ffi::Error GradImpl(ffi::ThreadPool pool, float lo, float hi, float eps, ffi::Re
   return ffi::Error::Success();
 }
 
+ffi::Error GradImpl(ffi::ThreadPool pool, float lo, float hi, float eps, ffi::RemainingArgs args,
+                    ffi::RemainingRets rets) {
+  const size_t n_args = args.size();
+  if (n_args < 3 + 6 || (n_args - 5) % 4 != 0) return Fail("wrong number of arguments");
+  if (rets.size() != n_args - 2) return Fail("wrong number of results");
+  Slots slots;
+  slots.leaves = static_cast<int>(n_args - 3);
+  return Run(pool, slots, Opt(), lo, hi, eps, args, rets);
+}
+
+ffi::Error StepImpl(ffi::ThreadPool pool, float lo, float hi, float ln_eps, int32_t mode,
+                    int32_t rule, float b1, float b2, float one_minus_b1, float one_minus_b2,
+                    float eps, float lr, float k_dof, float decay,
+                    ffi::Span<const float> trigamma, ffi::RemainingArgs args,
+                    ffi::RemainingRets rets) {
+  if (mode < kAdam || mode > kAtAdam) return Fail("unknown optimizer mode");
+  if (rule < 0 || rule > 1) return Fail("unknown weight rule");
+  const int n_stats_in = mode == kAdam ? 0 : mode == kTAdam ? 1 : 3;
+  const int n_stats_out = mode == kAdam ? 0 : mode == kTAdam ? 1 : 4;
+  const size_t n_args = args.size();
+  if (n_args < 4 + static_cast<size_t>(n_stats_in) + 3 * 6 ||
+      (n_args - 4 - n_stats_in) % 3 != 0)
+    return Fail("wrong number of arguments");
+  Slots slots;
+  slots.step = true;
+  slots.leaves = static_cast<int>((n_args - 4 - n_stats_in) / 3);
+  if ((slots.leaves - 2) % 4 != 0) return Fail("wrong number of arguments");
+  if (rets.size() != 1 + 3 * static_cast<size_t>(slots.leaves) + n_stats_out)
+    return Fail("wrong number of results");
+  if (mode != kAdam && trigamma.size() != static_cast<size_t>(slots.leaves))
+    return Fail("trigamma must hold one number per leaf");
+  const size_t n = slots.leaves;
+  slots.params_in = 4, slots.m_in = 4 + n, slots.v_in = 4 + 2 * n, slots.stats_in = 4 + 3 * n;
+  slots.params_out = 1, slots.m_out = 1 + n, slots.v_out = 1 + 2 * n, slots.stats_out = 1 + 3 * n;
+  slots.n_stats_in = n_stats_in, slots.n_stats_out = n_stats_out;
+  Opt opt;
+  opt.mode = mode, opt.rule = rule, opt.b1 = b1, opt.b2 = b2, opt.one_minus_b1 = one_minus_b1;
+  opt.one_minus_b2 = one_minus_b2, opt.eps = eps, opt.lr = lr, opt.k_dof = k_dof;
+  opt.decay = decay, opt.trigamma = trigamma.begin();
+  return Run(pool, slots, opt, lo, hi, ln_eps, args, rets);
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(AtmomBcGrad, GradImpl,
@@ -693,5 +944,25 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AtmomBcGrad, GradImpl,
                                   .Attr<float>("log_std_min")
                                   .Attr<float>("log_std_max")
                                   .Attr<float>("eps")
+                                  .RemainingArgs()
+                                  .RemainingRets());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(AtmomBcStep, StepImpl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Attr<float>("log_std_min")
+                                  .Attr<float>("log_std_max")
+                                  .Attr<float>("ln_eps")
+                                  .Attr<int32_t>("mode")
+                                  .Attr<int32_t>("rule")
+                                  .Attr<float>("b1")
+                                  .Attr<float>("b2")
+                                  .Attr<float>("one_minus_b1")
+                                  .Attr<float>("one_minus_b2")
+                                  .Attr<float>("eps")
+                                  .Attr<float>("lr")
+                                  .Attr<float>("k_dof")
+                                  .Attr<float>("decay")
+                                  .Attr<ffi::Span<const float>>("trigamma")
                                   .RemainingArgs()
                                   .RemainingRets());

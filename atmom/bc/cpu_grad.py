@@ -36,12 +36,16 @@ import threading
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from atmom._io import atomic_path
 from atmom.bc.policy import Policy
+from atmom.bc.step_optimizers import StepHyper, step_hyper, unsupported_reason
+from atmom.optim import tmomentum
 
 SOURCE = pathlib.Path(__file__).with_name("cpu_grad.cc")
 TARGET = "atmom_bc_cpu_grad"
+STEP_TARGET = "atmom_bc_cpu_step"
 COMPILER = "g++"
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC")
 _LN_EPS = 1e-6  # flax.linen.LayerNorm's default epsilon
@@ -117,6 +121,8 @@ def register() -> None:
             return
         lib = ctypes.cdll.LoadLibrary(str(library()))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.AtmomBcGrad), platform="cpu")
+        jax.ffi.register_ffi_target(STEP_TARGET, jax.ffi.pycapsule(lib.AtmomBcStep),
+                                    platform="cpu")
         _registered = True
 
 
@@ -135,6 +141,47 @@ def check_usable() -> None:
         raise ValueError(str(e).splitlines()[0]) from e
 
 
+def _kernel_keys(n_hidden: int) -> list[tuple[str, str]]:
+    """The network's leaves ``(module, name)`` in the kernel's order: per hidden layer the
+    Dense kernel and bias and the LayerNorm scale and bias, then the head's kernel and bias."""
+    keys = []
+    for i in range(n_hidden):
+        keys += [(f"Dense_{i}", "kernel"), (f"Dense_{i}", "bias"),
+                 (f"LayerNorm_{i}", "scale"), (f"LayerNorm_{i}", "bias")]
+    return keys + [(f"Dense_{n_hidden}", "kernel"), (f"Dense_{n_hidden}", "bias")]
+
+
+def _leaves(tree, keys) -> list:
+    return [tree[a][b] for a, b in keys]
+
+
+def _tree(leaves, keys) -> dict:
+    out: dict = {}
+    for (a, b), leaf in zip(keys, leaves, strict=True):
+        out.setdefault(a, {})[b] = leaf
+    return out
+
+
+def _pad_batch(obs, actions, weights):
+    """The batch padded to the kernel's lanes with zero-weight samples."""
+    batch = obs.shape[-2]
+    weights = jnp.ones(obs.shape[:-1], obs.dtype) if weights is None else weights
+    pad = -batch % _LANES
+    if pad:
+        # The real samples are scaled so that the kernel's mean over the padded batch is the
+        # mean over the real one.
+        widths = [(0, 0)] * (obs.ndim - 2) + [(0, pad), (0, 0)]
+        obs, actions = jnp.pad(obs, widths), jnp.pad(actions, widths)
+        weights = jnp.pad(weights * ((batch + pad) / batch), widths[:-1])
+    f32 = jnp.float32
+    return obs.astype(f32), actions.astype(f32), weights.astype(f32)
+
+
+def _net_attrs(policy: Policy) -> dict:
+    return dict(log_std_min=np.float32(policy.log_std_min),
+                log_std_max=np.float32(policy.log_std_max))
+
+
 @functools.cache
 def value_and_grad(policy: Policy):
     """``(net, obs, actions, weights=None) -> (loss, grads)``: the policy's mean NLL of
@@ -142,37 +189,100 @@ def value_and_grad(policy: Policy):
     its gradient with respect to ``net``, as ``jax.value_and_grad`` of
     ``policy.nll`` gives them. vmap-able (over seeds: one call for all models)."""
     check_usable()
-    n_hidden = len(policy.hidden_sizes)
-    attrs = dict(log_std_min=np.float32(policy.log_std_min),
-                 log_std_max=np.float32(policy.log_std_max), eps=np.float32(_LN_EPS))
+    keys = _kernel_keys(len(policy.hidden_sizes))
+    attrs = dict(_net_attrs(policy), eps=np.float32(_LN_EPS))
 
     def vg(net, obs, actions, weights=None):
-        batch = obs.shape[-2]
-        weights = jnp.ones(obs.shape[:-1], obs.dtype) if weights is None else weights
-        pad = -batch % _LANES
-        if pad:
-            # Zero-weight samples fill the batch to the kernel's lanes; the real ones are scaled
-            # so that the kernel's mean over the padded batch is the mean over the real one.
-            widths = [(0, 0)] * (obs.ndim - 2) + [(0, pad), (0, 0)]
-            obs, actions = jnp.pad(obs, widths), jnp.pad(actions, widths)
-            weights = jnp.pad(weights * ((batch + pad) / batch), widths[:-1])
-        leaves = []
-        for i in range(n_hidden):
-            d, ln = net[f"Dense_{i}"], net[f"LayerNorm_{i}"]
-            leaves += [d["kernel"], d["bias"], ln["scale"], ln["bias"]]
-        head = net[f"Dense_{n_hidden}"]
-        leaves += [head["kernel"], head["bias"]]
-        f32 = jnp.float32
-        types = [jax.ShapeDtypeStruct(obs.shape[:-2], f32)]
-        types += [jax.ShapeDtypeStruct(leaf.shape, f32) for leaf in leaves]
+        leaves = [leaf.astype(jnp.float32) for leaf in _leaves(net, keys)]
+        types = [jax.ShapeDtypeStruct(obs.shape[:-2], jnp.float32)]
+        types += [jax.ShapeDtypeStruct(leaf.shape, jnp.float32) for leaf in leaves]
         call = jax.ffi.ffi_call(TARGET, types, vmap_method="broadcast_all")
-        loss, *g = call(obs.astype(f32), actions.astype(f32), weights.astype(f32),
-                        *(leaf.astype(f32) for leaf in leaves), **attrs)
-        grads = {}
-        for i in range(n_hidden):
-            grads[f"Dense_{i}"] = {"kernel": g[4 * i], "bias": g[4 * i + 1]}
-            grads[f"LayerNorm_{i}"] = {"scale": g[4 * i + 2], "bias": g[4 * i + 3]}
-        grads[f"Dense_{n_hidden}"] = {"kernel": g[-2], "bias": g[-1]}
-        return loss, grads
+        loss, *g = call(*_pad_batch(obs, actions, weights), *leaves, **attrs)
+        return loss, _tree(g, keys)
 
     return vg
+
+
+_MODES = {"adam": 0, "t_adam": 1, "at_adam": 2}
+# The optimizer state's per-leaf vectors that the step call reads and writes, by field name.
+_STATS_IN = {"adam": (), "t_adam": ("weight_sum",), "at_adam": ("weight_sum", "z_mean", "z_var")}
+_STATS_OUT = {"adam": (), "t_adam": ("weight_sum",),
+              "at_adam": ("weight_sum", "z_mean", "z_var", "k")}
+
+
+def step_unsupported(optimizer, optimizer_kwargs) -> str | None:
+    """Why ``grad_kernel="cpu_step"`` cannot run this optimizer, or None."""
+    return unsupported_reason(optimizer, optimizer_kwargs, "grad_kernel='cpu_step'")
+
+
+@functools.cache
+def _step_fn(policy: Policy, hp: StepHyper):
+    check_usable()
+    keys = _kernel_keys(len(policy.hidden_sizes))
+    net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
+    paths = [(p[0].key, p[1].key) for p, _ in jax.tree_util.tree_flatten_with_path(net_shapes)[0]]
+    # The per-leaf statistics are vectors in jax.tree.leaves order; the kernel's order is keys.
+    perm = np.asarray([paths.index(k) for k in keys])
+    inverse = np.argsort(perm)
+    sizes = tmomentum.leaf_sizes(jax.tree.leaves(net_shapes))
+    trigamma = np.asarray(tmomentum.trigamma_half(sizes)[perm], np.float32)
+    mode = _MODES[hp.name]
+    attrs = dict(
+        _net_attrs(policy), ln_eps=np.float32(_LN_EPS), mode=np.int32(mode),
+        rule=np.int32(tmomentum.WEIGHT_RULES.index(hp.weight_rule)),
+        b1=np.float32(hp.b1), b2=np.float32(hp.b2),
+        # 1 - b in double, then rounded: what optax's Python-float arithmetic gives.
+        one_minus_b1=np.float32(1 - hp.b1), one_minus_b2=np.float32(1 - hp.b2),
+        eps=np.float32(hp.eps), lr=np.float32(hp.lr),
+        k_dof=np.float32(hp.k_dof if hp.k_dof is not None else np.inf),
+        decay=np.float32(hp.dof_decay if hp.dof_decay is not None else 0.0),
+        trigamma=trigamma,
+    )
+    stats_in, stats_out = _STATS_IN[hp.name], _STATS_OUT[hp.name]
+    n = len(keys)
+
+    def step(net, opt_state, obs, actions, weights=None):
+        inner = opt_state[0]
+        f32 = jnp.float32
+        count = optax.safe_increment(inner.count)
+        bc = jnp.stack([1 - hp.b1 ** count, 1 - hp.b2 ** count], axis=-1).astype(f32)
+        p = [leaf.astype(f32) for leaf in _leaves(net, keys)]
+        m = [leaf.astype(f32) for leaf in _leaves(inner.mu, keys)]
+        v = [leaf.astype(f32) for leaf in _leaves(inner.nu, keys)]
+        stats = [jnp.take(getattr(inner, name), perm, axis=-1) for name in stats_in]
+        args = [*_pad_batch(obs, actions, weights), bc, *p, *m, *v, *stats]
+        types = [jax.ShapeDtypeStruct(obs.shape[:-2], f32)]
+        types += [jax.ShapeDtypeStruct(x.shape, f32) for x in (*p, *m, *v)]
+        types += [jax.ShapeDtypeStruct(inner.weight_sum.shape, f32) for _ in stats_out]
+        # Parameters, moments and statistics are updated in place where XLA can donate them.
+        aliases = {4 + i: 1 + i for i in range(3 * n + len(stats_in))}
+        call = jax.ffi.ffi_call(STEP_TARGET, types, vmap_method="broadcast_all",
+                                input_output_aliases=aliases)
+        loss, *out = call(*args, **attrs)
+        new = {name: jnp.take(x, inverse, axis=-1)
+               for name, x in zip(stats_out, out[3 * n:], strict=True)}
+        if hp.name == "t_adam":
+            new["k"] = jnp.full_like(inner.k, hp.k_dof)
+        state = inner._replace(count=count, mu=_tree(out[n:2 * n], keys),
+                               nu=_tree(out[2 * n:3 * n], keys), **new)
+        return _tree(out[:n], keys), (state, *opt_state[1:]), loss
+
+    return step
+
+
+def make_step(policy: Policy, optimizer: str, optimizer_kwargs, learning_rate: float):
+    """``(net, opt_state, obs, actions, weights=None) -> (net, opt_state, loss)``: one
+    optimizer step of the policy on normalised ``obs (B, ds)``, the loss and gradients as
+    :func:`value_and_grad` computes them and the optimizer's update of every leaf in the same C++
+    call, while the model's gradients are still in the core's caches. vmap-able (one call for all
+    models).
+
+    ``opt_state`` is the state of ``atmom.bc.train``'s optimizer for the same name and kwargs
+    (optax's ``adam`` or atmom's ``t_adam`` / ``at_adam``, chained with the learning rate; the
+    :mod:`atmom.bc.step_optimizers`), and the result's state has the same structure, so
+    checkpoints and ``atmom.dof_factors`` see no difference. Raises ``ValueError`` for another
+    optimizer."""
+    reason = step_unsupported(optimizer, optimizer_kwargs)
+    if reason is not None:
+        raise ValueError(reason)
+    return _step_fn(policy, step_hyper(optimizer, dict(optimizer_kwargs), learning_rate))

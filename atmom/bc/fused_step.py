@@ -52,10 +52,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import inspect
 import math
 from collections.abc import Callable, Mapping
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -65,15 +64,12 @@ from jax.experimental.pallas import triton as plgpu
 
 from atmom.bc import _pallas_tiles as tiles
 from atmom.bc.policy import Policy
+from atmom.bc.step_optimizers import STEP_OPTIMIZERS, StepHyper, step_hyper
+from atmom.bc.step_optimizers import unsupported_reason as step_unsupported
 from atmom.optim import tmomentum
-from atmom.optim.optimizers import adam_direction, adam_second_moment, optimizer_by_name
+from atmom.optim.optimizers import adam_direction, adam_second_moment
 
-FUSED_OPTIMIZERS = ("adam", "t_adam", "at_adam")
-_ALLOWED_KWARGS = {
-    "adam": {"b1", "b2", "eps"},
-    "t_adam": {"b1", "b2", "eps", "k_dof", "weight_rule"},
-    "at_adam": {"b1", "b2", "eps", "k_init", "dof_decay", "weight_rule"},
-}
+FUSED_OPTIMIZERS = STEP_OPTIMIZERS
 # flax.linen.LayerNorm's default.
 _LN_EPS = 1e-6
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -85,16 +81,6 @@ _ROW_CHUNK = 32
 # benchmarks/fused_step_registers.py (docs/benchmarks.md).
 FORWARD_WARPS = 8
 LAYER_WARPS = 16
-
-
-class _Hyper(NamedTuple):
-    name: str
-    lr: float
-    b1: float
-    b2: float
-    eps: float
-    dof_decay: float | None
-    weight_rule: str
 
 
 def _dense(layer: int, name: str) -> tuple[str, str]:
@@ -111,7 +97,7 @@ class _Layout:
     leaves and natural dimensions, and the power-of-two tiles they are padded to on chip. The
     kernels and the wrapper are plain functions of it."""
 
-    hp: _Hyper
+    hp: StepHyper
     # Leaf keys ``(module, name)`` in ``jax.tree.leaves`` order: a leaf's entry in the optimizer's
     # per-leaf statistics vectors, with its size d and psi_1(d / 2).
     leaves: tuple[tuple[str, str], ...]
@@ -181,32 +167,10 @@ class _Layout:
 
 def unsupported_reason(optimizer: Any, optimizer_kwargs: Mapping[str, Any]) -> str | None:
     """Why the fused step cannot run this optimizer, or ``None`` when it can."""
-    if not isinstance(optimizer, str) or optimizer not in FUSED_OPTIMIZERS:
-        name = optimizer if isinstance(optimizer, str) else type(optimizer).__name__
-        return f"the fused step supports the optimizers {FUSED_OPTIMIZERS}, not {name!r}"
-    extra = sorted(set(optimizer_kwargs) - _ALLOWED_KWARGS[optimizer])
-    if extra:
-        return (f"the fused step supports {optimizer} with {sorted(_ALLOWED_KWARGS[optimizer])}, "
-                f"not {extra}")
-    for key, value in optimizer_kwargs.items():
-        if key != "weight_rule" and not isinstance(value, int | float):
-            return f"the fused step needs {key} as a Python number, got {type(value).__name__}"
-    return None
+    return step_unsupported(optimizer, optimizer_kwargs, "the fused step")
 
 
-def _hyper(optimizer: str, optimizer_kwargs: Mapping[str, Any], lr: float) -> _Hyper:
-    # The factory's own defaults, so the kernel cannot drift from the optimizer it stands for.
-    params = inspect.signature(optimizer_by_name(optimizer)).parameters
-    kw = {name: params[name].default for name in _ALLOWED_KWARGS[optimizer]}
-    kw.update(optimizer_kwargs)
-    adaptive = optimizer == "at_adam"
-    return _Hyper(optimizer, float(lr), float(kw["b1"]), float(kw["b2"]), float(kw["eps"]),
-                  float(kw["dof_decay"]) if adaptive else None,
-                  # Adam has no weight rule; any valid one keeps the type simple.
-                  kw.get("weight_rule", tmomentum.WEIGHT_RULES[0]))
-
-
-def _layout(policy: Policy, hp: _Hyper, batch_size: int) -> _Layout:
+def _layout(policy: Policy, hp: StepHyper, batch_size: int) -> _Layout:
     net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
     paths = jax.tree_util.tree_flatten_with_path(net_shapes)[0]
     sizes = tmomentum.leaf_sizes(jax.tree.leaves(net_shapes))
@@ -558,6 +522,5 @@ def make_fused_step(policy: Policy, optimizer: str, optimizer_kwargs: Mapping[st
     reason = unsupported_reason(optimizer, optimizer_kwargs)
     if reason is not None:
         raise ValueError(reason)
-    hp = _hyper(optimizer, optimizer_kwargs, learning_rate)
-    tmomentum.check_weight_rule(hp.weight_rule)
+    hp = step_hyper(optimizer, optimizer_kwargs, learning_rate)
     return functools.partial(_step, _layout(policy, hp, batch_size), interpret)

@@ -42,6 +42,7 @@ import optax
 from atmom.bc.fused_step import make_fused_step
 from atmom.bc.fused_step import unsupported_reason as fused_unsupported
 from atmom.bc.policy import Policy, gaussian_nll, normalization_stats
+from atmom.bc.step_optimizers import unsupported_reason as step_unsupported
 from atmom.bc.step_trace import StepTrace, make_tracer  # noqa: F401 (atmom.bc.train.StepTrace)
 from atmom.optim.optimizers import (
     OPTIMIZER_REGISTRY,
@@ -51,8 +52,9 @@ from atmom.optim.optimizers import (
 
 # Every name a TrainConfig accepts: the optimizer registry's (optax's and atmom's).
 OPTIMIZER_NAMES = tuple(OPTIMIZER_REGISTRY)
-# TrainConfig.grad_kernel's values: XLA's autodiff (None) or atmom.bc.cpu_grad's kernel.
-GRAD_KERNELS = (None, "cpu")
+# TrainConfig.grad_kernel's values: XLA's autodiff (None), atmom.bc.cpu_grad's gradient kernel
+# ("cpu") or its whole step, gradients and optimizer update in one call ("cpu_step").
+GRAD_KERNELS = (None, "cpu", "cpu_step")
 
 # Root of the training PRNG streams; each seed's key is fold_in(root, seed), and each purpose
 # (initialisation, data sampling) folds in its own constant so the streams never overlap.
@@ -98,8 +100,11 @@ class TrainConfig:
         (:mod:`atmom.bc.cpu_grad`, one XLA custom call for all vmapped models) instead of XLA's
         autodiff; the optimizer stays in optax. About twice XLA's speed per CPU second for the
         network's passes on a CPU; results equal to float32 rounding. Needs JAX's CPU backend, an
-        x86-64 CPU with AVX2 and FMA, and g++, which builds the kernel on first use. Default
-        ``None``: XLA's autodiff.
+        x86-64 CPU with AVX2 and FMA, and g++, which builds the kernel on first use.
+        ``"cpu_step"`` also applies the optimizer's update in the same call, to each model while
+        its gradients are in the core's caches (``atmom.bc.cpu_grad.make_step``): only for the
+        named optimizers ``"adam"``, ``"t_adam"`` and ``"at_adam"`` (as ``fused_step``), the
+        same state and results to float32 rounding. Default ``None``: XLA's autodiff.
     """
 
     optimizer: str | optax.GradientTransformation = "adam"
@@ -179,6 +184,11 @@ class TrainConfig:
             raise ValueError(f"grad_kernel must be one of {GRAD_KERNELS}, got {self.grad_kernel!r}")
         if self.grad_kernel is not None and self.fused_step:
             raise ValueError("grad_kernel and fused_step both replace the gradient step: pick one")
+        if self.grad_kernel == "cpu_step":
+            reason = step_unsupported(self.optimizer, self.optimizer_kwargs,
+                                      "grad_kernel='cpu_step'")
+            if reason is not None:
+                raise ValueError(reason + " (grad_kernel='cpu' runs any optimizer)")
         # Policy validates the network fields; build one now so bad ones fail at config time.
         self.policy(1, 1)
         if isinstance(self.optimizer, str):
@@ -482,16 +492,23 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None,
     if trace_steps and config.fused_step:
         raise ValueError("trace_steps needs the gradients, which fused_step=True keeps on "
                          "chip: use fused_step=False")
+    if trace_steps and config.grad_kernel == "cpu_step":
+        raise ValueError("trace_steps needs the gradients, which grad_kernel='cpu_step' keeps "
+                         "inside its call: use grad_kernel='cpu'")
     batch, eta = config.batch_size, float(config.obs_noise)
     fused = None
     if config.fused_step:
         fused = make_fused_step(policy, config.optimizer, config.optimizer_kwargs,
                                 config.learning_rate, batch)
-    kernel_vg = None
-    if config.grad_kernel == "cpu":
+    kernel_vg = kernel_step = None
+    if config.grad_kernel is not None:
         from atmom.bc import cpu_grad  # builds the kernel on first use
 
-        kernel_vg = cpu_grad.value_and_grad(policy)
+        if config.grad_kernel == "cpu_step":
+            kernel_step = cpu_grad.make_step(policy, config.optimizer, config.optimizer_kwargs,
+                                             config.learning_rate)
+        else:
+            kernel_vg = cpu_grad.value_and_grad(policy)
 
     def full(net, arr: _Arrays) -> dict:
         return {"net": net, "obs_mean": arr.obs_mean, "obs_std": arr.obs_std}
@@ -548,6 +565,9 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None,
                 raise ValueError("fused_step=True has no per-sample weights; use fused_step=False")
             obs = policy.normalize(full(state.net, arr), obs)
             net, opt_state, loss = fused(state.net, state.opt_state, obs, actions)
+        elif kernel_step is not None:
+            obs = policy.normalize(full(state.net, arr), obs)
+            net, opt_state, loss = kernel_step(state.net, state.opt_state, obs, actions, weights)
         else:
             if kernel_vg is not None:
                 obs = policy.normalize(full(state.net, arr), obs)
