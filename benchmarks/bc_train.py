@@ -219,8 +219,13 @@ def bench_torch(args, data) -> list[dict]:
 
     # Matrices of 32x100 gain nothing from intra-op threads; extra threads only contend.
     torch.set_num_threads(args.torch_threads)
-    obs = torch.from_numpy(data.obs)
-    actions = torch.from_numpy(data.actions)
+    device = torch.device(args.torch_device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print("torch case skipped: --torch-device cuda but torch sees no CUDA device")
+        return []
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    obs = torch.from_numpy(data.obs).to(device)
+    actions = torch.from_numpy(data.actions).to(device)
     mu, sd = obs.mean(0), obs.std(0)
     rows = []
     for label, make_opt in (
@@ -228,12 +233,12 @@ def bench_torch(args, data) -> list[dict]:
         ("torch Adam", lambda p: torch.optim.Adam(p, lr=1e-3)),
     ):
         torch.manual_seed(0)
-        model = GaussianMLP()
+        model = GaussianMLP().to(device)
         opt = make_opt(model.parameters())
 
         def step(model=model, opt=opt):
-            idx = torch.randint(0, obs.shape[0], (32,))
-            x = obs[idx] + 0.03 * torch.randn(32, OBS_DIM)
+            idx = torch.randint(0, obs.shape[0], (32,), device=device)
+            x = obs[idx] + 0.03 * torch.randn(32, OBS_DIM, device=device)
             mean, log_std = model((x - mu) / sd)
             z = (actions[idx] - mean) * torch.exp(-log_std)
             loss = (0.5 * z * z + log_std).sum(-1).mean()
@@ -243,11 +248,13 @@ def bench_torch(args, data) -> list[dict]:
 
         for _ in range(50):
             step()
+        sync()
         best, wall, cpu = float("inf"), 0.0, 0.0
         for _ in range(args.repeats):
             t0, c0 = time.perf_counter(), time.process_time()
             for _ in range(args.torch_steps):
                 step()
+            sync()
             dt = time.perf_counter() - t0
             best, wall, cpu = min(best, dt), wall + dt, cpu + time.process_time() - c0
         rows.append(
@@ -261,6 +268,7 @@ def bench_torch(args, data) -> list[dict]:
                 cores_used=cpu / wall,
                 model_steps_per_s=args.torch_steps / best,
                 torch_threads=torch.get_num_threads(),
+                torch_device=str(device),
             )
         )
         _print(rows[-1])
@@ -296,6 +304,8 @@ def parse_args(argv=None):
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--torch-steps", type=int, default=1000)
     p.add_argument("--torch-threads", type=int, default=1)
+    p.add_argument("--torch-device", choices=("cpu", "cuda"), default="cpu",
+                   help="where the PyTorch reference runs (cuda: the GPU peer, one model)")
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch reference")
     p.add_argument("--matmul-precision", choices=["default", "high", "highest"], default=None,
                    help="jax_default_matmul_precision (GPU: 'default' allows TF32)")
