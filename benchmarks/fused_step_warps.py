@@ -31,7 +31,8 @@ def _pair(text: str) -> tuple[int, int]:
     try:
         fw, lw = (int(x) for x in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--warps takes FORWARD,LAYER pairs, got {text!r}") from None
+        msg = f"--warps takes FORWARD,LAYER pairs, got {text!r}"
+        raise argparse.ArgumentTypeError(msg) from None
     if fw not in (1, 2, 4, 8, 16, 32) or lw not in (1, 2, 4, 8, 16, 32):
         raise argparse.ArgumentTypeError(f"warp counts must be powers of two up to 32: {text!r}")
     return fw, lw
