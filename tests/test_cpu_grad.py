@@ -227,3 +227,28 @@ def test_fit_refuses_to_split_the_kernel_over_devices():
 
     assert "several devices" in _fused_mesh_problem(TrainConfig(grad_kernel="cpu"), ["cpu"] * 2)
     assert _fused_mesh_problem(TrainConfig(grad_kernel="cpu"), ["cpu"]) is None
+
+
+@pytest.mark.slow
+@needs_kernel
+def test_fit_with_the_step_kernel_resumes_as_it_runs(tmp_path):
+    # fit's chunks donate the training state between calls while the step call updates it in
+    # place: the chunked run equals the whole-run program, and a run stopped after its first
+    # chunk resumes from the checkpoint to the same parameters bit for bit.
+    from atmom.bc.fit import fit
+
+    data = synthetic()
+    cfg = TrainConfig(optimizer="at_adam", optimizer_kwargs={"dof_decay": 0.9}, num_steps=40,
+                      eval_every=20, log_dof_every=10, chunk_size=20, hidden_sizes=(16, 16),
+                      obs_noise=0.03, grad_kernel="cpu_step")
+    seeds = [1, 2]
+    whole = jax.jit(jax.vmap(make_train(cfg, data)))(seed_keys(seeds))
+    chunked = fit(cfg, data, seeds, progress=False, checkpoint_dir=str(tmp_path / "a"))
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(chunked), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+    assert fit(cfg, data, seeds, progress=False, checkpoint_dir=str(tmp_path / "b"),
+               max_chunks=1) is None
+    resumed = fit(cfg, data, seeds, progress=False, checkpoint_dir=str(tmp_path / "b"),
+                  resume=True)
+    for a, b in zip(jax.tree.leaves(chunked), jax.tree.leaves(resumed), strict=True):
+        np.testing.assert_array_equal(b, a)
