@@ -30,7 +30,7 @@ def train_config(cfg: ExperimentConfig, row: rowtable.Row):
         while eval_every % per_block:
             per_block -= 1
         log_every = eval_every // per_block
-    from atmom.bc.step_optimizers import unsupported_reason as step_unsupported
+    from atmom.bc.cpu_grad import step_unsupported
 
     grad_kernel = cfg.grad_kernel
     if grad_kernel == "cpu_step" and step_unsupported(row.optimizer, row.kwargs) is not None:

@@ -40,6 +40,8 @@ namespace {
 constexpr int kMaxLayers = 16;
 
 inline int Round8(int n) { return (n + 7) & ~7; }
+// n floats rounded up to 64 bytes: each leaf's slot in the step call's gradient buffer.
+inline int64_t Pad16(int64_t n) { return (n + 15) & ~int64_t{15}; }
 
 // ------------------------------------------------------------------------------------ products
 //
@@ -708,7 +710,7 @@ struct Job {
     auto grad = [&](int leaf) {
       if (!slots.step) return Out(slots.params_out + leaf, k);
       float* q = g;
-      g += (in[slots.params_in + leaf].per_model + 15) & ~int64_t{15};
+      g += Pad16(in[slots.params_in + leaf].per_model);
       return q;
     };
     for (int l = 0; l <= net.L; ++l) {
@@ -729,7 +731,7 @@ struct Job {
   // Floats of the step call's gradient buffer (each leaf 64-byte aligned).
   int64_t GradFloats() const {
     int64_t n = 0;
-    for (int i = 0; i < slots.leaves; ++i) n += (in[slots.params_in + i].per_model + 15) & ~15;
+    for (int i = 0; i < slots.leaves; ++i) n += Pad16(in[slots.params_in + i].per_model);
     return n + 16;
   }
 
@@ -759,12 +761,13 @@ struct Job {
       UpdateLeaf(n, g, In(slots.params_in + j, k), m_in, v_in, Out(slots.params_out + j, k),
                  Out(slots.m_out + j, k), Out(slots.v_out + j, k), beta, omb, opt, inv_bc1,
                  inv_bc2, opt.mode != kAdam);
-      g += (n + 15) & ~int64_t{15};
+      g += Pad16(n);
     }
   }
 
-  // Queue model k's inputs and parameters for prefetching (its weight gradients are written
-  // with non-temporal stores, which need no lines in the cache).
+  // Queue model k's inputs and parameters (and in the step call its moments and statistics) for
+  // prefetching. Its gradients need no lines fetched: the gradient call writes the weight
+  // gradients with non-temporal stores, the step call into this thread's cached buffer.
   void Queue(int64_t k, Prefetcher& pf) const {
     for (size_t i = 0; i < in.size(); ++i) pf.Add(In(i, k), 4 * in[i].per_model);
   }

@@ -42,7 +42,6 @@ import optax
 from atmom.bc.fused_step import make_fused_step
 from atmom.bc.fused_step import unsupported_reason as fused_unsupported
 from atmom.bc.policy import Policy, gaussian_nll, normalization_stats
-from atmom.bc.step_optimizers import unsupported_reason as step_unsupported
 from atmom.bc.step_trace import StepTrace, make_tracer  # noqa: F401 (atmom.bc.train.StepTrace)
 from atmom.optim.optimizers import (
     OPTIMIZER_REGISTRY,
@@ -185,8 +184,9 @@ class TrainConfig:
         if self.grad_kernel is not None and self.fused_step:
             raise ValueError("grad_kernel and fused_step both replace the gradient step: pick one")
         if self.grad_kernel == "cpu_step":
-            reason = step_unsupported(self.optimizer, self.optimizer_kwargs,
-                                      "grad_kernel='cpu_step'")
+            from atmom.bc.cpu_grad import step_unsupported  # importing builds nothing
+
+            reason = step_unsupported(self.optimizer, self.optimizer_kwargs)
             if reason is not None:
                 raise ValueError(reason + " (grad_kernel='cpu' runs any optimizer)")
         # Policy validates the network fields; build one now so bad ones fail at config time.
