@@ -13,7 +13,8 @@ import pytest
 from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc import checkpoint as ckpt
-from atmom.bc.fit import fit
+from atmom.bc import fit as atfit
+from atmom.bc.fit import clear_program_cache, fit
 from atmom.bc.train import TrainConfig, make_train, seed_keys
 
 SEEDS = [1, 2]
@@ -204,16 +205,40 @@ def test_fit_matches_vmapped_train(config, data, uninterrupted):
 def test_resume_after_interruption_is_bit_identical(
     config, data, uninterrupted, interrupted_dir, tmp_path
 ):
-    # A fresh fit call (new programs, state only from disk) continues the stopped run.
+    # A fresh fit call (new programs, as in a new process; state only from disk) continues the
+    # stopped run.
     d = str(tmp_path / "run")
     shutil.copytree(interrupted_dir, d)
     assert ckpt.latest_step(d) == 100
+    clear_program_cache()
     resumed = fit(config, data, SEEDS, progress=True, checkpoint_dir=d, resume=True)
     assert ckpt.latest_step(d) == 300
     _assert_trees_equal(resumed, uninterrupted)
     # A finished run resumes to the same result without training further.
     _assert_trees_equal(fit(config, data, SEEDS, progress=False, checkpoint_dir=d, resume=True),
                         uninterrupted)
+
+
+@pytest.mark.slow
+def test_fit_reuses_its_programs_and_gives_what_fresh_ones_give(config, data, monkeypatch):
+    """A later fit of the same config on other arrays of the same dimensions builds no new
+    program, and its result is a fresh program's bit for bit; another config builds its own."""
+    built = []
+    real = atfit._program
+    monkeypatch.setattr(atfit, "_program", lambda *a, **k: built.append(a[0]) or real(*a, **k))
+    other = synthetic(n_train=240, n_val=40, seed=5)  # other values and lengths, same dims
+    clear_program_cache()
+    fit(config, data, SEEDS, progress=False)
+    reused = fit(config, other, [3], progress=False)
+    assert built == [config]
+    clear_program_cache()
+    fresh = fit(config, other, [3], progress=False)
+    assert built == [config, config]
+    _assert_trees_equal(reused, fresh)
+    faster = TrainConfig(**{**TINY, "optimizer": "at_adam", "learning_rate": 1e-2})
+    other_run = fit(faster, other, [3], progress=False)
+    assert built == [config, config, faster]
+    assert not np.array_equal(other_run.best_val_nll, fresh.best_val_nll)
 
 
 def test_resume_refuses_checkpoints_of_other_runs(config, data, interrupted_dir):

@@ -109,7 +109,9 @@ def _execute(nb, kernel_dir: Path, env: dict[str, str]) -> None:
         nb, km=km, timeout=CELL_TIMEOUT_S, kernel_name=KERNEL_NAME,
         resources={"metadata": {"path": str(NOTEBOOK_DIR)}},
     )
-    client.execute(env=env)
+    # A kernel manager passed in is the caller's to stop: without cleanup_kc nbclient leaves the
+    # kernel (and its compiled programs, GBs) running until the test process exits.
+    client.execute(env=env, cleanup_kc=True)
 
 
 def execute_file(path: Path) -> int:

@@ -11,9 +11,11 @@ optimizer-state layout.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
+from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -26,6 +28,7 @@ from atmom.bc.train import (
     TrainResult,
     _check_seeds,
     _Chunk,
+    _device_arrays,
     _is_int,
     _program,
     check_data,
@@ -222,28 +225,112 @@ def _resume(checkpointer, resume: bool, config: TrainConfig, state_shape, histor
     return restored["state"], history, existing // config.eval_every
 
 
+# ------------------------------------------------------------------- compiled programs, reused
+# A study calls fit once per row, and many rows share a config and the data's dimensions (the
+# same optimizer on another mix, more seeds of one arm). Tracing the training loop costs seconds
+# per call (far more on a CPU than running a short row), and XLA's persistent cache saves only
+# the compilation after it, so fit keeps the jitted pieces of its most recent configs. The pieces
+# take the data as arguments, so a later call with other arrays runs the same programs (jax
+# retraces them only for new shapes); results are those of fresh pieces, bit for bit.
+_PIECES_KEPT = 16
+_pieces_cache: OrderedDict[Any, _Pieces] = OrderedDict()
+
+
+def clear_program_cache() -> None:
+    """Drop the jitted training programs :func:`fit` keeps for reuse (and their compiled code)."""
+    _pieces_cache.clear()
+
+
+def _config_key(config: TrainConfig):
+    """A hashable stand-in for ``config`` (its mappings as sorted items), or None when a field
+    cannot be hashed (e.g. a custom transformation holding unhashable state)."""
+    key = tuple(
+        (f.name, tuple(sorted(v.items())) if isinstance(v, Mapping) else v)
+        for f in dataclasses.fields(config)
+        for v in (getattr(config, f.name),)
+    )
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
+class _Pieces:
+    """The jitted pieces of one config's run under one placement: init, the chunk function (per
+    chunk length) and finish, with the abstract shapes fit derives from them."""
+
+    def __init__(self, prog, place: _Placement):
+        self.prog = prog
+        self._place = place  # its shardings depend only on the mesh
+        self.init = place.jit(jax.vmap(prog.init), 1)
+        self.finish = place.jit(jax.vmap(prog.finish, in_axes=(0, 0, None)), 2, shared=1)
+        self._chunks: dict[int, Callable] = {}
+        self._shapes: dict[Any, tuple] = {}
+
+    def chunk(self, n: int) -> Callable:
+        if n not in self._chunks:
+            prog = self.prog
+            self._chunks[n] = self._place.jit(
+                jax.vmap(lambda s, a: prog.run_blocks(s, a, n), in_axes=(0, None)),
+                1,
+                shared=1,
+                donate_argnums=0,
+            )
+        return self._chunks[n]
+
+    def shapes(self, keys, arrays, total_blocks: int) -> tuple:
+        """``(state, history)`` shapes of a run of ``keys`` seeds over ``total_blocks`` blocks."""
+        avals = tuple((x.shape, x.dtype) for x in jax.tree.leaves(arrays))
+        k = (keys.shape, total_blocks, avals, arrays.weights is None)
+        if k not in self._shapes:
+            prog = self.prog
+            state_shape = jax.eval_shape(jax.vmap(prog.init), keys)
+            chunk_shape = jax.eval_shape(
+                jax.vmap(lambda s: prog.run_blocks(s, arrays, total_blocks)[1]), state_shape
+            )
+            self._shapes[k] = (state_shape, chunk_shape)
+        return self._shapes[k]
+
+
+def _pieces(config: TrainConfig, data, arrays, place: _Placement) -> _Pieces:
+    """The pieces of ``config``'s run on ``data`` (checked), from the cache if a recent fit
+    built them for data of these dimensions."""
+    config_key = _config_key(config)
+    dims = (arrays.obs.shape[1], arrays.actions.shape[1])
+    key = None if config_key is None else (config_key, dims, place.mesh)
+    if key is not None and key in _pieces_cache:
+        _pieces_cache.move_to_end(key)
+        return _pieces_cache[key]
+    # The cached program must not hold on to this call's arrays: each call passes its own.
+    pieces = _Pieces(_program(config, data, arrays)._replace(arrays=None), place)
+    if key is not None:
+        _pieces_cache[key] = pieces
+        while len(_pieces_cache) > _PIECES_KEPT:
+            _pieces_cache.popitem(last=False)
+    return pieces
+
+
 def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpointer, resume: bool,
          max_chunks: int | None, mesh, fallback: bool) -> TrainResult | None:
     """:func:`fit` after its arguments are checked, saving through ``checkpointer`` (or not)."""
-    prog = _program(config, data)
-    arrays = prog.arrays
+    if not isinstance(config, TrainConfig):
+        raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
     n_seeds = len(seeds)
-    total_blocks = config.num_steps // config.eval_every
-    blocks_per_chunk = config.chunk_size // config.eval_every
     place = _Placement(mesh, n_seeds)
     if mesh is not None:
         problem = _fused_mesh_problem(config, [d.platform for d in np.ravel(mesh.devices)])
         if problem:
             raise ValueError(problem)
-    arrays = place.shared(arrays)
-
+    check_data(data)
+    arrays = _device_arrays(data)
+    pieces = _pieces(config, data, arrays, place)
+    total_blocks = config.num_steps // config.eval_every
+    blocks_per_chunk = config.chunk_size // config.eval_every
     keys = seed_keys(seeds)
-    init = jax.vmap(prog.init)
-    state_shape = jax.eval_shape(init, keys)
     # Host-side curves for the whole run; chunks fill them in order.
-    chunk_shape = jax.eval_shape(
-        jax.vmap(lambda s: prog.run_blocks(s, arrays, total_blocks)[1]), state_shape
-    )
+    state_shape, chunk_shape = pieces.shapes(keys, arrays, total_blocks)
+    arrays = place.shared(arrays)
     history = jax.tree.map(lambda x: np.full(x.shape, np.nan, x.dtype), chunk_shape)
     done_blocks = 0
     state = None
@@ -266,19 +353,7 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
     # From here on the curves hold the padded rows too; checkpoints and the result drop them.
     history = place.pad(history)
     if state is None:
-        state = place.jit(init, 1)(place.rows(keys))
-
-    compiled: dict[int, Callable] = {}
-
-    def chunk_fn(n: int) -> Callable:
-        if n not in compiled:
-            compiled[n] = place.jit(
-                jax.vmap(lambda s, a: prog.run_blocks(s, a, n), in_axes=(0, None)),
-                1,
-                shared=1,
-                donate_argnums=0,
-            )
-        return compiled[n]
+        state = pieces.init(place.rows(keys))
 
     bar = None
     if progress:
@@ -296,7 +371,7 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
             if max_chunks is not None and chunks_run >= max_chunks:
                 return None
             n = min(blocks_per_chunk, total_blocks - done_blocks)
-            state, out = chunk_fn(n)(state, arrays)
+            state, out = pieces.chunk(n)(state, arrays)
             out = place.to_host(out)
             sl = slice(done_blocks, done_blocks + n)
             history = _Chunk(
@@ -322,8 +397,7 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
         if bar is not None:
             bar.close()
     history = place.rows(history)
-    finish = place.jit(jax.vmap(prog.finish, in_axes=(0, 0, None)), 2, shared=1)
-    return place.unpad(finish(state, history, arrays))
+    return place.unpad(pieces.finish(state, history, arrays))
 
 
 class _Placement:
