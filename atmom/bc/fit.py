@@ -73,9 +73,12 @@ def _state_layout(config: TrainConfig, data) -> str:
 def fingerprint(config: TrainConfig, data) -> str:
     """SHA-256 of :func:`run_description`: a checkpoint of one run is only resumed by the same run
     (whatever its ``chunk_size``)."""
-    return hashlib.sha256(
-        json.dumps(run_description(config, data), sort_keys=True).encode()
-    ).hexdigest()
+    return _digest(run_description(config, data))
+
+
+def _digest(run: Mapping[str, Any]) -> str:
+    """The fingerprint of a run description (:func:`run_description`'s result)."""
+    return hashlib.sha256(json.dumps(run, sort_keys=True).encode()).hexdigest()
 
 
 def _run_mismatch(meta: Mapping[str, Any], fingerprints: Sequence[str],
@@ -337,7 +340,7 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
 
     run = run_description(config, data)
     meta = {
-        "fingerprint": fingerprint(config, data),
+        "fingerprint": _digest(run),  # not fingerprint(): that would hash the data again
         "run": run,
         "seeds": seeds,
         "num_steps": config.num_steps,
