@@ -285,7 +285,7 @@ class _Pieces:
     def shapes(self, keys, arrays, total_blocks: int) -> tuple:
         """``(state, history)`` shapes of a run of ``keys`` seeds over ``total_blocks`` blocks."""
         avals = tuple((x.shape, x.dtype) for x in jax.tree.leaves(arrays))
-        k = (keys.shape, total_blocks, avals, arrays.weights is None)
+        k = (keys.shape, total_blocks, avals)  # with weights, avals holds one more leaf
         if k not in self._shapes:
             prog = self.prog
             state_shape = jax.eval_shape(jax.vmap(prog.init), keys)
