@@ -1,5 +1,6 @@
 """Shared test setup: CPU-only JAX, offscreen MuJoCo rendering, deterministic hypothesis, a
-persistent XLA compilation cache, and what the end-to-end experiment tests share in one process.
+persistent XLA compilation cache, XLA's quicker-to-compile CPU emitters, and what the end-to-end
+experiment tests share in one process.
 
 Most of the fast tier's time is XLA compiling small programs, and a developer re-runs the tier
 after every change, so compiled executables are kept on disk between runs (``.jax_cache/`` at the
@@ -30,6 +31,18 @@ if _cache.lower() not in ("off", "0", "none", ""):
         os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(2 * 1024**3))
     except ImportError:
         pass
+
+# XLA's CPU fusion emitters (its default) spend about twice the compile time on an MJX program,
+# and a quarter more on a whole training run, of the older loop emitters; the tests compile far
+# more than they run (measured on the 2-core CPU: test_qbchain + test_dclaw 253 s -> 187 s,
+# test_train + test_cpu_grad 226 s -> 174 s, an MJX step 30 % slower to run). The tests check
+# properties and compare programs built alike, not XLA's code generation, so they build with the
+# older emitters; ATMOM_TEST_FAST_COMPILE=off builds as XLA does by default.
+_FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if os.environ.get("ATMOM_TEST_FAST_COMPILE", "on").lower() not in ("off", "0", "none", ""):
+    _flags = os.environ.get("XLA_FLAGS", "").split()
+    if not any(f.startswith("--xla_cpu_use_fusion_emitters") for f in _flags):
+        os.environ["XLA_FLAGS"] = " ".join([*_flags, _FAST_COMPILE_FLAG])
 
 from hypothesis import settings  # noqa: E402
 
