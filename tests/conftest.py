@@ -70,14 +70,14 @@ def experiment_cache(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_datasets(experiment_cache, tmp_path_factory):
-    """``put(task, out)``: the task's tiny dataset (tests/tiny_datasets.py), generated once per
-    process, copied into ``<out>/datasets/`` where an experiment writing to ``out`` looks."""
-    from tiny_datasets import TINY
+    """``put(task, out)``: the task's tiny dataset (``experiments.tiny.DATASETS``), generated once
+    per process, copied into ``<out>/datasets/`` where an experiment writing to ``out`` looks."""
+    from experiments import tiny
 
     folder = str(tmp_path_factory.mktemp("tiny_datasets"))
 
     def put(task: str, out) -> str:
-        _, path = experiment_cache.dataset(folder, TINY[task], False)
+        _, path = experiment_cache.dataset(folder, tiny.DATASETS[task], False)
         dst = os.path.join(str(out), "datasets")
         os.makedirs(dst, exist_ok=True)
         return shutil.copy(path, os.path.join(dst, os.path.basename(path)))
@@ -85,19 +85,42 @@ def tiny_datasets(experiment_cache, tmp_path_factory):
     return put
 
 
+@pytest.fixture(scope="session")
+def tiny_results(experiment_cache, tiny_datasets, tmp_path_factory):
+    """``get(name)``: the payload of experiment ``name``'s tiny run (``experiments.tiny``), run
+    once per process into one folder, ``get.out`` (with both tasks' tiny datasets), which
+    test_experiments checks and notebook 03's test reuses rows from."""
+    from experiments import runner, tiny
+    from experiments.specs import SPECS
+
+    out = str(tmp_path_factory.mktemp("results"))
+    for task in tiny.DATASETS:
+        tiny_datasets(task, out)
+    done: dict[str, dict] = {}
+
+    def get(name: str) -> dict:
+        if name not in done:
+            cfg = tiny.config(name, out)
+            done[name] = runner.run(cfg, SPECS[name].claims_for(cfg), title=SPECS[name].title,
+                                    progress=False, cache=experiment_cache)
+        return done[name]
+
+    get.out = out
+    return get
+
+
 # ------------------------------------------------------------------------------ xdist groups
 # The suite runs as `pytest -n 2 --dist loadgroup --no-loadscope-reorder` (README, .ci/run): a
 # worker takes one xdist_group at a time, all its tests together. Each module is one group (as
-# `--dist loadfile` would make it), except the end-to-end experiment modules, one group between
-# them (the session fixtures above), and the notebook executions, one group each (a fresh kernel
-# each, nothing shared). On the workers, the groups are handed out longest first (HEAVY, by
-# measured time on 2 cores; the rest in file order), so the two workers finish close together.
+# `--dist loadfile` would make it), except the end-to-end experiment modules and notebook 03
+# (which reuses their tiny runs' rows), one group between them (the session fixtures above), and
+# the other notebook executions, one group each (a fresh kernel each, nothing shared). On the
+# workers, the groups are handed out longest first (HEAVY, by measured time on 2 cores; the rest
+# in file order), so the two workers finish close together.
 EXPERIMENT_MODULES = ("test_experiments.py", "test_experiments_study.py", "test_dose.py")
+EXPERIMENT_TESTS = ("tests/test_notebooks.py::test_notebook_runs[03_results.ipynb]",)
 SPLIT_TESTS = ("tests/test_notebooks.py::test_notebook_runs",)
 HEAVY = ("experiments", "test_qbchain.py", "test_mjx_impl.py",
-         # After the experiments' first minutes, when the rollouts and evaluator it shares
-         # through the persistent compilation cache are there (tests/tiny_datasets.py).
-         "tests/test_notebooks.py::test_notebook_runs[03_results.ipynb]",
          "test_faults.py", "test_family.py", "test_dclaw.py", "test_demos.py",
          "tests/test_notebooks.py::test_notebook_runs[01_at_momentum.ipynb]",
          "test_train.py", "test_fused_step.py", "test_sharding.py",
@@ -106,7 +129,7 @@ HEAVY = ("experiments", "test_qbchain.py", "test_mjx_impl.py",
 
 
 def xdist_group_of(item) -> str:
-    if item.path.name in EXPERIMENT_MODULES:
+    if item.path.name in EXPERIMENT_MODULES or item.nodeid in EXPERIMENT_TESTS:
         return "experiments"
     if item.nodeid.startswith(SPLIT_TESTS):
         return item.nodeid

@@ -279,7 +279,7 @@ def test_dose_end_to_end_tiny(tmp_path, monkeypatch, experiment_cache):
              Mix(2, 3, amateur_share=0.25, skill=1.0))
     cfg = SPECS["qbchain_dose"].config(
         "quick", mixes=mixes, optimizers=("adam",), extra_optimizers=("oracle",), methods=("bc",),
-        # Eight episodes per rollout, as tests/tiny_datasets.py: the process's shared cache
+        # Eight episodes per rollout, as experiments.tiny.DATASETS: the process's shared cache
         # (conftest.py) then holds the compiled rollout and evaluator already.
         dataset=GeneratorConfig("qbchain", n_expert=3, n_valid=1, n_amateur=3, seed=0,
                                 batch_size=8, keep_failed=True),

@@ -1,8 +1,9 @@
 """End-to-end tests of the experiment modules on tiny datasets, the CLI's errors, and atomicity.
 
-All six modules run once (module-scoped fixture) with two seeds, two runs, a few training steps
-and a handful of demo episodes, sharing one cache of envs, datasets and compiled evaluators with
-the other end-to-end tests of the process (conftest.py: ``experiment_cache``, ``tiny_datasets``).
+All six modules run once, on ``experiments.tiny``'s configs (two seeds, two runs, a few training
+steps and a handful of demo episodes), sharing one cache of envs, datasets and compiled evaluators
+with the other end-to-end tests of the process (conftest.py: ``experiment_cache``,
+``tiny_datasets``, ``tiny_results``; notebook 03's test loads these runs' rows).
 Resume, claims and the decisive preset: tests/test_experiments_study.py; the CLIs' errors and the
 presets: tests/test_experiments_cli.py.
 """
@@ -19,60 +20,16 @@ import sys
 
 import numpy as np
 import pytest
-from tiny_datasets import TINY
 
 from atmom.bc.stats import VERDICTS
-from experiments import NAMES, cli, reproduce, results, runner
-from experiments import config as cfglib
-from experiments.config import Mix
+from experiments import NAMES, cli, reproduce, results, runner, tiny
 from experiments.specs import SPECS
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
-# Tiny datasets (tests/tiny_datasets.py): 3 expert (1 for validation) and 2 amateur episodes.
-# The modules' mixes scaled to the tiny datasets (same count, so their claims still apply).
-TINY_MIXES = {
-    "qbchain_mix": (Mix(2, 2),),
-    "qbchain_amateur_advantage": (Mix(2, 0), Mix(2, 1), Mix(2, 2)),
-    "qbchain_clean": (Mix(2, 0),),
-    "qbchain_dof": (Mix(2, 2), Mix(2, 0)),
-    "dclaw_mix": (Mix(2, 0), Mix(2, 1), Mix(2, 2)),
-    "dclaw_amateur_only": (Mix(0, 1), Mix(0, 2), Mix(2, 2)),
-}
-# Fewer optimizers where the module compares many: each costs a compilation.
-TINY_OPTIMIZERS = {
-    "qbchain_mix": ("adam", "at_adam_0.999"),
-    "qbchain_amateur_advantage": ("adam", "at_adam_0.999"),
-    "dclaw_mix": ("adam", "at_adam_0.999"),
-}
-
-
-def tiny_config(module: str, out: str, **overrides) -> cfglib.ExperimentConfig:
-    base = SPECS[module].config("quick")
-    kw = dict(
-        mixes=TINY_MIXES[module],
-        dataset=TINY[base.task],
-        seeds=2,
-        runs=2,
-        steps=20,
-        batch_size=8,
-        fixed_pairs=1024,
-        budget=10 if base.task == "dclaw" else None,
-        dof_records=10,
-        out=out,
-    )
-    if module in TINY_OPTIMIZERS:
-        kw["optimizers"] = TINY_OPTIMIZERS[module]
-    kw.update(overrides)
-    return dataclasses.replace(base, **kw)
-
-
 @pytest.fixture(scope="module")
-def out_dir(tmp_path_factory, tiny_datasets):
-    out = str(tmp_path_factory.mktemp("results"))
-    for task in TINY:
-        tiny_datasets(task, out)
-    return out
+def out_dir(tiny_results):
+    return tiny_results.out
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +44,8 @@ def run_tiny(cfg, cache, **kw):
 
 
 @pytest.fixture(scope="module")
-def results_fx(out_dir, cache):
-    return {name: run_tiny(tiny_config(name, out_dir), cache) for name in NAMES}
+def results_fx(tiny_results):
+    return {name: tiny_results(name) for name in NAMES}
 
 
 # --------------------------------------------------------------------------- end to end
@@ -127,7 +84,7 @@ def test_result_files_and_schema(results_fx, out_dir, name):
         rows = os.path.join(out_dir, r["rows"], f"{c['mix']}__{c['optimizer']}__seeds1-2.json")
         assert os.path.exists(rows), rows
     assert r["claims"] and r["claims"] == runner.judge(
-        tiny_config(name, out_dir), SPECS[name].claims_for(tiny_config(name, out_dir)),
+        tiny.config(name, out_dir), SPECS[name].claims_for(tiny.config(name, out_dir)),
         {c["key"]: c for c in r["conditions"]})
     for j in r["claims"]:
         assert j["verdict"] in VERDICTS and j["n_models"] == cfg["seeds"]
@@ -145,7 +102,7 @@ def test_claims_present(results_fx):
     def kinds(name):
         return [(j["metric"], j["kind"], j["family"]) for j in results_fx[name]["claims"]]
 
-    # Tiny runs train fewer rows where noted in TINY_OPTIMIZERS, so fewer claims apply.
+    # Tiny runs train fewer rows where noted in experiments.tiny.ROWS, so fewer claims apply.
     offline = [("success_last_step", "greater", "secondary"), ("val_nll", "greater", "secondary"),
                ("action_mse", "greater", "secondary")]
     assert kinds("qbchain_mix") == [("success", "greater", "primary"), *offline]
@@ -184,7 +141,7 @@ def test_datasets_cached_once_per_task(results_fx, out_dir):
 @pytest.mark.slow
 def test_same_eval_seeds_same_result(results_fx, out_dir, cache):
     # Re-running one condition reproduces its numbers (training and evaluation are seeded).
-    cfg = tiny_config("qbchain_clean", out_dir, name="rerun", optimizers=("adam",))
+    cfg = tiny.config("qbchain_clean", out_dir, name="rerun", optimizers=("adam",))
     again = runner.run(cfg, [], progress=False, cache=cache)
     first = {c["key"]: c for c in results_fx["qbchain_clean"]["conditions"]}
     (c,) = again["conditions"]
@@ -220,7 +177,7 @@ def test_interrupted_run_leaves_no_result(results_fx, out_dir, cache, monkeypatc
     from atmom.bc import fit as atfit
 
     out = out_dir  # reuses the cached tiny dataset
-    cfg = tiny_config("qbchain_clean", out, name="interrupted", optimizers=("adam", "t_adam"))
+    cfg = tiny.config("qbchain_clean", out, name="interrupted", optimizers=("adam", "t_adam"))
     calls = {"n": 0}
     real_fit = atfit.fit
 
@@ -275,7 +232,7 @@ def _parse_tiny(module: str, out: str, argv: list[str], **overrides):
     mod = importlib.import_module(f"experiments.{module}")
     parser = cli.build_parser(module, mod.__doc__)
     cfg, _ = cli.parse_config(parser, [*argv, "--out", out],
-                              lambda preset: tiny_config(module, out, **overrides))
+                              lambda preset: tiny.config(module, out, **overrides))
     return mod, cfg
 
 

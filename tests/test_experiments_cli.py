@@ -81,6 +81,25 @@ def test_presets_valid_and_deterministic():
     assert importlib.import_module("experiments.dclaw_mix").config("paper").runs == 10
 
 
+def test_tiny_configs_keep_each_experiments_shape():
+    from experiments import NAMES, tiny
+
+    for name in NAMES:
+        own, cfg = SPECS[name].config("quick"), tiny.config(name, "out")
+        # As many mixes, each with the experts and amateurs present exactly where the
+        # experiment's own has them, so its claims (mix indices) compare what they compare.
+        assert [(m.n_expert > 0, m.n_amateur > 0) for m in cfg.mixes] == [
+            (m.n_expert > 0, m.n_amateur > 0) for m in own.mixes], name
+        assert all(m.n_expert <= cfg.dataset.n_expert - cfg.dataset.n_valid
+                   and m.n_amateur <= cfg.dataset.n_amateur for m in cfg.mixes), name
+        assert set(cfg.optimizers) <= set(own.optimizers) and cfg.out == "out"
+        assert (cfg.seeds, cfg.runs, cfg.steps, cfg.task) == (2, 2, 20, own.task)
+        assert SPECS[name].claims_for(cfg), name  # at least its central comparison applies
+    assert tiny.config("qbchain_mix", "o", seeds=3).seeds == 3
+    with pytest.raises(ValueError, match="no tiny version of 'qbchain_dose'"):
+        tiny.config("qbchain_dose", "o")
+
+
 def test_config_errors():
     from experiments import qbchain_mix
 

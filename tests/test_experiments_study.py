@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from experiments import claims as claimlib
-from experiments import cli, runner, study
+from experiments import cli, runner, study, tiny
 from experiments.claims import Claim
 from experiments.config import Mix
 from experiments.specs import SPECS
@@ -22,12 +22,7 @@ from experiments.specs import SPECS
 
 
 def _tiny(out, **kw):
-    from tiny_datasets import TINY
-
-    return SPECS["qbchain_clean"].config(
-        "quick", mixes=(Mix(2, 0),), dataset=TINY["qbchain"], seeds=2, runs=2, steps=20,
-        batch_size=8, fixed_pairs=1024, budget=10, out=str(out), optimizers=("adam", "t_adam"),
-        **kw)
+    return tiny.config("qbchain_clean", str(out), budget=10, optimizers=("adam", "t_adam"), **kw)
 
 
 @pytest.fixture

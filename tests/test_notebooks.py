@@ -35,6 +35,8 @@ CELL_TIMEOUT_S = 900  # per cell; quick mode needs a few minutes per notebook on
 KERNEL_NAME = "atmom-notebook-test"
 # A committed notebook must stay readable on a code host and cheap to clone.
 MAX_NOTEBOOK_BYTES = 300_000
+# What 03_results runs (experiments.tiny's configs) when its results folder holds no results.
+NOTEBOOK_03_TINY = ("qbchain_amateur_advantage", "qbchain_dof")
 # Figures in the committed notebooks: PNG at this dpi (matplotlib's default is 100).
 FIGURE_DPI = 72
 # Cell metadata that changes on every execution (nbclient's timestamps) or with the viewer.
@@ -160,7 +162,7 @@ def _base_env() -> dict[str, str]:
 def _kernel_env(results_dir: Path) -> dict[str, str]:
     env = _base_env()
     env["ATMOM_QUICK"] = "1"
-    # A folder without experiment results: 03_results then runs its tiny experiment instead of
+    # A folder without experiment results: 03_results then runs its tiny experiments instead of
     # reading whatever a developer's results hold, so the test is the same everywhere.
     env["ATMOM_RESULTS_DIR"] = str(results_dir)
     return env
@@ -260,9 +262,21 @@ def test_normalize_drops_only_volatile_metadata():
         execute_file(Path("missing.ipynb"))
 
 
+def _reuse_tiny_rows(request, results_dir: Path) -> dict[Path, bytes]:
+    """Put the rows and datasets of the suite's tiny runs of 03's fallback experiments
+    (``conftest.tiny_results``, the configs ``experiments.tiny`` gives 03 too) into
+    ``results_dir``, so 03 loads its rows instead of training them; returns the row files."""
+    get = request.getfixturevalue("tiny_results")
+    shutil.copytree(Path(get.out) / "datasets", results_dir / "datasets")
+    for exp in NOTEBOOK_03_TINY:
+        get(exp)
+        shutil.copytree(Path(get.out) / exp / "rows", results_dir / exp / "rows")
+    return {p: p.read_bytes() for p in sorted(results_dir.glob("*/rows/*.json"))}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_notebook_runs(name, kernel_dir, tmp_path):
+def test_notebook_runs(name, kernel_dir, tmp_path, request):
     pytest.importorskip("nbclient")
     nbformat = pytest.importorskip("nbformat")
 
@@ -278,6 +292,7 @@ def test_notebook_runs(name, kernel_dir, tmp_path):
     strip_outputs(nb)  # the committed outputs must not pass for this run's
     try:
         results_dir = _quick_results_dir(tmp_path / "results")
+        rows = _reuse_tiny_rows(request, results_dir) if name == "03_results.ipynb" else {}
         _execute(nb, kernel_dir, _kernel_env(results_dir))
     finally:
         # Kept for inspection when a cell fails (pytest keeps the last few tmp folders).
@@ -286,6 +301,12 @@ def test_notebook_runs(name, kernel_dir, tmp_path):
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
               if o.output_type == "error"]
     assert not errors, f"{name}: {errors[0].ename}: {errors[0].evalue}"
+    if rows:  # 03 ran its fallback on the tiny configs, so every row was there to load
+        now = {p: p.read_bytes() for p in sorted(results_dir.glob("*/rows/*.json"))}
+        assert now == rows, (f"{name} trained rows of its own: its fallback experiments are no "
+                             f"longer {NOTEBOOK_03_TINY} on experiments.tiny's configs")
+        for exp in NOTEBOOK_03_TINY:
+            assert (results_dir / f"{exp}.json").is_file(), f"{name} wrote no {exp}.json"
     if no_gl:
         pytest.skip(f"{name} ran, its rendering cells skipped: {no_gl}")
 
