@@ -32,12 +32,15 @@ if _cache.lower() not in ("off", "0", "none", ""):
     except ImportError:
         pass
 
-# XLA's CPU fusion emitters (its default) spend about twice the compile time on an MJX program,
-# and a quarter more on a whole training run, of the older loop emitters; the tests compile far
-# more than they run (measured on the 2-core CPU: test_qbchain + test_dclaw 253 s -> 187 s,
-# test_train + test_cpu_grad 226 s -> 174 s, an MJX step 30 % slower to run). The tests check
-# properties and compare programs built alike, not XLA's code generation, so they build with the
-# older emitters; ATMOM_TEST_FAST_COMPILE=off builds as XLA does by default.
+# XLA's CPU fusion emitters (its default) compile an MJX program in about twice the time of its
+# older loop emitters (on the 2-core CPU: a qbchain reset 13 s -> 6 s, a step 12 s -> 8 s, the
+# step then running 30 % slower), the optimizer batteries' small programs also faster, and a
+# whole training run in about 0.6 times (4.5 s against 7 s). The suite compiles far more than it
+# runs, and over all of it the loop emitters win: 1 353 s -> 1 177 s (two workers, cold cache,
+# 2026-12-20; giving them to one worker only, with the MJX-heavy groups sent to it, made 1 189 s).
+# The tests check properties and compare programs built alike in one process, not XLA's code
+# generation, so they build with the loop emitters; ATMOM_TEST_FAST_COMPILE=off builds as XLA
+# does by default.
 _FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
 if os.environ.get("ATMOM_TEST_FAST_COMPILE", "on").lower() not in ("off", "0", "none", ""):
     _flags = os.environ.get("XLA_FLAGS", "").split()
