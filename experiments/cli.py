@@ -264,10 +264,7 @@ def experiment_main(spec, argv: Sequence[str] | None = None) -> int:
             study.run_study([(spec, cfg)], progress=not args.quiet, force=args.force,
                             max_models=args.max_models, pilot=args.pilot_models)
         else:
-            from experiments import runner
-
-            runner.run(cfg, spec.claims_for(cfg), title=spec.title, progress=not args.quiet,
-                       force=args.force)
+            spec.run(cfg, progress=not args.quiet, force=args.force)
         return 0
 
     return guarded(prog, go)

@@ -214,9 +214,7 @@ def _main(argv: Sequence[str] | None) -> int:
                             pilot=args.pilot_models, cache=cache)
         else:
             for cfg in configs:
-                spec = SPECS[cfg.name]
-                runner.run(cfg, spec.claims_for(cfg), title=spec.title, progress=not args.quiet,
-                           cache=cache, force=args.force)
+                SPECS[cfg.name].run(cfg, progress=not args.quiet, cache=cache, force=args.force)
     wall = None if args.summary_only else time.perf_counter() - t0
     found = results.load_results(args.out, names)
     if not found:

@@ -92,6 +92,16 @@ class ExperimentSpec:
             out.append(dataclasses.replace(c.resolved(n), text=c.text.format(**labels)))
         return out
 
+    def run(self, cfg: ExperimentConfig, *, title: str | None = None, progress: bool = True,
+            cache=None, force: bool = False) -> dict:
+        """Train, evaluate and judge ``cfg`` with this experiment's claims (those that apply to
+        it) under its title (or ``title``): :func:`experiments.runner.run`, resumable per row.
+        Returns the payload written to ``<out>/<name>.json``."""
+        from experiments import runner
+
+        return runner.run(cfg, self.claims_for(cfg), title=self.title if title is None else title,
+                          progress=progress, cache=cache, force=force)
+
     def main(self, argv: Sequence[str] | None = None) -> int:
         from experiments import cli
 

@@ -39,8 +39,7 @@ def cache(experiment_cache):
 
 def run_tiny(cfg, cache, **kw):
     spec = SPECS[cfg.name] if cfg.name in SPECS else SPECS["qbchain_clean"]
-    return runner.run(cfg, spec.claims_for(cfg), title=spec.title, progress=False, cache=cache,
-                      **kw)
+    return spec.run(cfg, progress=False, cache=cache, **kw)
 
 
 @pytest.fixture(scope="module")

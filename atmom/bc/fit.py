@@ -42,11 +42,12 @@ from atmom.optim import tmomentum
 _NOT_IDENTITY = ("chunk_size",)
 
 
-def run_description(config: TrainConfig, data) -> dict[str, Any]:
+def run_description(config: TrainConfig, data, *, dims: tuple[int, int] | None = None
+                    ) -> dict[str, Any]:
     """What identifies a run: the optimizers' maths (:data:`atmom.optim.tmomentum.MATHS`), the
-    config
-    (less :data:`_NOT_IDENTITY`), the data's SHA-256 and the optimizer-state layout's. Stored in
-    checkpoints, so a mismatch can name what changed."""
+    config (less :data:`_NOT_IDENTITY`), the data's SHA-256 and the optimizer-state layout's.
+    Stored in checkpoints, so a mismatch can name what changed. ``dims`` is
+    ``check_data(data)``'s result when the caller already checked the data."""
     described = config.to_dict()
     for name in _NOT_IDENTITY:
         del described[name]
@@ -56,12 +57,14 @@ def run_description(config: TrainConfig, data) -> dict[str, Any]:
         "optimizer_maths": tmomentum.MATHS,
         "config": json.loads(json.dumps(described, sort_keys=True, default=str)),
         "data": data_fingerprint(data),
-        "state_layout": hashlib.sha256(_state_layout(config, data).encode()).hexdigest(),
+        "state_layout": hashlib.sha256(
+            _state_layout(config, check_data(data) if dims is None else dims).encode()
+        ).hexdigest(),
     }
 
 
-def _state_layout(config: TrainConfig, data) -> str:
-    obs_dim, action_dim = check_data(data)
+def _state_layout(config: TrainConfig, dims: tuple[int, int]) -> str:
+    obs_dim, action_dim = dims
     net = jax.eval_shape(config.policy(obs_dim, action_dim).init_net, jax.random.PRNGKey(0))
     state = jax.eval_shape(config.make_optimizer().init, net)
     # A custom transformation is known only by type: its state layout tells more of it apart.
@@ -306,7 +309,7 @@ def _pieces(config: TrainConfig, data, arrays, place: _Placement) -> _Pieces:
         _pieces_cache.move_to_end(key)
         return _pieces_cache[key]
     # The cached program must not hold on to this call's arrays: each call passes its own.
-    pieces = _Pieces(_program(config, data, arrays)._replace(arrays=None), place)
+    pieces = _Pieces(_program(config, data, arrays, dims=dims)._replace(arrays=None), place)
     if key is not None:
         _pieces_cache[key] = pieces
         while len(_pieces_cache) > _PIECES_KEPT:
@@ -325,7 +328,7 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
         problem = _fused_mesh_problem(config, [d.platform for d in np.ravel(mesh.devices)])
         if problem:
             raise ValueError(problem)
-    check_data(data)
+    dims = check_data(data)  # once: the program and the run's description reuse its result
     arrays = _device_arrays(data)
     pieces = _pieces(config, data, arrays, place)
     total_blocks = config.num_steps // config.eval_every
@@ -338,7 +341,7 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
     done_blocks = 0
     state = None
 
-    run = run_description(config, data)
+    run = run_description(config, data, dims=dims)
     meta = {
         "fingerprint": _digest(run),  # not fingerprint(): that would hash the data again
         "run": run,

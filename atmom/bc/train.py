@@ -471,10 +471,11 @@ def _run_blocks(progs: Sequence[_Program], states: tuple, arrs: tuple, n_blocks:
 
 
 def _program(config: TrainConfig, data, arrays: _Arrays | None = None,
-             trace_steps: bool = False) -> _Program:
+             trace_steps: bool = False, *, dims: tuple[int, int] | None = None) -> _Program:
     """The pieces of ``config``'s run on ``data``; ``arrays`` are ``_device_arrays(data)`` when
-    the caller already made them (several programs on one dataset then share one copy).
-    ``trace_steps`` makes ``update`` return a :class:`StepTrace` instead of None.
+    the caller already made them (several programs on one dataset then share one copy), and
+    ``dims`` ``check_data(data)``'s result when the caller already checked it (the check reads
+    every value). ``trace_steps`` makes ``update`` return a :class:`StepTrace` instead of None.
 
     Over 120 lines because its pieces (sample, update, validate, finish) are closures over one
     set of constants (policy, optimizer, batch size, noise), which keeps each of them a pure
@@ -483,7 +484,7 @@ def _program(config: TrainConfig, data, arrays: _Arrays | None = None,
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
     if not isinstance(trace_steps, bool):
         raise ValueError(f"trace_steps must be a bool, got {trace_steps!r}")
-    obs_dim, action_dim = check_data(data)
+    obs_dim, action_dim = check_data(data) if dims is None else dims
     policy = config.policy(obs_dim, action_dim)
     arrays = _device_arrays(data) if arrays is None else arrays
     tx = config.make_optimizer()
@@ -682,9 +683,9 @@ def make_train_many(
                     f"configs must share {name}: configs[0] has {getattr(configs[0], name)}, "
                     f"configs[{i}] has {getattr(c, name)}"
                 )
-    check_data(data)
+    dims = check_data(data)
     shared = _device_arrays(data)
-    progs = tuple(_program(c, data, shared, trace_steps) for c in configs)
+    progs = tuple(_program(c, data, shared, trace_steps, dims=dims) for c in configs)
     n_blocks = configs[0].num_steps // configs[0].eval_every
     arrays = tuple(p.arrays for p in progs)
 
