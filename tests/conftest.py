@@ -32,20 +32,29 @@ if _cache.lower() not in ("off", "0", "none", ""):
     except ImportError:
         pass
 
-# XLA's CPU fusion emitters (its default) compile an MJX program in about twice the time of its
-# older loop emitters (on the 2-core CPU: a qbchain reset 13 s -> 6 s, a step 12 s -> 8 s, the
-# step then running 30 % slower), the optimizer batteries' small programs also faster, and a
-# whole training run in about 0.6 times (4.5 s against 7 s). The suite compiles far more than it
-# runs, and over all of it the loop emitters win: 1 353 s -> 1 177 s (two workers, cold cache,
-# 2026-12-20; giving them to one worker only, with the MJX-heavy groups sent to it, made 1 189 s).
+# Two XLA CPU settings that make the suite's programs quicker to build, as the suite compiles far
+# more than it runs (ATMOM_TEST_FAST_COMPILE=off builds as XLA does by default):
+# - its older loop emitters instead of the fusion emitters (its default): an MJX program compiles
+#   in about half the time (on the 2-core CPU: a qbchain reset 13 s -> 6 s, a step 12 s -> 8 s,
+#   the step then running 30 % slower), though a whole training run compiles slower (7 s against
+#   4.5 s). Over the suite: 22 min 33 s -> 19 min 37 s (two workers, cold cache, 2026-12-20).
+# - LLVM's optimization level 1 instead of 3 for the generated code: a training run's program
+#   compiles about 2.3x faster (test_train's grid and dof tests: 29 s -> 13 s of compiling); an
+#   MJX module's tests come out about even (test_qbchain at level 0: 77 s -> 50 s of compiling,
+#   the module 138 s -> 143 s, its rollouts running slower). Added to the first: XLA compiling
+#   1 079 s -> 518 s of the two workers' time, the suite 16 min 8 s -> 9 min 21 s (the same
+#   clone, venv and cold compile cache, 2026-12-20). Level 0 compiles no faster than 1 (13 s,
+#   12 s) and breaks the bitwise optax-equality tests (its code rounds some expressions
+#   differently); 1 keeps them.
 # The tests check properties and compare programs built alike in one process, not XLA's code
-# generation, so they build with the loop emitters; ATMOM_TEST_FAST_COMPILE=off builds as XLA
-# does by default.
-_FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+# generation.
+_FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=1")
 if os.environ.get("ATMOM_TEST_FAST_COMPILE", "on").lower() not in ("off", "0", "none", ""):
     _flags = os.environ.get("XLA_FLAGS", "").split()
-    if not any(f.startswith("--xla_cpu_use_fusion_emitters") for f in _flags):
-        os.environ["XLA_FLAGS"] = " ".join([*_flags, _FAST_COMPILE_FLAG])
+    for _flag in _FAST_COMPILE_FLAGS:
+        if not any(f.startswith(_flag.split("=")[0]) for f in _flags):
+            _flags.append(_flag)
+    os.environ["XLA_FLAGS"] = " ".join(_flags)
 
 from hypothesis import settings  # noqa: E402
 
@@ -93,7 +102,7 @@ def tiny_results(experiment_cache, tiny_datasets, tmp_path_factory):
     """``get(name)``: the payload of experiment ``name``'s tiny run (``experiments.tiny``), run
     once per process into one folder, ``get.out`` (with both tasks' tiny datasets), which
     test_experiments checks and notebook 03's test reuses rows from."""
-    from experiments import runner, tiny
+    from experiments import tiny
     from experiments.specs import SPECS
 
     out = str(tmp_path_factory.mktemp("results"))
@@ -104,8 +113,7 @@ def tiny_results(experiment_cache, tiny_datasets, tmp_path_factory):
     def get(name: str) -> dict:
         if name not in done:
             cfg = tiny.config(name, out)
-            done[name] = runner.run(cfg, SPECS[name].claims_for(cfg), title=SPECS[name].title,
-                                    progress=False, cache=experiment_cache)
+            done[name] = SPECS[name].run(cfg, progress=False, cache=experiment_cache)
         return done[name]
 
     get.out = out
