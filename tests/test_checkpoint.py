@@ -10,7 +10,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 import pytest
-from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
+from synthetic import TINY_TRAIN, synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc import checkpoint as ckpt
 from atmom.bc import fit as atfit
@@ -18,15 +18,7 @@ from atmom.bc.fit import clear_program_cache, fit
 from atmom.bc.train import TrainConfig, make_train, seed_keys
 
 SEEDS = [1, 2]
-TINY = dict(
-    learning_rate=3e-3,
-    num_steps=300,
-    eval_every=50,
-    log_dof_every=25,
-    chunk_size=100,
-    hidden_sizes=(16, 16),
-    obs_noise=0.03,
-)
+TINY = TINY_TRAIN
 
 
 def synthetic(n_train=300, n_val=60, seed=1):

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from synthetic import TINY_TRAIN  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc import checkpoint as ckpt
 from atmom.bc import data as atdata
@@ -91,8 +92,7 @@ def test_damaged_only_step_has_no_fallback(tmp_path):
         ckpt.restore(tmp_path, _tree(), fallback=True)
 
 
-TINY = dict(learning_rate=3e-3, num_steps=300, eval_every=50, log_dof_every=25, chunk_size=100,
-            hidden_sizes=(16, 16), obs_noise=0.03)
+TINY = TINY_TRAIN
 
 
 @pytest.fixture(scope="module")

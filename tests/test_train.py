@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
+from synthetic import TINY_TRAIN, synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc.policy import normalization_stats
 from atmom.bc.train import (
@@ -23,15 +23,7 @@ from atmom.bc.train import (
 from atmom.optim.optimizers import OPTIMIZER_REGISTRY
 
 SEEDS = (1, 2, 3)
-TINY = dict(
-    learning_rate=3e-3,
-    num_steps=300,
-    eval_every=50,
-    log_dof_every=25,
-    chunk_size=100,
-    hidden_sizes=(16, 16),
-    obs_noise=0.03,
-)
+TINY = TINY_TRAIN
 
 
 def synthetic(n_train=400, n_val=100, seed=0):
