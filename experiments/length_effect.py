@@ -97,20 +97,19 @@ def length_effect(name: str, short: dict, long: dict) -> dict:
     for key in sorted(set(short) & set(long)):
         row = {"mix": key[0], "row": key[1], "label": long[key]["optimizer_label"]}
         for metric in METRICS:
-            comp, seeds = _compare(per_seed(long[key], metric), per_seed(short[key], metric))
-            row[metric] = {"short": float(np.mean([per_seed(short[key], metric)[s]
-                                                   for s in seeds])) if seeds else None,
-                           "long": float(np.mean([per_seed(long[key], metric)[s]
-                                                  for s in seeds])) if seeds else None,
+            at_short, at_long = per_seed(short[key], metric), per_seed(long[key], metric)
+            comp, seeds = _compare(at_long, at_short)
+            row[metric] = {"short": float(np.mean([at_short[s] for s in seeds])) if seeds else None,
+                           "long": float(np.mean([at_long[s] for s in seeds])) if seeds else None,
                            "change": comp.to_dict() if comp else None, "n": len(seeds)}
         arms.append(row)
-    spec = SPECS[name]
-    mixes = [m.label for m in spec.mixes]
+    # The paper preset's mixes are the decisive study's; claims_for resolves and labels them.
+    cfg = SPECS[name].config("paper")
     claims = []
-    for claim in spec.claims:
+    for claim in SPECS[name].claims_for(cfg):
         if claim.metric != "success" or claim.b is None:
             continue
-        keys = [(mixes[i], r) for i, r in (claim.a, claim.b)]
+        keys = [(cfg.mixes[i].label, r) for i, r in (claim.a, claim.b)]
         if not all(k in short and k in long for k in keys):
             continue
         diffs = {}
@@ -118,10 +117,7 @@ def length_effect(name: str, short: dict, long: dict) -> dict:
             a, b = (per_seed(arms_at[k], "success") for k in keys)
             diffs[label] = {s: a[s] - b[s] for s in set(a) & set(b)}
         seeds = sorted(set(diffs["short"]) & set(diffs["long"]))
-        record = {"text": claim.text.format(a=long[keys[0]]["optimizer_label"],
-                                            b=long[keys[1]]["optimizer_label"],
-                                            mix_a=keys[0][0], mix_b=keys[1][0]),
-                  "paper_lines": claim.paper_lines, "n": len(seeds)}
+        record = {"text": claim.text, "paper_lines": claim.paper_lines, "n": len(seeds)}
         for label in ("short", "long"):
             comp, _ = _compare({s: diffs[label][s] for s in seeds}, {s: 0.0 for s in seeds})
             record[label] = comp.to_dict() if comp else None
