@@ -18,6 +18,9 @@ with ``E`` expert pairs and share ``p`` the mix takes ``A = round(p E / (1 - p))
 whole amateur episodes in index order while they fit, then ``A`` minus those from the next
 episode, its pairs drawn without replacement by the dataset's seed. The realised share
 ``A / (A + E)`` is within ``1 / (2 (A + E))`` of ``p`` (the rounding of one pair).
+
+``python -m experiments.dose DIR/<task>_dose.json [--reference ROW]`` prints every row against
+the reference row (default Adam) on the same mix, paired by seed (:func:`against`).
 """
 
 from __future__ import annotations
@@ -133,3 +136,94 @@ def panels(mix_list, rows, conditions: dict[str, dict]) -> dict:
             per_row[row] = {"success": succ, "val_nll": nll}
         out[skill] = per_row
     return out
+
+
+def against(payload: dict, reference: str = "adam") -> list[dict]:
+    """Every other row's paired difference from ``reference`` on the same mix of a dose result
+    (``<out>/<task>_dose.json``): success in points (row - reference, 95 % BCa over the seeds
+    both trained) and best validation NLL (row - reference: negative = the row fits the held-out
+    expert pairs better). Exploratory: no verdicts and no multiple-comparison correction."""
+    from atmom.bc.stats import paired_comparison
+    from experiments.claims import per_model
+    from experiments.config import condition_key
+
+    mixes = payload.get("config", {}).get("mixes", [])
+    if not any(m.get("amateur_share") is not None for m in mixes):
+        raise ValueError(f"{payload.get('name', 'the file')} is not a dose-response result "
+                         "(no mix has an amateur share)")
+    conds = {c["key"]: c for c in payload["conditions"]}
+    rows = list(dict.fromkeys(c["key"].split("/", 1)[1] for c in payload["conditions"]))
+    if reference not in rows:
+        raise ValueError(f"no row {reference!r} in {payload['name']}; rows: {', '.join(rows)}")
+    out = []
+    for m in mixes:
+        ref = conds.get(condition_key(m["label"], reference))
+        if ref is None:
+            continue
+        for row in rows:
+            c = conds.get(condition_key(m["label"], row))
+            if row == reference or c is None:
+                continue
+            record = {"mix": m["label"], "share": m.get("amateur_share") or 0.0,
+                      "skill": m.get("skill"), "row": row, "label": c["optimizer_label"]}
+            for metric, sign in (("success", 100.0), ("val_nll", -1.0)):
+                a, b = per_model(c, metric), per_model(ref, metric)
+                n = min(a.size, b.size)
+                ok = np.isfinite(a[:n]) & np.isfinite(b[:n])
+                comp = (paired_comparison(a[:n][ok], b[:n][ok]) if ok.sum() >= 2 else None)
+                record[metric] = None if comp is None else {
+                    "point": sign * comp.point, "ci": sorted((sign * comp.low, sign * comp.high)),
+                    "n": comp.n}
+            out.append(record)
+    return out
+
+
+def format_against(records: list[dict], reference_label: str) -> str:
+    """:func:`against`'s records as a markdown table."""
+    def ci(c, digits):
+        if c is None:
+            return "n/a"
+        return f"{c['point']:+.{digits}f} ({c['ci'][0]:+.{digits}f}, {c['ci'][1]:+.{digits}f})"
+
+    out = [f"| skill | amateur share | row | success − {reference_label} (points) | "
+           f"best val NLL − {reference_label} |", "|---|---|---|---|---|"]
+    for r in records:
+        skill = "–" if r["skill"] is None else f"{r['skill']:g}"
+        out.append(f"| {skill} | {100 * r['share']:.0f} % | {r['label']} | "
+                   f"{ci(r['success'], 1)} | {ci(r['val_nll'], 2)} |")
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.dose",
+        description="Each row of a dose-response result against a reference row, paired by seed.")
+    p.add_argument("result", help="a dose experiment's result file, e.g. DIR/qbchain_dose.json")
+    p.add_argument("--reference", default="adam", help="the row to compare with (default: adam)")
+    args = p.parse_args(argv)
+    try:
+        with open(args.result) as f:
+            payload = json.load(f)
+    except (OSError, ValueError) as e:
+        p.error(f"cannot read {args.result}: {e}")
+    if not isinstance(payload, dict) or "conditions" not in payload:
+        p.error(f"{args.result} is not an experiment's result file (no conditions)")
+    try:
+        records = against(payload, args.reference)
+    except ValueError as e:
+        p.error(str(e))
+    label = next((c["optimizer_label"] for c in payload["conditions"]
+                  if c["key"].split("/", 1)[1] == args.reference), args.reference)
+    print(f"{payload['name']}: each row against {label} on the same mix (paired by seed; 95 % BCa; "
+          "exploratory, no correction)\n")
+    print(format_against(records, label))
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -18,6 +18,9 @@ from experiments import rows as rowtable
 from experiments.config import Mix
 from experiments.specs import SPECS
 
+ROOT_RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                            "docs", "results")
+
 # --------------------------------------------------------------------------- helpers
 
 
@@ -323,3 +326,48 @@ def test_nll_axis_ignores_a_diverged_row():
     assert _robust_limits(bulk) is None  # nothing far off: matplotlib's own limits
     lo, hi = _robust_limits([*bulk, 327.7])
     assert lo < -13.4 and -7.5 < hi < 327.7
+
+
+def _dose_payload():
+    """A dose result's shape: the expert-only mix and one share, rows adam and oracle, 4 seeds."""
+    mixes = [{"label": "2E+0A", "n_expert": 2, "n_amateur": 0},
+             {"label": "2E+50%A@skill1", "n_expert": 2, "n_amateur": 4, "amateur_share": 0.5,
+              "skill": 1.0}]
+    values = {("2E+0A", "adam"): ([1.0, 0.5, 0.5, 1.0], [-3.0, -2.0, -2.5, -3.5]),
+              ("2E+0A", "oracle"): ([1.0, 0.5, 0.5, 1.0], [-3.0, -2.0, -2.5, -3.5]),
+              ("2E+50%A@skill1", "adam"): ([0.5, 0.5, 0.0, 0.5], [-1.0, -1.5, -0.5, -1.0]),
+              ("2E+50%A@skill1", "oracle"): ([1.0, 0.5, 0.5, 1.0], [-2.0, -2.0, -1.0, -2.5])}
+    conds = [{"key": f"{m}/{r}", "optimizer_label": r.title(),
+              "success": {"per_model": s}, "val_nll": {"best": n}}
+             for (m, r), (s, n) in values.items()]
+    return {"name": "toy_dose", "config": {"mixes": mixes}, "conditions": conds}
+
+
+def test_rows_against_the_reference_are_paired_by_seed():
+    out = dose.against(_dose_payload())
+    assert [(r["mix"], r["row"]) for r in out] == [("2E+0A", "oracle"),
+                                                   ("2E+50%A@skill1", "oracle")]
+    same, cut = out
+    assert same["success"]["point"] == 0.0 and same["val_nll"]["point"] == 0.0
+    assert cut["share"] == 0.5 and cut["skill"] == 1.0 and cut["success"]["n"] == 4
+    assert cut["success"]["point"] == pytest.approx(100 * 0.375)  # points, oracle - adam
+    assert cut["val_nll"]["point"] == pytest.approx(-0.875)  # oracle's NLL is lower: negative
+    lo, hi = cut["val_nll"]["ci"]
+    assert lo <= -0.875 <= hi < 0
+    table = dose.format_against(out, "Adam")
+    assert "| 1 | 50 % | Oracle | +37.5" in table
+
+
+def test_against_cli_and_its_errors(tmp_path, capsys):
+    path = tmp_path / "toy_dose.json"
+    path.write_text(json.dumps(_dose_payload()))
+    assert dose.main([str(path)]) == 0
+    assert "each row against Adam" in capsys.readouterr().out
+    bad = [([str(path), "--reference", "bcnd"], "no row 'bcnd' in toy_dose"),
+           ([str(tmp_path / "none.json")], "cannot read"),
+           ([os.path.join(ROOT_RESULTS, "decisive", "qbchain_mix.json")],
+            "is not a dose-response result")]
+    for argv, message in bad:
+        with pytest.raises(SystemExit):
+            dose.main(argv)
+        assert message in capsys.readouterr().err
