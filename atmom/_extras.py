@@ -99,12 +99,14 @@ def missing(extra: str) -> list[str]:
     return out
 
 
-def require(extra: str, what: str | None = None) -> None:
+def require(extra: str, what: str | None = None, *, not_needed: tuple[str, ...] = ()) -> None:
     """Raise :class:`MissingExtraError` in one line if a package of ``extra`` is not installed.
 
     For the entry points of long runs, so that they stop before the work and not after it.
+    ``not_needed`` names distributions of the extra that this run will not import (e.g. the
+    video writer's when no video is asked for): their absence is no error.
     """
-    absent = missing(extra)
+    absent = [d for d in missing(extra) if d not in not_needed]
     if absent:
         who = what or f"atmom[{extra}]"
         raise MissingExtraError(

@@ -225,11 +225,16 @@ def parse_config(parser: argparse.ArgumentParser, argv: Sequence[str] | None,
     return configs_from_args(parser, args, [("", presets)])[0], args
 
 
+# envs.render's MP4 writer. The experiments' videos (--video) are GIFs, written with Pillow, so no
+# experiment imports these: a machine without them (a GPU image, say) runs every experiment.
+MP4_DISTRIBUTIONS = ("imageio", "imageio-ffmpeg")
+
+
 def require_extra(parser: argparse.ArgumentParser, prog: str) -> None:
     from atmom._extras import MissingExtraError, require
 
     try:  # before minutes of work, not after them
-        require("experiments", prog)
+        require("experiments", prog, not_needed=MP4_DISTRIBUTIONS)
     except MissingExtraError as err:
         parser.error(str(err))
 
@@ -255,8 +260,9 @@ def experiment_main(spec, argv: Sequence[str] | None = None) -> int:
     parser = build_parser(f"python -m {prog}", spec.description)
 
     def go() -> int:
-        cfg, args = parse_config(parser, argv, spec.config)
-        require_extra(parser, prog)
+        args = parse_args(parser, argv)
+        require_extra(parser, prog)  # before the output folder exists
+        cfg = configs_from_args(parser, args, [("", spec.config)])[0]
         enable_compilation_cache(os.path.join(cfg.out, ".cache", "jax"))
         if cfg.preset == "decisive":
             from experiments import study

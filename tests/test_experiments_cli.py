@@ -35,6 +35,28 @@ def test_cli_bad_flags(argv, message, capsys, tmp_path):
     assert message in err[-1]
 
 
+def test_experiment_clis_need_no_mp4_writer(monkeypatch, capsys, tmp_path):
+    # The experiments write GIFs (Pillow): without imageio-ffmpeg (a GPU image, say) they run.
+    import argparse
+
+    from atmom import _extras
+    from experiments import cli, qbchain_mix
+
+    parser = argparse.ArgumentParser(prog="p")
+    monkeypatch.setattr(_extras, "missing", lambda extra: ["imageio", "imageio-ffmpeg"])
+    cli.require_extra(parser, "p")  # no error
+    monkeypatch.setattr(_extras, "missing", lambda extra: ["matplotlib", "imageio-ffmpeg"])
+    with pytest.raises(SystemExit) as exc:
+        cli.require_extra(parser, "p")
+    assert exc.value.code == 2
+    assert "p needs matplotlib, which is not installed" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # stops before any work: no folder made
+        qbchain_mix.main(["--video", "0", "--out", str(tmp_path / "out")])
+    assert exc.value.code == 2
+    assert "experiments.qbchain_mix needs matplotlib" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
 def test_cli_unwritable_out(capsys, tmp_path):
     from experiments import dclaw_mix
 
