@@ -154,7 +154,8 @@ def against(payload: dict, reference: str = "adam") -> list[dict]:
     conds = {c["key"]: c for c in payload["conditions"]}
     rows = list(dict.fromkeys(c["key"].split("/", 1)[1] for c in payload["conditions"]))
     if reference not in rows:
-        raise ValueError(f"no row {reference!r} in {payload['name']}; rows: {', '.join(rows)}")
+        raise ValueError(f"no row {reference!r} in {payload.get('name', 'the file')}; rows: "
+                         f"{', '.join(rows)}")
     out = []
     for m in mixes:
         ref = conds.get(condition_key(m["label"], reference))
@@ -215,6 +216,8 @@ def main(argv=None) -> int:
         records = against(payload, args.reference)
     except ValueError as e:
         p.error(str(e))
+    except (KeyError, TypeError, AttributeError) as e:
+        p.error(f"{args.result} is not a readable experiment result ({type(e).__name__}: {e})")
     label = next((c["optimizer_label"] for c in payload["conditions"]
                   if c["key"].split("/", 1)[1] == args.reference), args.reference)
     print(f"{payload['name']}: each row against {label} on the same mix (paired by seed; 95 % BCa; "
