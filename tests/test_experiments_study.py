@@ -95,6 +95,30 @@ def test_unreadable_row_file_is_recomputed(tmp_path, fake_rows):
     assert [c[1] for c in fake_rows] == ["adam", "t_adam", "adam"]
 
 
+def test_a_larger_pilot_trains_only_the_missing_seeds(tmp_path, fake_rows):
+    # An earlier run's chunks (seeds 1-2) are kept when a later run asks for 4 models per arm.
+    cfg = _tiny(tmp_path)
+    arms = [(0, "adam"), (0, "t_adam")]
+    study._extend(runner.prepare(cfg, progress=False), arms, 2, "pilot")
+    ctx = runner.prepare(cfg, progress=False)
+    study._extend(ctx, arms, 4, "larger pilot")
+    assert [c[1:3] for c in fake_rows] == [("adam", (1, 2)), ("t_adam", (1, 2)),
+                                           ("adam", (3, 4)), ("t_adam", (3, 4))]
+    assert sorted(ctx.done[(0, "adam")]) == [(1, 2), (3, 4)]
+    # A stored chunk beyond the seeds asked for is not used (it cannot be cut): seed 1 trains.
+    n = len(fake_rows)
+    study._extend(runner.prepare(cfg, progress=False), [(0, "adam")], 1, "smaller")
+    assert [c[1:3] for c in fake_rows[n:]] == [("adam", (1, 1))]
+    # Another config's chunks are not chained, and --force recomputes from seed 1.
+    lr = dataclasses.replace(cfg, learning_rate=3e-3)
+    n = len(fake_rows)
+    study._extend(runner.prepare(lr, progress=False), arms[:1], 4, "other lr")
+    assert [c[1:] for c in fake_rows[n:]] == [("adam", (1, 4), 3e-3)]
+    n = len(fake_rows)
+    study._extend(runner.prepare(cfg, progress=False, force=True), arms[:1], 4, "force")
+    assert [c[1:3] for c in fake_rows[n:]] == [("adam", (1, 4))]
+
+
 # --------------------------------------------------------------------------- CLI flags
 
 
