@@ -103,8 +103,8 @@ def require(extra: str, what: str | None = None, *, not_needed: tuple[str, ...] 
     """Raise :class:`MissingExtraError` in one line if a package of ``extra`` is not installed.
 
     For the entry points of long runs, so that they stop before the work and not after it.
-    ``not_needed`` names distributions of the extra that this run will not import (e.g. the
-    video writer's when no video is asked for): their absence is no error.
+    ``not_needed`` names distributions of the extra that the caller never imports (e.g. the
+    experiments do not use envs.render's MP4 writer): their absence is no error.
     """
     absent = [d for d in missing(extra) if d not in not_needed]
     if absent:

@@ -322,6 +322,14 @@ def success_flags(rollouts) -> dict[str, np.ndarray]:
     return {"success": primary, "success_last_step": last}
 
 
+def log_skipped(ctx: Context, name: str, skipped: int, total: int) -> None:
+    """The one line telling how many of ``total`` rows were loaded from their stored files."""
+    if skipped:
+        log(ctx.progress, f"[{name}] {skipped} of {total} rows already complete under "
+                          f"{os.path.join(ctx.cfg.out, ctx.cfg.name, 'rows')} with the same "
+                          "config: skipped (--force recomputes them)")
+
+
 def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, int]]],
               desc: str | None = None) -> None:
     """Load or compute each ``(mix index, row, (first seed, last seed))`` unit into ``ctx.done``:
@@ -331,11 +339,7 @@ def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, 
     todo = [(i, row, seeds, ctx.identity(i, row, seeds)) for i, row, seeds in units
             if ctx.force or not ctx.load_stored(i, row, seeds)]
     name = desc or ctx.cfg.name
-    skipped = len(units) - len(todo)
-    if skipped:
-        log(ctx.progress, f"[{name}] {skipped} of {len(units)} rows already complete under "
-                          f"{os.path.join(ctx.cfg.out, ctx.cfg.name, 'rows')} with the same "
-                          "config: skipped (--force recomputes them)")
+    log_skipped(ctx, name, len(units) - len(todo), len(units))
     if not todo:
         return
     from tqdm.auto import tqdm

@@ -37,29 +37,31 @@ def _arm_count(ctx: runner.Context, arm: tuple[int, str]) -> int:
     return max((last for _, last in chunks), default=0)
 
 
-def _chain_stored(ctx: runner.Context, i: int, row, n: int) -> int:
-    """Load the arm's stored chunks that continue its seeds without a gap, up to seed ``n``, and
-    return the last seed it has: a study resumed with another pilot size (an earlier run's
-    chunks 1-12, now a pilot of 24) then trains seeds 13-24 only, not 1-24 again."""
-    have = _arm_count(ctx, (i, row.key))
+def _chain_stored(ctx: runner.Context, i: int, row, n: int) -> tuple[int, int]:
+    """Load the arm's stored chunks that continue its seeds without a gap, up to seed ``n``;
+    ``(the last seed it has, chunks loaded)``. A study resumed with another pilot size (an
+    earlier run's chunks 1-12, now a pilot of 24) then trains seeds 13-24 only, not 1-24 again."""
+    have, loaded = _arm_count(ctx, (i, row.key)), 0
     if ctx.force:
-        return have
+        return have, loaded
     for first, last in results.stored_seed_ranges(ctx.cfg.out, ctx.cfg.name,
                                                   ctx.cfg.mixes[i].label, row.key):
         if first == have + 1 and last <= n and ctx.load_stored(i, row, (first, last)):
-            have = last
-    return have
+            have, loaded = last, loaded + 1
+    return have, loaded
 
 
 def _extend(ctx: runner.Context, arms: Sequence[tuple[int, str]], n: int, desc: str) -> None:
     """Train every arm up to seed ``n`` (the missing seeds as one further chunk), after the
     stored chunks that continue it."""
-    units = []
+    units, loaded = [], 0
     for i, key in arms:
         row = next(r for r in ctx.cfg.rows if r.key == key)
-        have = _chain_stored(ctx, i, row, n)
+        have, k = _chain_stored(ctx, i, row, n)
+        loaded += k
         if have < n:
             units.append((i, row, (have + 1, n)))
+    runner.log_skipped(ctx, desc, loaded, loaded + len(units))
     if units:
         runner.run_units(ctx, units, desc=desc)
 

@@ -95,7 +95,7 @@ def test_unreadable_row_file_is_recomputed(tmp_path, fake_rows):
     assert [c[1] for c in fake_rows] == ["adam", "t_adam", "adam"]
 
 
-def test_a_larger_pilot_trains_only_the_missing_seeds(tmp_path, fake_rows):
+def test_a_larger_pilot_trains_only_the_missing_seeds(tmp_path, fake_rows, capsys):
     # An earlier run's chunks (seeds 1-2) are kept when a later run asks for 4 models per arm.
     cfg = _tiny(tmp_path)
     arms = [(0, "adam"), (0, "t_adam")]
@@ -105,6 +105,13 @@ def test_a_larger_pilot_trains_only_the_missing_seeds(tmp_path, fake_rows):
     assert [c[1:3] for c in fake_rows] == [("adam", (1, 2)), ("t_adam", (1, 2)),
                                            ("adam", (3, 4)), ("t_adam", (3, 4))]
     assert sorted(ctx.done[(0, "adam")]) == [(1, 2), (3, 4)]
+    # Run again: every chunk loads, nothing trains, and one line says so.
+    n = len(fake_rows)
+    resumed = runner.prepare(cfg, progress=True)
+    capsys.readouterr()
+    study._extend(resumed, arms, 4, "resumed")
+    assert fake_rows[n:] == []
+    assert "[resumed] 4 of 4 rows already complete" in capsys.readouterr().err
     # A stored chunk beyond the seeds asked for is not used (it cannot be cut): seed 1 trains.
     n = len(fake_rows)
     study._extend(runner.prepare(cfg, progress=False), [(0, "adam")], 1, "smaller")
