@@ -18,13 +18,13 @@ from experiments.config import ExperimentConfig
 
 # Flags that override config fields of the same name.
 _FIELD_FLAGS = ("seeds", "runs", "steps", "batch_size", "learning_rate", "params", "impl",
-                "grad_kernel")
+                "grad_kernel", "pad_models")
 _POSITIVE = ("seeds", "runs", "steps", "batch_size", "bcnd_rounds", "devices", "max_models",
              "pilot_models")
 # Flags that only matter when experiments run: an error with --summary-only.
 _RUN_FLAGS = ("seeds", "runs", "steps", "batch_size", "learning_rate", "params", "optimizers",
               "methods", "bcnd_rounds", "devices", "impl", "max_models", "pilot_models", "skills",
-              "grad_kernel")
+              "grad_kernel", "pad_models")
 
 
 def build_parser(prog: str, description: str, *, study: bool = False) -> argparse.ArgumentParser:
@@ -52,6 +52,10 @@ def build_parser(prog: str, description: str, *, study: bool = False) -> argpars
                         "(atmom.bc.cpu_grad; needs g++; for a study on a CPU); cpu_step: also "
                         "the Adam, t-Adam and At-Adam updates in that kernel (other rows as "
                         "with cpu). Default: XLA's autodiff")
+    p.add_argument("--pad-models", choices=cfglib.PAD_MODELS, default=None,
+                   help="pow2: train and evaluate each chunk of models as the next power of two "
+                        "(at least 32), the padding models dropped, so chunks of other sizes "
+                        "reuse the compiled programs; auto (default): pow2 on a GPU, off on a CPU")
     p.add_argument("--deterministic", action="store_true",
                    help="ask XLA for deterministic GPU kernels and highest matmul precision "
                         "(set before JAX starts; recorded in the results)")

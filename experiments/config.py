@@ -19,6 +19,8 @@ METHODS = rowtable.METHODS
 # atmom.bc.train.TrainConfig's grad_kernel values (this module imports nothing of the BC stack).
 GRAD_KERNELS = (None, "cpu", "cpu_step")
 IMPLS = ("jax", "warp")  # envs.mjx_env.IMPLS, spelled out to stay free of JAX at import
+# How a chunk's model count is padded for compilation (experiments.training.padded_models).
+PAD_MODELS = ("auto", "pow2", "off")
 
 
 class Scale(NamedTuple):
@@ -146,6 +148,13 @@ class ExperimentConfig:
         ``"cpu"``; ``None`` (the default) with XLA's autodiff. The kernels' numbers equal
         XLA's to float32 rounding, not bit for bit, so a row's kernel is part of its
         fingerprint when set.
+      pad_models: ``"pow2"`` trains and evaluates a chunk of ``n`` models as the next power of two
+        (at least 32) with further seeds whose models are then dropped, so chunks of other sizes
+        reuse one compiled training loop and rollout (on a GPU each new size costs seconds to a
+        minute of compilation and the padded models little); ``"auto"`` (the default) pads on
+        a GPU or TPU and not on a CPU, where every padded model costs its full training time;
+        ``"off"`` never. Like ``devices`` not part of a row's fingerprint: the kept models are
+        the same seeds' models, equal to an unpadded run's up to float rounding.
       out: result folder.
       video: render this model index's first evaluation run of every condition (``None``: none).
     """
@@ -176,6 +185,7 @@ class ExperimentConfig:
     impl: str = "jax"
     deterministic: bool = False
     grad_kernel: str | None = None
+    pad_models: str = "auto"
 
     def __post_init__(self):
         from envs.demos import GeneratorConfig, task_name
@@ -235,6 +245,9 @@ class ExperimentConfig:
             raise ValueError(f"impl must be one of {', '.join(IMPLS)}, got {self.impl!r}")
         if not isinstance(self.deterministic, bool):
             raise ValueError(f"deterministic must be a bool, got {self.deterministic!r}")
+        if self.pad_models not in PAD_MODELS:
+            raise ValueError(f"pad_models must be one of {', '.join(PAD_MODELS)}, "
+                             f"got {self.pad_models!r}")
         if self.grad_kernel not in GRAD_KERNELS:
             raise ValueError(f"grad_kernel must be one of {GRAD_KERNELS}, got {self.grad_kernel!r}")
         if self.grad_kernel is not None and self.devices > 1:

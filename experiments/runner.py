@@ -249,22 +249,28 @@ def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int])
     import jax
 
     from atmom.bc import evaluate as ev
+    from atmom.bc import sharding
 
     cfg = ctx.cfg
     mix = cfg.mixes[i]
     data, n_pairs, alpha = ctx.mix(i, row.data)
     seed_list = list(range(seeds[0], seeds[1] + 1))
+    n = len(seed_list)
+    n_run = training.padded_models(n, cfg.pad_models)
     t = timer()
     result = training.train_row(cfg, row, data, seed_list, ctx.mesh,
-                                ctx.train_configs[row.key])
+                                ctx.train_configs[row.key], pad_to=n_run)
     jax.block_until_ready(result.params)
     train_s = t()
     params = result.params if cfg.params == "final" else result.best_params
-    env = ctx.env(len(seed_list))
+    env = ctx.env(n_run)
     policy = ctx.policy(env)
     t = timer()
-    rollouts = jax.device_get(ctx.cache.evaluator(env, policy, ctx.budget, mesh=ctx.mesh)(
-        params, ev.eval_keys(cfg.eval_seeds)))
+    # Rolled out at the padded count too (copies of the last model), so the compiled rollout of
+    # that count serves every chunk padded to it.
+    rollouts = jax.device_get(sharding.unpad_rows(
+        ctx.cache.evaluator(env, policy, ctx.budget, mesh=ctx.mesh)(
+            sharding.pad_rows(params, n_run), ev.eval_keys(cfg.eval_seeds)), n))
     eval_s = t()
     flags = success_flags(rollouts)
     entry = {
@@ -291,6 +297,8 @@ def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int])
         "timings": {"train_s": train_s, "eval_s": eval_s},
         **result.extra,
     }
+    if n_run > n:  # the timings include the padding models (training.padded_models)
+        entry["padded_to"] = n_run
     if mix.amateur_share is not None:
         entry["amateur_share"] = mix.amateur_share
     if mix.skill is not None:

@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from experiments import config as cfglib
 from experiments import rows as rowtable
 from experiments.config import ExperimentConfig
 
@@ -151,26 +152,65 @@ def _val_section(steps, per_seed, best, best_step) -> dict:
     }
 
 
-def train_row(cfg: ExperimentConfig, row: rowtable.Row, data, seeds: list[int], mesh,
-              tc=None) -> RowResult:
-    """All ``seeds`` of ``row``: plain BC (``atmom.bc.fit.fit``) or BCND (``atmom.bc.bcnd``),
-    with the row's ``TrainConfig`` ``tc`` (built by :func:`train_config` when not given)."""
-    tc = train_config(cfg, row) if tc is None else tc
-    if row.method == "bcnd":
-        return _train_bcnd(cfg, tc, data, seeds, mesh)
-    from atmom.bc import fit as atfit
+# The smallest padded chunk: the decisive preset's pilot size, so a pilot is never padded.
+PAD_MIN_MODELS = 32
 
-    result = atfit.fit(tc, data, seeds, progress=False, mesh=mesh)
+
+def padded_models(n: int, mode: str) -> int:
+    """How many models a chunk of ``n`` trains and evaluates under ``pad_models`` mode ``mode``
+    (``ExperimentConfig.pad_models``): ``n`` itself, or with ``"pow2"`` (``"auto"`` off a CPU)
+    the next power of two of at least :data:`PAD_MIN_MODELS`.
+
+    Every new model count traces and compiles the training loop and the rollout again (on one
+    H100 about 15 s and 20-35 s a count); a decisive study's arms come in many sizes, and padding
+    leaves at most four (32, 64, 128, 256 models) for its cap of 256."""
+    if mode not in cfglib.PAD_MODELS:
+        raise ValueError(f"pad_models must be one of {', '.join(cfglib.PAD_MODELS)}, "
+                         f"got {mode!r}")
+    if mode == "off" or n < 1:
+        return n
+    if mode == "auto":
+        import jax
+
+        if jax.default_backend() == "cpu":
+            return n
+    return max(PAD_MIN_MODELS, 1 << (n - 1).bit_length())
+
+
+def padding_seeds(seeds: list[int], size: int) -> list[int]:
+    """``seeds`` and, up to ``size`` seeds in all, the ones after its largest (fresh models whose
+    results are dropped: training refuses repeated seeds)."""
+    top = max(seeds)
+    return [*seeds, *range(top + 1, top + 1 + size - len(seeds))]
+
+
+def train_row(cfg: ExperimentConfig, row: rowtable.Row, data, seeds: list[int], mesh,
+              tc=None, *, pad_to: int | None = None) -> RowResult:
+    """All ``seeds`` of ``row``: plain BC (``atmom.bc.fit.fit``) or BCND (``atmom.bc.bcnd``),
+    with the row's ``TrainConfig`` ``tc`` (built by :func:`train_config` when not given).
+
+    ``pad_to`` (> ``len(seeds)``) trains that many models in the one vmap, with the seeds after
+    the row's own (:func:`padding_seeds`), and drops the extra models from the result."""
+    tc = train_config(cfg, row) if tc is None else tc
+    n = len(seeds)
+    run_seeds = seeds if pad_to is None or pad_to <= n else padding_seeds(seeds, pad_to)
+    if row.method == "bcnd":
+        return _train_bcnd(cfg, tc, data, run_seeds, mesh, n)
+    from atmom.bc import fit as atfit
+    from atmom.bc import sharding
+
+    result = sharding.unpad_rows(atfit.fit(tc, data, run_seeds, progress=False, mesh=mesh), n)
     val = _val_section(result.metrics.step[0], result.metrics.val_nll, result.best_val_nll,
                        result.best_step)
     dof = None if result.dof is None else (result.dof_step[0], result.dof)
     return RowResult(result.params, result.best_params, val, tc.to_dict(), dof, {})
 
 
-def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh) -> RowResult:
+def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh, keep: int
+                ) -> RowResult:
     import jax
 
-    from atmom.bc import bcnd
+    from atmom.bc import bcnd, sharding
     from atmom.bc import train as attrain
 
     bc = bcnd.BCNDConfig(rounds=cfg.bcnd_rounds, train=tc)
@@ -180,7 +220,7 @@ def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh) -> RowR
         from atmom.bc import sharding
 
         res = sharding.sharded_vmap(bcnd.make_train(bc, data), mesh)(attrain.seed_keys(seeds))
-    res = jax.device_get(res)
+    res = sharding.unpad_rows(jax.device_get(res), keep)
     curve = np.asarray(res.val_nll)[:, -1]  # the last round's curve: its policy is evaluated
     steps = np.arange(1, curve.shape[1] + 1) * tc.eval_every
     # BCND keeps the first strictly lowest finite NLL (a NaN never wins), as atmom.bc.train does;

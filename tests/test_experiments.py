@@ -421,6 +421,54 @@ def test_devices_flag_matches_one_device(extra_rows, tmp_path):
                                two["conditions"][1]["bcnd"]["ess_per_round"], rtol=1e-4)
 
 
+@pytest.mark.slow
+def test_padded_models_match_unpadded(extra_rows, cache, tmp_path, monkeypatch):
+    """``--pad-models pow2`` trains and rolls out each chunk at the padded count (here 2 models as
+    4, the minimum lowered for the test) and keeps the chunk's own seeds: the same rows as
+    extra_rows' unpadded run, to float rounding, with the padding recorded."""
+    from experiments import training
+
+    monkeypatch.setattr(training, "PAD_MIN_MODELS", 4)
+    assert training.padded_models(2, "pow2") == 4 and training.padded_models(2, "off") == 2
+    assert training.padded_models(5, "pow2") == 8 and training.padding_seeds([3, 4], 4) == [
+        3, 4, 5, 6]
+    out = str(tmp_path)
+    shutil.copytree(os.path.join(extra_rows[0], "datasets"), os.path.join(out, "datasets"))
+    _, cfg = _parse_tiny("qbchain_clean", out, [*MESH_ARGV, "--pad-models", "pow2"],
+                         optimizers=MESH_OWN)
+    assert cfg.pad_models == "pow2"
+    padded = json.loads(json.dumps(run_tiny(cfg, cache)))
+    ones = {c["key"]: c for c in json.loads(json.dumps(extra_rows[3]))["conditions"]}
+    assert [c["key"] for c in padded["conditions"]] == ["2E+0A/adam", "2E+0A/bcnd"]
+    for b in padded["conditions"]:
+        a = ones[b["key"]]
+        assert b["seeds"] == a["seeds"] == [1, 2]
+        assert np.asarray(b["success_per_run"]).shape == (2, 2)
+        assert a["success_per_run"] == b["success_per_run"], a["key"]
+        np.testing.assert_allclose(a["val_nll"]["per_seed"], b["val_nll"]["per_seed"],
+                                   rtol=1e-4, atol=1e-5, err_msg=a["key"])
+        np.testing.assert_allclose(a["action_mse"]["per_seed"], b["action_mse"]["per_seed"],
+                                   rtol=1e-4, atol=1e-7, err_msg=a["key"])
+        assert "padded_to" not in a
+    rows = sorted(os.listdir(os.path.join(out, "qbchain_clean", "rows")))
+    for name in rows:
+        with open(os.path.join(out, "qbchain_clean", "rows", name)) as f:
+            assert json.load(f)["entry"]["padded_to"] == 4, name
+    np.testing.assert_allclose(ones["2E+0A/bcnd"]["bcnd"]["ess_per_round"],
+                               padded["conditions"][1]["bcnd"]["ess_per_round"], rtol=1e-4)
+
+
+def test_pad_models_flag_rejects_unknown(capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        cli.parse_config(cli.build_parser("qbchain_clean", ""), ["--pad-models", "always",
+                                                                 "--out", str(tmp_path)],
+                         lambda preset: tiny.config("qbchain_clean", str(tmp_path)))
+    assert e.value.code == 2
+    assert "--pad-models: invalid choice: 'always'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="pad_models must be one of auto, pow2, off"):
+        tiny.config("qbchain_clean", str(tmp_path), pad_models="always")
+
+
 if __name__ == "__main__":
     if len(sys.argv) != 3 or sys.argv[1] != "mesh":
         raise SystemExit("usage: test_experiments.py mesh OUT_DIR")
