@@ -103,6 +103,17 @@ def length_effect(name: str, short: dict, long: dict) -> dict:
                            "long": float(np.mean([at_long[s] for s in seeds])) if seeds else None,
                            "change": comp.to_dict() if comp else None, "n": len(seeds)}
         arms.append(row)
+    claims = claim_changes(name, short, long)
+    return {"experiment": name, "steps": list(steps), "arms": arms, "claims": claims}
+
+
+def claim_changes(name: str, first: dict, second: dict,
+                  labels: tuple[str, str] = ("short", "long")) -> list[dict]:
+    """Every success claim of experiment ``name`` whose arms both runs hold: its difference
+    (``a - b``) in each run (under ``labels``) and its ``change``, the second's minus the first's,
+    paired by seed over the seeds all four arms share."""
+    from experiments.specs import SPECS
+
     # The paper preset's mixes are the decisive study's; claims_for resolves and labels them.
     cfg = SPECS[name].config("paper")
     claims = []
@@ -110,22 +121,22 @@ def length_effect(name: str, short: dict, long: dict) -> dict:
         if claim.metric != "success" or claim.b is None:
             continue
         keys = [(cfg.mixes[i].label, r) for i, r in (claim.a, claim.b)]
-        if not all(k in short and k in long for k in keys):
+        if not all(k in first and k in second for k in keys):
             continue
         diffs = {}
-        for label, arms_at in (("short", short), ("long", long)):
+        for label, arms_at in zip(labels, (first, second), strict=True):
             a, b = (per_seed(arms_at[k], "success") for k in keys)
             diffs[label] = {s: a[s] - b[s] for s in set(a) & set(b)}
-        seeds = sorted(set(diffs["short"]) & set(diffs["long"]))
+        seeds = sorted(set(diffs[labels[0]]) & set(diffs[labels[1]]))
         record = {"text": claim.text, "paper_lines": claim.paper_lines, "n": len(seeds)}
-        for label in ("short", "long"):
+        for label in labels:
             comp, _ = _compare({s: diffs[label][s] for s in seeds}, {s: 0.0 for s in seeds})
             record[label] = comp.to_dict() if comp else None
-        comp, _ = _compare({s: diffs["long"][s] for s in seeds},
-                           {s: diffs["short"][s] for s in seeds})
+        comp, _ = _compare({s: diffs[labels[1]][s] for s in seeds},
+                           {s: diffs[labels[0]][s] for s in seeds})
         record["change"] = comp.to_dict() if comp else None
         claims.append(record)
-    return {"experiment": name, "steps": list(steps), "arms": arms, "claims": claims}
+    return claims
 
 
 def _ci(c: dict | None, scale: float) -> str:

@@ -1,0 +1,153 @@
+"""Do two runs of the same rows agree? Experiments' arms from two result folders, paired by seed.
+
+On these tasks one model's success behaves like a random draw once float rounding changes (another
+machine, another number of models in one vmap, or a GPU's run-to-run choice of kernels), while an
+arm's mean over many models should move only within its interval. Two runs of the same rows -- the
+same data, seeds and training settings -- measure both. This module reads the row files of both
+(``<DIR>/<experiment>/rows/``, as the runner writes them) and reports
+
+- per arm (mix, row) both runs share: success and best validation NLL in each, the second minus
+  the first paired by seed (95 % BCa), the per-seed Pearson correlation between the runs, and the
+  share of seeds whose success rate is the same in both;
+- per claim on success: its difference (``a - b``) in each run and the change of that difference,
+  paired by seed over the seeds all four arms share (:func:`experiments.length_effect.
+  claim_changes`).
+
+::
+
+    python -m experiments.rerun FIRST_DIR SECOND_DIR [--experiment NAME ...] [--out F]
+
+Without ``--experiment`` every experiment with rows in both folders is compared. An arm whose
+training settings differ between the folders is an error (that is another comparison:
+:mod:`experiments.length_effect` for the training length). Exploratory: no multiple-comparison
+correction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+from experiments.length_effect import METRICS, _ci, _compare, claim_changes, load_arms, per_seed
+
+LABELS = ("first", "second")
+
+
+def _correlation(a: list[float], b: list[float]) -> float | None:
+    """Pearson's r, or None with fewer than 3 seeds or a constant side."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.size < 3 or a.std() == 0 or b.std() == 0:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def compare_runs(name: str, first: dict, second: dict) -> dict:
+    """The comparison of experiment ``name``'s arms in two runs (:func:`load_arms` of each)."""
+    from experiments.specs import SPECS
+
+    if name not in SPECS:
+        raise ValueError(f"unknown experiment {name!r}; known: {', '.join(SPECS)}")
+    shared = sorted(set(first) & set(second))
+    if not shared:
+        raise ValueError(f"{name}: the two runs share no arm")
+    arms = []
+    for key in shared:
+        if first[key]["train_config"] != second[key]["train_config"]:
+            raise ValueError(f"{name} {key[0]}/{key[1]}: the runs' training settings differ "
+                             "(not a rerun of the same rows)")
+        row = {"mix": key[0], "row": key[1], "label": second[key]["optimizer_label"]}
+        for metric in METRICS:
+            a, b = per_seed(first[key], metric), per_seed(second[key], metric)
+            comp, seeds = _compare(b, a)
+            va, vb = [a[s] for s in seeds], [b[s] for s in seeds]
+            row[metric] = {"first": float(np.mean(va)) if seeds else None,
+                           "second": float(np.mean(vb)) if seeds else None,
+                           "change": comp.to_dict() if comp else None, "n": len(seeds),
+                           "r": _correlation(va, vb)}
+            if metric == "success":
+                row[metric]["same"] = (float(np.mean(np.equal(va, vb))) if seeds else None)
+        arms.append(row)
+    return {"experiment": name, "arms": arms,
+            "claims": claim_changes(name, first, second, LABELS)}
+
+
+def _num(v: float | None, fmt: str) -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
+def _pct(v: float | None) -> float | None:
+    return None if v is None else 100 * v
+
+
+def format_markdown(payloads: list[dict]) -> str:
+    out = ["Two runs of the same rows, paired by seed (95 % BCa; r: per-seed Pearson correlation "
+           "between the runs; same: share of seeds with equal success)", "",
+           "| experiment | mix | row | models | success % first | second | change (points) | "
+           "r | same | best val NLL first | second | change | r |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for p in payloads:
+        for a in p["arms"]:
+            su, nl = a["success"], a["val_nll"]
+            out.append(
+                f"| {p['experiment']} | {a['mix']} | {a['label']} | {su['n']} | "
+                f"{_num(_pct(su['first']), '.1f')} | {_num(_pct(su['second']), '.1f')} | "
+                f"{_ci(su['change'], 100)} | {_num(su['r'], '.2f')} | "
+                f"{_num(su['same'], '.2f')} | {_num(nl['first'], '.2f')} | "
+                f"{_num(nl['second'], '.2f')} | {_ci(nl['change'], 1)} | {_num(nl['r'], '.2f')} |")
+    claims = [(p["experiment"], c) for p in payloads for c in p["claims"]]
+    if claims:
+        out += ["", "| experiment | claim | models | difference, first run | second run | change |",
+                "|---|---|---|---|---|---|"]
+        for name, c in claims:
+            out.append(f"| {name} | {c['text']} | {c['n']} | {_ci(c['first'], 100)} | "
+                       f"{_ci(c['second'], 100)} | {_ci(c['change'], 100)} |")
+    return "\n".join(out)
+
+
+def _experiments_in(folder: str) -> set[str]:
+    from experiments.specs import SPECS
+
+    return {n for n in SPECS if os.path.isdir(os.path.join(folder, n, "rows"))}
+
+
+def main(argv=None) -> int:
+    from experiments.specs import SPECS
+
+    p = argparse.ArgumentParser(prog="python -m experiments.rerun",
+                                description=__doc__.splitlines()[0])
+    p.add_argument("first", help="result folder of one run")
+    p.add_argument("second", help="result folder of the other run")
+    p.add_argument("--experiment", nargs="+", choices=sorted(SPECS), default=None,
+                   help="compare these (default: every experiment with rows in both folders)")
+    p.add_argument("--out", help="also write the comparison as JSON to this file")
+    args = p.parse_args(argv)
+    for folder in (args.first, args.second):
+        if not os.path.isdir(folder):
+            p.error(f"{folder} is not a folder")
+    names = args.experiment
+    if names is None:
+        names = sorted(_experiments_in(args.first) & _experiments_in(args.second))
+        if not names:
+            p.error(f"no experiment has rows in both {args.first} and {args.second}")
+    try:
+        payloads = [compare_runs(n, load_arms(args.first, n), load_arms(args.second, n))
+                    for n in names]
+    except ValueError as e:
+        p.error(str(e))
+    if args.out:
+        from atmom._io import atomic_write_text
+
+        try:
+            atomic_write_text(args.out, json.dumps(payloads, indent=1))
+        except OSError as e:
+            p.error(f"cannot write --out {args.out}: {e}")
+    print(format_markdown(payloads))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
