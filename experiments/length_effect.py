@@ -180,14 +180,20 @@ def main(argv=None) -> int:
                                 load_arms(args.long, args.experiment))
     except ValueError as e:
         p.error(str(e))
-    if args.out:
+    return emit(p, args.out, payload, format_markdown(payload))
+
+
+def emit(parser: argparse.ArgumentParser, out: str | None, payload, markdown: str) -> int:
+    """A comparison CLI's ending: the payload as JSON to ``out`` (atomically; an unwritable path
+    is the parser's one-line error), the markdown to stdout."""
+    if out:
         from atmom._io import atomic_write_text
 
         try:
-            atomic_write_text(args.out, json.dumps(payload, indent=1))
+            atomic_write_text(out, json.dumps(payload, indent=1))
         except OSError as e:
-            p.error(f"cannot write --out {args.out}: {e}")
-    print(format_markdown(payload))
+            parser.error(f"cannot write --out {out}: {e}")
+    print(markdown)
     return 0
 
 

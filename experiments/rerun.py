@@ -26,13 +26,20 @@ correction.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
 import numpy as np
 
-from experiments.length_effect import METRICS, _ci, _compare, claim_changes, load_arms, per_seed
+from experiments.length_effect import (
+    METRICS,
+    _ci,
+    _compare,
+    claim_changes,
+    emit,
+    load_arms,
+    per_seed,
+)
 
 LABELS = ("first", "second")
 
@@ -138,15 +145,7 @@ def main(argv=None) -> int:
                     for n in names]
     except ValueError as e:
         p.error(str(e))
-    if args.out:
-        from atmom._io import atomic_write_text
-
-        try:
-            atomic_write_text(args.out, json.dumps(payloads, indent=1))
-        except OSError as e:
-            p.error(f"cannot write --out {args.out}: {e}")
-    print(format_markdown(payloads))
-    return 0
+    return emit(p, args.out, payloads, format_markdown(payloads))
 
 
 if __name__ == "__main__":
