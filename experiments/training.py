@@ -217,8 +217,6 @@ def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh, keep: i
     if mesh is None:
         res = bcnd.fit_bcnd(bc, data, seeds)
     else:
-        from atmom.bc import sharding
-
         res = sharding.sharded_vmap(bcnd.make_train(bc, data), mesh)(attrain.seed_keys(seeds))
     res = sharding.unpad_rows(jax.device_get(res), keep)
     curve = np.asarray(res.val_nll)[:, -1]  # the last round's curve: its policy is evaluated
