@@ -38,6 +38,12 @@ QUICK = {"qbchain": Scale(3, 5, 4000), "dclaw": Scale(3, 5, 4000)}
 # number of minibatch steps, long enough that every optimizer passes its best validation NLL (the
 # t-momentum ones get there about 2x later than Adam), and evaluate the best parameters.
 PAPER_STEPS = {"qbchain": 20_000, "dclaw": 20_000}
+# The decisive preset's training length, from the convergence check (docs/experiments.md,
+# "Training length"): on qbchain 60 000 steps change no difference significantly, so it keeps
+# 20 000; on D'Claw the amateur mixes are still fitting at 20 000 steps and the verdicts on
+# falling with amateur data change by 60 000 (every arm then 97-100 %), so D'Claw trains 60 000.
+# The same length for every optimizer of a task.
+DECISIVE_STEPS = {"qbchain": 20_000, "dclaw": 60_000}
 # The decisive preset (experiments.study): a pilot of this many models per arm sizes the rest;
 # at least this many evaluation runs per model.
 DECISIVE_PILOT = 32

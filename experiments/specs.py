@@ -60,7 +60,7 @@ class ExperimentSpec:
             "quick": (quick.seeds, quick.runs, quick.steps),
             "paper": (self.paper_seeds, self.paper_runs, cfglib.PAPER_STEPS[self.task]),
             "decisive": (cfglib.DECISIVE_PILOT, max(self.paper_runs, cfglib.DECISIVE_MIN_RUNS),
-                         cfglib.PAPER_STEPS[self.task]),
+                         cfglib.DECISIVE_STEPS[self.task]),
         }[preset]
         mixes = self.quick_mixes if preset == "quick" and self.quick_mixes else self.mixes
         cfg = ExperimentConfig(
