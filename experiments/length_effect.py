@@ -83,6 +83,20 @@ def _compare(a: dict[int, float], b: dict[int, float]):
     return paired_comparison([a[s] for s in seeds], [b[s] for s in seeds]), seeds
 
 
+def metric_change(first: dict, second: dict, metric: str,
+                  labels: tuple[str, str] = ("short", "long")) -> tuple[dict, list, list]:
+    """One arm's ``metric`` in two runs (its entries ``first`` and ``second``), paired by seed:
+    ``({labels[0]: mean, labels[1]: mean, "change": second - first, "n": seeds}, first's
+    values, second's values)``, the values in the order of the shared seeds."""
+    a, b = per_seed(first, metric), per_seed(second, metric)
+    comp, seeds = _compare(b, a)
+    va, vb = [a[s] for s in seeds], [b[s] for s in seeds]
+    record = {labels[0]: float(np.mean(va)) if seeds else None,
+              labels[1]: float(np.mean(vb)) if seeds else None,
+              "change": comp.to_dict() if comp else None, "n": len(seeds)}
+    return record, va, vb
+
+
 def length_effect(name: str, short: dict, long: dict) -> dict:
     """The comparison of experiment ``name``'s arms ``short`` and ``long`` (:func:`load_arms`)."""
     from experiments.specs import SPECS
@@ -97,11 +111,7 @@ def length_effect(name: str, short: dict, long: dict) -> dict:
     for key in sorted(set(short) & set(long)):
         row = {"mix": key[0], "row": key[1], "label": long[key]["optimizer_label"]}
         for metric in METRICS:
-            at_short, at_long = per_seed(short[key], metric), per_seed(long[key], metric)
-            comp, seeds = _compare(at_long, at_short)
-            row[metric] = {"short": float(np.mean([at_short[s] for s in seeds])) if seeds else None,
-                           "long": float(np.mean([at_long[s] for s in seeds])) if seeds else None,
-                           "change": comp.to_dict() if comp else None, "n": len(seeds)}
+            row[metric] = metric_change(short[key], long[key], metric)[0]
         arms.append(row)
     claims = claim_changes(name, short, long)
     return {"experiment": name, "steps": list(steps), "arms": arms, "claims": claims}

@@ -34,11 +34,10 @@ import numpy as np
 from experiments.length_effect import (
     METRICS,
     _ci,
-    _compare,
     claim_changes,
     emit,
     load_arms,
-    per_seed,
+    metric_change,
 )
 
 LABELS = ("first", "second")
@@ -68,15 +67,11 @@ def compare_runs(name: str, first: dict, second: dict) -> dict:
                              "(not a rerun of the same rows)")
         row = {"mix": key[0], "row": key[1], "label": second[key]["optimizer_label"]}
         for metric in METRICS:
-            a, b = per_seed(first[key], metric), per_seed(second[key], metric)
-            comp, seeds = _compare(b, a)
-            va, vb = [a[s] for s in seeds], [b[s] for s in seeds]
-            row[metric] = {"first": float(np.mean(va)) if seeds else None,
-                           "second": float(np.mean(vb)) if seeds else None,
-                           "change": comp.to_dict() if comp else None, "n": len(seeds),
-                           "r": _correlation(va, vb)}
+            record, va, vb = metric_change(first[key], second[key], metric, LABELS)
+            record["r"] = _correlation(va, vb)
             if metric == "success":
-                row[metric]["same"] = (float(np.mean(np.equal(va, vb))) if seeds else None)
+                record["same"] = float(np.mean(np.equal(va, vb))) if va else None
+            row[metric] = record
         arms.append(row)
     return {"experiment": name, "arms": arms,
             "claims": claim_changes(name, first, second, LABELS)}

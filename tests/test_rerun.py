@@ -8,6 +8,7 @@ import pytest
 from test_length_effect import _copy  # the committed rows, copied and edited
 
 from experiments import rerun
+from experiments.length_effect import per_seed
 
 
 def test_rerun_pairs_by_seed_and_measures_agreement(tmp_path):
@@ -19,7 +20,7 @@ def test_rerun_pairs_by_seed_and_measures_agreement(tmp_path):
     same = arms["at_adam_0.999"]["success"]
     assert same["change"]["point"] == 0.0 and same["same"] == 1.0
     assert same["r"] == pytest.approx(1.0)
-    before = rerun.per_seed(first[("36E+34A", "adam")], "success")
+    before = per_seed(first[("36E+34A", "adam")], "success")
     gained = [1.0 - before[s] for s in range(1, 17)]
     adam = arms["adam"]["success"]
     assert adam["n"] == 32 and adam["change"]["point"] == pytest.approx(np.mean(gained) / 2)
