@@ -120,8 +120,34 @@ def code_revision() -> dict:
         return {"commit": commit, "dirty": None}
 
 
+# The CPU features XLA's CPU code generation depends on (another set, other float rounding).
+_VECTOR_ISA = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_bf16",
+               "avx512_fp16", "amx_tile")
+
+
+@functools.cache
+def cpu_info() -> dict:
+    """The host processor's model name and which of its vector extensions XLA may use (Linux's
+    ``/proc/cpuinfo``; elsewhere the model from :func:`platform.processor` and no flags)."""
+    model, flags = platform.processor() or None, None
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "model name" and model in (None, "", platform.machine()):
+                    model = value.strip()
+                elif key == "flags" and flags is None:
+                    flags = set(value.split())
+    except OSError:
+        pass
+    return {"model": model,
+            "vector_isa": None if flags is None else [f for f in _VECTOR_ISA if f in flags]}
+
+
 def environment_info() -> dict:
-    """Package versions, the code's git revision, Python, platform, JAX devices and numerics."""
+    """Package versions, the code's git revision, Python, platform, processor, JAX devices and
+    numerics: what a run's float rounding may depend on."""
     import jax
 
     import atmom
@@ -143,6 +169,7 @@ def environment_info() -> dict:
         "jax_backend": jax.default_backend(),
         "devices": [f"{d.platform}:{getattr(d, 'device_kind', '?')}" for d in jax.devices()],
         "cpu_count": os.cpu_count(),
+        "cpu": cpu_info(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "matmul_precision": str(jax.config.jax_default_matmul_precision),
     }

@@ -295,6 +295,9 @@ def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int])
         "action_mse": {"per_seed": training.action_mse(policy, params, data.val_obs,
                                                        data.val_actions)},
         "timings": {"train_s": train_s, "eval_s": eval_s},
+        # Where the chunk ran: not part of its identity (a rerun elsewhere reuses it), but two
+        # runs of one identity differ in their numbers when this differs (docs/results/rerun/).
+        "environment": results.environment_info(),
         **result.extra,
     }
     if n_run > n:  # the timings include the padding models (training.padded_models)
@@ -389,7 +392,9 @@ def merge_chunks(chunks: list[dict]) -> dict:
     from atmom.bc import evaluate as ev
 
     first = chunks[0]
-    out = {k: v for k, v in first.items() if not k.endswith("_per_run")}
+    out = {k: v for k, v in first.items() if not k.endswith("_per_run") and k != "environment"}
+    if any("environment" in c for c in chunks):  # rows written before it was recorded: none
+        out["environments"] = [c.get("environment") for c in chunks]
     out["seeds"] = _concat(chunks, ["seeds"])
     for metric in ("success", "success_last_step"):
         runs = np.asarray(_concat(chunks, [f"{metric}_per_run"]), bool)

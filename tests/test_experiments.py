@@ -63,6 +63,7 @@ def test_result_files_and_schema(results_fx, out_dir, name):
         assert key in r, key
     env = r["environment"]
     assert env["versions"]["jax"] and env["devices"] and env["jax_backend"]
+    assert set(env["cpu"]) == {"model", "vector_isa"}
     cfg = r["config"]
     assert len(r["conditions"]) == len(cfg["mixes"]) * len(cfg["optimizers"])
     for c in r["conditions"]:
@@ -81,7 +82,10 @@ def test_result_files_and_schema(results_fx, out_dir, name):
         assert c["success_last_step"]["per_model"] == s["per_model"]
         assert c["timings"]["train_s"] > 0 and c["timings"]["eval_s"] > 0
         rows = os.path.join(out_dir, r["rows"], f"{c['mix']}__{c['optimizer']}__seeds1-2.json")
-        assert os.path.exists(rows), rows
+        with open(rows) as f:
+            row_env = json.load(f)["entry"]["environment"]  # where this chunk was computed
+        assert row_env["versions"]["jax"] == env["versions"]["jax"] and row_env["devices"]
+        assert c["environments"] == [row_env]
     assert r["claims"] and r["claims"] == runner.judge(
         tiny.config(name, out_dir), SPECS[name].claims_for(tiny.config(name, out_dir)),
         {c["key"]: c for c in r["conditions"]})
