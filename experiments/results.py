@@ -129,19 +129,19 @@ _VECTOR_ISA = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl"
 def cpu_info() -> dict:
     """The host processor's model name and which of its vector extensions XLA may use (Linux's
     ``/proc/cpuinfo``; elsewhere the model from :func:`platform.processor` and no flags)."""
-    model, flags = platform.processor() or None, None
+    model, flags = None, None
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 key, _, value = line.partition(":")
                 key = key.strip()
-                if key == "model name" and model in (None, "", platform.machine()):
+                if key == "model name" and model is None:
                     model = value.strip()
                 elif key == "flags" and flags is None:
                     flags = set(value.split())
     except OSError:
         pass
-    return {"model": model,
+    return {"model": model or platform.processor() or None,
             "vector_isa": None if flags is None else [f for f in _VECTOR_ISA if f in flags]}
 
 
