@@ -11,11 +11,14 @@ same data, seeds and training settings -- measure both. This module reads the ro
   share of seeds whose success rate is the same in both;
 - per claim on success: its difference (``a - b``) in each run and the change of that difference,
   paired by seed over the seeds all four arms share (:func:`experiments.length_effect.
-  claim_changes`).
+  claim_changes`);
+- with ``--verdicts``, per claim: each run's own verdict on all the models its arms have, judged
+  as a decisive study would judge it (:func:`experiments.study.interim`: Holm across the claims
+  judged in that folder, among the experiments compared), and whether the two verdicts agree.
 
 ::
 
-    python -m experiments.rerun FIRST_DIR SECOND_DIR [--experiment NAME ...] [--out F]
+    python -m experiments.rerun FIRST_DIR SECOND_DIR [--experiment NAME ...] [--verdicts] [--out F]
 
 Without ``--experiment`` every experiment with rows in both folders is compared. An arm whose
 training settings differ between the folders is an error (that is another comparison:
@@ -77,6 +80,57 @@ def compare_runs(name: str, first: dict, second: dict) -> dict:
             "claims": claim_changes(name, first, second, LABELS)}
 
 
+def study_verdicts(folder: str, names: list[str]) -> list[dict]:
+    """The claims of experiments ``names`` judged on the rows in ``folder`` as a decisive
+    study (:func:`experiments.study.interim`; claims whose arms are missing come as "not run")."""
+    from experiments import study
+    from experiments.specs import SPECS
+
+    return study.interim([(SPECS[n], SPECS[n].config("decisive", out=folder)) for n in names])
+
+
+def _verdict_side(r: dict) -> dict:
+    if r["verdict"] == "not run":
+        return {"verdict": "not run"}
+    return {k: r[k] for k in ("verdict", "difference", "ci_95", "n_models", "p_holm")}
+
+
+def _judged(side: dict | None) -> bool:
+    return side is not None and side["verdict"] != "not run"
+
+
+def compare_verdicts(first: list[dict], second: list[dict]) -> dict[str, list[dict]]:
+    """Per experiment, its claims' verdicts in two runs (:func:`study_verdicts` of each), in
+    the first run's order; a claim listed by one run only has None on the other side, and
+    ``same`` is whether both judged it and gave one verdict."""
+    key = lambda r: (r["experiment"], r["text"])  # noqa: E731
+    in_second = {key(r): r for r in second}
+    out: dict[str, list[dict]] = {}
+    for r in first:
+        other = in_second.pop(key(r), None)
+        a = _verdict_side(r)
+        b = None if other is None else _verdict_side(other)
+        out.setdefault(r["experiment"], []).append(
+            {"text": r["text"], "metric": r.get("metric"), "first": a, "second": b,
+             "same": _judged(a) and _judged(b) and a["verdict"] == b["verdict"]})
+    for r in in_second.values():
+        out.setdefault(r["experiment"], []).append(
+            {"text": r["text"], "metric": r.get("metric"), "first": None,
+             "second": _verdict_side(r), "same": False})
+    return out
+
+
+def _verdict_cell(side: dict | None) -> str:
+    if side is None:
+        return "–"
+    if side["verdict"] == "not run":
+        return "not run"
+    lo, hi = side["ci_95"]
+    scale = 100 if (side.get("metric") or "success").startswith("success") else 1
+    return (f"{scale * side['difference']:+.3g} ({scale * lo:+.3g}, {scale * hi:+.3g}), "
+            f"n={side['n_models']}: **{side['verdict']}**")
+
+
 def _num(v: float | None, fmt: str) -> str:
     return "n/a" if v is None else format(v, fmt)
 
@@ -107,6 +161,18 @@ def format_markdown(payloads: list[dict]) -> str:
         for name, c in claims:
             out.append(f"| {name} | {c['text']} | {c['n']} | {_ci(c['first'], 100)} | "
                        f"{_ci(c['second'], 100)} | {_ci(c['change'], 100)} |")
+    verdicts = [(p["experiment"], v) for p in payloads for v in p.get("verdicts", ())]
+    if verdicts:
+        both = [v for _, v in verdicts if _judged(v["first"]) and _judged(v["second"])]
+        out += ["", "Each run's own verdicts (all the models of its arms; Holm across the claims "
+                f"judged in each run): the same in {sum(v['same'] for v in both)} of "
+                f"{len(both)} claims judged in both", "",
+                "| experiment | claim | first run | second run | same |", "|---|---|---|---|---|"]
+        for name, v in verdicts:
+            cells = [_verdict_cell(None if s is None else {**s, "metric": v["metric"]})
+                     for s in (v["first"], v["second"])]
+            out.append(f"| {name} | {v['text']} | {cells[0]} | {cells[1]} | "
+                       f"{'yes' if v['same'] else 'no'} |")
     return "\n".join(out)
 
 
@@ -125,6 +191,8 @@ def main(argv=None) -> int:
     p.add_argument("second", help="result folder of the other run")
     p.add_argument("--experiment", nargs="+", choices=sorted(SPECS), default=None,
                    help="compare these (default: every experiment with rows in both folders)")
+    p.add_argument("--verdicts", action="store_true",
+                   help="also judge each run's claims as a decisive study and compare verdicts")
     p.add_argument("--out", help="also write the comparison as JSON to this file")
     args = p.parse_args(argv)
     for folder in (args.first, args.second):
@@ -140,6 +208,11 @@ def main(argv=None) -> int:
                     for n in names]
     except ValueError as e:
         p.error(str(e))
+    if args.verdicts:
+        by_name = compare_verdicts(study_verdicts(args.first, names),
+                                   study_verdicts(args.second, names))
+        for payload in payloads:
+            payload["verdicts"] = by_name.get(payload["experiment"], [])
     return emit(p, args.out, payloads, format_markdown(payloads))
 
 

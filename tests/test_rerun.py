@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -63,3 +64,38 @@ def test_bad_input_is_one_line_errors(tmp_path, capsys):
     with pytest.raises(SystemExit):
         rerun.main([a, str(tmp_path / "empty")])
     assert "no experiment has rows in both" in capsys.readouterr().err
+
+
+DATASET = os.path.join(os.path.dirname(os.path.dirname(__file__)), "docs", "results",
+                       "decisive", "datasets", "qbchain_seed0_92f2d11788.hdf5")
+
+
+def test_verdicts_judge_each_run_on_its_own_models(tmp_path, capsys):
+    a = _copy(tmp_path / "a")
+    b = _copy(tmp_path / "b", flip={"adam": range(1, 33)})  # Adam succeeds everywhere
+    for folder in (a, b):  # the committed demos: judging needs them, and collecting is slow
+        os.makedirs(os.path.join(folder, "datasets"))
+        shutil.copy(DATASET, os.path.join(folder, "datasets"))
+    out = tmp_path / "rerun.json"
+    assert rerun.main([a, b, "--verdicts", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    (payload,) = json.loads(out.read_text())
+    by_text = {v["text"]: v for v in payload["verdicts"]}
+    central = by_text["36E+34A: At-Adam λ=0.999 > Adam"]
+    arms = [rerun.load_arms(f, "qbchain_mix") for f in (a, b)]
+    for side, run in zip(("first", "second"), arms, strict=True):
+        at = per_seed(run[("36E+34A", "at_adam_0.999")], "success")
+        adam = per_seed(run[("36E+34A", "adam")], "success")
+        diff = np.mean([at[s] - adam[s] for s in range(1, 33)])
+        assert central[side]["difference"] == pytest.approx(diff)
+        assert central[side]["n_models"] == 32
+    # Adam at 100 % against At-Adam's committed seeds: far below, the claim contradicted.
+    assert central["second"]["verdict"] == "contradicted"
+    assert central["first"]["verdict"] != "contradicted" and not central["same"]
+    # The rows of t-Adam and At-Adam λ=0.9 are not in either copy.
+    t_adam = by_text["36E+34A: t-Adam (k=1) > Adam"]
+    assert t_adam["first"] == t_adam["second"] == {"verdict": "not run"}
+    assert not t_adam["same"]
+    assert "Each run's own verdicts" in text and "**contradicted** | no |" in text
+    # The val_nll claim is untouched by the flip: the same verdict in both.
+    assert by_text["36E+34A: At-Adam λ=0.999 > Adam [val_nll]"]["same"]
