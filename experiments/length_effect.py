@@ -31,14 +31,35 @@ import numpy as np
 METRICS = ("success", "val_nll")
 
 
+def _arms_from_results(path: str, name: str) -> dict[tuple[str, str], dict]:
+    """The arms of an experiment's results JSON (its ``conditions``, chunks already merged)."""
+    try:
+        with open(path) as f:
+            conditions = json.load(f)["conditions"]
+        arms = {(c["mix"], c["optimizer"]): c for c in conditions}
+        for c in arms.values():
+            missing = [k for k in ("seeds", "success_per_run", "train_config") if k not in c]
+            if missing or "best" not in c["val_nll"]:
+                raise KeyError(", ".join(missing) or "val_nll.best")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not {name}'s results with per-seed conditions ({e})") from None
+    return arms
+
+
 def load_arms(folder: str, name: str) -> dict[tuple[str, str], dict]:
     """Every arm of experiment ``name`` stored under ``folder``: ``(mix label, row key)`` to its
-    entry, seed-range chunks merged in seed order."""
+    entry, seed-range chunks merged in seed order. From the row files
+    (``<folder>/<name>/rows/``), or where there are none from the results JSON
+    (``<folder>/<name>.json``, whose conditions hold the same merged entries)."""
     from experiments import results, runner
 
     files = sorted(glob.glob(os.path.join(folder, name, "rows", "*.json")))
     if not files:
-        raise ValueError(f"no row files of {name} under {os.path.join(folder, name, 'rows')}")
+        path = os.path.join(folder, f"{name}.json")
+        if os.path.isfile(path):
+            return _arms_from_results(path, name)
+        raise ValueError(f"no row files of {name} under {os.path.join(folder, name, 'rows')} "
+                         f"and no {path}")
     chunks: dict[tuple[str, str], list[dict]] = {}
     for path in files:
         try:

@@ -4,7 +4,8 @@ On these tasks one model's success behaves like a random draw once float roundin
 machine, another number of models in one vmap, or a GPU's run-to-run choice of kernels), while an
 arm's mean over many models should move only within its interval. Two runs of the same rows -- the
 same data, seeds and training settings -- measure both. This module reads the row files of both
-(``<DIR>/<experiment>/rows/``, as the runner writes them) and reports
+(``<DIR>/<experiment>/rows/``, as the runner writes them; where a run kept only its results
+JSON, ``<DIR>/<experiment>.json``, its merged conditions) and reports
 
 - per arm (mix, row) both runs share: success and best validation NLL in each, the second minus
   the first paired by seed (95 % BCa), the per-seed Pearson correlation between the runs, and the
@@ -179,7 +180,8 @@ def format_markdown(payloads: list[dict]) -> str:
 def _experiments_in(folder: str) -> set[str]:
     from experiments.specs import SPECS
 
-    return {n for n in SPECS if os.path.isdir(os.path.join(folder, n, "rows"))}
+    return {n for n in SPECS if os.path.isdir(os.path.join(folder, n, "rows"))
+            or os.path.isfile(os.path.join(folder, f"{n}.json"))}
 
 
 def main(argv=None) -> int:

@@ -99,3 +99,25 @@ def test_verdicts_judge_each_run_on_its_own_models(tmp_path, capsys):
     assert "Each run's own verdicts" in text and "**contradicted** | no |" in text
     # The val_nll claim is untouched by the flip: the same verdict in both.
     assert by_text["36E+34A: At-Adam λ=0.999 > Adam [val_nll]"]["same"]
+
+
+def test_a_run_kept_as_results_json_only_gives_the_same_arms(tmp_path, capsys):
+    committed = os.path.join(os.path.dirname(DATASET), os.pardir)
+    only_json = tmp_path / "json"
+    os.makedirs(only_json)
+    shutil.copy(os.path.join(committed, "qbchain_clean.json"), only_json)
+    from_rows = rerun.load_arms(committed, "qbchain_clean")
+    from_json = rerun.load_arms(str(only_json), "qbchain_clean")
+    assert sorted(from_json) == sorted(from_rows) and len(from_rows) == 3
+    for key, entry in from_rows.items():
+        for metric in ("success", "val_nll"):
+            assert per_seed(from_json[key], metric) == per_seed(entry, metric)
+        assert from_json[key]["train_config"] == entry["train_config"]
+    assert rerun._experiments_in(str(only_json)) == {"qbchain_clean"}
+    # The comparison of the committed rows with themselves, read the two ways: no change.
+    out = rerun.compare_runs("qbchain_clean", from_rows, from_json)
+    assert all(a["success"]["same"] == 1.0 for a in out["arms"])
+    (only_json / "qbchain_clean.json").write_text('{"conditions": [{"mix": "36E+0A"}]}')
+    with pytest.raises(SystemExit):
+        rerun.main([committed, str(only_json)])
+    assert "not qbchain_clean's results with per-seed conditions" in capsys.readouterr().err
