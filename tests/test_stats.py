@@ -124,3 +124,34 @@ def test_verdicts_reject_bad_kinds():
         stats.verdicts([c], kinds=["less"])
     with pytest.raises(ValueError, match="1 comparisons"):
         stats.verdicts([c], kinds=["greater", "greater"])
+
+
+def test_pool_runs_by_hand():
+    # y = 0, 2, 4 with unit errors: Q = 8 on 2 df, so tau^2 = (8 - 2) / (3 - 3/3) = 3, every
+    # random-effects weight 1/4, I^2 = 6/8, and P(chi2_2 > 8) = exp(-4).
+    p = stats.pool_runs([0.0, 2.0, 4.0], [1.0, 1.0, 1.0])
+    t975_2df = 4.302652729911275
+    assert p.runs == 3 and p.mean == 2.0 and p.sd == pytest.approx(2.0)
+    assert (p.t_low, p.t_high) == pytest.approx((2 - t975_2df * 2 / math.sqrt(3),
+                                                 2 + t975_2df * 2 / math.sqrt(3)))
+    assert p.q == pytest.approx(8.0) and p.tau == pytest.approx(math.sqrt(3))
+    assert p.pooled == pytest.approx(2.0) and p.i2 == pytest.approx(0.75)
+    half = 1.959963984540054 / math.sqrt(3 * 0.25)
+    assert (p.pooled_low, p.pooled_high) == pytest.approx((2 - half, 2 + half))
+    assert p.p_heterogeneity == pytest.approx(math.exp(-4))
+    # Two runs closer than their errors: Q = 0.05 < 1 df, so no between-run variance and the
+    # pooled estimate is the inverse-variance mean (1 + 1.5/4) / 1.25 = 1.1.
+    p = stats.pool_runs([1.0, 1.5], [1.0, 2.0])
+    assert p.tau == 0.0 and p.i2 == 0.0 and p.q == pytest.approx(0.05)
+    assert p.pooled == pytest.approx(1.1)
+    assert p.pooled_high - p.pooled == pytest.approx(1.959963984540054 / math.sqrt(1.25))
+    assert p.p_heterogeneity == pytest.approx(math.erfc(math.sqrt(0.05 / 2)))
+
+
+def test_pool_runs_rejects_bad_input():
+    for points, ses, match in [([1.0], [1.0], "at least 2 runs"),
+                               ([1.0, 2.0], [1.0], "one length"),
+                               ([1.0, 2.0], [1.0, 0.0], "ses finite and > 0"),
+                               ([1.0, math.nan], [1.0, 1.0], "must be finite")]:
+        with pytest.raises(ValueError, match=match):
+            stats.pool_runs(points, ses)

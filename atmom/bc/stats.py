@@ -23,6 +23,21 @@ assuming the claims independent: sort the ``m`` p-values ``p_(1) <= ... <= p_(m)
 Sizing: to reach a 95 % interval of half-width ``h`` on a mean difference whose per-seed
 differences have standard deviation ``s`` (from a pilot), ``M = ceil((z s / h)^2)`` seeds, with
 ``z = Phi^-1(0.975)`` (:func:`models_needed`).
+
+Several runs of one claim (replicates: the same experiment run again, where float rounding makes
+every model a fresh draw) each give an estimate ``y_r`` with standard error ``s_r`` (the paired
+t-test's ``sd(d) / sqrt(M)``). :func:`pool_runs` summarises ``R`` of them two ways:
+
+* each run one draw: the mean of the ``y_r``, their SD, and the t interval with ``R - 1``
+  degrees of freedom; it makes no use of the ``s_r`` and so holds whatever varies between runs;
+* the random-effects pooled estimate of DerSimonian and Laird ("Meta-analysis in clinical
+  trials", Control. Clin. Trials 7(3), 1986): with ``w_r = 1 / s_r^2``, Cochran's
+  ``Q = sum w_r (y_r - y_w)^2`` about the weighted mean ``y_w``, the between-run variance
+  ``tau^2 = max(0, (Q - (R - 1)) / (sum w_r - sum w_r^2 / sum w_r))``, weights
+  ``1 / (s_r^2 + tau^2)`` and a normal interval. ``Q`` against chi-square with ``R - 1`` degrees
+  of freedom tests whether the runs differ more than their own errors allow, and
+  ``I^2 = max(0, (Q - (R - 1)) / Q)`` (Higgins and Thompson, "Quantifying heterogeneity in a
+  meta-analysis", Stat. Med. 21(11), 2002) is the share of their spread that does.
 """
 
 from __future__ import annotations
@@ -185,5 +200,53 @@ def models_needed(sd_of_differences: float, *, half_width: float = 0.05,
     return max(int(minimum), math.ceil((z * sd_of_differences / half_width) ** 2))
 
 
-__all__ = ["KINDS", "MIN_MODELS", "VERDICTS", "Comparison", "holm", "models_needed",
-           "paired_comparison", "verdicts"]
+class RunPool(NamedTuple):
+    """Several runs' estimates of one difference, together (:func:`pool_runs`)."""
+
+    runs: int
+    mean: float
+    sd: float
+    t_low: float
+    t_high: float
+    pooled: float
+    pooled_low: float
+    pooled_high: float
+    tau: float
+    i2: float
+    q: float
+    p_heterogeneity: float
+
+
+def pool_runs(points: Sequence[float], ses: Sequence[float], *,
+              confidence: float = 0.95) -> RunPool:
+    """Estimates ``points`` of one difference from several runs, with standard errors ``ses``,
+    pooled (module docstring: the t interval over runs and the DerSimonian-Laird estimate)."""
+    from scipy import stats
+
+    y = np.asarray(points, dtype=np.float64)
+    s = np.asarray(ses, dtype=np.float64)
+    if y.ndim != 1 or y.shape != s.shape:
+        raise ValueError(f"points and ses must be 1-D of one length, got {y.shape} and {s.shape}")
+    if y.size < 2:
+        raise ValueError(f"pooling needs at least 2 runs, got {y.size}")
+    if not (np.isfinite(y).all() and np.isfinite(s).all() and (s > 0).all()):
+        raise ValueError("points must be finite and ses finite and > 0")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    r = y.size
+    mean, sd = float(y.mean()), float(y.std(ddof=1))
+    t = stats.t.ppf((1 + confidence) / 2, r - 1) * sd / math.sqrt(r)
+    w = 1 / s**2
+    q = float(np.sum(w * (y - np.sum(w * y) / np.sum(w)) ** 2))
+    tau2 = max(0.0, (q - (r - 1)) / (np.sum(w) - np.sum(w**2) / np.sum(w)))
+    w_re = 1 / (s**2 + tau2)
+    pooled = float(np.sum(w_re * y) / np.sum(w_re))
+    z = stats.norm.ppf((1 + confidence) / 2) / math.sqrt(np.sum(w_re))
+    return RunPool(runs=r, mean=mean, sd=sd, t_low=mean - t, t_high=mean + t, pooled=pooled,
+                   pooled_low=pooled - z, pooled_high=pooled + z, tau=math.sqrt(tau2),
+                   i2=max(0.0, (q - (r - 1)) / q) if q > 0 else 0.0, q=q,
+                   p_heterogeneity=float(stats.chi2.sf(q, r - 1)))
+
+
+__all__ = ["KINDS", "MIN_MODELS", "VERDICTS", "Comparison", "RunPool", "holm", "models_needed",
+           "paired_comparison", "pool_runs", "verdicts"]
