@@ -64,6 +64,6 @@ def test_bad_input_is_one_line_errors(tmp_path, capsys):
         with pytest.raises(SystemExit):
             across_runs.main(argv)
         err = capsys.readouterr().err
-        assert message in err and len(err.strip().splitlines()[-1]) < 300
+        assert message in err.strip().splitlines()[-1]  # one line, after the usage
     with pytest.raises(ValueError, match="at least 2 runs"):
         across_runs.across_runs("qbchain_mix", [(a, across_runs.run_claims(a, "qbchain_mix"))])
