@@ -48,8 +48,7 @@ def run_claims(folder: str, name: str) -> list[dict]:
     conds = {condition_key(mix, row): e for (mix, row), e in load_arms(folder, name).items()}
     out = []
     for claim in spec.claims_for(cfg):
-        keys = [condition_key(cfg.mixes[i].label, row) for i, row in claim.resolved(
-            len(cfg.mixes)).arms()]
+        keys = claimlib.arm_keys(claim, cfg.mixes)  # claims_for resolved the mix indices
         if not all(k in conds for k in keys):
             continue
         if claim.metric == "median_k" and not all("dof" in conds[k] for k in keys):
@@ -101,21 +100,18 @@ def _scale(metric: str) -> float:
     return 100.0 if metric.startswith("success") else 1.0  # success in points
 
 
-def _g(v: float, scale: float) -> str:
-    return f"{scale * v:+.3g}"
-
-
 def format_markdown(payload: dict) -> str:
+    from experiments.claims import format_difference
+
     runs = payload["runs"]
     out = [f"{payload['experiment']}: each run's estimate on its own models (A − B, 95 % CI, "
            "models; success in points)", "",
            "| claim | " + " | ".join(f"run {i + 1}" for i in range(len(runs))) + " |",
            "|---|" + "---|" * len(runs)]
     for c in payload["claims"]:
-        k = _scale(c["metric"])
         cells = ["–" if r is None else
-                 f"{_g(r['difference'], k)} ({_g(r['ci_95'][0], k)}, {_g(r['ci_95'][1], k)}), "
-                 f"{r['n_models']}" for r in c["per_run"]]
+                 f"{format_difference(c['metric'], r['difference'], r['ci_95'])}, {r['n_models']}"
+                 for r in c["per_run"]]
         out.append(f"| {c['text']} | " + " | ".join(cells) + " |")
     out += ["", "Runs: " + "; ".join(f"{i + 1} = `{r}`" for i, r in enumerate(runs)), "",
             "Pooled (exploratory): the mean over runs with its t interval, the random-effects "
@@ -129,10 +125,11 @@ def format_markdown(payload: dict) -> str:
             out.append(f"| {c['text']} | {sum(r is not None for r in c['per_run'])} | "
                        "– | – | – | – | – | – |")
             continue
-        k = _scale(c["metric"])
-        out.append(f"| {c['text']} | {p['runs']} | {_g(p['mean'], k)} ({_g(p['t_low'], k)}, "
-                   f"{_g(p['t_high'], k)}) | {k * p['sd']:.3g} | {_g(p['pooled'], k)} "
-                   f"({_g(p['pooled_low'], k)}, {_g(p['pooled_high'], k)}) | "
+        m, k = c["metric"], _scale(c["metric"])
+        out.append(f"| {c['text']} | {p['runs']} | "
+                   f"{format_difference(m, p['mean'], (p['t_low'], p['t_high']))} | "
+                   f"{k * p['sd']:.3g} | "
+                   f"{format_difference(m, p['pooled'], (p['pooled_low'], p['pooled_high']))} | "
                    f"{k * p['tau']:.3g} | {100 * p['i2']:.0f} % | {p['p_heterogeneity']:.2g} |")
     return "\n".join(out)
 

@@ -102,16 +102,26 @@ def per_model(entry: dict, metric: str) -> np.ndarray:
     return sign * np.asarray([math.nan if v is None else v for v in values], float)
 
 
-def paired_values(claim: Claim, mixes: Sequence, conditions: dict[str, dict]):
-    """``(a values, b values, key a, key b)`` over the seeds both arms trained (seeds 1..n)."""
+def arm_keys(claim: Claim, mixes: Sequence) -> list[str]:
+    """The condition keys (``mix/row``) of the claim's arms, ``a`` first."""
     from experiments.config import condition_key
 
-    keys = []
-    for i, row in claim.arms():
-        key = condition_key(mixes[i].label, row)
+    return [condition_key(mixes[i].label, row) for i, row in claim.arms()]
+
+
+def format_difference(metric: str, difference: float, ci_95: Sequence[float]) -> str:
+    """``+d (+lo, +hi)`` to 3 significant digits, success metrics in points."""
+    k = 100 if metric.startswith("success") else 1
+    lo, hi = ci_95
+    return f"{k * difference:+.3g} ({k * lo:+.3g}, {k * hi:+.3g})"
+
+
+def paired_values(claim: Claim, mixes: Sequence, conditions: dict[str, dict]):
+    """``(a values, b values, key a, key b)`` over the seeds both arms trained (seeds 1..n)."""
+    keys = arm_keys(claim, mixes)
+    for key in keys:
         if key not in conditions:
             raise ValueError(f"claim {claim.text!r} refers to {key!r}, not a condition of this run")
-        keys.append(key)
     a = per_model(conditions[keys[0]], claim.metric)
     if claim.b is None:
         return a, np.full_like(a, claim.reference), keys[0], None

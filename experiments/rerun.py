@@ -121,14 +121,14 @@ def compare_verdicts(first: list[dict], second: list[dict]) -> dict[str, list[di
     return out
 
 
-def _verdict_cell(side: dict | None) -> str:
+def _verdict_cell(side: dict | None, metric: str | None) -> str:
+    from experiments.claims import format_difference
+
     if side is None:
         return "–"
     if side["verdict"] == "not run":
         return "not run"
-    lo, hi = side["ci_95"]
-    scale = 100 if (side.get("metric") or "success").startswith("success") else 1
-    return (f"{scale * side['difference']:+.3g} ({scale * lo:+.3g}, {scale * hi:+.3g}), "
+    return (f"{format_difference(metric, side['difference'], side['ci_95'])}, "
             f"n={side['n_models']}: **{side['verdict']}**")
 
 
@@ -170,8 +170,7 @@ def format_markdown(payloads: list[dict]) -> str:
                 f"{len(both)} claims judged in both", "",
                 "| experiment | claim | first run | second run | same |", "|---|---|---|---|---|"]
         for name, v in verdicts:
-            cells = [_verdict_cell(None if s is None else {**s, "metric": v["metric"]})
-                     for s in (v["first"], v["second"])]
+            cells = [_verdict_cell(s, v["metric"]) for s in (v["first"], v["second"])]
             out.append(f"| {name} | {v['text']} | {cells[0]} | {cells[1]} | "
                        f"{'yes' if v['same'] else 'no'} |")
     return "\n".join(out)

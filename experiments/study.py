@@ -26,7 +26,7 @@ import numpy as np
 from experiments import claims as claimlib
 from experiments import results, runner
 from experiments.claims import Claim
-from experiments.config import ExperimentConfig, condition_key
+from experiments.config import ExperimentConfig
 
 # The budget cap's default: models per arm.
 MAX_MODELS = 256
@@ -159,7 +159,7 @@ def interim(items: Sequence[tuple[object, ExperimentConfig]],
         load_rows(ctx)
         conds = runner.conditions(ctx)
         for claim in spec.claims_for(cfg):
-            keys = [condition_key(cfg.mixes[i].label, r) for i, r in claim.arms()]
+            keys = claimlib.arm_keys(claim, cfg.mixes)
             if all(k in conds for k in keys):
                 judged.append(dict(claimlib.compare(claim, cfg.mixes, conds),
                                    experiment=cfg.name))
@@ -179,10 +179,9 @@ def interim_markdown(rows: Sequence[dict]) -> str:
             lines.append(f"| {r['experiment']} | {r['text']} | {r['family']} | – | – | – | "
                          f"not run (missing {', '.join(r['missing'])}) |")
             continue
-        lo, hi = r["ci_95"]
         scale = 100 if r["metric"].startswith("success") else 1  # success in points
         lines.append(f"| {r['experiment']} | {r['text']} | {r['family']} | "
-                     f"{scale * r['difference']:+.3g} ({scale * lo:+.3g}, {scale * hi:+.3g}) | "
+                     f"{claimlib.format_difference(r['metric'], r['difference'], r['ci_95'])} | "
                      f"{scale * r['half_width']:.3g} | {r['n_models']} | **{r['verdict']}** |")
     return "\n".join(lines)
 
