@@ -158,6 +158,40 @@ def test_max_envs_groups_models_and_matches_one_batch(env, evaluate_fn):
             ev.make_evaluate(env, act, budget=5, max_envs=bad)
 
 
+def test_fresh_keys_give_each_model_its_own_starts(env, evaluate_fn):
+    keys = ev.fresh_keys([1, 2, 3], 4)
+    assert keys.shape == (3, 4, 2)
+
+    def key_set(k):
+        return {tuple(x) for x in np.asarray(k).reshape(-1, 2).tolist()}
+
+    # Disjoint across seeds, runs and dataset replicates, and from the shared starts' keys.
+    mine = key_set(keys)
+    assert len(mine) == 12
+    assert not mine & key_set(ev.fresh_keys([1, 2, 3], 4, dataset=1))
+    assert not mine & key_set(ev.eval_keys(range(0, 200)))
+    # A seed's starts are its own, wherever it sits and whoever else is evaluated.
+    np.testing.assert_array_equal(ev.fresh_keys([3, 1], 4)[1], keys[0])
+    params = {"w": jnp.array([-0.37, -0.9, 0.2])}
+    out = evaluate_fn(params, keys)
+    assert out.success.shape == (3, 4) and out.qpos.shape == (3, 4, 6, 1)
+    assert not np.allclose(out.qpos[0, :, 0], out.qpos[1, :, 0])
+    for m in range(3):  # model m alone on its row of keys, as shared starts
+        one = evaluate_fn({"w": params["w"][m:m + 1]}, keys[m])
+        np.testing.assert_array_equal(out.qpos[m], one.qpos[0])
+        np.testing.assert_array_equal(out.success[m], one.success[0])
+    # Groups of 2 models (8 envs of 4 runs), the last padded, give the same.
+    grouped = ev.make_evaluate(env, act, budget=5, record_qpos=True, max_envs=8)(params, keys)
+    np.testing.assert_allclose(grouped.qpos, out.qpos, rtol=1e-6)
+    with pytest.raises(ValueError, match="one row per model"):
+        evaluate_fn(params, keys[:2])
+    with pytest.raises(ValueError, match="keys must be"):
+        evaluate_fn(params, keys[None])
+    for bad in ({"runs": 0}, {"runs": 2.0}, {"dataset": -1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ev.fresh_keys([1], **{"runs": 2, **bad})
+
+
 def test_map_in_groups_equals_one_call():
     xs = {"a": jnp.arange(7.0), "b": jnp.arange(14.0).reshape(7, 2)}
     traces = []

@@ -109,7 +109,7 @@ def _placement(tree) -> dict:
 def run_multi_device(out_dir: str) -> None:
     """The subprocess side: train, resume and evaluate with and without a mesh of 8 devices."""
     from atmom.bc import checkpoint as ckpt
-    from atmom.bc.evaluate import eval_keys, make_evaluate
+    from atmom.bc.evaluate import eval_keys, fresh_keys, make_evaluate
     from atmom.bc.train import make_train, seed_keys
 
     if jax.device_count() != N_DEVICES:
@@ -153,10 +153,12 @@ def run_multi_device(out_dir: str) -> None:
             "w": (-np.eye(2) * rng.uniform(0.3, 1.0, size=(m, 1, 1))).astype(np.float32),
             "b": (0.05 * rng.normal(size=(m, 2))).astype(np.float32),
         }
-        keep(f"eval_{m}_one", evaluate_fn(params, run_keys))
-        out = sharded_eval(params, run_keys)
-        keep(f"eval_{m}_mesh", out)
-        info[f"eval_{m}_mesh"] = _placement(out)
+        # Shared starts [R], and each model's own [M, R] (split over the devices with it).
+        for kind, keys in (("", run_keys), ("_fresh", fresh_keys(range(1, m + 1), EVAL_RUNS))):
+            keep(f"eval{kind}_{m}_one", evaluate_fn(params, keys))
+            out = sharded_eval(params, keys)
+            keep(f"eval{kind}_{m}_mesh", out)
+            info[f"eval{kind}_{m}_mesh"] = _placement(out)
 
     tmp = os.path.join(out_dir, "results.npz.tmp")
     with open(tmp, "wb") as f:
@@ -283,19 +285,20 @@ def test_checkpoints_move_between_meshes(multi, label):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("m", EVAL_MODELS)
-def test_sharded_evaluation_matches_one_device(multi, m):
+@pytest.mark.parametrize("kind", ["", "_fresh"])
+def test_sharded_evaluation_matches_one_device(multi, m, kind):
     arrays, info = multi
-    one, mesh = _group(arrays, f"eval_{m}_one"), _group(arrays, f"eval_{m}_mesh")
+    one, mesh = _group(arrays, f"eval{kind}_{m}_one"), _group(arrays, f"eval{kind}_{m}_mesh")
     for x, y in zip(one, mesh, strict=True):
         if x.dtype == bool:
             np.testing.assert_array_equal(x, y)
         else:
             np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
     assert one[0].shape[0] == m
-    assert info[f"eval_{m}_mesh"]["rows"] == [m]
-    assert info[f"eval_{m}_mesh"]["devices"] == [N_DEVICES]
+    placed = info[f"eval{kind}_{m}_mesh"]
+    assert placed["rows"] == [m] and placed["devices"] == [N_DEVICES]
     if m == N_DEVICES:
-        assert info[f"eval_{m}_mesh"]["shard_rows"] == [1]
+        assert placed["shard_rows"] == [1]
 
 
 @pytest.mark.slow

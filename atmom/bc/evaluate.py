@@ -7,9 +7,13 @@ any object with the Brax ``Env`` interface whose states carry ``metrics["success
 
 Protocol
 --------
-* **Starts held fixed.** Reset keys come from the evaluation seeds only
-  (``fold_in(PRNGKey(EVAL_ROOT), seed)``), and each run's initial state is shared by all models, so
-  two optimizers evaluated with the same seeds face the very same randomized starts.
+* **Starts: shared or per model.** Reset keys are an argument of the compiled evaluator, so one
+  program serves every row and dataset of a shape. Keys ``[R]`` (:func:`eval_keys`:
+  ``fold_in(PRNGKey(EVAL_ROOT), seed)``) give starts shared by all models: two optimizers
+  evaluated with the same seeds face the very same randomized starts (models x starts crossed).
+  Keys ``[M, R]`` (:func:`fresh_keys`) give model ``m`` its own ``R`` starts, drawn from its
+  dataset replicate and training seed, so they are disjoint across seeds and datasets and shared
+  by the arms' models of one seed (starts nested in pairs; :mod:`atmom.bc.stats`).
 * **Deterministic policy.** ``act_fn(params, obs)`` is called without a sampling key and must return
   the policy's mean action; as is standard in BC evaluation, the Gaussian's noise only serves the
   training likelihood.
@@ -60,6 +64,8 @@ from atmom.bc.sharding import leading_size
 # Root of the evaluation PRNG stream; distinct from the training roots so that evaluation starts
 # never coincide with demonstration starts drawn from the same integer seeds.
 EVAL_ROOT = 20_211_004
+# Root of the per-model starts (fresh_keys), apart from the shared ones of EVAL_ROOT.
+FRESH_ROOT = EVAL_ROOT + 1
 
 ActFn = Callable[[Any, jax.Array], jax.Array]
 
@@ -115,15 +121,36 @@ def score(success_steps: jax.Array, nonfinite: jax.Array, rule: str):
     return primary & ~nonfinite, ever, last
 
 
-def eval_keys(eval_seeds: Sequence[int]) -> jax.Array:
-    """Reset keys for the evaluation runs, one per integer seed (seeds, not positions, matter)."""
+def _seed_array(eval_seeds: Sequence[int]) -> jax.Array:
     seeds = [int(s) for s in eval_seeds]
     if not seeds:
         raise ValueError("eval_seeds is empty; need at least one evaluation run")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"eval_seeds has duplicates: {seeds}")
-    root = jax.random.PRNGKey(EVAL_ROOT)
-    return jax.vmap(lambda s: jax.random.fold_in(root, s))(jnp.asarray(seeds, dtype=jnp.uint32))
+    return jnp.asarray(seeds, dtype=jnp.uint32)
+
+
+def _fold_each(key: jax.Array, data: jax.Array) -> jax.Array:
+    return jax.vmap(lambda d: jax.random.fold_in(key, d))(data)
+
+
+def eval_keys(eval_seeds: Sequence[int]) -> jax.Array:
+    """Reset keys for the evaluation runs, one per integer seed (seeds, not positions, matter)."""
+    return _fold_each(jax.random.PRNGKey(EVAL_ROOT), _seed_array(eval_seeds))
+
+
+def fresh_keys(seeds: Sequence[int], runs: int, *, dataset: int = 0) -> jax.Array:
+    """Reset keys ``[M, R]``: run ``r`` of the model of training seed ``seeds[m]`` on dataset
+    replicate ``dataset`` starts from ``fold_in(fold_in(fold_in(PRNGKey(FRESH_ROOT), dataset),
+    seeds[m]), r)``. Distinct (dataset, seed) pairs get disjoint streams; the models of one seed
+    in different arms get the same starts, so a paired difference cancels the starts' main
+    effect."""
+    for name, v, low in (("runs", runs, 1), ("dataset", dataset, 0)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < low:
+            raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
+    root = jax.random.fold_in(jax.random.PRNGKey(FRESH_ROOT), dataset)
+    per_seed = _fold_each(root, _seed_array(seeds))
+    return jax.vmap(lambda k: _fold_each(k, jnp.arange(runs, dtype=jnp.uint32)))(per_seed)
 
 
 def _qpos(state) -> jax.Array:
@@ -181,6 +208,9 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
                   max_envs: int | None = None, success_rule: str | None = None):
     """Build ``evaluate(stacked_params, keys) -> Rollouts``, jitted, for one env and policy form.
 
+    ``keys``: :func:`eval_keys` ``[R]``, starts shared by all models, or :func:`fresh_keys`
+    ``[M, R]``, each model its own (module docstring); each shape compiles once.
+
     ``success_rule`` (one of :data:`SUCCESS_RULES`) overrides the env's own ``success_rule``,
     which the tasks of ``envs`` declare; see the module docstring.
 
@@ -225,18 +255,28 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
         return succ, bad.any(), qpos
 
     # One model in all runs (vmapped over the runs' starts); map_in_groups vmaps it over models,
-    # all sharing the runs' starts.
+    # all sharing the runs' starts, or each with its own row of them.
     per_model = jax.vmap(rollout, in_axes=(None, 0))
 
-    def grouped(stacked_params, starts):
-        m, r = leading_size(stacked_params), starts.obs.shape[0]
+    def grouped(stacked_params, starts, own: bool):
+        m, r = leading_size(stacked_params), starts.obs.shape[int(own)]
+        if own and starts.obs.shape[0] != m:
+            raise ValueError(f"per-model keys [M, R] must have one row per model: got "
+                             f"{starts.obs.shape[0]} rows for {m} models")
         group = m if max_envs is None else max(1, min(m, max_envs // r))
+        if own:
+            return map_in_groups(lambda ps: per_model(*ps), (stacked_params, starts), group)
         return map_in_groups(lambda p: per_model(p, starts), stacked_params, group)
 
     @jax.jit
     def evaluate(stacked_params, keys):
-        starts = jax.vmap(env.reset)(keys)
-        succ, bad, qpos = grouped(stacked_params, starts)
+        # Raw keys carry a trailing key axis: [R, 2] shared, [M, R, 2] per model.
+        batch = keys.ndim - (0 if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key) else 1)
+        if batch not in (1, 2):
+            raise ValueError(f"keys must be [R] (shared starts) or [M, R] (per model), got "
+                             f"shape {keys.shape}")
+        reset = jax.vmap(env.reset) if batch == 1 else jax.vmap(jax.vmap(env.reset))
+        succ, bad, qpos = grouped(stacked_params, reset(keys), batch == 2)
         primary, ever, last = score(succ, bad, rule)
         return Rollouts(
             success=primary, ever_success=ever, success_steps=succ, qpos=qpos, nonfinite=bad,
@@ -461,6 +501,7 @@ def summarize(success, confidence: float = 0.95, *, seed: int = 0) -> SuccessSum
 __all__ = [
     "DEFAULT_SUCCESS_RULE",
     "EVAL_ROOT",
+    "FRESH_ROOT",
     "Rollouts",
     "SUCCESS_RULES",
     "SuccessSummary",
@@ -468,6 +509,7 @@ __all__ = [
     "bootstrap_interval",
     "eval_keys",
     "evaluate",
+    "fresh_keys",
     "make_evaluate",
     "score",
     "success_rule_of",

@@ -178,18 +178,22 @@ def shard_evaluate(evaluate_fn: Callable, mesh: Mesh) -> Callable:
 
     ``evaluate_fn`` is what ``atmom.bc.evaluate.make_evaluate`` returns. The stacked parameters (any
     number of models ``M``: several optimizers' seeds may be concatenated into one model axis) are
-    padded to a multiple of the device count and sharded; the run keys, and so every run's start,
-    are replicated, so each model meets the same starts as on one device. The result keeps the
-    first ``M`` models, sharded over the mesh where ``M`` divides evenly.
+    padded to a multiple of the device count and sharded; shared run keys ``[R]``, and so every
+    run's start, are replicated, per-model keys ``[M, R]`` padded and split with the models, so each
+    model meets the same starts as on one device. The result keeps the first ``M`` models, sharded
+    over the mesh where ``M`` divides evenly.
     """
     rows, shared = row_sharding(mesh), replicated(mesh)
     # Wrapping the jitted evaluator fixes where its inputs and outputs live; its program is
     # inlined, so per device the computation is the one-device rollout of a block of models.
-    sharded = jax.jit(evaluate_fn, in_shardings=(rows, shared), out_shardings=rows)
+    sharded = {own: jax.jit(evaluate_fn, in_shardings=(rows, rows if own else shared),
+                            out_shardings=rows) for own in (False, True)}
 
     def evaluate(stacked_params, keys):
         params, n = shard_rows(stacked_params, mesh)
-        return unpad_rows(sharded(params, replicate(keys, mesh)), n)
+        own = np.ndim(keys) == 3  # raw keys [M, R, 2]: one row of starts per model
+        keys = shard_rows(keys, mesh)[0] if own else replicate(keys, mesh)
+        return unpad_rows(sharded[own](params, keys), n)
 
     return evaluate
 
