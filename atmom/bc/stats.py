@@ -38,6 +38,37 @@ t-test's ``sd(d) / sqrt(M)``). :func:`pool_runs` summarises ``R`` of them two wa
   of freedom tests whether the runs differ more than their own errors allow, and
   ``I^2 = max(0, (Q - (R - 1)) / Q)`` (Higgins and Thompson, "Quantifying heterogeneity in a
   meta-analysis", Stat. Med. 21(11), 2002) is the share of their spread that does.
+
+Datasets, models and starts (:func:`hierarchical_comparison`). Arms a and b are compared on 0/1
+outcomes ``y[d, i, r]``: dataset replicate ``d`` of ``D``, training seed ``i`` of ``M`` (one model
+per arm: a pair), start ``r`` of ``R``, through ``z = y_a - y_b = delta + u_d + v_di + w_s + e``
+with variances (:class:`Components`) ``tau^2``, ``sigma_m^2``, ``sigma_s^2`` (the start's effect
+on the difference; a pair's arms meet the same starts) and ``sigma_e^2`` (the rest, mostly
+Bernoulli noise ``p_a (1 - p_a) + p_b (1 - p_b)``). Starts are ``"nested"`` (fresh per pair:
+:func:`atmom.bc.evaluate.fresh_keys`) or ``"crossed"`` (every model of a dataset on the same
+``R``). The estimate is the mean of the dataset means; its variance is a method-of-moments
+estimate, and the interval, the two-sided test and TOST are t ones on its degrees of freedom:
+
+* ``D >= 2``: ``s^2 / D`` of the dataset means on ``D - 1`` df, unbiased whatever the design
+  within datasets (each with its own starts). A multi-stage bootstrap (datasets, then models,
+  then starts) adds the within-dataset variance a second time (A. C. Davison and D. V. Hinkley,
+  "Bootstrap methods and their application", 1997, sec. 3.8), and one of 5 datasets is narrow.
+* ``D = 1``, nested: ``s^2 / M`` of the pair means on ``M - 1`` df (the paired t-test).
+* ``D = 1``, crossed: from the two-way mean squares ``MS_m``, ``MS_s``, ``MS_e`` (models,
+  starts, residual), ``sigma_m^2 = (MS_m - MS_e) / R`` and ``sigma_s^2 = (MS_s - MS_e) / M``
+  truncated at 0 (which only raises it), ``Var = sigma_m^2 / M + sigma_s^2 / R + MS_e / (M R)``
+  on Satterthwaite's df: unbiased before truncation, and ``MS_m / (M R)``, the models-only
+  variance, when the starts add nothing. The two-way (pigeonhole) bootstrap of A. B. Owen (Ann.
+  Appl. Stat. 1(2), 2007) has expectation about ``sigma_m^2 / M + sigma_s^2 / R + 3 sigma_e^2 /
+  (M R)``, the residual counted thrice (P. McCullagh, "Resampling and exchangeable arrays",
+  Bernoulli 6(2), 2000): overstated where these moments are not.
+
+Power (:func:`power`): the estimate normal with variance ``(tau^2 + sigma_m^2 / M + sigma_s^2 /
+R' + sigma_e^2 / (M R)) / D`` (``R' = R`` crossed, ``M R`` nested; no ``tau^2`` for ``D = 1``,
+whose claim is about its dataset), its variance estimate that times ``chi^2_df / df`` (for crossed
+starts Satterthwaite's df of the expected mean squares), the rejection probability integrated
+over it. The level is Holm's first step, ``alpha / k`` in a family of ``k``: a lower bound on
+each claim's power under Holm, whose later steps test at ``alpha / (k - j + 1)``.
 """
 
 from __future__ import annotations
@@ -66,7 +97,10 @@ class Comparison(NamedTuple):
       low, high: its ``confidence`` BCa bootstrap interval.
       p: two-sided p-value of "mean difference = 0" (paired t-test).
       p_equiv: TOST p-value of "|mean difference| >= margin", ``None`` without a margin.
-      n: number of seeds (pairs).
+      n: number of seeds (pairs; over all datasets).
+      se, df: the estimate's standard error and degrees of freedom (:func:`hierarchical_comparison`
+        only, else ``None``).
+      per_dataset: each dataset's own comparison (:func:`hierarchical_comparison`).
     """
 
     point: float
@@ -75,14 +109,20 @@ class Comparison(NamedTuple):
     p: float
     p_equiv: float | None
     n: int
+    se: float | None = None
+    df: float | None = None
+    per_dataset: tuple = ()
 
     @property
     def half_width(self) -> float:
         return (self.high - self.low) / 2
 
     def to_dict(self) -> dict:
-        return {"point": self.point, "ci": [self.low, self.high], "half_width": self.half_width,
-                "p": self.p, "p_equiv": self.p_equiv, "n": self.n}
+        out = {"point": self.point, "ci": [self.low, self.high], "half_width": self.half_width,
+               "p": self.p, "p_equiv": self.p_equiv, "n": self.n}
+        if self.se is not None:
+            out.update(se=self.se, df=self.df, per_dataset=[c.to_dict() for c in self.per_dataset])
+        return out
 
 
 def _pairs(a, b) -> tuple[np.ndarray, np.ndarray]:
@@ -109,6 +149,11 @@ def _t_pvalue(d: np.ndarray, mu: float, alternative: str) -> float:
     return float(stats.ttest_1samp(d, mu, alternative=alternative).pvalue)
 
 
+def _check_margin(margin) -> None:
+    if margin is not None and not (isinstance(margin, int | float) and 0 < margin < math.inf):
+        raise ValueError(f"margin must be a positive finite number or None, got {margin!r}")
+
+
 def paired_comparison(a, b, *, margin: float | None = None, confidence: float = 0.95,
                       seed: int = 0, n_boot: int = 10_000) -> Comparison:
     """Compare per-seed values ``a[i]`` and ``b[i]`` (same training seed ``i``): mean of ``a - b``,
@@ -116,8 +161,7 @@ def paired_comparison(a, b, *, margin: float | None = None, confidence: float = 
     from atmom.bc.evaluate import bootstrap_difference
 
     a, b = _pairs(a, b)
-    if margin is not None and not (isinstance(margin, int | float) and 0 < margin < math.inf):
-        raise ValueError(f"margin must be a positive finite number or None, got {margin!r}")
+    _check_margin(margin)
     point, low, high = bootstrap_difference(a, b, confidence, n_boot=n_boot, seed=seed,
                                             paired=True)
     d = a - b
@@ -248,5 +292,203 @@ def pool_runs(points: Sequence[float], ses: Sequence[float], *,
                    p_heterogeneity=float(stats.chi2.sf(q, r - 1)))
 
 
-__all__ = ["KINDS", "MIN_MODELS", "VERDICTS", "Comparison", "RunPool", "holm", "models_needed",
-           "paired_comparison", "pool_runs", "verdicts"]
+STARTS = ("nested", "crossed")
+
+
+class Components(NamedTuple):
+    """Variance components of a paired difference of 0/1 outcomes (module docstring), in squared
+    success fractions; ``dataset`` is NaN where a pilot of one dataset could not measure it."""
+
+    dataset: float
+    model: float
+    start: float
+    run: float
+
+
+def _differences(a, b, starts: str, runs: int = 1) -> list[np.ndarray]:
+    """``a - b`` per dataset, each ``[M, R]``, from ``[D, M, R]``, ``[M, R]`` or a sequence of
+    ``[M, R]`` arrays (one per dataset, sizes free)."""
+    if starts not in STARTS:
+        raise ValueError(f"starts must be one of {STARTS}, got {starts!r}")
+
+    def split(x):
+        if isinstance(x, list | tuple) and len(x) and np.ndim(x[0]) == 2:
+            return [np.asarray(v, dtype=np.float64) for v in x]
+        v = np.asarray(x, dtype=np.float64)
+        return list(v) if v.ndim == 3 else [v]
+
+    xa, xb = split(a), split(b)
+    if [x.shape for x in xa] != [y.shape for y in xb]:
+        raise ValueError(f"a and b need the same datasets of the same [models, runs] shapes "
+                         f"(paired), got {[x.shape for x in xa]} and {[y.shape for y in xb]}")
+    runs = max(runs, 2 if starts == "crossed" else 1)
+    for x in xa:
+        if x.ndim != 2 or x.shape[0] < 2 or x.shape[1] < runs:
+            raise ValueError(f"each dataset needs [models, runs] outcomes of >= 2 models and >= "
+                             f"{runs} runs here, got shape {x.shape}")
+    if not all(np.isfinite(x).all() for x in xa + xb):
+        raise ValueError("a hierarchical comparison got a non-finite outcome")
+    return [x - y for x, y in zip(xa, xb, strict=True)]
+
+
+def _mean_squares(z: np.ndarray) -> tuple[float, float, float]:
+    """Two-way ANOVA of ``z [M, R]`` without replication: MS of models, starts and residual."""
+    (m, r), g = z.shape, z.mean()
+    a, b = z.mean(1) - g, z.mean(0) - g
+    e = z - g - a[:, None] - b[None, :]
+    return r * (a @ a) / (m - 1), m * (b @ b) / (r - 1), (e * e).sum() / ((m - 1) * (r - 1))
+
+
+def _crossed_variance(ms, m: int, r: int) -> tuple[float, float]:
+    """Variance of a crossed ``[M, R]`` mean from its (observed or expected) mean squares, the
+    components truncated at 0, and Satterthwaite's degrees of freedom."""
+    c = np.array([ms[0] > ms[2], ms[1] > ms[2], 0.0])
+    c[2] = 1 - c[0] - c[1]  # MS_e once, less once per component it was subtracted from
+    terms = c * np.array(ms, dtype=np.float64)
+    v, dfs = float(terms.sum()), np.array([m - 1, r - 1, (m - 1) * (r - 1)])
+    return v / (m * r), (v**2 / float(np.sum(terms**2 / dfs)) if v > 0 else math.inf)
+
+
+def _within(z: np.ndarray, starts: str) -> tuple[float, float, float]:
+    """(mean, its variance, degrees of freedom) of one dataset's differences ``z [M, R]``."""
+    if starts == "crossed":
+        return (float(z.mean()), *_crossed_variance(_mean_squares(z), *z.shape))
+    return float(z.mean()), float(z.mean(1).var(ddof=1)) / len(z), float(len(z) - 1)
+
+
+def _t_comparison(point, var, df, margin, confidence, n, per_dataset=()) -> Comparison:
+    """t interval, two-sided t test and TOST of an estimate; a zero variance decides exactly."""
+    from scipy.special import stdtr, stdtrit  # the t distribution's CDF and its inverse
+
+    se, p_equiv = math.sqrt(var), None
+    if se == 0:
+        low = high = point
+        p = float(point == 0)
+        if margin is not None:
+            p_equiv = float(abs(point) >= margin)
+    else:
+        h = float(stdtrit(df, (1 + confidence) / 2)) * se
+        low, high, p = point - h, point + h, float(2 * stdtr(df, -abs(point) / se))
+        if margin is not None:
+            lo_p, hi_p = stdtr(df, -(point + margin) / se), stdtr(df, (point - margin) / se)
+            p_equiv = float(max(lo_p, hi_p))
+    return Comparison(point, low, high, p, p_equiv, int(n), se, float(df), tuple(per_dataset))
+
+
+def hierarchical_comparison(a, b, *, starts: str = "nested", margin: float | None = None,
+                            confidence: float = 0.95) -> Comparison:
+    """Arm ``a`` against arm ``b`` over datasets, paired models and starts (module docstring):
+    ``a[d][i, r]`` is dataset ``d``'s model of seed ``i`` on start ``r`` (``[D, M, R]``, ``[M, R]``
+    for one dataset, or one ``[M, R]`` per dataset). ``per_dataset``: each dataset's own."""
+    _check_margin(margin)
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    zs = _differences(a, b, starts)
+    per = [_t_comparison(*_within(z, starts), margin, confidence, len(z)) for z in zs]
+    if len(per) == 1:
+        return per[0]._replace(per_dataset=tuple(per))
+    y = np.array([c.point for c in per])
+    return _t_comparison(float(y.mean()), float(y.var(ddof=1)) / y.size, y.size - 1, margin,
+                         confidence, sum(c.n for c in per), per)
+
+
+def variance_components(a, b, *, starts: str = "nested") -> Components:
+    """Method-of-moments :class:`Components` of a pilot (outcomes as for
+    :func:`hierarchical_comparison`, >= 2 runs per model), averaged over datasets, truncated at 0.
+    A nested pilot cannot tell starts from runs (each start meets one pair): ``start`` is 0 and
+    ``run`` their sum, all a nested design needs. ``dataset``: ``s^2`` of the dataset means less
+    their mean within-dataset variance; NaN for one dataset."""
+    zs, rows = _differences(a, b, starts, runs=2), []
+    for z in zs:
+        if starts == "crossed":
+            ms_m, ms_s, ms_e = _mean_squares(z)
+            rows.append(((ms_m - ms_e) / z.shape[1], (ms_s - ms_e) / len(z), ms_e))
+        else:
+            ms_e = z.var(axis=1, ddof=1).mean()
+            rows.append((z.mean(1).var(ddof=1) - ms_e / z.shape[1], 0.0, ms_e))
+    model, start, run = np.maximum(np.mean(rows, axis=0), 0.0)
+    dataset = math.nan
+    if len(zs) > 1:
+        within = np.mean([_within(z, starts)[1] for z in zs])
+        dataset = max(0.0, float(np.var([z.mean() for z in zs], ddof=1) - within))
+    return Components(dataset, float(model), float(start), float(run))
+
+
+class Power(NamedTuple):
+    """``difference``: probability that the two-sided test finds a true ``effect`` (with its
+    sign); ``equivalence``: that TOST shows ``|difference| < margin`` at a true 0 (NaN where not
+    asked); the design's ``se`` and ``df``."""
+
+    difference: float
+    equivalence: float
+    se: float
+    df: float
+
+
+_CHI2_GRID = (np.arange(4096) + 0.5) / 4096  # probabilities of the quadrature over chi-square
+
+
+def power(components: Components, *, datasets: int, models: int, runs: int,
+          starts: str = "nested", effect: float | None = 0.05, margin: float | None = 0.05,
+          family: int = 1, alpha: float = 0.05) -> Power:
+    """Power of a claim of ``datasets`` x ``models`` (per arm and dataset) x ``runs`` at Holm's
+    first-step level ``alpha / family`` (module docstring)."""
+    from scipy import stats
+
+    for name, v, low in (("datasets", datasets, 1), ("models", models, 2), ("runs", runs, 1),
+                         ("family", family, 1)):
+        if not isinstance(v, int | np.integer) or isinstance(v, bool) or v < low:
+            raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
+    if starts not in STARTS or not 0 < alpha < 1:
+        raise ValueError(f"starts must be one of {STARTS} and alpha in (0, 1), got {starts!r}, "
+                         f"{alpha}")
+    _check_margin(margin)
+    c, d, m, r = components, int(datasets), int(models), int(runs)
+    if any(not math.isfinite(x) or x < 0 for x in c[1:]) or (d > 1 and not c.dataset >= 0):
+        raise ValueError(f"components must be finite and >= 0 (dataset too, for {d} datasets: "
+                         f"a one-dataset pilot leaves it NaN), got {tuple(c)}")
+    if d == 1 and starts == "crossed":
+        var, df = _crossed_variance((c.run + r * c.model, c.run + m * c.start, c.run), m, r)
+    else:
+        start = c.start / r if starts == "crossed" else c.start / (m * r)
+        var = ((c.dataset if d > 1 else 0.0) + c.model / m + start + c.run / (m * r)) / d
+        df = float(d - 1 if d > 1 else m - 1)
+    if not var > 0:
+        raise ValueError(f"components {tuple(c)} give the estimate no variance")
+    se, level = math.sqrt(var), alpha / family
+    s_hat = se * np.sqrt(stats.chi2.ppf(_CHI2_GRID, df) / df)
+    diff = eq = math.nan
+    if effect is not None:
+        crit = stats.t.ppf(1 - level / 2, df) * s_hat
+        diff = float(np.mean(stats.norm.sf((crit - abs(effect)) / se)))
+    if margin is not None:
+        reach = margin - stats.t.ppf(1 - level, df) * s_hat  # TOST: |estimate| < reach
+        eq = float(np.mean(np.clip(2 * stats.norm.cdf(reach / se) - 1, 0, None)))
+    return Power(diff, eq, se, df)
+
+
+def models_for_power(components: Components, *, datasets: int, runs: int, target: float = 0.8,
+                     max_models: int = 100_000, **kwargs) -> int:
+    """Fewest models per arm and dataset at which every power :func:`power` is asked for
+    (``effect``, ``margin``; other ``kwargs`` as there) reaches ``target``."""
+    if not 0 < target < 1:
+        raise ValueError(f"target must be in (0, 1), got {target}")
+
+    def enough(m: int) -> bool:
+        p = power(components, datasets=datasets, models=m, runs=runs, **kwargs)
+        return all(x >= target for x in (p.difference, p.equivalence) if not math.isnan(x))
+
+    lo, hi = 1, 2
+    while not enough(hi):
+        if hi >= max_models:
+            raise ValueError(f"power {target} is out of reach with {datasets} datasets and "
+                             f"{runs} runs up to {max_models} models (more datasets or runs)")
+        lo, hi = hi, min(2 * hi, max_models)
+    while hi - lo > 1:
+        lo, hi = (lo, (lo + hi) // 2) if enough((lo + hi) // 2) else ((lo + hi) // 2, hi)
+    return hi
+
+
+__all__ = ["KINDS", "MIN_MODELS", "STARTS", "VERDICTS", "Comparison", "Components", "Power",
+           "RunPool", "hierarchical_comparison", "holm", "models_for_power", "models_needed",
+           "paired_comparison", "pool_runs", "power", "variance_components", "verdicts"]
