@@ -2,8 +2,9 @@
 
 ``envs.make(name, **config)`` builds a task by its registered name; the same names are registered in
 Brax's registry, so ``brax.envs.get_environment(name, **config)`` and Brax's wrappers work too.
-Every task's facts (env class, configs, dataset sizes, expert, budget, success rule) are in its
-``envs.tasks`` entry: ``envs.get_task(name)`` returns it.
+Every task's facts (env class, configs, obs keys, bounds, dataset sizes, expert, budget, success
+rule) are in its ``envs.tasks`` entry: ``envs.get_task(name)`` returns it, and
+``envs.tasks.register(spec)`` adds a task.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ if not os.environ.get("DISPLAY"):
 from atmom._extras import needs_extra
 
 with needs_extra("envs", "envs (the MJX environments)"):
-    from brax import envs as _brax_envs
+    import brax.envs  # noqa: F401  (envs.tasks registers the tasks in Brax's registry)
 
 from .tasks import ALIASES, REGISTRY, SUCCESS_RULES, TaskSpec, task_name
 from .tasks import get as get_task
@@ -34,14 +35,6 @@ def make(name: str, **config):
     """Build the task ``name`` (``qbchain_pick_drop``/``qbchain`` or ``dclaw_turn``/``dclaw``)."""
     return get_task(name).make_env(**config)
 
-
-def _register() -> None:
-    for full in REGISTRY:
-        # Brax calls the factory with the user's kwargs; the class is imported on first use.
-        _brax_envs.register_environment(full, lambda _n=full, **kw: make(_n, **kw))
-
-
-_register()
 
 __all__ = ["ALIASES", "REGISTRY", "SUCCESS_RULES", "TaskSpec", "get_task", "make", "task_class",
            "task_name"]

@@ -30,6 +30,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from brax.envs.base import State
 from mujoco import mjx
 
@@ -147,6 +148,17 @@ class DClawTurn(MjxTaskEnv):
         self._valve_dof = int(m.jnt_dofadr[m.joint("valve").id])
         self._tip_sites = jnp.asarray([m.site(f"f{i}_tip").id for i in range(N_FINGERS)])
         self._valve_damping = float(m.dof_damping[self._valve_dof])
+
+    @classmethod
+    def bounds(cls) -> tuple[np.ndarray, np.ndarray]:
+        """``(action, observation)`` bounds, (n, 2) each (the registry's task facts): the
+        actuators' ``ctrlrange``; cosines and sines in [-1, 1], the success flag in [0, 1], the
+        angle error in [-pi, pi]; angles, the target and velocities unbounded (MuJoCo's joint
+        limits are soft: a finger can pass them by a little)."""
+        free, unit = (-np.inf, np.inf), (-1.0, 1.0)
+        valve = [free, unit, unit, free, unit, unit, free, (0.0, 1.0), (-math.pi, math.pi)]
+        ctrl = mujoco.MjModel.from_xml_path(str(XML_PATH)).actuator_ctrlrange.copy()
+        return ctrl, np.array([free] * 2 * N_JOINTS + valve)
 
     # --- properties -----------------------------------------------------------------------------
     @property

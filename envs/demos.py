@@ -50,8 +50,10 @@ KINDS = ("expert", "amateur")
 DEMO_VERSION = 2
 
 
-# The paper's dataset sizes, experts and hold policies per task: the registry's entries.
-TASKS = REGISTRY
+# robomimic's ``env_args["type"]`` of the files: MJX/Brax envs, none of robomimic's own env types,
+# so robomimic trains on a file with rollouts off; ``envs.make(env_name, **env_kwargs)`` (or Brax's
+# ``get_environment``) builds the env.
+ENV_TYPE = "brax"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +90,7 @@ class GeneratorConfig:
 
     def __post_init__(self):
         full = task_name(self.task)
-        d = TASKS[full]
+        d = REGISTRY[full]
         object.__setattr__(self, "task", full)
         n_expert = d.n_train_expert + d.n_valid_expert if self.n_expert is None else self.n_expert
         n_amateur = d.n_amateur if self.n_amateur is None else self.n_amateur
@@ -380,7 +382,9 @@ def generate_from_config(
 
 
 def metadata(config: GeneratorConfig, summary: Summary, env=None) -> dict[str, Any]:
-    """The file's metadata: only deterministic facts (no timings), so bytes depend on the seed."""
+    """The file's metadata: only deterministic facts (no timings), so bytes depend on the seed;
+    with the task's facts (``TaskSpec.facts``: dims, obs keys, bounds), which the file's readers
+    check it against."""
     import mujoco
 
     import atmom
@@ -402,6 +406,7 @@ def metadata(config: GeneratorConfig, summary: Summary, env=None) -> dict[str, A
             "jax": jax.__version__,
             "mujoco": mujoco.__version__,
         },
+        **REGISTRY[config.task].facts(),
     }
 
 
@@ -414,7 +419,8 @@ def write_dataset(
     episodes, summary = generator.generate(config, progress=progress)
     summary = dataclasses.replace(summary, seconds=time.perf_counter() - t0)
     meta = metadata(config, summary, generator.env)
-    atdata.write(path, episodes, meta, n_valid_expert=config.n_valid)
+    env_args = {"env_name": config.task, "type": ENV_TYPE, "env_kwargs": dict(config.env_config)}
+    atdata.write(path, episodes, meta, n_valid_expert=config.n_valid, env_args=env_args)
     return summary
 
 

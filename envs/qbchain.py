@@ -23,6 +23,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from brax.envs.base import State
 from mujoco import mjx
 
@@ -163,6 +164,17 @@ class QbChainPickDrop(MjxTaskEnv):
         self._grasp_site = m.site("grasp").id
         self._obj_qpos = int(m.jnt_qposadr[m.joint("object").id])
         self._box_pos = jnp.asarray(m.body("box").pos, jnp.float32)
+
+    @classmethod
+    def bounds(cls) -> tuple[np.ndarray, np.ndarray]:
+        """``(action, observation)`` bounds, (n, 2) each (the registry's task facts): the
+        actuators' ``ctrlrange``; efforts within their ``forcerange`` (MuJoCo clamps them to
+        it), angles and velocities unbounded (MuJoCo's joint limits are soft: a state can pass
+        them by a little)."""
+        m = mujoco.MjModel.from_xml_path(str(XML_PATH))
+        free = np.tile([-np.inf, np.inf], (8, 1))
+        effort = np.where(m.actuator_forcelimited[:, None], m.actuator_forcerange, free[:4])
+        return m.actuator_ctrlrange.copy(), np.concatenate([free, effort])
 
     # --- properties -----------------------------------------------------------------------------
     @property

@@ -1,21 +1,29 @@
 """The task registry: one :class:`TaskSpec` per robot task, the only table of task facts.
 
-Everything that differs between the tasks -- env class and config, the task variant the
-experiments run, the paper's dataset sizes, the scripted expert, the state-noise augmentation, the
-episode budget, how a run is judged and how a demonstration is recorded -- lives in its entry, so
-``envs.make``, the Brax registration, the demo generator and the experiments read one source.
+Everything that differs between the tasks -- env class and config, the observation's named slices,
+the action and observation bounds, the task variant the experiments run, the paper's dataset sizes,
+the scripted expert, the state-noise augmentation, the episode budget, how a run is judged and how
+a demonstration is recorded -- lives in its entry, so ``envs.make``, the Brax registration, the
+demo generator, the dataset checks (``atmom.bc.data.TASK_FACTS``) and the experiments read one
+source. A new task is one :func:`register` call with its spec (and its env and expert classes).
 
-``get(name)`` accepts the full name (``"dclaw_turn"``) or the short one (``"dclaw"``).
-Importing this module is cheap: env, config and expert classes are imported on first use.
+``get(name)`` accepts the full name (``"dclaw_turn"``) or the short one (``"dclaw"``). Importing
+this module registers the project's tasks; their env modules are imported to read their bounds.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import types
 from collections.abc import Mapping
 from typing import Any
+
+import numpy as np
+from brax import envs as brax_envs
+
+from atmom.bc import data as atdata
 
 # How a run of the task is scored (``atmom.bc.evaluate.SUCCESS_RULES`` implements them):
 #   "ever": success held at some step within the budget;
@@ -35,9 +43,12 @@ class TaskSpec:
     Attributes:
       name: registered name (``envs.make``, Brax's registry, dataset files).
       short_name: the CLIs' name (``--task dclaw``).
-      env_path: ``"module:Class"`` of the Brax env (:attr:`env_class`).
+      env_path: ``"module:Class"`` of the Brax env (:attr:`env_class`); its classmethod
+        ``bounds()`` gives the ``(action, observation)`` bounds, (n, 2) arrays (inf: unbounded).
       config_path: ``"module:Class"`` of its frozen config (:attr:`config_class`).
       expert_path: ``"module:Class"`` of the scripted expert operator (:attr:`expert_class`).
+      obs_keys: the named ``(key, width)`` slices of the observation, in order (the env's
+        ``_obs``): a dataset file stores each as ``obs/<key>``.
       calibrated_env_config: the env keywords of the task variant the experiments run (qbchain:
         the cube at its nominal pose, fixed by a calibration pilot with plain Adam, see
         docs/experiments.md; D'Claw: none, the defaults).
@@ -56,6 +67,7 @@ class TaskSpec:
     env_path: str
     config_path: str
     expert_path: str
+    obs_keys: tuple[tuple[str, int], ...]
     calibrated_env_config: Mapping[str, Any]
     n_train_expert: int
     n_valid_expert: int
@@ -74,6 +86,7 @@ class TaskSpec:
             v = getattr(self, f)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ValueError(f"{f} must be a non-negative int, got {v!r}")
+        object.__setattr__(self, "obs_keys", tuple((str(k), int(w)) for k, w in self.obs_keys))
         # Read-only, so that a spec's mapping cannot be changed behind the registry's back.
         object.__setattr__(self, "calibrated_env_config",
                            types.MappingProxyType(dict(self.calibrated_env_config)))
@@ -116,51 +129,101 @@ class TaskSpec:
         """The scripted expert operating ``env``."""
         return self.expert_class(env)
 
+    def facts(self) -> dict[str, Any]:
+        """The task facts every dataset file of the task carries (``atmom.bc.data.FACT_KEYS``):
+        dims, obs keys, and the env class's bounds (``None``: an unbounded component)."""
+        action, obs = (np.asarray(b, float) for b in self.env_class.bounds())
+        width = sum(w for _, w in self.obs_keys)
+        if action.ndim != 2 or action.shape[1:] != (2,) or obs.shape != (width, 2):
+            raise ValueError(f"{self.name}: bounds() gives {action.shape} action and {obs.shape} "
+                             f"observation bounds; obs_keys make {width} components")
+        known = [[None if np.isinf(v) else float(v) for v in col] for col in obs.T]
+        return {"obs_dim": width, "action_dim": len(action),
+                "obs_keys": [list(k) for k in self.obs_keys],
+                "action_low": action[:, 0].tolist(), "action_high": action[:, 1].tolist(),
+                "obs_low": known[0], "obs_high": known[1]}
 
-REGISTRY: Mapping[str, TaskSpec] = types.MappingProxyType({
-    spec.name: spec for spec in (
-        TaskSpec(
-            name="qbchain_pick_drop",
-            short_name="qbchain",
-            env_path="envs.qbchain:QbChainPickDrop",
-            config_path="envs.qbchain:QbChainConfig",
-            expert_path="envs.operators.qbchain_expert:QbChainExpert",
-            # The policy does not see the cube (joint angles, velocities, efforts only): a cube
-            # placed at random is invisible to it, and BC failed every run of the pilot.
-            calibrated_env_config={"cube_radius_range": (0.215, 0.215),
-                                   "cube_angle_range": (0.0, 0.0), "cube_yaw_range": 0.0},
-            n_train_expert=36, n_valid_expert=20, n_amateur=34,
-            obs_noise=0.03,
-            episode_budget=40,
-            # "a model is said to have failed if it is not able to complete the task within
-            # this number of steps" (the paper, Sec. IV-C).
-            success_rule="ever",
-            # Recorded until the cube rests in the box: no feature of the observation is held
-            # constant by the cut (docs/envs.md, "Observation audit").
-            demo_hold_steps=0,
-        ),
-        TaskSpec(
-            name="dclaw_turn",
-            short_name="dclaw",
-            env_path="envs.dclaw:DClawTurn",
-            config_path="envs.dclaw:DClawConfig",
-            expert_path="envs.operators.dclaw_expert:DClawExpert",
-            calibrated_env_config={},
-            n_train_expert=10, n_valid_expert=10, n_amateur=14,
-            obs_noise=0.0,
-            episode_budget=200,
-            # "the success is achieved if the imitator is capable of bringing the object's
-            # position within the range of the target position" within 200 steps (Sec. IV-D).
-            success_rule="ever",
-            # The observation holds a success flag: cut at the first success, no training pair
-            # would have it set. 20 steps cover the expert's retreat and park (at most 9 steps)
-            # with settled steps to spare (docs/demos.md, "Holding the solved state").
-            demo_hold_steps=20,
-        ),
-    )
-})
-ALIASES: Mapping[str, str] = types.MappingProxyType(
-    {spec.short_name: spec.name for spec in REGISTRY.values()})
+
+_REGISTRY: dict[str, TaskSpec] = {}
+_ALIASES: dict[str, str] = {}
+# Read-only views that follow register() and unregister().
+REGISTRY: Mapping[str, TaskSpec] = types.MappingProxyType(_REGISTRY)
+ALIASES: Mapping[str, str] = types.MappingProxyType(_ALIASES)
+
+
+def _make(name: str, **config):
+    return get(name).make_env(**config)
+
+
+def register(spec: TaskSpec) -> None:
+    """Add ``spec``: ``get``, ``envs.make``, Brax's ``get_environment`` and the dataset checks
+    (``atmom.bc.data.TASK_FACTS``) know the task from then on."""
+    taken = {*_REGISTRY, *_ALIASES}
+    if {spec.name, spec.short_name} & taken:
+        raise ValueError(f"task {spec.name!r} ({spec.short_name!r}) clashes with a registered "
+                         f"name: {', '.join(sorted(taken))}")
+    facts = {"task": spec.name, **spec.facts()}
+    _REGISTRY[spec.name] = spec
+    _ALIASES[spec.short_name] = spec.name
+    atdata.TASK_FACTS[spec.name] = atdata.TASK_FACTS[spec.short_name] = facts
+    # Brax calls the factory with the user's kwargs.
+    brax_envs.register_environment(spec.name, functools.partial(_make, spec.name))
+
+
+def unregister(name: str) -> None:
+    """Remove task ``name`` (full or short); Brax's registry keeps an entry that now fails."""
+    spec = get(name)
+    del _REGISTRY[spec.name], _ALIASES[spec.short_name]
+    for key in (spec.name, spec.short_name):
+        atdata.TASK_FACTS.pop(key, None)
+
+
+# The project's robots, registered when this module is imported (at the end).
+_PROJECT_TASKS = (
+    TaskSpec(
+        name="qbchain_pick_drop",
+        short_name="qbchain",
+        env_path="envs.qbchain:QbChainPickDrop",
+        config_path="envs.qbchain:QbChainConfig",
+        expert_path="envs.operators.qbchain_expert:QbChainExpert",
+        obs_keys=(("joint_pos", 4), ("joint_vel", 4), ("actuator_force", 4)),
+        # The policy does not see the cube (joint angles, velocities, efforts only): a cube
+        # placed at random is invisible to it, and BC failed every run of the pilot.
+        calibrated_env_config={"cube_radius_range": (0.215, 0.215),
+                               "cube_angle_range": (0.0, 0.0), "cube_yaw_range": 0.0},
+        n_train_expert=36, n_valid_expert=20, n_amateur=34,
+        obs_noise=0.03,
+        episode_budget=40,
+        # "a model is said to have failed if it is not able to complete the task within
+        # this number of steps" (the paper, Sec. IV-C).
+        success_rule="ever",
+        # Recorded until the cube rests in the box: no feature of the observation is held
+        # constant by the cut (docs/envs.md, "Observation audit").
+        demo_hold_steps=0,
+    ),
+    TaskSpec(
+        name="dclaw_turn",
+        short_name="dclaw",
+        env_path="envs.dclaw:DClawTurn",
+        config_path="envs.dclaw:DClawConfig",
+        expert_path="envs.operators.dclaw_expert:DClawExpert",
+        # The 9 finger angles and velocities; target, cos, sin; valve angle, cos, sin; valve
+        # velocity; the success flag; the signed angle error (envs.dclaw).
+        obs_keys=(("joint_pos", 9), ("joint_vel", 9), ("valve_target", 3), ("valve_angle", 3),
+                  ("valve_vel", 1), ("valve_success", 1), ("angle_error", 1)),
+        calibrated_env_config={},
+        n_train_expert=10, n_valid_expert=10, n_amateur=14,
+        obs_noise=0.0,
+        episode_budget=200,
+        # "the success is achieved if the imitator is capable of bringing the object's
+        # position within the range of the target position" within 200 steps (Sec. IV-D).
+        success_rule="ever",
+        # The observation holds a success flag: cut at the first success, no training pair
+        # would have it set. 20 steps cover the expert's retreat and park (at most 9 steps)
+        # with settled steps to spare (docs/demos.md, "Holding the solved state").
+        demo_hold_steps=20,
+    ),
+)
 
 
 def task_name(name: str) -> str:
@@ -182,4 +245,8 @@ def names() -> tuple[str, ...]:
     return tuple(REGISTRY)
 
 
-__all__ = ["ALIASES", "REGISTRY", "SUCCESS_RULES", "TaskSpec", "get", "names", "task_name"]
+for _spec in _PROJECT_TASKS:
+    register(_spec)
+
+__all__ = ["ALIASES", "REGISTRY", "SUCCESS_RULES", "TaskSpec", "get", "names", "register",
+           "task_name", "unregister"]

@@ -308,41 +308,102 @@ def test_robomimic_loaders_view(written):
         assert json.loads(f["data"].attrs["obs_keys"]) == ["obs"]
 
 
-@pytest.mark.parametrize("task", ["qbchain_pick_drop", "dclaw_turn"])
-def test_project_tasks_get_named_obs_keys(tmp_path, task):
-    ds, da = data.TASK_DIMS[task]
-    assert sum(w for _, w in data.OBS_KEYS[task]) == ds
-    eps = _episodes(1, n_expert=2, n_amateur=1, ds=ds, da=da)
-    meta = {"task": task, "generator": {"env_config": {"episode_length": 50}}}
+# A task as an application registers it (envs does so for its robots): 4 observation components
+# in two named slices, the second bounded, and 2 bounded actions.
+TOY_FACTS = {"task": "toy_task", "obs_dim": 4, "action_dim": 2,
+             "obs_keys": [["pos", 1], ["vel", 3]], "action_low": [-3.0, -3.0],
+             "action_high": [3.0, 3.0], "obs_low": [None, -9.0, -9.0, -9.0],
+             "obs_high": [None, 9.0, 9.0, 9.0]}
+
+
+@pytest.fixture
+def registered(monkeypatch):
+    monkeypatch.setitem(data.TASK_FACTS, "toy_task", TOY_FACTS)
+    monkeypatch.setitem(data.TASK_FACTS, "toy", TOY_FACTS)
+
+
+def test_a_registered_task_names_obs_keys_and_is_checked(tmp_path, registered):
+    eps = _episodes(1, n_expert=2, n_amateur=1)
     path = tmp_path / "t.hdf5"
-    data.write(path, eps, meta, n_valid_expert=1)
+    data.write(path, eps, {"task": "toy_task"}, n_valid_expert=1)
     _, env_meta, shapes, _, got, _ = _robomimic_view(path)
-    assert env_meta == {"env_name": task, "type": data.ENV_TYPE,
-                        "env_kwargs": {"episode_length": 50}}
-    assert shapes == {k: (w,) for k, w in data.OBS_KEYS[task]}
-    order = [k for k, _ in data.OBS_KEYS[task]]
+    assert env_meta == {"env_name": "toy_task", "type": None, "env_kwargs": {}}
+    assert shapes == {"pos": (1,), "vel": (3,)}
     np.testing.assert_array_equal(
-        np.concatenate([got["demo_2"]["obs"][k] for k in order], axis=1), eps[2].obs)
-    back = data.read(path, task=task)
-    np.testing.assert_array_equal(back.episodes[2].obs, eps[2].obs)
+        np.concatenate([got["demo_2"]["obs"][k] for k in ("pos", "vel")], axis=1), eps[2].obs)
+    back = data.read(path, task="toy")
     np.testing.assert_array_equal(back.episodes[2].next_obs, eps[2].next_obs)
+    # The task's facts hold for arrays and files alike; a file's own facts must agree with them.
+    big = [dataclasses.replace(e, actions=e.actions * 0 + 4.0) for e in eps]
+    with pytest.raises(data.DatasetError, match=r"action component 0 = 4 at step 0, outside its "
+                       r"bounds \[-3, 3\]"):
+        data.write(tmp_path / "x.hdf5", big, {"task": "toy_task"})
+    with pytest.raises(data.DatasetError, match="metadata action_high .* disagrees with task "
+                       "toy_task's"):
+        data.write(tmp_path / "x.hdf5", eps, {"task": "toy_task", "action_high": [5.0, 5.0]})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.hdf5"]
+    # A file of the task written before its facts were registered is checked on reading.
+    del data.TASK_FACTS["toy_task"], data.TASK_FACTS["toy"]
+    data.write(tmp_path / "old.hdf5", big, {"task": "toy_task", "obs_keys": [["pos", 1],
+                                                                          ["vel", 3]]})
+    data.TASK_FACTS["toy_task"] = TOY_FACTS
+    with pytest.raises(data.DatasetError, match="old.hdf5: episode 0 has action component 0"):
+        data.read(tmp_path / "old.hdf5")
 
 
-def test_custom_obs_keys_and_env_args(tmp_path):
+def test_from_arrays_and_write_agree_on_a_task(tmp_path, registered):
+    rng = np.random.default_rng(0)
+    obs, actions = rng.normal(size=(6, 3)), rng.normal(size=(6, 2))
+    for make in (lambda: data.from_arrays(obs, actions, [3, 3], task="toy"),
+                 lambda: data.write(tmp_path / "x.hdf5", data.from_arrays(
+                     obs, actions, [3, 3]).episodes, {"task": "toy_task"})):
+        with pytest.raises(data.DatasetError, match="^episodes have obs/action dims 3/2, task "
+                           "toy_task has 4/2$"):
+            make()
+    ds = data.from_arrays(rng.uniform(-1, 1, (6, 4)), rng.uniform(-1, 1, (6, 2)), [3, 3],
+                          task="toy")
+    assert ds.task == "toy_task" and ds.metadata == TOY_FACTS
+    data.write(tmp_path / "mine.hdf5", ds.episodes, ds.metadata)
+    assert data.read(tmp_path / "mine.hdf5").metadata == TOY_FACTS
+
+
+def test_task_facts_of_the_metadata(tmp_path):
+    """Facts a file declares (no task registered) hold for its episodes; a file keeps its obs
+    layout."""
     path = tmp_path / "k.hdf5"
+    meta = {**META, "obs_keys": [["pos", 1], ["vel", 3]], "obs_low": [None, -9, -9, -9],
+            "obs_high": [None, 9, 9, 9]}
     env_args = {"env_name": "toy_task", "type": 2, "env_kwargs": {"a": 1}}
-    data.write(path, _episodes(0), META, obs_keys=[("pos", 1), ("vel", 3)], env_args=env_args)
+    data.write(path, _episodes(0), meta, env_args=env_args)
     with h5py.File(path, "r") as f:
         assert f["data/demo_0/obs/pos"].shape[1] == 1 and f["data/demo_0/obs/vel"].shape[1] == 3
         assert json.loads(f["data"].attrs["env_args"]) == env_args
-    np.testing.assert_array_equal(data.read(path).episodes[0].obs, _episodes(0)[0].obs)
+    back = data.read(path)
+    np.testing.assert_array_equal(back.episodes[0].obs, _episodes(0)[0].obs)
+    assert data.task_facts(back.episodes, back.task, back.metadata) == {
+        "obs_dim": 4, "action_dim": 2, **{k: meta[k] for k in ("obs_keys", "obs_low",
+                                                                "obs_high")}}
     for bad, match in (([("pos", 1), ("vel", 2)], "add up to the observation dim 4"),
                        ([("pos", 2), ("pos", 2)], "distinct"), ([("a/b", 4)], "without '/'")):
         with pytest.raises(data.DatasetError, match=match):
-            data.write(tmp_path / "x.hdf5", _episodes(0), META, obs_keys=bad)
+            data.write(tmp_path / "x.hdf5", _episodes(0), {**META, "obs_keys": bad})
+    for bad, match in (({"obs_dim": 5}, "^episodes have obs/action dims 4/2, task toy_task "
+                                        "has 5/2$"),
+                       ({"obs_low": [-0.1] * 4, "obs_high": [0.1] * 4}, "has obs component"),
+                       ({"action_low": [-9, -9], "action_high": [9, None]}, "2 bounds with low "
+                                                                            "<= high, finite"),
+                       ({"obs_low": [0.0], "obs_high": [1.0]}, "must be 4 bounds")):
+        with pytest.raises(data.DatasetError, match=match):
+            data.write(tmp_path / "x.hdf5", _episodes(0), {**META, **bad})
     with pytest.raises(data.DatasetError, match="env_kwargs"):
         data.write(tmp_path / "x.hdf5", _episodes(0), META, env_args={"env_name": "toy_task"})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["k.hdf5"]
+    # A file whose metadata says another layout than its obs groups is refused.
+    bad = _copy(tmp_path, path, "layout.hdf5")
+    with h5py.File(bad, "a") as f:
+        f["data"].attrs["obs_keys"] = json.dumps(["vel", "pos"])
+    with pytest.raises(data.DatasetError, match="obs keys .* differ from the task facts'"):
+        data.read(bad)
 
 
 def test_transitions_all_or_none(tmp_path):
@@ -465,7 +526,7 @@ def test_read_robomimic_external_file(tmp_path):
     with pytest.raises(data.DatasetError, match=r"agentview_image has shape \(5, 8, 8, 3\)"):
         data.read_robomimic(path)
     ds = data.read_robomimic(path, obs_keys=["object", "robot0_eef_pos"], amateur_mask="worse")
-    assert ds.task == "Lift" and ds.metadata["obs_keys"] == ["object", "robot0_eef_pos"]
+    assert ds.task == "Lift" and ds.metadata["obs_keys"] == [["object", 10], ["robot0_eef_pos", 3]]
     # robomimic's order: by demo number.
     assert [e.num_samples for e in ds.episodes] == [lengths[f"demo_{i}"] for i in (1, 2, 3, 10)]
     assert ds.masks == {"expert": (0, 1, 2), "amateur": (3,), "train_expert": (0, 1),
@@ -478,6 +539,12 @@ def test_read_robomimic_external_file(tmp_path):
     assert m.obs.shape == (5 + 4 + 6, 13) and m.val_obs.shape == (3, 13) and m.actions.shape[1] == 7
     with pytest.raises(data.DatasetError, match="missing /mask/test"):
         data.read_robomimic(path, obs_keys=["object"], valid_mask="test")
+    # Written as atmom's file, it keeps its obs layout.
+    data.write(tmp_path / "ours.hdf5", ds.episodes, ds.metadata)
+    with h5py.File(tmp_path / "ours.hdf5", "r") as f:
+        assert f["data/demo_1/obs/object"].shape == (4, 10)
+    np.testing.assert_array_equal(data.read(tmp_path / "ours.hdf5").episodes[1].obs,
+                                  ds.episodes[1].obs)
 
 
 def test_read_robomimic_of_our_file_matches_read(written):
@@ -514,19 +581,24 @@ def test_from_arrays(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["qbchain_pick_drop", "dclaw_turn"])
 def test_obs_keys_name_the_envs_observation(task):
-    """The names of OBS_KEYS say what the envs' observation holds in each slice: the env's
-    observation function on a simulator state of random positions, velocities and forces."""
+    """The names of the registry's obs keys say what the envs' observation holds in each slice:
+    the env's observation function on a simulator state of random positions, velocities and
+    forces. The registered facts are the env's dims and action bounds."""
     jnp = pytest.importorskip("jax.numpy")
     envs = pytest.importorskip("envs")
     env = envs.make(task)
-    assert (env.observation_size, env.action_size) == data.TASK_DIMS[task]
+    facts = data.TASK_FACTS[task]
+    assert (env.observation_size, env.action_size) == (facts["obs_dim"], facts["action_dim"])
+    np.testing.assert_array_equal(np.asarray(env.ctrl_range).T,
+                                  np.float32([facts["action_low"], facts["action_high"]]))
+    obs_keys = envs.get_task(task).obs_keys
     rng = np.random.default_rng(0)
     d = env._make_data()
     d = d.replace(**{k: jnp.asarray(rng.uniform(-1, 1, getattr(d, k).shape), jnp.float32)
                      for k in ("qpos", "qvel", "actuator_force")})
     obs = np.asarray(env._obs(d))
-    bounds = np.cumsum([0] + [w for _, w in data.OBS_KEYS[task]])
-    part = {k: obs[bounds[j]:bounds[j + 1]] for j, (k, _) in enumerate(data.OBS_KEYS[task])}
+    bounds = np.cumsum([0] + [w for _, w in obs_keys])
+    part = {k: obs[bounds[j]:bounds[j + 1]] for j, (k, _) in enumerate(obs_keys)}
     n = env.action_size
     np.testing.assert_array_equal(part["joint_pos"], np.asarray(d.qpos[:n]))
     np.testing.assert_array_equal(part["joint_vel"], np.asarray(d.qvel[:n]))

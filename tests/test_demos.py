@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -112,7 +113,7 @@ def test_config_validation():
 
 def test_hold_is_a_task_default():
     # D'Claw's observation holds a success flag: its demos go on after the first success.
-    assert demos.GeneratorConfig("dclaw").hold_steps == demos.TASKS["dclaw_turn"].demo_hold_steps
+    assert demos.GeneratorConfig("dclaw").hold_steps == demos.REGISTRY["dclaw_turn"].demo_hold_steps
     assert demos.GeneratorConfig("dclaw").hold_steps == 20
     assert demos.GeneratorConfig("qbchain").hold_steps == 0
     assert demos.GeneratorConfig("dclaw", hold_steps=0).hold_steps == 0
@@ -121,8 +122,9 @@ def test_hold_is_a_task_default():
 
 def _synthetic_dclaw_file(path, generator: dict, version: int | None):
     rng = np.random.default_rng(0)
+    # Within D'Claw's bounds (the registered task facts, which writing checks).
     episodes = [
-        atdata.Episode(obs=rng.normal(size=(5, 27)), actions=rng.normal(size=(5, 9)),
+        atdata.Episode(obs=rng.uniform(0, 0.4, (5, 27)), actions=rng.uniform(0, 0.4, (5, 9)),
                        deviation=np.zeros(5, bool), success=True, operator=op)
         for op in ("expert", "expert", "amateur")
     ]
@@ -223,6 +225,14 @@ def test_qbchain_same_seed_same_bytes(qbchain, tmp_path):
     assert digest[0] == digest[1] != digest[2]
     ds = atdata.read(paths[0], task="qbchain_pick_drop")
     assert ds.metadata["generator"]["seed"] == 0 and ds.metadata["budget"] == gen.budget
+    # The file carries the task's facts, and robomimic's env description names a Brax env.
+    from envs import tasks
+
+    assert {k: ds.metadata[k] for k in atdata.FACT_KEYS} == tasks.get("qbchain").facts()
+    with h5py.File(paths[0], "r") as f:
+        assert json.loads(f["data"].attrs["env_args"]) == {
+            "env_name": "qbchain_pick_drop", "type": demos.ENV_TYPE, "env_kwargs": {}}
+        assert sorted(f["data/demo_0/obs"]) == ["actuator_force", "joint_pos", "joint_vel"]
     m = atdata.mix(ds, 4, 6)
     assert m.obs.shape[1] == 12 and m.val_obs.shape[0] > 0 and 0 < m.alpha < 1
 
@@ -342,9 +352,15 @@ def test_task_registry_is_the_one_table():
         tasks.get("cartpole")
     with pytest.raises(TypeError):
         tasks.get("dclaw").calibrated_env_config["x"] = 1  # read-only
-    # The dataset reader keeps its own copy of the names (atmom.bc does not import envs).
-    assert atdata.TASK_ALIASES == dict(tasks.ALIASES)
-    assert set(atdata.TASK_DIMS) == set(tasks.REGISTRY)
+    # The dataset checks know each task, by both names, from the registry (atmom names none).
+    for name, spec in tasks.REGISTRY.items():
+        facts = {"task": name, **spec.facts()}
+        assert atdata.TASK_FACTS[name] == atdata.TASK_FACTS[spec.short_name] == facts
+        assert facts["obs_dim"] == sum(w for _, w in spec.obs_keys)
+    assert atdata.TASK_FACTS["qbchain"]["action_high"] == [2.876, 2.876, 2.876, 0.6]
+    assert atdata.TASK_FACTS["qbchain"]["obs_high"] == [None] * 8 + [4.0, 4.0, 4.0, 1.0]
+    assert atdata.TASK_FACTS["dclaw"]["obs_low"][18:] == [
+        None, -1.0, -1.0, None, -1.0, -1.0, None, 0.0, -np.pi]
 
 
 def test_mjx_task_env_contract():

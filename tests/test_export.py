@@ -59,6 +59,34 @@ def test_export_reads_back_with_minari(tmp_path, root):
     assert "toy_task" in loaded.storage.metadata["description"]
 
 
+def test_spaces_have_the_files_bounds_and_minari_stays_quiet(tmp_path, root):
+    path = tmp_path / "bounded.hdf5"
+    episodes = [dataclasses.replace(e, actions=np.clip(e.actions, -2.5, 2.5))
+                for e in _episodes()]
+    facts = {"action_low": [-2.5, -3.0], "action_high": [2.5, 3.0], "obs_low": [None, -9, None],
+             "obs_high": [None, 9, None], "obs_keys": [["a", 1], ["b", 2]]}
+    data.write(path, episodes, {**META, **facts})
+    with warnings.catch_warnings():
+        # Every warning Minari would give with the author's fields given is handled.
+        warnings.simplefilter("error")
+        out = export.to_minari(path, "toy/bounded-v0", author="me", author_email="me@x",
+                               code_permalink="https://example.org/code")
+    np.testing.assert_array_equal(out.action_space.low, np.float32([-2.5, -3.0]))
+    np.testing.assert_array_equal(out.action_space.high, np.float32([2.5, 3.0]))
+    np.testing.assert_array_equal(out.observation_space.low, np.float32([-np.inf, -9, -np.inf]))
+    text = out.storage.metadata["description"]
+    assert "Action bounds: the task's." in text and "a (1), b (2)" in text
+    assert "the task's for 1 of 3 components" in text
+    # A file that declares no bounds: finite action bounds all the same, the recorded range.
+    data.write(tmp_path / "plain.hdf5", episodes, META)
+    out = export.to_minari(tmp_path / "plain.hdf5", "toy/plain-bounds-v0")
+    actions = np.concatenate([e.actions for e in episodes])
+    np.testing.assert_array_equal(out.action_space.low, actions.min(0))
+    np.testing.assert_array_equal(out.action_space.high, actions.max(0))
+    assert np.isinf(out.observation_space.high).all()
+    assert "the recorded actions' range" in out.storage.metadata["description"]
+
+
 def test_export_a_split_and_a_root_folder(tmp_path, root):
     ds = data.Dataset("toy_task", META, tuple(_episodes()),
                       data.make_masks(_episodes(), n_valid_expert=0))

@@ -209,8 +209,12 @@ def test_demos_rejects_seeds_outside_32_bits(tmp_path, capsys, seed, message):
 
 
 def _dataset(path, n=3, dims=(12, 4)):
+    import envs  # noqa: F401  (registers qbchain's facts, which atmom.bc.data checks files against)
+
     rng = np.random.default_rng(0)
-    eps = [atdata.Episode(obs=rng.normal(size=(5, dims[0])), actions=rng.normal(size=(5, dims[1])),
+    # Within qbchain's action and observation bounds (its actuators' ranges).
+    eps = [atdata.Episode(obs=rng.uniform(-0.4, 0.4, (5, dims[0])),
+                          actions=rng.uniform(-0.4, 0.4, (5, dims[1])),
                           deviation=np.zeros(5, bool), success=True,
                           operator="expert" if i < n - 1 else "amateur") for i in range(n)]
     atdata.write(path, eps, {"task": "qbchain_pick_drop"}, n_valid_expert=1)

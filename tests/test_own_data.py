@@ -44,7 +44,7 @@ def test_data_blocks_run_as_documented(tmp_path, monkeypatch, capsys):
     back = data.read(tmp_path / "my_demos.hdf5")
     assert back.masks == ns["ds"].masks and back.task == "my_task"
     np.testing.assert_array_equal(data.mix(back, 20, 6).obs, ns["mix"].obs)
-    assert ns["ext"].metadata["obs_keys"] == ["object", "robot0_eef_pos"]
+    assert ns["ext"].metadata["obs_keys"] == [["object", 10], ["robot0_eef_pos", 3]]
 
 
 @pytest.mark.slow

@@ -1,13 +1,12 @@
 """Export a demonstration dataset to another tool's format: a Minari dataset (Farama's offline-RL
 datasets, ``minari`` 0.5).
 
-``python -m atmom.bc.export demos/qbchain.hdf5 --minari atmom/qbchain_pick_drop/demos-v0`` writes
-the dataset under Minari's datasets folder (``MINARI_DATASETS_PATH``, else ``~/.minari/datasets``;
-``--root`` picks another), where ``minari.load_dataset("atmom/qbchain_pick_drop/demos-v0")`` reads
-it. In Python::
+``python -m atmom.bc.export demos/TASK.hdf5 --minari atmom/TASK/demos-v0`` writes the dataset
+under Minari's datasets folder (``MINARI_DATASETS_PATH``, else ``~/.minari/datasets``; ``--root``
+picks another), where ``minari.load_dataset("atmom/TASK/demos-v0")`` reads it. In Python::
 
     from atmom.bc import export
-    export.to_minari("demos/qbchain.hdf5", "atmom/qbchain_pick_drop/demos-v0")
+    export.to_minari("demos/TASK.hdf5", "atmom/TASK/demos-v0")
 
 Each episode becomes one Minari episode, in file order: ``observations`` (T + 1, ds), the
 observation before every step and after the last (``next_obs``), ``actions`` (T, da),
@@ -17,8 +16,12 @@ at the last step of an unsuccessful one, which ran out its step budget) and ``in
 the reset, as Gymnasium returns them). Minari needs the observation after the last step and the
 rewards; a file without them is refused unless ``drop_last_step`` (each episode loses its last
 action, whose next observation is unknown) and ``fill_rewards`` (a constant reward) say how to do
-without. The spaces are unbounded ``Box`` es; no Gymnasium env is registered (the envs are
-Brax/MJX ones: ``envs.make(task)``).
+without.
+
+The spaces are ``Box`` es with the dataset's task facts (:func:`atmom.bc.data.task_facts`): the
+action bounds (the env's: its actuators' control ranges), else the range of the recorded actions;
+the observation bounds where the task knows them, else unbounded components. The description says
+which. No Gymnasium env is registered (the envs are Brax/MJX ones).
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import contextlib
 import os
 import shutil
 import sys
+import warnings
 from collections.abc import Iterator
 from typing import Any
 
@@ -88,13 +92,27 @@ def _episode_arrays(
     }
 
 
-def _description(ds: atdata.Dataset, split: str | None, dropped: bool, fill) -> str:
-    keys = atdata.obs_keys_for(ds.task, ds.episodes[0].obs.shape[1])
-    layout = ", ".join(f"{k} ({w})" for k, w in keys)
+def _spaces(gym, facts, episodes):
+    """Minari's observation and action ``Box`` es, and a sentence on their bounds."""
+    obs = gym.spaces.Box(*(np.array([s * np.inf if v is None else v for v in facts.get(
+        k, [None] * facts["obs_dim"])], np.float32) for s, k in ((-1, "obs_low"), (1, "obs_high"))))
+    actions = np.concatenate([e.actions for e in episodes])
+    act = gym.spaces.Box(*(np.asarray(facts.get(k, f(actions, 0)), np.float32)
+                           for k, f in (("action_low", np.min), ("action_high", np.max))))
+    known = int(np.sum(np.isfinite(obs.low) | np.isfinite(obs.high)))
+    source = "the task's" if "action_low" in facts else "the recorded actions' range"
+    return obs, act, (f"Action bounds: {source}. Observation bounds: the task's for {known} of "
+                      f"{obs.shape[0]} components, the others unbounded.")
+
+
+def _description(ds: atdata.Dataset, facts, split: str | None, dropped: bool, fill,
+                 bounds: str) -> str:
+    layout = ", ".join(f"{k} ({w})" for k, w in facts["obs_keys"])
     lines = [
         f"Demonstrations of {ds.task} (atmom): scripted expert and amateur operators"
         f"{'' if split is None else f', split {split!r}'}.",
         f"Observation layout: {layout}.",
+        bounds,
         "infos: 'deviation' (the step was an amateur deviation), 'amateur' (amateur episode).",
     ]
     if dropped:
@@ -160,16 +178,20 @@ def to_minari(
             buffers.append(EpisodeBuffer(id=len(buffers), **arrays))
     if not buffers:
         raise atdata.DatasetError("no episode has more than one step: nothing left to export")
-    ds_dim, da = episodes[0].obs.shape[1], episodes[0].actions.shape[1]
-    obs_space = gym.spaces.Box(-np.inf, np.inf, (ds_dim,), np.float32)
-    act_space = gym.spaces.Box(-np.inf, np.inf, (da,), np.float32)
-    with _datasets_root(root):
+    facts = atdata.task_facts(ds.episodes, ds.task, ds.metadata)
+    obs_space, act_space, bounds = _spaces(gym, facts, episodes)
+    with warnings.catch_warnings(), _datasets_root(root):
         from minari.storage.datasets_root_dir import get_dataset_path
 
         folder = get_dataset_path(dataset_id)
         existed = os.path.exists(folder)
         try:
             check_terminated()
+            # No Gymnasium env made these demos (the envs are Brax/MJX ones), so Minari has
+            # neither an env spec nor an evaluation env to record, and its two warnings
+            # about them (not those about the author's fields) would say nothing new.
+            warnings.filterwarnings("ignore", "`eval_env` is set to None", UserWarning)
+            warnings.filterwarnings("ignore", "env_spec is None", UserWarning)
             return minari.create_dataset_from_buffers(
                 dataset_id,
                 buffers,
@@ -179,8 +201,8 @@ def to_minari(
                 author=author,
                 author_email=author_email,
                 code_permalink=code_permalink,
-                description=_description(ds, split, missing_obs, fill_rewards if
-                                         missing_rewards else None),
+                description=_description(ds, facts, split, missing_obs, fill_rewards
+                                         if missing_rewards else None, bounds),
                 data_format="hdf5",
             )
         except BaseException:
@@ -197,8 +219,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("file", help="the .hdf5 dataset file (atmom.bc.data format)")
     p.add_argument("--minari", metavar="DATASET_ID", required=True,
-                   help="write a Minari dataset with this id, e.g. "
-                   "atmom/qbchain_pick_drop/demos-v0")
+                   help="write a Minari dataset with this id, e.g. atmom/TASK/demos-v0")
     p.add_argument("--root", help="Minari's datasets folder (default: MINARI_DATASETS_PATH or "
                    "~/.minari/datasets)")
     p.add_argument("--split", help="export only this split (expert, amateur, train_expert, ...)")
@@ -214,8 +235,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def _main(argv) -> int:
     args = _parser().parse_args(argv)
-    import warnings
-
     try:
         with warnings.catch_warnings():
             # Minari warns about every optional metadata field left out; the CLI has flags.

@@ -28,13 +28,17 @@ it without atmom::
                                         valid_expert, and robomimic's train (train_expert +
                                         amateur) and valid (= valid_expert)
 
-The observation vector is split into named keys (:data:`OBS_KEYS` for the project's tasks, one key
-``obs`` otherwise); reading concatenates them in the order of ``obs_keys``. Episodes are numbered in
-the order they were written. ``metadata`` holds what made the file (task config, generator config,
-seed, package version); this package only requires it to be JSON.
+The observation vector is split into named keys (the metadata's ``obs_keys``, else one key ``obs``);
+reading concatenates them in the order of ``obs_keys``. Episodes are numbered in the order they
+were written. ``metadata`` holds what made the file (task config, generator config, seed, package
+versions) and may hold the task facts (:data:`FACT_KEYS`: dims, obs keys, action and observation
+bounds), which writing and reading check against the episodes, as they check a task that the
+application registered in :data:`TASK_FACTS` (``envs`` registers its robots); this package knows
+no task by name.
 
 Schema version 1 (before robomimic's obs groups: ``obs`` one (T, ds) array, no ``env_args``,
-``dones`` or ``train``/``valid`` masks) is still read. :func:`read_robomimic` reads any file in
+``dones`` or ``train``/``valid`` masks) is still read, and so are files whose metadata has no task
+facts (written before them): their layout is the file's. :func:`read_robomimic` reads any file in
 robomimic's layout, e.g. one written by another tool.
 
 Identical inputs give identical bytes: no timestamps are stored (``track_times=False``) and the
@@ -44,53 +48,43 @@ detected on read.
 """
 
 from atmom.bc.data.episodes import (
+    FACT_KEYS,
     MASK_KEYS,
     MAX_ABS_VALUE,
     OPERATORS,
-    TASK_ALIASES,
-    TASK_DIMS,
+    TASK_FACTS,
     Dataset,
     DatasetError,
     Episode,
-    canonical_task,
     from_arrays,
     make_masks,
+    task_facts,
+    task_name,
 )
-from atmom.bc.data.hdf5 import (
-    ENV_TYPE,
-    OBS_KEYS,
-    READABLE_VERSIONS,
-    ROBOMIMIC_MASK_KEYS,
-    SCHEMA_VERSION,
-    obs_keys_for,
-    read,
-    write,
-)
+from atmom.bc.data.hdf5 import READABLE_VERSIONS, ROBOMIMIC_MASK_KEYS, SCHEMA_VERSION, read, write
 from atmom.bc.data.robomimic import read_robomimic
 from atmom.bc.data.training_mix import TrainingMix, mix, select_pairs
 
 __all__ = [
-    "ENV_TYPE",
+    "FACT_KEYS",
     "MASK_KEYS",
     "MAX_ABS_VALUE",
-    "OBS_KEYS",
     "OPERATORS",
     "READABLE_VERSIONS",
     "ROBOMIMIC_MASK_KEYS",
     "SCHEMA_VERSION",
-    "TASK_ALIASES",
-    "TASK_DIMS",
+    "TASK_FACTS",
     "Dataset",
     "DatasetError",
     "Episode",
     "TrainingMix",
-    "canonical_task",
     "from_arrays",
     "make_masks",
     "mix",
-    "obs_keys_for",
     "read",
     "read_robomimic",
     "select_pairs",
+    "task_facts",
+    "task_name",
     "write",
 ]

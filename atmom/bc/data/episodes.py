@@ -7,6 +7,7 @@ so nothing of it needs h5py.
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -14,11 +15,14 @@ import numpy as np
 
 OPERATORS = ("expert", "amateur")
 MASK_KEYS = ("expert", "amateur", "train_expert", "valid_expert")
-# (observation, action) dims of the project's tasks (envs' observation_size, action_size; a test
-# keeps them equal), so that a file is checked against its task without importing the physics.
-TASK_DIMS = {"qbchain_pick_drop": (12, 4), "dclaw_turn": (27, 9)}
-# The CLIs' short task names (envs.ALIASES).
-TASK_ALIASES = {"qbchain": "qbchain_pick_drop", "dclaw": "dclaw_turn"}
+# The task facts a dataset's metadata may carry, checked against its episodes (task_facts):
+# obs_dim, action_dim; obs_keys, the observation's named slices [[name, width], ...] in order;
+# action_low, action_high (finite) and obs_low, obs_high (null: unbounded), per component.
+FACT_KEYS = ("obs_dim", "action_dim", "obs_keys", "action_low", "action_high", "obs_low",
+             "obs_high")
+# The facts of the tasks an application registers, under their full and short names, with
+# "task" the full name (envs fills it): this package names no task of its own.
+TASK_FACTS: dict[str, Mapping[str, Any]] = {}
 # Larger magnitudes square to inf in float32 (sqrt of its max, 1.8e19), so normalisation statistics
 # and the network's LayerNorm would overflow on them.
 MAX_ABS_VALUE = float(np.sqrt(np.finfo(np.float32).max))
@@ -74,8 +78,6 @@ class Episode:
                 f"episode arrays disagree on length: obs {t}, actions {actions.shape[0]}, "
                 f"deviation {deviation.shape[0]}"
             )
-        if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(actions))):
-            raise DatasetError("episode has non-finite observations or actions")
         for name, x in (("obs", obs), ("actions", actions)):
             _check_values(name, x)
         if self.operator not in OPERATORS:
@@ -84,23 +86,16 @@ class Episode:
         object.__setattr__(self, "actions", actions)
         object.__setattr__(self, "deviation", deviation)
         object.__setattr__(self, "success", bool(self.success))
-        if self.states is not None:
-            states = np.asarray(self.states, np.float32)
-            if states.ndim != 2 or states.shape[0] != t:
-                raise DatasetError(f"states must have shape ({t}, dq), got {states.shape}")
-            object.__setattr__(self, "states", states)
-        if self.rewards is not None:
-            rewards = np.asarray(self.rewards, np.float32)
-            if rewards.shape != (t,):
-                raise DatasetError(f"rewards must have shape ({t},), got {rewards.shape}")
-            _check_values("rewards", rewards)
-            object.__setattr__(self, "rewards", rewards)
-        if self.next_obs is not None:
-            next_obs = np.asarray(self.next_obs, np.float32)
-            if next_obs.shape != obs.shape:
-                raise DatasetError(f"next_obs must have shape {obs.shape}, got {next_obs.shape}")
-            _check_values("next_obs", next_obs)
-            object.__setattr__(self, "next_obs", next_obs)
+        for name, want in (("states", None), ("rewards", (t,)), ("next_obs", obs.shape)):
+            x = getattr(self, name)
+            if x is None:
+                continue
+            x = np.asarray(x, np.float32)
+            if (x.shape != want) if want else (x.ndim != 2 or x.shape[0] != t):
+                raise DatasetError(f"{name} must have shape {want or f'({t}, dq)'}, got {x.shape}")
+            if want:  # states are for analysis only: their values are not checked
+                _check_values(name, x)
+            object.__setattr__(self, name, x)
 
     @property
     def num_samples(self) -> int:
@@ -142,13 +137,14 @@ def make_masks(episodes: Sequence[Episode], n_valid_expert: int) -> dict[str, tu
     }
 
 
-def canonical_task(task: str) -> str:
-    """The full task name of ``task`` (the CLIs' short names are accepted)."""
-    return TASK_ALIASES.get(task, task)
+def task_name(task: str) -> str:
+    """The full name of a registered task's short name (:data:`TASK_FACTS`), else ``task``."""
+    facts = TASK_FACTS.get(task) if isinstance(task, str) else None
+    return facts["task"] if facts else task
 
 
-def _check_shapes(episodes: Sequence[Episode], where: str = "", task: str | None = None) -> None:
-    prefix = f"{where}: " if where else ""
+def _check_shapes(episodes: Sequence[Episode], prefix: str = "") -> tuple[int, int]:
+    """The episodes' (obs, action) dims, which every episode shares."""
     if not episodes:
         raise DatasetError(f"{prefix}a dataset needs at least one episode")
     ds, da = episodes[0].obs.shape[1], episodes[0].actions.shape[1]
@@ -158,11 +154,6 @@ def _check_shapes(episodes: Sequence[Episode], where: str = "", task: str | None
                 f"{prefix}episode {i} has obs/action dims {e.obs.shape[1]}/{e.actions.shape[1]}, "
                 f"episode 0 has {ds}/{da}"
             )
-    want = TASK_DIMS.get(canonical_task(task)) if task is not None else None
-    if want is not None and (ds, da) != want:
-        raise DatasetError(
-            f"{prefix}episodes have obs/action dims {ds}/{da}, task {task} has {want[0]}/{want[1]}"
-        )
     # A file either has a field for every episode or for none, so that a loader asking for it
     # (robomimic's next_obs, Minari's rewards) works on every demo.
     for field in ("rewards", "next_obs"):
@@ -173,6 +164,76 @@ def _check_shapes(episodes: Sequence[Episode], where: str = "", task: str | None
                 f"{'lacks' if have[0] else 'has'} {field}, episode 0 "
                 f"{'has' if have[0] else 'lacks'} it (all episodes or none)"
             )
+    return ds, da
+
+
+def _check_obs_keys(obs_keys, obs_dim: int, prefix: str) -> list[list]:
+    try:
+        keys = [[str(k), int(w)] for k, w in obs_keys]
+    except (TypeError, ValueError):
+        raise DatasetError(f"{prefix}obs_keys must be (name, width) pairs, got {obs_keys!r}"
+                           ) from None
+    names = [k for k, _ in keys]
+    if not keys or len(set(names)) != len(names) or any(not k or "/" in k for k in names):
+        raise DatasetError(f"{prefix}obs_keys need distinct non-empty names without '/', "
+                           f"got {names}")
+    if any(w < 1 for _, w in keys) or sum(w for _, w in keys) != obs_dim:
+        raise DatasetError(f"{prefix}obs_keys widths {[w for _, w in keys]} must be positive "
+                           f"and add up to the observation dim {obs_dim}")
+    return keys
+
+
+def _check_bounds(facts, kind: str, n: int, arrays, prefix: str) -> None:
+    """``arrays`` (episode index, (T, n) array) lie within the facts' ``<kind>_low/high``
+    (``None``: unbounded, observations only), compared in float32, the data's precision."""
+    if f"{kind}_low" not in facts and f"{kind}_high" not in facts:
+        return
+    try:
+        lo, hi = (np.array([s * np.inf if v is None else v for v in facts.get(f"{kind}_{end}")],
+                           np.float32) for s, end in ((-1, "low"), (1, "high")))
+    except (TypeError, ValueError):
+        lo = hi = np.zeros(0)
+    if lo.shape != (n,) or hi.shape != (n,) or not np.all(lo <= hi) or (
+            kind == "action" and not np.isfinite([lo, hi]).all()):
+        raise DatasetError(f"{prefix}{kind}_low/{kind}_high must be {n} bounds with low <= high"
+                           f"{'' if kind == 'obs' else ', finite'}")
+    for i, x in arrays:
+        if np.any(out := (x < lo) | (x > hi)):
+            t, j = np.argwhere(out)[0]
+            raise DatasetError(f"{prefix}episode {i} has {kind} component {j} = {x[t, j]:.6g} at "
+                               f"step {t}, outside its bounds [{lo[j]:.6g}, {hi[j]:.6g}]")
+
+
+def _plain(x):
+    """``x`` as JSON gives it back (tuples become lists; 4 == 4.0 still), to compare facts."""
+    return json.loads(json.dumps(x))
+
+
+def task_facts(episodes: Sequence[Episode], task: str, metadata: Mapping[str, Any],
+               where: str = "", obs_keys=None) -> dict[str, Any]:
+    """The task facts (:data:`FACT_KEYS`) of a dataset, checked against its ``episodes``: the
+    metadata's and those of ``task`` where it is registered (:data:`TASK_FACTS`), which must
+    agree, else the episodes' (their dims; ``obs_keys``, the layout the data came in, else one
+    key ``obs``). Any disagreement is a one-line :class:`DatasetError` (prefixed by ``where``).
+    """
+    prefix = f"{where}: " if where else ""
+    ds, da = _check_shapes(episodes, prefix)
+    facts = {k: metadata[k] for k in FACT_KEYS if k in metadata}
+    for k, v in TASK_FACTS.get(task, {}).items():
+        if k in FACT_KEYS and _plain(facts.setdefault(k, v)) != _plain(v):
+            raise DatasetError(f"{prefix}metadata {k} {facts[k]} disagrees with task {task}'s {v}")
+    want = facts.setdefault("obs_dim", ds), facts.setdefault("action_dim", da)
+    if want != (ds, da):
+        raise DatasetError(f"{prefix}episodes have obs/action dims {ds}/{da}, task {task} has "
+                           f"{want[0]}/{want[1]}")
+    keys = facts.setdefault("obs_keys", obs_keys or [["obs", ds]])
+    if obs_keys is not None and _plain(keys) != _plain(obs_keys):
+        raise DatasetError(f"{prefix}obs keys {obs_keys} differ from the task facts' {keys}")
+    facts["obs_keys"] = _check_obs_keys(keys, ds, prefix)
+    _check_bounds(facts, "action", da, [(i, e.actions) for i, e in enumerate(episodes)], prefix)
+    _check_bounds(facts, "obs", ds, [(i, x) for i, e in enumerate(episodes)
+                                     for x in (e.obs, e.next_obs) if x is not None], prefix)
+    return facts
 
 
 def from_arrays(
@@ -219,7 +280,10 @@ def from_arrays(
         )
         for a, b, flag in zip(starts[:-1], starts[1:], flags, strict=True)
     )
-    _check_shapes(episodes)
-    meta = {"task": task, **(dict(metadata) if metadata else {})}
+    task = task_name(task)
+    registered = TASK_FACTS.get(task, {})
+    meta = {"task": task, **{k: v for k, v in registered.items() if k in FACT_KEYS},
+            **(dict(metadata) if metadata else {})}
+    task_facts(episodes, task, meta)
     return Dataset(task=task, metadata=meta, episodes=episodes,
                    masks=make_masks(episodes, n_valid_expert))

@@ -15,13 +15,12 @@ from atmom._extras import needs_extra
 from atmom._io import atomic_path
 from atmom.bc.data.episodes import (
     MASK_KEYS,
-    TASK_DIMS,
     Dataset,
     DatasetError,
     Episode,
-    _check_shapes,
-    canonical_task,
     make_masks,
+    task_facts,
+    task_name,
 )
 from atmom.cli import check_terminated
 
@@ -38,26 +37,6 @@ _LIBVER = ("v110", "v110")
 # Fletcher-32 checksums on every array, so a damaged file fails to read instead of loading noise
 # (the v110 format already checksums its metadata); no timestamps, so bytes are reproducible.
 _DSET = {"track_times": False, "fletcher32": True}
-# The named slices of each task's observation vector, in order: (key, width). They follow the
-# envs' ``_obs`` (envs/qbchain.py: qpos[:4], qvel[:4], actuator_force[:4]; envs/dclaw.py: the 9
-# finger qpos and qvel, then target, cos, sin; valve angle, cos, sin; valve velocity; the success
-# flag; the signed angle error). Kept here so this module needs no physics import.
-OBS_KEYS = {
-    "qbchain_pick_drop": (("joint_pos", 4), ("joint_vel", 4), ("actuator_force", 4)),
-    "dclaw_turn": (
-        ("joint_pos", 9),
-        ("joint_vel", 9),
-        ("valve_target", 3),
-        ("valve_angle", 3),
-        ("valve_vel", 1),
-        ("valve_success", 1),
-        ("angle_error", 1),
-    ),
-}
-# robomimic's ``env_args["type"]`` for the project's tasks: MJX/Brax envs, none of robomimic's own
-# env types, so robomimic trains on the file with rollouts off; ``envs.make(env_name,
-# **env_kwargs)`` (or Brax's ``get_environment``) builds the env.
-ENV_TYPE = "brax"
 # How to make a file of the current version from an old one.
 _REGENERATE = "regenerate it with `python -m envs.demos --task TASK --out PATH`"
 
@@ -71,44 +50,6 @@ def _robomimic_masks(masks: Mapping[str, tuple[int, ...]]) -> dict[str, tuple[in
     return {
         "train": tuple(sorted(masks["train_expert"] + masks["amateur"])),
         "valid": tuple(masks["valid_expert"]),
-    }
-
-
-def obs_keys_for(task: str, obs_dim: int) -> tuple[tuple[str, int], ...]:
-    """The named obs slices a file of ``task`` gets: :data:`OBS_KEYS`, else one key ``obs``."""
-    keys = OBS_KEYS.get(canonical_task(task))
-    if keys is not None and sum(w for _, w in keys) == obs_dim:
-        return keys
-    return (("obs", obs_dim),)
-
-
-def _check_obs_keys(obs_keys, obs_dim: int) -> tuple[tuple[str, int], ...]:
-    try:
-        keys = tuple((str(k), int(w)) for k, w in obs_keys)
-    except (TypeError, ValueError):
-        raise DatasetError(f"obs_keys must be (name, width) pairs, got {obs_keys!r}") from None
-    names = [k for k, _ in keys]
-    if not keys or len(set(names)) != len(names) or any(not k or "/" in k for k in names):
-        raise DatasetError(f"obs_keys need distinct non-empty names without '/', got {names}")
-    if any(w < 1 for _, w in keys) or sum(w for _, w in keys) != obs_dim:
-        raise DatasetError(
-            f"obs_keys widths {[w for _, w in keys]} must be positive and add up to the "
-            f"observation dim {obs_dim}"
-        )
-    return keys
-
-
-def _default_env_args(task: str, metadata: Mapping[str, Any]) -> dict[str, Any]:
-    """robomimic's env description: for the project's tasks, ``envs.make(env_name, **env_kwargs)``
-    with the keyword arguments the generator passed (its metadata's ``generator.env_config``)."""
-    if canonical_task(task) not in TASK_DIMS:
-        return {"env_name": task, "type": None, "env_kwargs": {}}
-    generator = metadata.get("generator")
-    kwargs = generator.get("env_config") if isinstance(generator, Mapping) else None
-    return {
-        "env_name": canonical_task(task),
-        "type": ENV_TYPE,
-        "env_kwargs": dict(kwargs) if isinstance(kwargs, Mapping) else {},
     }
 
 
@@ -129,7 +70,6 @@ def write(
     metadata: Mapping[str, Any],
     *,
     n_valid_expert: int = 0,
-    obs_keys: Sequence[tuple[str, int]] | None = None,
     env_args: Mapping[str, Any] | None = None,
 ) -> None:
     """Write ``episodes`` to ``path`` atomically (temporary file in the same folder, then rename).
@@ -138,26 +78,24 @@ def write(
       path: destination ``.hdf5`` file; an existing file is replaced only once the new one is
         complete.
       episodes: the demonstrations, in the order they get numbered.
-      metadata: JSON-serialisable; must contain ``task`` (str).
+      metadata: JSON-serialisable; must contain ``task`` (str); its task facts
+        (:data:`~atmom.bc.data.episodes.FACT_KEYS`: dims, ``obs_keys``, bounds), if any, must
+        fit the episodes (:func:`~atmom.bc.data.episodes.task_facts`). The observation is
+        stored as ``obs/<name>`` per ``obs_keys`` slice (default one key ``obs``).
       n_valid_expert: how many expert episodes (the last ones) form the validation split.
-      obs_keys: ``(name, width)`` slices of the observation, stored as ``obs/<name>``; default
-        :func:`obs_keys_for` the task.
-      env_args: robomimic's ``{"env_name", "type", "env_kwargs"}``; default: the task with
-        ``type`` :data:`ENV_TYPE` and the generator's env config (project tasks), else
-        ``type`` ``None``.
+      env_args: robomimic's ``{"env_name", "type", "env_kwargs"}``; default the task, type
+        ``None``, no keywords.
     """
     episodes = tuple(episodes)
     if "task" not in metadata or not isinstance(metadata["task"], str):
         raise DatasetError("metadata must contain 'task' (a string)")
     task = metadata["task"]
-    _check_shapes(episodes, task=task)
     try:
         meta_json = json.dumps(dict(metadata), sort_keys=True)
     except TypeError as err:
         raise DatasetError(f"metadata is not JSON-serialisable: {err}") from None
-    ds = episodes[0].obs.shape[1]
-    keys = _check_obs_keys(obs_keys_for(task, ds) if obs_keys is None else obs_keys, ds)
-    env_json = _env_args_json(_default_env_args(task, metadata) if env_args is None else env_args)
+    keys = task_facts(episodes, task, metadata)["obs_keys"]
+    env_json = _env_args_json(env_args or {"env_name": task, "type": None, "env_kwargs": {}})
     masks = make_masks(episodes, n_valid_expert)
     masks.update(_robomimic_masks(masks))
     bounds = np.cumsum([0] + [w for _, w in keys])
@@ -243,11 +181,14 @@ def _guarded(path: str, f, fn):
 def read(path: str | os.PathLike, task: str | None = None) -> Dataset:
     """Read and validate a dataset file; ``task`` (if given) must match the file's task.
 
-    Files of schema version 1 (flat ``obs``) read too.
+    The episodes are checked against the file's task facts and those of its task, if registered
+    (:func:`~atmom.bc.data.episodes.task_facts`). Files of schema version 1 (flat ``obs``) read
+    too.
 
     Raises:
       DatasetError: the file is missing, truncated or corrupt, has an unknown schema version,
-        lacks a key, has inconsistent shapes, or belongs to another task.
+        lacks a key, has inconsistent shapes, disagrees with its task facts, or belongs to
+        another task.
     """
     path, f = _open(path)
     return _guarded(path, f, lambda: _read_open(f, path, task))
@@ -302,6 +243,11 @@ def _concat_obs(g, group: str, keys: Sequence[str], path: str) -> np.ndarray:
     return np.concatenate(parts, axis=1)
 
 
+def _key_widths(obs_group, keys: Sequence[str]) -> list[list]:
+    """``[name, width]`` of each obs key of a demo, as read (a (T,) key is one wide)."""
+    return [[k, 1 if obs_group[k].ndim == 1 else obs_group[k].shape[1]] for k in keys]
+
+
 def _read_obs_keys(data, path: str) -> list[str]:
     raw = _attr(data, "obs_keys", path)
     try:
@@ -322,7 +268,7 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
         )
     version = int(version)
     file_task = str(_attr(f, "task", path))
-    if task is not None and canonical_task(task) != file_task:
+    if task is not None and task_name(task) != task_name(file_task):
         raise DatasetError(f"{path}: dataset is for task {file_task!r}, expected {task!r}")
     meta_json = _attr(f, "metadata", path)
     if hashlib.sha256(meta_json.encode()).hexdigest() != _attr(f, "metadata_sha256", path):
@@ -342,9 +288,8 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
             env_args = json.loads(_attr(data, "env_args", path))
         except (json.JSONDecodeError, TypeError):
             raise DatasetError(f"{path}: /data attribute env_args is not valid JSON") from None
-        if not isinstance(env_args, dict) or env_args.get("env_name") != canonical_task(
-            file_task
-        ):
+        name = env_args.get("env_name") if isinstance(env_args, dict) else None
+        if task_name(name) != task_name(file_task):
             raise DatasetError(f"{path}: /data env_args do not name the file's task {file_task!r}")
     episodes = []
     for i in range(n):
@@ -386,7 +331,9 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
         if int(_attr(g, "num_samples", path)) != e.num_samples:
             raise DatasetError(f"{path}: {g.name} num_samples disagrees with its arrays")
         episodes.append(e)
-    _check_shapes(episodes, path, file_task)
+    if obs_keys is not None and n:
+        obs_keys = _key_widths(data[_demo_name(0)]["obs"], obs_keys)
+    task_facts(episodes, file_task, metadata, path, obs_keys)
     if int(_attr(data, "total", path)) != sum(e.num_samples for e in episodes):
         raise DatasetError(f"{path}: /data total disagrees with the episodes")
     mask_group = _get(f, "mask", path)

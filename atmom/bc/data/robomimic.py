@@ -22,6 +22,7 @@ from atmom.bc.data.hdf5 import (
     _concat_obs,
     _get,
     _guarded,
+    _key_widths,
     _mask_indices,
     _open,
     _read_obs_keys,
@@ -66,7 +67,8 @@ def read_robomimic(
     Episodes follow robomimic's order (by demo number) and are indexed from 0 in that order;
     ``success`` is a demo's ``success`` attribute if present, else True; ``deviation`` its
     ``deviation`` array if present, else all False. ``task`` is ``env_args["env_name"]`` (else
-    the file name); ``metadata`` holds ``task``, ``env_args`` and the ``obs_keys`` read.
+    the file name); ``metadata`` holds ``task``, ``env_args`` and the ``obs_keys`` read, as
+    ``[name, width]`` pairs (a task fact: :func:`~atmom.bc.data.write` keeps the layout).
     """
     path, f = _open(path)
     return _guarded(path, f, lambda: _read_robomimic_open(f, path, obs_keys, valid_mask,
@@ -128,7 +130,7 @@ def _read_robomimic_open(f, path, obs_keys, valid_mask, amateur_mask) -> Dataset
         amateur = _mask_indices(_get(f, "mask", path), amateur_mask, index, path)
         episodes = [dataclasses.replace(e, operator="amateur") if i in amateur else e
                     for i, e in enumerate(episodes)]
-    _check_shapes(episodes, path)
+    _check_shapes(episodes, f"{path}: ")
     valid: tuple[int, ...] = ()
     if valid_mask is not None and (valid_mask != "valid" or valid_mask in mask_group):
         valid = _mask_indices(_get(f, "mask", path), valid_mask, index, path)
@@ -144,5 +146,6 @@ def _read_robomimic_open(f, path, obs_keys, valid_mask, amateur_mask) -> Dataset
     file_task = (env_args.get("env_name") if isinstance(env_args, dict) else None) or (
         os.path.splitext(os.path.basename(path))[0]
     )
-    metadata = {"task": str(file_task), "env_args": env_args, "obs_keys": obs_keys}
+    metadata = {"task": str(file_task), "env_args": env_args,
+                "obs_keys": _key_widths(data[names[0]]["obs"], obs_keys)}
     return Dataset(task=str(file_task), metadata=metadata, episodes=tuple(episodes), masks=masks)
