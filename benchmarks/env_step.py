@@ -33,8 +33,6 @@ import platform
 import sys
 import time
 
-TASKS = ("qbchain_pick_drop", "dclaw_turn")
-
 
 def _load(task: str, impl: str = "jax", n_envs: int = 1, contacts_per_env: int = 16,
           njmax: int | None = None):
@@ -222,8 +220,10 @@ def _positive_ints(text: str) -> list[int]:
 
 
 def main(argv=None) -> None:
+    import envs  # the task registry (its names are the --task choices); jax loads with it
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="all", choices=[*TASKS, "qbchain", "dclaw", "all"])
+    parser.add_argument("--task", default="all", choices=[*envs.REGISTRY, *envs.ALIASES, "all"])
     parser.add_argument("--batch", type=_positive_ints, default=[1, 256, 4096])
     parser.add_argument("--steps", type=int, default=20, help="control steps per timed run")
     parser.add_argument("--repeats", type=int, default=2)
@@ -267,9 +267,7 @@ def main(argv=None) -> None:
     if bad:
         parser.error(f"--batch sizes {bad} are not multiples of --chunk {args.chunk}")
 
-    import envs
-
-    tasks = TASKS if args.task == "all" else (envs.ALIASES.get(args.task, args.task),)
+    tasks = tuple(envs.REGISTRY) if args.task == "all" else (envs.task_name(args.task),)
     load = os.getloadavg()
     print(f"machine: {platform.node()} {platform.machine()} {os.cpu_count()} cpus, "
           f"python {platform.python_version()}, load average {load[0]:.1f} (1 min)")

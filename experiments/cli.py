@@ -283,13 +283,13 @@ def experiment_main(spec, argv: Sequence[str] | None = None) -> int:
 def tool_parser(prog: str, description: str, *, seeds: int, steps: int,
                 out: str) -> argparse.ArgumentParser:
     """The flags shared by the study tools beside the experiments (``experiments.mechanism``,
-    ``experiments.training_length``): the task (one of ``training.MAIN_MIXES``), models,
-    steps and learning rate, the result folder, the dataset cache and ``--quiet``."""
+    ``experiments.training_length``): the task (a registered short name, ``envs.tasks``),
+    models, steps and learning rate, the result folder, the dataset cache and ``--quiet``."""
     from atmom.cli import positive_int
-    from experiments.training import MAIN_MIXES
+    from envs.tasks import ALIASES
 
     p = argparse.ArgumentParser(prog=f"python -m {prog}", description=description)
-    p.add_argument("--task", choices=sorted(MAIN_MIXES), required=True)
+    p.add_argument("--task", choices=sorted(ALIASES), required=True)
     p.add_argument("--seeds", type=positive_int, default=seeds, help="models per row (seeds 1..N)")
     p.add_argument("--steps", type=positive_int, default=steps, help="training steps")
     p.add_argument("--learning-rate", type=float, default=1e-3, metavar="LR")

@@ -1,8 +1,9 @@
 """What an experiment is: dataset mixes, rows, model and run counts, training settings.
 
 :class:`ExperimentConfig` is a frozen, validated description of one experiment run; the presets
-(``quick``, ``paper``, ``decisive``) and the task tables below fill it in from an experiment's
-spec (:mod:`experiments.specs`). Importing this module does not import JAX.
+(``quick``, ``paper``, ``decisive``) below fill it in from an experiment's spec
+(:mod:`experiments.specs`) and the task's ``envs.tasks`` entry. Importing this module does not
+import JAX.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from typing import Any, NamedTuple
 from experiments import rows as rowtable
 
 PRESETS = ("quick", "paper", "decisive")
-TASKS = ("qbchain", "dclaw")
 METHODS = rowtable.METHODS
 # atmom.bc.train.TrainConfig's grad_kernel values (this module imports nothing of the BC stack).
 GRAD_KERNELS = (None, "cpu", "cpu_step")
@@ -33,17 +33,17 @@ class Scale(NamedTuple):
 
 # The quick preset: the same structure with fewer models, runs and steps, so that all six
 # experiments finish within minutes on a 2-core CPU (see docs/experiments.md for the timing).
-QUICK = {"qbchain": Scale(3, 5, 4000), "dclaw": Scale(3, 5, 4000)}
+QUICK = Scale(3, 5, 4000)
 # The paper preset's training length: the paper trains a fixed number of epochs; we train a fixed
 # number of minibatch steps, long enough that every optimizer passes its best validation NLL (the
 # t-momentum ones get there about 2x later than Adam), and evaluate the best parameters.
-PAPER_STEPS = {"qbchain": 20_000, "dclaw": 20_000}
-# The decisive preset's training length, from the convergence check (docs/experiments.md,
-# "Training length"): on qbchain 60 000 steps change no difference significantly, so it keeps
-# 20 000; on D'Claw the amateur mixes are still fitting at 20 000 steps and the verdicts on
-# falling with amateur data change by 60 000 (every arm then 97-100 %), so D'Claw trains 60 000.
-# The same length for every optimizer of a task.
-DECISIVE_STEPS = {"qbchain": 20_000, "dclaw": 60_000}
+PAPER_STEPS = 20_000
+# The decisive preset's training length per task (short names; others: PAPER_STEPS), from the
+# convergence check (docs/experiments.md, "Training length"): on qbchain 60 000 steps change no
+# difference significantly, so it keeps 20 000; on D'Claw the amateur mixes are still fitting at
+# 20 000 steps and the verdicts on falling with amateur data change by 60 000 (every arm then
+# 97-100 %), so D'Claw trains 60 000. The same length for every optimizer of a task.
+DECISIVE_STEPS = {"dclaw": 60_000}
 # The decisive preset (experiments.study): a pilot of this many models per arm sizes the rest;
 # at least this many evaluation runs per model.
 DECISIVE_PILOT = 32
@@ -117,7 +117,7 @@ class ExperimentConfig:
     Attributes:
       name: the experiment name; results go to ``<out>/<name>.json``, ``<out>/figures/<name>.png``
         and, row by row, ``<out>/<name>/rows/``.
-      task: ``qbchain`` or ``dclaw``.
+      task: a registered task's short name (``envs.tasks``: ``qbchain``, ``dclaw``).
       preset: ``quick``, ``paper`` or ``decisive`` (recorded; the numbers below are what counts).
       mixes: dataset mixes to train on.
       optimizers: the experiment's own rows (keys of ``experiments.rows.PAPER_ROWS``), which its
@@ -134,7 +134,8 @@ class ExperimentConfig:
       steps: training steps (minibatch updates).
       batch_size: minibatch size (the paper: 32).
       learning_rate: of every row alike (nothing is tuned per optimizer).
-      obs_noise: eta, the state-noise augmentation of training (qbchain 0.03, D'Claw 0).
+      obs_noise: eta, the state-noise augmentation of training (the task's ``obs_noise`` in the
+        paper's figures).
       dataset: how the demo dataset is generated (``envs.demos.GeneratorConfig``).
       budget: evaluation steps per run; ``None`` takes the env's episode length.
       params: evaluate the ``"best"`` parameters by expert validation NLL (the default: the same
@@ -195,11 +196,12 @@ class ExperimentConfig:
 
     def __post_init__(self):
         from envs.demos import GeneratorConfig, task_name
+        from envs.tasks import ALIASES
 
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; known: {', '.join(PRESETS)}")
-        if self.task not in TASKS:
-            raise ValueError(f"unknown task {self.task!r}; known: {', '.join(TASKS)}")
+        if self.task not in ALIASES:
+            raise ValueError(f"unknown task {self.task!r}; known: {', '.join(ALIASES)}")
         if not isinstance(self.dataset, GeneratorConfig):
             raise ValueError("dataset must be an envs.demos.GeneratorConfig")
         if task_name(self.task) != self.dataset.task:

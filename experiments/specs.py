@@ -25,6 +25,7 @@ class ExperimentSpec:
     """One experiment: what it trains under the paper's preset, and what it claims.
 
     ``mixes`` are the paper's; ``quick_mixes`` (if given) replace them in the quick preset.
+    ``obs_noise`` is eta; ``None`` takes the task's (``envs.tasks``: the paper's).
     ``fields`` are further :class:`ExperimentConfig` fields (e.g. ``record_dof``);
     ``dataset_fields`` further :class:`envs.demos.GeneratorConfig` fields of its dataset (e.g. a
     larger amateur pool).
@@ -38,7 +39,7 @@ class ExperimentSpec:
     rows: tuple[str, ...]
     paper_seeds: int
     paper_runs: int
-    obs_noise: float
+    obs_noise: float | None
     claims: tuple[Claim, ...] = ()
     quick_mixes: tuple[Mix, ...] | None = None
     fields: tuple[tuple[str, object], ...] = ()
@@ -55,17 +56,20 @@ class ExperimentSpec:
 
         if preset not in cfglib.PRESETS:
             raise ValueError(f"unknown preset {preset!r}; known: {', '.join(cfglib.PRESETS)}")
-        quick = cfglib.QUICK[self.task]
+        from envs.tasks import get as get_task
+
+        quick = cfglib.QUICK
         seeds, runs, steps = {
             "quick": (quick.seeds, quick.runs, quick.steps),
-            "paper": (self.paper_seeds, self.paper_runs, cfglib.PAPER_STEPS[self.task]),
+            "paper": (self.paper_seeds, self.paper_runs, cfglib.PAPER_STEPS),
             "decisive": (cfglib.DECISIVE_PILOT, max(self.paper_runs, cfglib.DECISIVE_MIN_RUNS),
-                         cfglib.DECISIVE_STEPS[self.task]),
+                         cfglib.DECISIVE_STEPS.get(self.task, cfglib.PAPER_STEPS)),
         }[preset]
+        eta = get_task(self.task).obs_noise if self.obs_noise is None else self.obs_noise
         mixes = self.quick_mixes if preset == "quick" and self.quick_mixes else self.mixes
         cfg = ExperimentConfig(
             name=self.name, task=self.task, preset=preset, mixes=mixes, optimizers=self.rows,
-            seeds=seeds, runs=runs, steps=steps, batch_size=32, obs_noise=self.obs_noise,
+            seeds=seeds, runs=runs, steps=steps, batch_size=32, obs_noise=eta,
             # The paper's dataset sizes in every preset: one file per task serves all experiments.
             dataset=GeneratorConfig(self.task, seed=0, env_config=cfglib.calibrated_env(self.task),
                                     **dict(self.dataset_fields)),
@@ -213,7 +217,7 @@ def _lr_claims() -> tuple[Claim, ...]:
         for lr in LEARNING_RATES)
 
 
-def _dose_spec(task: str, paper_seeds: int, paper_runs: int) -> ExperimentSpec:
+def _dose_spec(task: str, name: str, paper_seeds: int, paper_runs: int) -> ExperimentSpec:
     # Exploratory (no claims): the paper states nothing testable about a share of amateur pairs at
     # a controlled skill (docs/experiments.md, "Dose-response"). The paper's four rows, then
     # AdaTerm, the oracle and BCND on the same data, seeds and evaluation.
@@ -222,14 +226,13 @@ def _dose_spec(task: str, paper_seeds: int, paper_runs: int) -> ExperimentSpec:
     n, pool = dose.N_EXPERT[task], dose.N_AMATEUR_POOL[task]
     shares = "/".join(f"{100 * p:g}" for p in (0.0, *dose.SHARES))
     skills = "/".join(f"{k:g}" for k in dose.SKILLS)
-    name = "qbchain pick-and-drop" if task == "qbchain" else "D'Claw turn"
     return ExperimentSpec(
         f"{task}_dose", f"{name}, dose-response: {n} expert demos + amateur pairs at "
         f"{shares} % x skill {skills}",
         f"{task}, dose-response (exploratory): {n} expert episodes, amateur pairs making up "
         f"{shares} % of the training pairs at amateur skill (severity) {skills}.",
         task, dose.mixes(task), PAPER_FOUR, paper_seeds, paper_runs,
-        {"qbchain": 0.03, "dclaw": 0.0}[task],  # the paper's eta, as in the task's figures
+        None,  # the task's eta, the paper's in its figures
         fields=(("extra_optimizers", ("adaterm", rowtable.ORACLE.key)),
                 ("methods", ("bc", "bcnd"))),
         dataset_fields=(("n_amateur", pool),))
@@ -279,6 +282,6 @@ SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
         "dclaw", (Mix(10, 14),), _lr_rows(), 5, 10, 0.0, _lr_claims()),
     # The paper preset's counts are those of the paper's figures with the same expert sets
     # (qbchain Fig. sr2: 5 models x 5 runs; D'Claw Fig. dclaw_sr1: 5 x 10).
-    _dose_spec("qbchain", 5, 5),
-    _dose_spec("dclaw", 5, 10),
+    _dose_spec("qbchain", "qbchain pick-and-drop", 5, 5),
+    _dose_spec("dclaw", "D'Claw turn", 5, 10),
 )}

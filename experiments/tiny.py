@@ -18,14 +18,8 @@ import dataclasses
 from envs.demos import GeneratorConfig
 from experiments import NAMES
 from experiments.config import ExperimentConfig, Mix
+from experiments.specs import SPECS
 
-# One dataset per task; 8 episodes per compiled rollout, as tests/test_demos.py and the
-# notebooks roll them out, so one compiled rollout per task serves them all.
-DATASETS = {
-    task: GeneratorConfig(task, n_expert=3, n_valid=1, n_amateur=2, seed=0, batch_size=8,
-                          keep_failed=True)
-    for task in ("qbchain", "dclaw")
-}
 # Each experiment's mixes on the tiny dataset (2 training experts, up to 2 amateurs): the same
 # number of mixes in the same order as the experiment's own, so its claims (mix indices) apply.
 MIXES = {
@@ -36,6 +30,17 @@ MIXES = {
     "dclaw_mix": (Mix(2, 0), Mix(2, 1), Mix(2, 2)),
     "dclaw_amateur_only": (Mix(0, 1), Mix(0, 2), Mix(2, 2)),
 }
+# One dataset per task of these experiments; 8 episodes per compiled rollout, as
+# tests/test_demos.py and the notebooks roll them out, so one compiled rollout per task serves
+# them all.
+DATASETS = {
+    task: GeneratorConfig(task, n_expert=3, n_valid=1, n_amateur=2, seed=0, batch_size=8,
+                          keep_failed=True)
+    for task in dict.fromkeys(SPECS[name].task for name in MIXES)
+}
+# Evaluation steps per run where the task's budget is long: D'Claw's 200-step episodes cut to 10
+# (evaluating, not success, is what is checked); other tasks keep their budget.
+BUDGETS = {"dclaw": 10}
 # Fewer rows where the experiment compares many: Adam against the paper's central At-Adam.
 ROWS = {
     "qbchain_mix": ("adam", "at_adam_0.999"),
@@ -47,17 +52,13 @@ ROWS = {
 def config(experiment: str, out: str, /, **overrides) -> ExperimentConfig:
     """Experiment ``experiment``'s tiny config writing to ``out``, then ``overrides`` (any
     field, ``name`` included: another name keeps its rows and result apart)."""
-    from experiments.specs import SPECS
-
     if experiment not in MIXES:
         raise ValueError(f"no tiny version of {experiment!r}; there is one of "
                          f"{', '.join(NAMES)}")
     base = SPECS[experiment].config("quick")
     fields = dict(
         mixes=MIXES[experiment], dataset=DATASETS[base.task], seeds=2, runs=2, steps=20,
-        batch_size=8, fixed_pairs=1024, dof_records=10, out=out,
-        # D'Claw's 200-step episodes cut to 10: evaluating, not success, is what is checked.
-        budget=10 if base.task == "dclaw" else None,
+        batch_size=8, fixed_pairs=1024, dof_records=10, out=out, budget=BUDGETS.get(base.task),
     )
     if experiment in ROWS:
         fields["optimizers"] = ROWS[experiment]

@@ -81,8 +81,9 @@ def tile_pairs(data, n_rows: int, seed: int):
 def dataset_filename(generator) -> str:
     """``<task>_seed<N>.hdf5`` for the task's paper sizes and defaults, else with a config hash."""
     from envs.demos import GeneratorConfig
+    from envs.tasks import get as get_task
 
-    short = generator.task.split("_")[0]
+    short = get_task(generator.task).short_name
     default = GeneratorConfig(generator.task, seed=generator.seed)
     if generator == default:
         return f"{short}_seed{generator.seed}.hdf5"
@@ -102,23 +103,31 @@ class RowResult(NamedTuple):
     extra: dict  # method-specific JSON fields
 
 
-# One mix per task for the study tools beside the experiments (experiments.mechanism,
-# experiments.training_length): the paper's main mixed-data condition (qbchain Fig. sr1, 36 expert
-# + 34 amateur, eta = 0.03; D'Claw Fig. dclaw_sr1, 10 expert + 14 amateur, eta = 0).
-MAIN_MIXES = {"qbchain": (36, 34, 0.03), "dclaw": (10, 14, 0.0)}
 # Training pairs after tiling, as the experiments train (experiments.config.ExperimentConfig).
 MAIN_MIX_PAIRS = 2**17
 
 
+def main_mix_sizes(task: str) -> tuple[int, int, float]:
+    """``(n_expert, n_amateur, eta)`` of ``task``'s main mix, the one mix per task of the study
+    tools beside the experiments (experiments.mechanism, experiments.training_length): the
+    paper's main mixed-data condition, every training-expert and amateur episode of the task's
+    paper sizes at its eta (``envs.tasks``; qbchain Fig. sr1, 36 + 34 at 0.03; D'Claw Fig.
+    dclaw_sr1, 10 + 14 at 0)."""
+    from envs.tasks import get as get_task
+
+    spec = get_task(task)
+    return spec.n_train_expert, spec.n_amateur, spec.obs_noise
+
+
 def main_mix(task: str, data_dir: str, progress: bool):
-    """``(dataset path, mix, tiled training data, eta)`` of ``task``'s :data:`MAIN_MIXES` entry:
+    """``(dataset path, mix, tiled training data, eta)`` of ``task``'s :func:`main_mix_sizes`:
     the calibrated demo dataset (generated into ``data_dir`` once, then read), mixed with seed 0
     and tiled to :data:`MAIN_MIX_PAIRS` pairs."""
     from atmom.bc import data as atdata
     from envs import demos
     from experiments.config import calibrated_env
 
-    n_expert, n_amateur, eta = MAIN_MIXES[task]
+    n_expert, n_amateur, eta = main_mix_sizes(task)
     generator = demos.GeneratorConfig(task, seed=0, env_config=calibrated_env(task))
     path = os.path.join(data_dir, dataset_filename(generator))
     os.makedirs(data_dir, exist_ok=True)
