@@ -589,7 +589,7 @@ def test_obs_keys_name_the_envs_observation(task):
     env = envs.make(task)
     facts = data.TASK_FACTS[task]
     assert (env.observation_size, env.action_size) == (facts["obs_dim"], facts["action_dim"])
-    np.testing.assert_array_equal(np.asarray(env.ctrl_range).T,
+    np.testing.assert_array_equal(np.asarray(env.ctrl_range),
                                   np.float32([facts["action_low"], facts["action_high"]]))
     obs_keys = envs.get_task(task).obs_keys
     rng = np.random.default_rng(0)
