@@ -250,6 +250,52 @@ def test_mix_errors(written):
         data.mix(ds, 0, 0)
 
 
+def test_digest_pins_exactly_the_pairs_trained_on(written):
+    ds = data.read(written[0])
+    a, b = data.mix(ds, 3, 2, seed=4), data.mix(ds, 3, 2, seed=4)
+    assert a.digest == b.digest and len(a.digest) == 16
+    # Another order, one changed value, another validation set or dtype: another digest.
+    assert data.mix(ds, 3, 2, seed=5).digest != a.digest
+    bumped = a.actions.copy()
+    bumped[0, 0] = np.nextafter(bumped[0, 0], np.float32(np.inf))
+    assert dataclasses.replace(a, actions=bumped).digest != a.digest
+    assert data.mix(ds, 3, 2, seed=4, n_valid=1).digest != a.digest
+    assert dataclasses.replace(a, obs=a.obs.astype(np.float64)).digest != a.digest
+
+
+def test_glitch_replaces_an_exact_share_within_bounds_and_flags_it(written):
+    m = data.mix(data.read(written[0]), 3, 0)
+    low, high = np.array([-1.0, 5.0]), np.array([1.0, 6.0])
+    g = data.glitch(m, 0.25, low, high, seed=3)
+    changed = np.any(g.actions != m.actions, axis=1)
+    k = int(round(0.25 * m.num_pairs))
+    assert int(g.deviation.sum()) == k and not m.deviation.any()
+    np.testing.assert_array_equal(changed, g.deviation)
+    assert np.all((g.actions[changed] >= low) & (g.actions[changed] <= high))
+    np.testing.assert_array_equal(g.obs, m.obs)
+    np.testing.assert_array_equal(g.val_actions, m.val_actions)
+    assert g.digest != m.digest
+    # Reproducible, nested across rates for one seed, another seed another draw; rate 0 no-op.
+    np.testing.assert_array_equal(data.glitch(m, 0.25, low, high, seed=3).actions, g.actions)
+    small = data.glitch(m, 0.1, low, high, seed=3)
+    assert np.all(g.deviation[small.deviation])
+    np.testing.assert_array_equal(small.actions[small.deviation], g.actions[small.deviation])
+    assert not np.array_equal(data.glitch(m, 0.25, low, high, seed=4).deviation, g.deviation)
+    assert data.glitch(m, 0.0, low, high).digest == m.digest
+
+
+def test_glitch_errors(written):
+    m = data.mix(data.read(written[0]), 3, 0)
+    with pytest.raises(ValueError, match=r"rate must be a number in \[0, 1\)"):
+        data.glitch(m, 1.0, [-1, -1], [1, 1])
+    with pytest.raises(ValueError, match="low < high, 2 each"):
+        data.glitch(m, 0.1, [-1, 1], [1, 1])
+    with pytest.raises(ValueError, match="low < high, 2 each"):
+        data.glitch(m, 0.1, [-1], [1])
+    with pytest.raises(ValueError, match="low < high"):
+        data.glitch(m, 0.1, [-np.inf, -1], [1, 1])
+
+
 def test_training_mix_checks_its_arrays(written):
     m = data.mix(data.read(written[0]), 2, 1)
     with pytest.raises(ValueError, match="disagree with obs"):

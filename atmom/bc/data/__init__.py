@@ -63,7 +63,7 @@ from atmom.bc.data.episodes import (
 )
 from atmom.bc.data.hdf5 import READABLE_VERSIONS, ROBOMIMIC_MASK_KEYS, SCHEMA_VERSION, read, write
 from atmom.bc.data.robomimic import read_robomimic
-from atmom.bc.data.training_mix import TrainingMix, mix, select_pairs
+from atmom.bc.data.training_mix import TrainingMix, glitch, mix, select_pairs
 
 __all__ = [
     "FACT_KEYS",
@@ -80,6 +80,7 @@ __all__ = [
     "TrainingMix",
     "from_arrays",
     "make_masks",
+    "glitch",
     "mix",
     "read",
     "read_robomimic",

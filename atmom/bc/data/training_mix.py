@@ -4,6 +4,7 @@ episodes and the expert validation pairs (:func:`mix`, :class:`TrainingMix`)."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Sequence
 
 import numpy as np
@@ -50,6 +51,17 @@ class TrainingMix:
     def num_pairs(self) -> int:
         return int(self.obs.shape[0])
 
+    @property
+    def digest(self) -> str:
+        """SHA-256 (16 hex digits) of exactly what a trainer reads: the training and validation
+        pairs in order, with their shapes and dtypes. Two mixes train alike iff it matches."""
+        h = hashlib.sha256()
+        for x in (self.obs, self.actions, self.val_obs, self.val_actions):
+            x = np.ascontiguousarray(x)
+            h.update(f"{x.dtype.str}{x.shape}".encode())
+            h.update(x.tobytes())
+        return h.hexdigest()[:16]
+
 
 def select_pairs(data: TrainingMix, keep) -> TrainingMix:
     """The mix restricted to the training pairs where ``keep`` (a boolean mask over them) holds.
@@ -77,6 +89,35 @@ def select_pairs(data: TrainingMix, keep) -> TrainingMix:
         n_expert=int(np.unique(episode_index[~is_amateur]).size),
         n_amateur=int(np.unique(episode_index[is_amateur]).size),
     )
+
+
+def glitch(data: TrainingMix, rate: float, low, high, *, seed: int = 0) -> TrainingMix:
+    """Sparse glitches: ``round(rate * N)`` of the ``N`` training pairs, drawn without replacement
+    (those of a lower rate among a higher one's, for one ``seed``), get an action uniform over the
+    box ``[low, high]`` (a tracking loss or an IK jump: an action unrelated to its state), and are
+    flagged in ``deviation``; the validation pairs stay clean.
+
+    The draw depends on ``seed`` and the mix alone, so a glitched mix is as reproducible as its
+    dataset. ``low``/``high`` are the action bounds a dataset file carries (its metadata's
+    ``action_low``/``action_high``).
+    """
+    low, high = (np.asarray(b, np.float32).reshape(-1) for b in (low, high))
+    if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 <= rate < 1:
+        raise ValueError(f"glitch rate must be a number in [0, 1), got {rate!r}")
+    dim = data.actions.shape[1]
+    if low.shape != (dim,) or high.shape != (dim,) or not np.all(np.isfinite(low) & (low < high)):
+        raise ValueError(f"glitch bounds must be finite with low < high, {dim} each; got "
+                         f"{low.tolist()} / {high.tolist()}")
+    # One order and one replacement action per pair, whatever the rate: the glitched pairs of a
+    # lower rate are a subset of a higher one's, with the same actions.
+    rng = np.random.default_rng([seed, 0x611C])
+    order = rng.permutation(data.num_pairs)
+    replacement = rng.uniform(low, high, size=(data.num_pairs, dim)).astype(data.actions.dtype)
+    idx = order[: int(round(rate * data.num_pairs))]
+    actions, deviation = data.actions.copy(), data.deviation.copy()
+    actions[idx] = replacement[idx]
+    deviation[idx] = True
+    return dataclasses.replace(data, actions=actions, deviation=deviation)
 
 
 def _flatten(episodes: Sequence[Episode], dims: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
