@@ -13,6 +13,8 @@ import scipy.special
 from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 from atmom.bc import train as trainlib
+from atmom.bc.arrays import train_arrays
+from atmom.bc.step import batch_nll
 from atmom.bc.train import StepTrace, TrainConfig, make_train, make_train_many, seed_keys
 from atmom.optim.optimizers import at_adam, student_t_weights, t_adam
 
@@ -130,24 +132,21 @@ def test_trace_counts_and_weights_match_a_replay():
 
     # Replay: the same batches, counted from the pairs' own index, and the gradients fed to the
     # float64 Algorithm 1.
-    prog = trainlib._program(cfg, data)
-    arr, state = prog.arrays, prog.init(key)
-    policy = prog.policy
-
-    def loss(net, obs, actions):
-        return policy.nll({"net": net, "obs_mean": arr.obs_mean, "obs_std": arr.obs_std}, obs,
-                          actions)
+    arr = train_arrays(data)
+    prog = trainlib._program(cfg, (3, 2))
+    state, policy = prog.init(key), prog.policy
 
     # Jitted, as training runs them: eager, each of their many small ops would compile alone.
-    sample, grad, step = jax.jit(prog.sample), jax.jit(jax.grad(loss)), jax.jit(prog.step)
+    sample, step = jax.jit(prog.sample), jax.jit(prog.step)
+    grad = jax.jit(jax.grad(lambda net, b: batch_nll(policy, net, b)))
     grads_seen, n_dev, n_am = [], [], []
     for _ in range(cfg.num_steps):
-        obs, actions = sample(arr, state)
-        idx = np.asarray(obs[:, 0]).round().astype(int)
+        batch = sample(arr, state)
+        raw = np.asarray(batch.obs[:, 0] * arr.obs_std[0] + arr.obs_mean[0])
+        idx = raw.round().astype(int)
         n_dev.append(int(data.deviation[idx].sum()))
         n_am.append(int(data.is_amateur[idx].sum()))
-        grads = grad(state.net, obs, actions)
-        grads_seen.append([np.asarray(g) for g in jax.tree.leaves(grads)])
+        grads_seen.append([np.asarray(g) for g in jax.tree.leaves(grad(state.net, batch))])
         state, _ = step(arr, state)
     np.testing.assert_array_equal(trace.n_deviation, n_dev)
     np.testing.assert_array_equal(trace.n_amateur, n_am)
@@ -193,9 +192,10 @@ def test_trace_refusals():
         make_train(cfg, plain, trace_steps=True)
     with pytest.raises(ValueError, match="Student-t weight of"):
         make_train(TrainConfig(optimizer="at_sgd", **SMALL), data, trace_steps=True)
-    with pytest.raises(ValueError, match="fused_step=True keeps on chip"):
-        make_train(TrainConfig(optimizer="t_adam", fused_step=True, **SMALL), data,
-                   trace_steps=True)
+    # The trace recomputes the built-in step's gradient: a plug-in step is refused.
+    step = trainlib.make_step(cfg.policy(3, 2), cfg.make_optimizer())
+    with pytest.raises(ValueError, match=r"^trace_steps needs the built-in step's gradients"):
+        make_train(cfg, data, step=step, trace_steps=True)
     with pytest.raises(ValueError, match="trace_steps must be a bool"):
         make_train(cfg, data, trace_steps="yes")
 

@@ -1,5 +1,6 @@
 """make_train: learning, vmap over seeds, reproducibility, best-model selection, dof traces,
-normalisation kept out of the optimizer, and config/data validation."""
+normalisation kept out of the optimizer, config/data validation; the data as arguments (one
+compile for every dataset of a shape), the plug-in step and per-example gradients."""
 
 import dataclasses
 import types
@@ -11,12 +12,14 @@ import optax
 import pytest
 from synthetic import TINY_TRAIN, synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
-from atmom.bc.policy import normalization_stats
+from atmom.bc.arrays import check_data, train_arrays
+from atmom.bc.policy import Policy, normalization_stats
+from atmom.bc.step import Batch, batch_nll, make_step
 from atmom.bc.train import (
     OPTIMIZER_NAMES,
     TrainConfig,
-    check_data,
     make_train,
+    make_train_fn,
     make_train_many,
     seed_keys,
 )
@@ -251,7 +254,7 @@ def test_dof_is_recorded_for_t_momentum(data, name, kwargs):
         (dict(learning_rate=float("nan")), "learning_rate"),
         (dict(obs_noise=-0.1), "obs_noise"),
         (dict(num_steps=1050, eval_every=100), "multiple of eval_every"),
-        (dict(eval_every=100, log_dof_every=30), "must divide eval_every"),
+        (dict(eval_every=100, log_dof_every=30), r"eval_every \(100\) must be a multiple of log"),
         (dict(chunk_size=150, eval_every=100), "chunk_size"),
         (dict(batch_size=32.0), "batch_size must be a positive int"),
         (dict(hidden_sizes=()), "hidden_sizes"),
@@ -332,3 +335,134 @@ def test_val_nll_in_batches_equals_one_pass(data):
         direct = float(jnp.mean(gaussian_nll(mean, log_std, jnp.asarray(data.val_actions))))
         np.testing.assert_allclose(float(r.metrics.val_nll[-1]), direct, rtol=1e-5, err_msg=vb)
     np.testing.assert_allclose(res[7].metrics.val_nll, res[4096].metrics.val_nll, rtol=1e-5)
+
+
+SHORT = dict(TINY, num_steps=100, chunk_size=100)
+
+
+def _assert_same(got, want, exact=True):
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        if exact:
+            np.testing.assert_array_equal(a, b)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def two_datasets(data):
+    """Two datasets of the same shapes trained by one compiled program, and that program."""
+    cfg = TrainConfig(**SHORT)
+    other = synthetic(seed=7)  # same shapes, other values
+    keys = seed_keys([1, 2])
+    train = jax.jit(jax.vmap(make_train_fn(cfg, (12, 4)), in_axes=(0, None)))
+    first, second = train(keys, train_arrays(data)), train(keys, train_arrays(other))
+    return cfg, other, keys, train, first, second
+
+
+def test_data_as_arguments_compile_once_for_every_dataset_of_a_shape(data, two_datasets):
+    cfg, other, keys, train, first, second = two_datasets
+    assert train._cache_size() == 1
+    assert not np.allclose(first.best_val_nll, second.best_val_nll)
+    with pytest.raises(ValueError, match=r"the arrays have dims \(12, 4\); this program is for"):
+        make_train_fn(cfg, (11, 4))(keys[0], train_arrays(data))
+    with pytest.raises(ValueError, match="dims must be"):
+        make_train_fn(cfg, (12,))
+
+
+@pytest.mark.slow
+def test_data_as_arguments_give_make_trains_numbers_and_stack(data, two_datasets):
+    cfg, other, keys, _, first, second = two_datasets
+    # What make_train, which holds the data as constants, gives.
+    _assert_same(second, jax.jit(jax.vmap(make_train(cfg, other)))(keys))
+    # Stacked datasets of equal shapes, one per model, in one program.
+    both = jax.tree.map(lambda x, y: jnp.stack([x, y]), train_arrays(data), train_arrays(other))
+    stacked = jax.jit(jax.vmap(make_train_fn(cfg, (12, 4))))(jnp.stack([keys[0]] * 2), both)
+    for i, want in enumerate((first, second)):
+        _assert_same(jax.tree.map(lambda x, i=i: x[i], stacked),
+                     jax.tree.map(lambda x: x[0], want), exact=False)
+
+
+def test_a_plug_in_step_is_the_step_that_runs(data):
+    # Plain SGD written out as a plug-in step trains as the registry's "sgd" through the built-in
+    # step; every step of the run goes through it.
+    cfg = TrainConfig(**{**SHORT, "optimizer": "sgd", "learning_rate": 1e-2})
+    policy, calls = cfg.policy(12, 4), []
+
+    def sgd_step(net, opt_state, batch):
+        calls.append(batch)  # at trace time: the Batch the loop hands over
+        loss, grads = jax.value_and_grad(lambda n: batch_nll(policy, n, batch))(net)
+        return jax.tree.map(lambda p, g: p - 1e-2 * g, net, grads), opt_state, loss
+
+    key = seed_keys([3])[0]
+    got = jax.jit(make_train(cfg, data, step=sgd_step))(key)
+    _assert_same(got, jax.jit(make_train(cfg, data))(key), exact=False)
+    assert isinstance(calls[0], Batch) and calls[0].obs.shape == (cfg.batch_size, 12)
+    with pytest.raises(ValueError, match="step must be a function"):
+        make_train(cfg, data, step="cpu")
+    with pytest.raises(ValueError, match="^per_example_grads needs the built-in step"):
+        make_train(TrainConfig(**SHORT, per_example_grads=True), data, step=sgd_step)
+    with pytest.raises(ValueError, match="steps has 1 entries for 2 configs"):
+        make_train_many([cfg, cfg], data, steps=[sgd_step])
+
+
+def _mean_over_samples():
+    """An optax transformation that averages per-example gradients over their batch axis, and
+    records the shapes it was handed."""
+    seen = []
+
+    def update(grads, state, params=None):
+        seen.append([g.shape for g in jax.tree.leaves(grads)])
+        return jax.tree.map(lambda g: jnp.mean(g, axis=0), grads), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update), seen
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_per_example_gradients_reduced_by_the_optimizer_equal_the_batch_step(data, weighted):
+    mean, seen = _mean_over_samples()
+    per_example = TrainConfig(**SHORT, optimizer=optax.chain(mean, optax.adam(3e-3)),
+                              per_example_grads=True)
+    plain = TrainConfig(**SHORT, optimizer=optax.adam(3e-3))
+    arrays = train_arrays(data)
+    if weighted:  # per-sample weights (BCND's) scale each sample's NLL and gradient alike
+        w = np.random.default_rng(0).uniform(0.2, 2.0, arrays.obs.shape[0]).astype(np.float32)
+        arrays = arrays._replace(weights=jnp.asarray(w))
+    key = seed_keys([4])[0]
+    got = jax.jit(make_train_fn(per_example, (12, 4)))(key, arrays)
+    want = jax.jit(make_train_fn(plain, (12, 4)))(key, arrays)
+    _assert_same(got, want, exact=False)
+    net = jax.tree.leaves(plain.policy(12, 4).init_net(jax.random.PRNGKey(0)))
+    assert seen[0] == [(per_example.batch_size, *x.shape) for x in net]
+
+
+def test_per_example_step_hands_each_samples_gradient():
+    policy = Policy(3, 2, (8,))
+    net = policy.init_net(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(1)
+    batch = Batch(jnp.asarray(rng.normal(size=(5, 3)), jnp.float32),
+                  jnp.asarray(rng.normal(size=(5, 2)), jnp.float32),
+                  jnp.asarray(rng.uniform(0.5, 2.0, 5), jnp.float32))
+    keep = optax.GradientTransformation(lambda p: optax.EmptyState(), lambda g, s, p=None: (g, s))
+    new, _, loss = jax.jit(make_step(policy, keep, per_example=True))(net, None, batch)
+    np.testing.assert_allclose(loss, jax.jit(batch_nll, static_argnums=0)(policy, net, batch),
+                               rtol=1e-6)
+    # The "update" the step applies is each sample's gradient itself, of its weighted NLL.
+    one = jax.grad(lambda n, o, a, w: w * policy.nll({"net": n, "obs_mean": 0.0, "obs_std": 1.0},
+                                                     o[None], a[None]))
+    want = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))(net, *batch)
+    _assert_same(jax.tree.map(lambda x, p: x - p[None], new, net), want, exact=False)
+
+
+def test_descriptions_keep_their_fields():
+    # The fields of every description stored before per_example_grads existed, and no more: the
+    # stored rows' and checkpoints' fingerprints still match.
+    assert sorted(TrainConfig().to_dict()) == [
+        "batch_size", "chunk_size", "eval_every", "fused_step", "hidden_sizes", "learning_rate",
+        "log_dof_every", "log_std_max", "log_std_min", "num_steps", "obs_noise", "optimizer",
+        "optimizer_kwargs", "val_batch_size"]
+    assert TrainConfig(per_example_grads=True).to_dict()["per_example_grads"] is True
+    assert hash(TrainConfig(optimizer_kwargs={"b1": 0.8})) == hash(
+        TrainConfig(optimizer_kwargs={"b1": 0.8}))
+    with pytest.raises(ValueError, match="per_example_grads must be a bool"):
+        TrainConfig(per_example_grads=1)

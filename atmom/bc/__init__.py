@@ -11,6 +11,7 @@ jit.
 - :mod:`atmom.bc.evaluate`: closed-loop success of trained policies and interval estimates.
 - :mod:`atmom.bc.stats`: paired comparisons, Holm's correction across a study, verdicts, sizing.
 - :mod:`atmom.bc.sharding`: spreading seeds over devices and processes.
-- :mod:`atmom.bc.fused_step`: the training step as Pallas kernels (GPU).
+- :mod:`atmom.bc.step`, :mod:`atmom.bc.arrays`: the optimizer step (and a plug-in's contract),
+  the data as the trainer takes them.
 - :mod:`atmom.bc.bcnd`: the BCND baseline (self-weighted behavioral cloning).
 """

@@ -24,10 +24,11 @@ Differences from the paper, on purpose: one policy per round and seed instead of
 fixed number of rounds.
 
 ``make_train(config, data) -> train(key)`` is pure and vmaps over seeds like
-:func:`atmom.bc.train.make_train`; ``fit_bcnd(config, data, seeds)`` runs it jitted and vmapped.
-Each round is :mod:`atmom.bc.train`'s own loop with per-sample weights on its NLL
-(``Policy.nll(..., weights)``), so BCND and plain BC share every step but the weights. The
-fused step (``fused_step=True``) has no weights: BCND runs XLA's step whatever the config says.
+:func:`atmom.bc.train.make_train` (``make_train_fn(config, dims) -> train(key, arrays)`` with the
+data as an argument); ``fit_bcnd(config, data, seeds)`` runs it jitted and vmapped, one compiled
+program for every dataset of a shape. Each round is :mod:`atmom.bc.train`'s own loop with
+per-sample weights on its NLL (``Policy.nll(..., weights)``), so BCND and plain BC share every
+step but the weights.
 
 Reference:
     Sasaki, Yamashina, "Behavioral cloning from noisy demonstrations", ICLR 2021.
@@ -36,6 +37,7 @@ Reference:
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -43,8 +45,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from atmom.bc.arrays import TrainArrays, dims_of, train_arrays
 from atmom.bc.policy import gaussian_nll
-from atmom.bc.train import TrainConfig, _program, seed_keys
+from atmom.bc.step import StepFn
+from atmom.bc.train import TrainConfig, _program, config_key, seed_keys
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,22 +109,19 @@ def normalized_weights(log_lik: jax.Array) -> jax.Array:
     return jnp.exp(log_lik - jax.nn.logsumexp(log_lik) + jnp.log(n)).astype(jnp.float32)
 
 
-def make_train(config: BCNDConfig, data) -> Callable[[jax.Array], BCNDResult]:
-    """Build ``train(key) -> BCNDResult``: all rounds in one pure function, jit/vmap-able.
-
-    ``data`` is any object with ``obs (N, ds)``, ``actions (N, da)``, ``val_obs``, ``val_actions``
-    (e.g. ``atmom.bc.data.TrainingMix``), validated by ``atmom.bc.train.check_data``.
-    """
+def make_train_fn(config: BCNDConfig, dims: tuple[int, int], *, step: StepFn | None = None
+                  ) -> Callable[[jax.Array, TrainArrays], BCNDResult]:
+    """Build ``train(key, arrays) -> BCNDResult`` for data of ``dims = (obs_dim, action_dim)``
+    (``arrays`` from ``atmom.bc.arrays.train_arrays``): all rounds in one pure function,
+    jit/vmap-able; ``step`` replaces the built-in optimizer step, as in
+    ``atmom.bc.train.make_train``."""
     if not isinstance(config, BCNDConfig):
         raise ValueError(f"config must be a BCNDConfig, got {type(config).__name__}")
-    # The fused step has no per-sample weights: every round runs XLA's step.
-    tc = dataclasses.replace(config.train, fused_step=False)
-    prog = _program(tc, data)
-    arrays = prog.arrays
-    n = arrays.obs.shape[0]
+    tc = config.train
+    prog = _program(tc, dims, step)
     n_blocks = tc.num_steps // tc.eval_every
 
-    def log_likelihood(params):
+    def log_likelihood(params, arrays):
         # tc.val_batch_size samples per vmapped forward pass bound the memory.
         def one(sample):
             mean, log_std = prog.policy.distribution(params, sample[0])
@@ -128,40 +129,55 @@ def make_train(config: BCNDConfig, data) -> Callable[[jax.Array], BCNDResult]:
 
         return jax.lax.map(one, (arrays.obs, arrays.actions), batch_size=tc.val_batch_size)
 
-    def one_round(key, weights):
+    def one_round(key, arrays, weights):
         # atmom.bc.train's loop (sampling, noise, step, validation, best-model selection) on the
         # weighted NLL; the round's best policy gives the next weights, on the clean observations.
         state, chunk = prog.run_blocks(prog.init(key), arrays._replace(weights=weights),
                                        n_blocks)
         result = prog.finish(state, chunk, arrays)
-        next_weights = normalized_weights(log_likelihood(result.best_params))
+        next_weights = normalized_weights(log_likelihood(result.best_params, arrays))
         return (result.params, result.best_params, result.best_val_nll, result.metrics.val_nll,
                 next_weights)
 
-    def train(key: jax.Array) -> BCNDResult:
+    def train(key: jax.Array, arrays: TrainArrays) -> BCNDResult:
+        n = arrays.obs.shape[0]
+
         def round_body(weights, r):
-            params, best, best_nll, curve, new_w = one_round(jax.random.fold_in(key, r), weights)
-            return new_w, (params, best, best_nll, curve, weights)
+            out = one_round(jax.random.fold_in(key, r), arrays, weights)
+            return out[-1], (*out[:-1], weights)
 
         last_w, (params, bests, best_nll, curves, used) = jax.lax.scan(
             round_body, jnp.ones((n,), jnp.float32), jnp.arange(config.rounds))
         ess = jnp.sum(used, axis=1) ** 2 / (n * jnp.sum(used * used, axis=1))
         last = lambda tree: jax.tree.map(lambda x: x[-1], tree)
-        return BCNDResult(
-            params=last(params),
-            best_params=last(bests),
-            best_val_nll=best_nll,
-            weights=used,
-            next_weights=last_w,
-            ess=ess,
-            val_nll=curves,
-        )
+        return BCNDResult(params=last(params), best_params=last(bests), best_val_nll=best_nll,
+                          weights=used, next_weights=last_w, ess=ess, val_nll=curves)
 
     return train
 
 
-def fit_bcnd(config: BCNDConfig, data, seeds: Sequence[int]) -> BCNDResult:
+def make_train(config: BCNDConfig, data, *, step: StepFn | None = None
+               ) -> Callable[[jax.Array], BCNDResult]:
+    """Build ``train(key) -> BCNDResult`` on ``data``: any object with ``obs (N, ds)``,
+    ``actions (N, da)``, ``val_obs``, ``val_actions`` (e.g. ``atmom.bc.data.TrainingMix``),
+    validated by ``atmom.bc.arrays.check_data``."""
+    arrays = train_arrays(data)
+    train_on = make_train_fn(config, dims_of(arrays), step=step)
+    return lambda key: train_on(key, arrays)
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(config: BCNDConfig, dims: tuple[int, int], step) -> Callable:
+    return jax.jit(jax.vmap(make_train_fn(config, dims, step=step), in_axes=(0, None)))
+
+
+def fit_bcnd(config: BCNDConfig, data, seeds: Sequence[int], *,
+             step: StepFn | None = None) -> BCNDResult:
     """One BCND run per integer seed, jitted and vmapped; keys from ``atmom.bc.train.seed_keys``
-    (so seed ``s`` here and in ``atmom.bc.fit.fit`` start from the same root key)."""
+    (so seed ``s`` here and in ``atmom.bc.fit.fit`` start from the same root key). The compiled
+    program of a recent call serves every dataset of the same shapes."""
     keys = seed_keys(seeds)
-    return jax.jit(jax.vmap(make_train(config, data)))(keys)
+    arrays = train_arrays(data)
+    hashable = isinstance(config, BCNDConfig) and config_key(config.train) is not None
+    compiled = _compiled if hashable else _compiled.__wrapped__
+    return compiled(config, dims_of(arrays), step)(keys, arrays)

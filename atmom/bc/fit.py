@@ -11,7 +11,6 @@ optimizer-state layout.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
@@ -23,16 +22,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from atmom.bc.arrays import check_data, data_fingerprint, dims_of, train_arrays
+from atmom.bc.step import StepFn
 from atmom.bc.train import (
     TrainConfig,
     TrainResult,
     _check_seeds,
     _Chunk,
-    _device_arrays,
     _is_int,
     _program,
-    check_data,
-    data_fingerprint,
+    config_key,
     seed_keys,
 )
 from atmom.optim import tmomentum
@@ -42,16 +41,19 @@ from atmom.optim import tmomentum
 _NOT_IDENTITY = ("chunk_size",)
 
 
-def run_description(config: TrainConfig, data, *, dims: tuple[int, int] | None = None
-                    ) -> dict[str, Any]:
+def run_description(config: TrainConfig, data, *, dims: tuple[int, int] | None = None,
+                    step: StepFn | None = None) -> dict[str, Any]:
     """What identifies a run: the optimizers' maths (:data:`atmom.optim.tmomentum.MATHS`), the
-    config (less :data:`_NOT_IDENTITY`), the data's SHA-256 and the optimizer-state layout's.
-    Stored in checkpoints, so a mismatch can name what changed. ``dims`` is
-    ``check_data(data)``'s result when the caller already checked the data."""
+    config (less :data:`_NOT_IDENTITY`), the data's SHA-256, the optimizer-state layout's and a
+    plug-in ``step``'s name. Stored in checkpoints, so a mismatch can name what changed. ``dims``
+    is ``check_data(data)``'s result when the caller already checked the data."""
     described = config.to_dict()
     for name in _NOT_IDENTITY:
         del described[name]
-    return {
+    # A plug-in step agrees with the built-in one to float rounding, not bit for bit.
+    plug_in = {} if step is None else {
+        "step": f"{getattr(step, '__module__', '')}.{getattr(step, '__qualname__', type(step))}"}
+    return {**plug_in,
         # Which equations the named optimizers follow: a checkpoint written under other maths
         # (atmom 0.1.0's t-momentum) must not resume under these.
         "optimizer_maths": tmomentum.MATHS,
@@ -103,6 +105,8 @@ def _run_mismatch(meta: Mapping[str, Any], fingerprints: Sequence[str],
             parts.append(f"config.{key} {old.get(key)!r} -> {new.get(key)!r}")
     if stored.get("data") != run["data"]:
         parts.append("the data arrays differ")
+    if stored.get("step") != run.get("step"):
+        parts.append(f"step {stored.get('step')} -> {run.get('step')} (None: the built-in one)")
     if stored.get("state_layout") != run["state_layout"] and not parts:
         parts.append("the optimizer-state layout differs")
     return "its fingerprint differs: " + ("; ".join(parts) or "unknown field")
@@ -124,21 +128,6 @@ def check_checkpoint_dir(checkpoint_dir, *, create: bool = True) -> None:
         raise ValueError(f"checkpoint_dir {path} is not writable")
 
 
-def _fused_mesh_problem(config: TrainConfig, platforms: Sequence[str]) -> str | None:
-    """Why ``config`` cannot be split over devices of these platforms, or None. On a GPU the
-    fused step is a Triton custom call that XLA's partitioner cannot split by rows; the CPU
-    gradient kernel (``grad_kernel="cpu"``) is a custom call with no partitioning rule either."""
-    if config.grad_kernel is not None and len(platforms) > 1:
-        return (f"grad_kernel={config.grad_kernel!r} does not split over a mesh of several "
-                "devices (XLA cannot partition its custom call); run one fit per device, or "
-                "leave grad_kernel unset")
-    on_gpu = any(p.lower() in ("gpu", "cuda", "rocm") for p in platforms)
-    if config.fused_step and len(platforms) > 1 and on_gpu:
-        return ("fused_step=True does not split over a mesh of several GPUs (XLA cannot partition "
-                "its Pallas kernel); run one fit per device, or set fused_step=False")
-    return None
-
-
 def fit(
     config: TrainConfig,
     data,
@@ -150,6 +139,7 @@ def fit(
     max_chunks: int | None = None,
     mesh: jax.sharding.Mesh | None = None,
     fallback: bool = False,
+    step: StepFn | None = None,
 ) -> TrainResult | None:
     """Train one model per seed, vmapped, in chunks of ``config.chunk_size`` steps.
 
@@ -161,11 +151,13 @@ def fit(
     finished. The result equals ``jax.vmap(make_train(config, data))(seed_keys(seeds))``.
 
     ``mesh`` (e.g. ``atmom.bc.sharding.seed_mesh()``) splits the seed axis over its devices, the
-    data
-    replicated on each; the seed count is padded to a multiple of the device count by repeating the
-    last seed, and the copies are dropped from the result and from checkpoints. Without a mesh
-    everything runs on the default device. Results agree to float rounding whatever the device
-    count, and a checkpoint written under one mesh (or none) resumes under any other.
+    data replicated on each; the seed count is padded to a multiple of the device count by
+    repeating the last seed, and the copies are dropped from the result and from checkpoints.
+    Without a mesh everything runs on the default device. Results agree to float rounding whatever
+    the device count, and a checkpoint written under one mesh (or none) resumes under any other.
+
+    ``step`` replaces the built-in optimizer step (as in ``atmom.bc.train.make_train``), on one
+    device only: a plug-in's custom call has no rule to split it over a mesh.
     """
     from atmom.bc import checkpoint as ckpt  # orbax is slow to import; only fit needs it
 
@@ -176,6 +168,9 @@ def fit(
         raise ValueError("resume=True needs a checkpoint_dir")
     if not isinstance(fallback, bool) or (fallback and not resume):
         raise ValueError(f"fallback must be a bool and needs resume=True, got {fallback!r}")
+    if step is not None and np.size(getattr(mesh, "devices", ())) > 1:
+        raise ValueError("a plug-in step runs on one device (XLA cannot split its custom call "
+                         "over a mesh): run one fit per device, or leave step unset")
     checkpointer = None
     if checkpoint_dir is not None:
         # A resumed run's folder must exist already.
@@ -188,7 +183,7 @@ def fit(
         checkpointer = ckpt.Checkpointer(checkpoint_dir, create=True)
     try:
         return _fit(config, data, seeds, progress, checkpointer, resume, max_chunks, mesh,
-                    fallback)
+                    fallback, step)
     finally:
         if checkpointer is not None:
             checkpointer.close()
@@ -247,21 +242,6 @@ def clear_program_cache() -> None:
     _pieces_cache.clear()
 
 
-def _config_key(config: TrainConfig):
-    """A hashable stand-in for ``config`` (its mappings as sorted items), or None when a field
-    cannot be hashed (e.g. a custom transformation holding unhashable state)."""
-    key = tuple(
-        (f.name, tuple(sorted(v.items())) if isinstance(v, Mapping) else v)
-        for f in dataclasses.fields(config)
-        for v in (getattr(config, f.name),)
-    )
-    try:
-        hash(key)
-    except TypeError:
-        return None
-    return key
-
-
 class _Pieces:
     """The jitted pieces of one config's run under one placement: init, the chunk function (per
     chunk length) and finish, with the abstract shapes fit derives from them."""
@@ -299,17 +279,14 @@ class _Pieces:
         return self._shapes[k]
 
 
-def _pieces(config: TrainConfig, data, arrays, place: _Placement) -> _Pieces:
-    """The pieces of ``config``'s run on ``data`` (checked), from the cache if a recent fit
-    built them for data of these dimensions."""
-    config_key = _config_key(config)
-    dims = (arrays.obs.shape[1], arrays.actions.shape[1])
-    key = None if config_key is None else (config_key, dims, place.mesh)
+def _pieces(config: TrainConfig, dims: tuple[int, int], place: _Placement, step) -> _Pieces:
+    """The pieces of ``config``'s run on data of ``dims``, from the cache if a recent fit built
+    them for data of these dimensions."""
+    key = None if config_key(config) is None else (config, dims, place.mesh, step)
     if key is not None and key in _pieces_cache:
         _pieces_cache.move_to_end(key)
         return _pieces_cache[key]
-    # The cached program must not hold on to this call's arrays: each call passes its own.
-    pieces = _Pieces(_program(config, data, arrays, dims=dims)._replace(arrays=None), place)
+    pieces = _Pieces(_program(config, dims, step), place)
     if key is not None:
         _pieces_cache[key] = pieces
         while len(_pieces_cache) > _PIECES_KEPT:
@@ -318,19 +295,15 @@ def _pieces(config: TrainConfig, data, arrays, place: _Placement) -> _Pieces:
 
 
 def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpointer, resume: bool,
-         max_chunks: int | None, mesh, fallback: bool) -> TrainResult | None:
+         max_chunks: int | None, mesh, fallback: bool, step) -> TrainResult | None:
     """:func:`fit` after its arguments are checked, saving through ``checkpointer`` (or not)."""
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
     n_seeds = len(seeds)
     place = _Placement(mesh, n_seeds)
-    if mesh is not None:
-        problem = _fused_mesh_problem(config, [d.platform for d in np.ravel(mesh.devices)])
-        if problem:
-            raise ValueError(problem)
-    dims = check_data(data)  # once: the program and the run's description reuse its result
-    arrays = _device_arrays(data)
-    pieces = _pieces(config, data, arrays, place)
+    arrays = train_arrays(data)  # checks the data once; the run's description reuses its dims
+    dims = dims_of(arrays)
+    pieces = _pieces(config, dims, place, step)
     total_blocks = config.num_steps // config.eval_every
     blocks_per_chunk = config.chunk_size // config.eval_every
     keys = seed_keys(seeds)
@@ -341,7 +314,7 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
     done_blocks = 0
     state = None
 
-    run = run_description(config, data, dims=dims)
+    run = run_description(config, data, dims=dims, step=step)
     meta = {
         "fingerprint": _digest(run),  # not fingerprint(): that would hash the data again
         "run": run,

@@ -12,16 +12,12 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from atmom.optim.optimizers import dof_factors, optimizer_by_name, student_t_weights
-
-if TYPE_CHECKING:
-    from atmom.bc.train import TrainConfig
 
 
 class StepTrace(NamedTuple):
@@ -54,20 +50,7 @@ class StepTrace(NamedTuple):
 _TRACEABLE = ("t_adam", "at_adam", "t_adamw", "at_adamw")
 
 
-def _pair_flags(data, name: str) -> np.ndarray:
-    """``data.<name>`` as a bool vector with one entry per training pair (for step traces)."""
-    if not hasattr(data, name):
-        raise ValueError(f"trace_steps needs data.{name} (one flag per training pair, as a "
-                         "atmom.bc.data.TrainingMix has)")
-    flags = np.asarray(getattr(data, name))
-    n = np.shape(data.obs)[0]
-    if flags.shape != (n,) or flags.dtype != bool:
-        raise ValueError(f"data.{name} must be bools of shape ({n},), got {flags.dtype} "
-                         f"{flags.shape}")
-    return flags
-
-
-def _weight_fn(config: TrainConfig, has_dof: bool) -> Callable | None:
+def _weight_fn(config, has_dof: bool) -> Callable | None:
     """``(grads, old opt state, new opt state) -> w per leaf`` for the step trace, or None for an
     optimizer without t-momentum."""
     if not has_dof:
@@ -81,23 +64,23 @@ def _weight_fn(config: TrainConfig, has_dof: bool) -> Callable | None:
     return lambda grads, old, new: student_t_weights(grads, old, new, eps=eps)
 
 
-def make_tracer(config: TrainConfig, data, has_dof: bool, batch_indices: Callable) -> Callable:
-    """``(arrays, old TrainState, new opt state, grads, loss) -> StepTrace`` for ``config``'s run
-    on ``data``; ``batch_indices(arrays, state)`` gives the step's pair indices as the trainer
-    samples them (same key, same op), ``has_dof`` whether the optimizer has t-momentum leaves."""
+def make_tracer(config, has_dof: bool, batch_indices: Callable, grad: Callable) -> Callable:
+    """``(arrays, old TrainState, new opt state, batch, loss) -> StepTrace`` for the run of
+    ``config`` (an ``atmom.bc.train.TrainConfig``): ``batch_indices(arrays, state)`` gives the
+    step's pair indices as the trainer samples them (same key, same op), ``grad(net, batch)`` the
+    built-in step's gradient, ``has_dof`` whether the optimizer has t-momentum leaves. The arrays
+    carry the pairs' flags (``atmom.bc.arrays.train_arrays(data, trace=True)``)."""
     weight_fn = _weight_fn(config, has_dof)
-    # Constants of the program; only traced runs carry them.
-    deviation = jnp.asarray(_pair_flags(data, "deviation"))
-    amateur = jnp.asarray(_pair_flags(data, "is_amateur"))
 
-    def tracer(arr, state, new_opt_state, grads, loss) -> StepTrace:
+    def tracer(arr, state, new_opt_state, batch, loss) -> StepTrace:
         # The same indices as sample() draws for this state (same key, same op).
         idx, _ = batch_indices(arr, state)
-        n_dev = jnp.sum(deviation[idx], dtype=jnp.int32)
-        n_am = jnp.sum(amateur[idx], dtype=jnp.int32)
+        n_dev = jnp.sum(arr.deviation[idx], dtype=jnp.int32)
+        n_am = jnp.sum(arr.is_amateur[idx], dtype=jnp.int32)
         if weight_fn is None:
             return StepTrace(loss, n_dev, n_am)
-        w = weight_fn(grads, state.opt_state, new_opt_state)
+        # The step's gradient again: the same ops on the same inputs, which XLA computes once.
+        w = weight_fn(grad(state.net, batch), state.opt_state, new_opt_state)
         return StepTrace(loss, n_dev, n_am, w, jnp.median(w), dof_factors(new_opt_state))
 
     return tracer

@@ -1,5 +1,5 @@
 // Loss and gradient of the BC policy (atmom.bc.policy) for a batch of models, as one XLA FFI call
-// (atmom.bc.cpu_grad builds, registers and calls it).
+// (atmom_cpu builds, registers and calls it).
 //
 // Each model is an MLP of L hidden blocks Linear -> LayerNorm -> ReLU and a linear head giving the
 // mean and the raw log-std of a Gaussian over A actions (log_std = lo + (hi - lo)(tanh(raw) + 1)/2),

@@ -1,11 +1,8 @@
-"""The optimizers that atmom's hand-written training steps update in their own kernels.
-
-:mod:`atmom.bc.fused_step` (Pallas, for GPUs) and the step call of :mod:`atmom.bc.cpu_grad` (C++,
-for CPUs) apply the optimizer inside the kernels that compute the gradients, so each spells the
-update out instead of calling optax. They implement the same three: optax's ``"adam"`` and
-atmom's ``"t_adam"`` and ``"at_adam"`` (:mod:`atmom.optim.optimizers`), with the hyperparameters
-below, read from the optimizer factory's own defaults so that a kernel cannot drift from the
-optimizer it stands for. ``mu_dtype`` must stay ``None`` (both keep the moments in float32).
+"""The optimizers whose update the kernel's step call applies itself (``update=`` of
+:func:`atmom_cpu.make_step`): optax's ``"adam"`` and atmom's ``"t_adam"`` and ``"at_adam"``
+(:mod:`atmom.optim.optimizers`), with the hyperparameters below, read from the optimizer
+factory's own defaults. ``mu_dtype`` must stay ``None`` (the kernel keeps the moments in float32).
+The C++ spells the update out; ``make_step`` checks it against the optax update before use.
 """
 
 from __future__ import annotations
@@ -40,8 +37,8 @@ class StepHyper(NamedTuple):
 
 
 def unsupported_reason(optimizer: Any, optimizer_kwargs: Mapping[str, Any],
-                       what: str = "the fused step") -> str | None:
-    """Why ``what`` (a hand-written step) cannot run this optimizer, or ``None`` when it can."""
+                       what: str = "atmom_cpu's update") -> str | None:
+    """Why the step call cannot apply this optimizer's update, or ``None`` when it can."""
     if not isinstance(optimizer, str) or optimizer not in STEP_OPTIMIZERS:
         name = optimizer if isinstance(optimizer, str) else type(optimizer).__name__
         return f"{what} supports the optimizers {STEP_OPTIMIZERS}, not {name!r}"
