@@ -216,13 +216,13 @@ def test_fit_reuses_its_programs_and_gives_what_fresh_ones_give(config, data, mo
     """A later fit of the same config on other arrays of the same dimensions builds no new
     program, and its result is a fresh program's bit for bit; another config builds its own.
     Each fit reads its data through ``check_data`` once, whether it builds a program or not."""
-    from atmom.bc import train as attrain
+    from atmom.bc import arrays as atarrays
 
     built, checked = [], []
     real = atfit._program
     monkeypatch.setattr(atfit, "_program", lambda *a, **k: built.append(a[0]) or real(*a, **k))
-    real_check = attrain.check_data
-    for module in (atfit, attrain):
+    real_check = atarrays.check_data
+    for module in (atfit, atarrays):
         monkeypatch.setattr(module, "check_data", lambda d: checked.append(id(d)) or real_check(d))
     other = synthetic(n_train=240, n_val=40, seed=5)  # other values and lengths, same dims
     clear_program_cache()

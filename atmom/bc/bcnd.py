@@ -48,7 +48,7 @@ import numpy as np
 from atmom.bc.arrays import TrainArrays, dims_of, train_arrays
 from atmom.bc.policy import gaussian_nll
 from atmom.bc.step import StepFn
-from atmom.bc.train import TrainConfig, _program, config_key, seed_keys
+from atmom.bc.train import TrainConfig, _program, seed_keys
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,6 +178,8 @@ def fit_bcnd(config: BCNDConfig, data, seeds: Sequence[int], *,
     program of a recent call serves every dataset of the same shapes."""
     keys = seed_keys(seeds)
     arrays = train_arrays(data)
-    hashable = isinstance(config, BCNDConfig) and config_key(config.train) is not None
-    compiled = _compiled if hashable else _compiled.__wrapped__
-    return compiled(config, dims_of(arrays), step)(keys, arrays)
+    try:
+        train = _compiled(config, dims_of(arrays), step)
+    except TypeError:  # a config that cannot be hashed (a custom transformation's state)
+        train = _compiled.__wrapped__(config, dims_of(arrays), step)
+    return train(keys, arrays)

@@ -31,7 +31,6 @@ from atmom.bc.train import (
     _Chunk,
     _is_int,
     _program,
-    config_key,
     seed_keys,
 )
 from atmom.optim import tmomentum
@@ -282,7 +281,11 @@ class _Pieces:
 def _pieces(config: TrainConfig, dims: tuple[int, int], place: _Placement, step) -> _Pieces:
     """The pieces of ``config``'s run on data of ``dims``, from the cache if a recent fit built
     them for data of these dimensions."""
-    key = None if config_key(config) is None else (config, dims, place.mesh, step)
+    key = (config, dims, place.mesh, step)
+    try:
+        hash(key)
+    except TypeError:  # a config that cannot be hashed (a custom transformation's state)
+        key = None
     if key is not None and key in _pieces_cache:
         _pieces_cache.move_to_end(key)
         return _pieces_cache[key]

@@ -16,12 +16,9 @@ Training step ``t`` (batch ``B``, noise scale ``eta``), after the paper's BC rec
 The noise is added in raw observation units (before normalisation), as the paper writes it,
 ``s + eta * N(0, 1)``: eta = 0.03 for qbchain, 0 for D'Claw.
 
-The optimizer step is one function, ``step(net, opt_state, batch) -> (net, opt_state, loss)`` on a
-:class:`Batch` of normalised observations: :func:`make_step` builds the built-in one
-(``jax.value_and_grad`` and the optax update, or per-example gradients), and ``make_train(...,
-step=...)`` takes any other with that contract (a plug-in such as ``atmom_cpu``'s C++ kernel,
-which checks itself against the built-in step; this module never imports one).
-:mod:`atmom.bc.fit` runs the same program in chunks, with checkpoints.
+Each optimizer step is one call of ``step(net, opt_state, batch)`` (:mod:`atmom.bc.step`): the
+built-in one, or a plug-in given as ``make_train(..., step=...)`` (e.g. ``atmom_cpu``'s C++
+kernel, which this module never imports). :mod:`atmom.bc.fit` runs the program in chunks.
 """
 
 from __future__ import annotations
@@ -180,22 +177,12 @@ class TrainConfig:
             # Left out at its default, so that runs described before the field existed keep
             # their descriptions and fingerprints (atmom.bc.fit, the experiments' stored rows).
             del out["per_example_grads"]
-        # A retired field (the Pallas step, removed in 0.3), False in every description written
+        # A retired field (a Pallas GPU step, removed), False in every description written
         # while it existed: kept so that those runs' fingerprints still match.
         out["fused_step"] = False
         if not isinstance(self.optimizer, str):
             out["optimizer"] = f"custom:{type(self.optimizer).__name__}"
         return out
-
-
-def config_key(config: TrainConfig):
-    """``config`` itself as a cache key, or None when it cannot be hashed (a custom
-    transformation holding unhashable state)."""
-    try:
-        hash(config)
-    except TypeError:
-        return None
-    return config
 
 
 # ----------------------------------------------------------------------------------------- seeds
@@ -510,11 +497,7 @@ def make_train(config: TrainConfig, data, *, step: StepFn | None = None,
     """
     arrays = train_arrays(data, trace=trace_steps)
     train_on = make_train_fn(config, dims_of(arrays), step=step, trace_steps=trace_steps)
-
-    def train(key: jax.Array) -> TrainResult:
-        return train_on(key, arrays)
-
-    return train
+    return lambda key: train_on(key, arrays)
 
 
 def make_train_many(
@@ -542,11 +525,10 @@ def make_train_many(
         if not isinstance(c, TrainConfig):
             raise ValueError(f"configs[{i}] must be a TrainConfig, got {type(c).__name__}")
         for name in ("num_steps", "eval_every", "log_dof_every"):
-            if getattr(c, name) != getattr(configs[0], name):
-                raise ValueError(
-                    f"configs must share {name}: configs[0] has {getattr(configs[0], name)}, "
-                    f"configs[{i}] has {getattr(c, name)}"
-                )
+            first, this = getattr(configs[0], name), getattr(c, name)
+            if this != first:
+                raise ValueError(f"configs must share {name}: configs[0] has {first}, "
+                                 f"configs[{i}] has {this}")
     steps = (None,) * len(configs) if steps is None else tuple(steps)
     if len(steps) != len(configs):
         raise ValueError(f"steps has {len(steps)} entries for {len(configs)} configs")
