@@ -49,7 +49,7 @@ def build_parser(prog: str, description: str, *, study: bool = False) -> argpars
                         "(default jax; warp: MuJoCo Warp)")
     p.add_argument("--grad-kernel", choices=("cpu", "cpu_step"), default=None,
                    help="cpu: every row's loss and gradients from the hand-fused C++ kernel "
-                        "(atmom.bc.cpu_grad; needs g++; for a study on a CPU); cpu_step: also "
+                        "(atmom_cpu; needs g++; for a study on a CPU); cpu_step: also "
                         "the Adam, t-Adam and At-Adam updates in that kernel (other rows as "
                         "with cpu). Default: XLA's autodiff")
     p.add_argument("--pad-models", choices=cfglib.PAD_MODELS, default=None,
@@ -120,9 +120,9 @@ def check_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> No
         if name not in known:
             parser.error(f"--optimizers: unknown optimizer {name!r}; known: {', '.join(known)}")
     if args.grad_kernel is not None:
-        from atmom.bc import cpu_grad
+        import atmom_cpu  # the opt-in plug-in: only a run that asks for it imports it
 
-        reason = cpu_grad.unavailable_reason()
+        reason = atmom_cpu.unavailable_reason()
         if reason:
             parser.error(f"--grad-kernel {args.grad_kernel}: {reason}")
         if args.devices is not None and args.devices > 1:

@@ -16,7 +16,8 @@ from experiments import rows as rowtable
 PRESETS = ("quick", "paper", "decisive")
 TASKS = ("qbchain", "dclaw")
 METHODS = rowtable.METHODS
-# atmom.bc.train.TrainConfig's grad_kernel values (this module imports nothing of the BC stack).
+# The training steps of atmom_cpu a study can take (experiments.training.row_kernel): its gradient
+# kernel, or with the Adam/t-Adam/At-Adam update inside; None: the built-in XLA step.
 GRAD_KERNELS = (None, "cpu", "cpu_step")
 IMPLS = ("jax", "warp")  # envs.mjx_env.IMPLS, spelled out to stay free of JAX at import
 # How a chunk's model count is padded for compilation (experiments.training.padded_models).
@@ -147,13 +148,12 @@ class ExperimentConfig:
       impl: MJX implementation of the evaluation envs, ``"jax"`` or ``"warp"`` (MuJoCo Warp).
       deterministic: XLA was asked for deterministic GPU kernels and highest matmul precision
         (``experiments.cli.make_deterministic``); recorded, and part of every row's fingerprint.
-      grad_kernel: ``"cpu"`` trains every row with ``TrainConfig(grad_kernel="cpu")`` (the
-        hand-fused C++ loss-and-gradient kernel, ``atmom.bc.cpu_grad``: for a study on a CPU);
-        ``"cpu_step"`` the rows of Adam, t-Adam and At-Adam with the kernel that also applies
-        their update (``grad_kernel="cpu_step"``, faster still) and the other rows with
-        ``"cpu"``; ``None`` (the default) with XLA's autodiff. The kernels' numbers equal
-        XLA's to float32 rounding, not bit for bit, so a row's kernel is part of its
-        fingerprint when set.
+      grad_kernel: ``"cpu"`` trains every row through the trainer's plug-in step with
+        ``atmom_cpu.make_step`` (the hand-fused C++ loss-and-gradient kernel, optax's update: for
+        a study on a CPU); ``"cpu_step"`` the rows of Adam, t-Adam and At-Adam with the kernel
+        that also applies their update (faster still) and the other rows with ``"cpu"``;
+        ``None`` (the default) with XLA's autodiff. The kernels' numbers equal XLA's to float32
+        rounding, not bit for bit, so a row's kernel is part of its fingerprint when set.
       pad_models: ``"pow2"`` trains and evaluates a chunk of ``n`` models as the next power of two
         (at least 32) with further seeds whose models are then dropped, so chunks of other sizes
         reuse one compiled training loop and rollout (on a GPU each new size costs seconds to a

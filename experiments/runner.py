@@ -212,7 +212,10 @@ class Context:
                   "method": row.method}
         if row.data != "all":  # only then: the rows stored before the field keep their identity
             row_id["data"] = row.data
+        # A row's plug-in step only when set: the rows stored before the field keep their identity.
+        kernel = training.row_kernel(cfg, row)
         return {
+            **({} if kernel is None else {"grad_kernel": kernel}),
             "task": cfg.task,
             "dataset": cfg.mix_dataset(i).to_dict(),
             "mix": cfg.mixes[i].label,

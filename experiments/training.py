@@ -31,13 +31,6 @@ def train_config(cfg: ExperimentConfig, row: rowtable.Row):
         while eval_every % per_block:
             per_block -= 1
         log_every = eval_every // per_block
-    from atmom.bc.cpu_grad import step_unsupported
-
-    grad_kernel = cfg.grad_kernel
-    if grad_kernel == "cpu_step" and step_unsupported(row.optimizer, row.kwargs) is not None:
-        # The step kernel updates Adam, t-Adam and At-Adam itself; other rows (AdaTerm, the
-        # family's other members) keep the gradient kernel and optax's update.
-        grad_kernel = "cpu"
     return rowtable.train_config(
         row,
         learning_rate=float(cfg.learning_rate),
@@ -47,8 +40,40 @@ def train_config(cfg: ExperimentConfig, row: rowtable.Row):
         eval_every=eval_every,
         log_dof_every=log_every,
         chunk_size=cfg.steps,
-        grad_kernel=grad_kernel,
     )
+
+
+def row_kernel(cfg: ExperimentConfig, row: rowtable.Row) -> str | None:
+    """The ``atmom_cpu`` step the row trains with under ``cfg.grad_kernel``: ``"cpu_step"``
+    for the optimizers whose update the kernel applies itself (Adam, t-Adam, At-Adam), else
+    ``"cpu"`` (AdaTerm, the family's other members: the kernel's gradients, optax's update);
+    None for the built-in step."""
+    if cfg.grad_kernel == "cpu_step":
+        import atmom_cpu  # the opt-in plug-in, imported only by the runs that ask for it
+
+        if atmom_cpu.update_unsupported(row.optimizer, row.kwargs) is not None:
+            return "cpu"
+    return cfg.grad_kernel
+
+
+_kernel_steps: dict = {}  # (mode, TrainConfig, dims) -> step: each checks itself once
+
+
+def row_step(cfg: ExperimentConfig, row: rowtable.Row, tc, dims: tuple[int, int]):
+    """The plug-in step of ``row`` (``atmom_cpu.make_step``, see :func:`row_kernel`) for its
+    TrainConfig ``tc`` on data of ``dims``, or None for the built-in step."""
+    mode = row_kernel(cfg, row)
+    if mode is None:
+        return None
+    key = (mode, tc, dims)
+    if key not in _kernel_steps:
+        import atmom_cpu
+
+        update = (tc.optimizer, tc.optimizer_kwargs, tc.learning_rate) \
+            if mode == "cpu_step" else None
+        _kernel_steps[key] = atmom_cpu.make_step(tc.policy(*dims), tc.make_optimizer(),
+                                                 update=update)
+    return _kernel_steps[key]
 
 
 def tile_pairs(data, n_rows: int, seed: int):
@@ -194,19 +219,24 @@ def train_row(cfg: ExperimentConfig, row: rowtable.Row, data, seeds: list[int], 
     tc = train_config(cfg, row) if tc is None else tc
     n = len(seeds)
     run_seeds = seeds if pad_to is None or pad_to <= n else padding_seeds(seeds, pad_to)
+    step = row_step(cfg, row, tc, (np.shape(data.obs)[1], np.shape(data.actions)[1]))
     if row.method == "bcnd":
-        return _train_bcnd(cfg, tc, data, run_seeds, mesh, n)
+        return _train_bcnd(cfg, tc, data, run_seeds, mesh, n, step)
     from atmom.bc import fit as atfit
     from atmom.bc import sharding
 
-    result = sharding.unpad_rows(atfit.fit(tc, data, run_seeds, progress=False, mesh=mesh), n)
+    # fit keeps its compiled programs, which take the data as arguments: the rows of one config
+    # on other datasets of the same shapes run them again without compiling.
+    result = sharding.unpad_rows(
+        atfit.fit(tc, data, run_seeds, progress=False, mesh=mesh, step=step), n)
     val = _val_section(result.metrics.step[0], result.metrics.val_nll, result.best_val_nll,
                        result.best_step)
     dof = None if result.dof is None else (result.dof_step[0], result.dof)
-    return RowResult(result.params, result.best_params, val, tc.to_dict(), dof, {})
+    kernel = {} if step is None else {"grad_kernel": row_kernel(cfg, row)}
+    return RowResult(result.params, result.best_params, val, {**tc.to_dict(), **kernel}, dof, {})
 
 
-def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh, keep: int
+def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh, keep: int, step
                 ) -> RowResult:
     import jax
 
@@ -215,7 +245,7 @@ def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh, keep: i
 
     bc = bcnd.BCNDConfig(rounds=cfg.bcnd_rounds, train=tc)
     if mesh is None:
-        res = bcnd.fit_bcnd(bc, data, seeds)
+        res = bcnd.fit_bcnd(bc, data, seeds, step=step)  # one program per config and shape
     else:
         res = sharding.sharded_vmap(bcnd.make_train(bc, data), mesh)(attrain.seed_keys(seeds))
     res = sharding.unpad_rows(jax.device_get(res), keep)

@@ -161,34 +161,43 @@ def test_learning_rate_applies_to_every_row():
         SPECS["qbchain_mix"].config("quick", impl="mjwarp")
 
 
-def test_grad_kernel_flag_reaches_every_row_and_its_fingerprint(capsys, tmp_path):
-    from atmom.bc import cpu_grad, train
+def test_grad_kernel_flag_reaches_every_row_and_its_fingerprint(capsys, tmp_path, monkeypatch):
+    import atmom_cpu
     from experiments import cli, qbchain_mix
 
-    # experiments.config spells out TrainConfig's values (it imports nothing of the BC stack).
-    assert cfglib.GRAD_KERNELS == train.GRAD_KERNELS
     parser = cli.build_parser("x", "x")
     args = parser.parse_args(["--grad-kernel", "cpu"])
     base = qbchain_mix.config("quick")
     assert cli.overrides(args, base)["grad_kernel"] == "cpu"
     cfg = SPECS["qbchain_mix"].config("quick", grad_kernel="cpu")
-    tcs = [training.train_config(cfg, r) for r in cfg.rows]
-    assert {t.grad_kernel for t in tcs} == {"cpu"}
-    assert all(t.to_dict()["grad_kernel"] == "cpu" for t in tcs)
-    # Unset, the rows' identities are those stored before the flag existed.
-    assert all("grad_kernel" not in training.train_config(base, r).to_dict() for r in base.rows)
-    # cpu_step: the step kernel for Adam, t-Adam and At-Adam, the gradient kernel for the rest.
+    assert {training.row_kernel(cfg, r) for r in cfg.rows} == {"cpu"}
+    assert {training.row_kernel(base, r) for r in base.rows} == {None}
+    # The rows' TrainConfigs are the same; the kernel is part of a row's identity, and unset the
+    # identities are those stored before the flag existed.
+    assert [training.train_config(cfg, r) for r in cfg.rows] == [
+        training.train_config(base, r) for r in base.rows]
+    monkeypatch.setattr(runner.Context, "budget", 40)
+    monkeypatch.setattr(runner.Context, "success_rule", "rule")
+
+    def identity(c):
+        ctx = object.__new__(runner.Context)  # no dataset: identity reads configs only
+        ctx.cfg, ctx.train_configs = c, {r.key: training.train_config(c, r) for r in c.rows}
+        return ctx.identity(0, c.rows[0], (1, 3))
+
+    assert identity(cfg)["grad_kernel"] == "cpu" and "grad_kernel" not in identity(base)
+    # cpu_step: the update kernel for Adam, t-Adam and At-Adam, the gradient kernel for the rest.
     step = SPECS["qbchain_mix"].config("quick", grad_kernel="cpu_step")
-    got = {key: training.train_config(step, rows.get(key)).grad_kernel
+    got = {key: training.row_kernel(step, rows.get(key))
            for key in ("adam", "t_adam", "at_adam_0.9", "adaterm", "bcnd")}
     assert got == {"adam": "cpu_step", "t_adam": "cpu_step", "at_adam_0.9": "cpu_step",
                    "adaterm": "cpu", "bcnd": "cpu_step"}
+    assert set(cfglib.GRAD_KERNELS) - {None} == {"cpu", "cpu_step"}
     with pytest.raises(ValueError, match="grad_kernel must be one of"):
         SPECS["qbchain_mix"].config("quick", grad_kernel="gpu")
     with pytest.raises(SystemExit):
         qbchain_mix.main(["--grad-kernel", "avx", "--out", str(tmp_path)])
     assert "invalid choice: 'avx'" in capsys.readouterr().err
-    if cpu_grad.unavailable_reason() is None:
+    if atmom_cpu.unavailable_reason() is None:
         with pytest.raises(SystemExit):
             qbchain_mix.main(["--grad-kernel", "cpu", "--devices", "2", "--out", str(tmp_path)])
         assert "trains on one device" in capsys.readouterr().err.strip().splitlines()[-1]
