@@ -23,11 +23,11 @@ Cases:
 
 ``--grid-cases`` picks which grid variants run (default the three above); ``passes`` adds the
 one-scan grid run over the seeds in passes of ``--pass-seeds`` (``jax.lax.map`` with
-``batch_size``). ``--grad-kernel`` adds each case again with ``TrainConfig(grad_kernel="cpu")``
-(the hand-fused CPU gradient kernel, ``atmom.bc.cpu_grad``; case names end in ", grad kernel")
-and with ``grad_kernel="cpu_step"`` (gradients and optimizer update in one call; ", step
-kernel"), their runs alternating with those of the XLA case; ``--grad-kernel cpu_step`` adds only
-the latter.
+``batch_size``). ``--grad-kernel`` adds each case again with the plug-in step
+``atmom_cpu.make_step`` (the hand-fused CPU gradient kernel, optax's update; case names end in
+", grad kernel") and with its update inside the kernel (``cpu_step``: gradients and optimizer
+update in one call; ", step kernel"), their runs alternating with those of the XLA case;
+``--grad-kernel cpu_step`` adds only the latter.
 
 Timings exclude compilation (reported separately) and are the best of ``--repeats`` runs.
 Targets: >= 20x the PyTorch TAdam figure of the same run for the 4 x >= 50-model grid in one scan
@@ -89,11 +89,22 @@ def _time_many(fns, args, repeats: int) -> list[tuple[float, float, float]]:
     return [(c, best, cpu / wall) for c, best, wall, cpu in out]
 
 
-# Case-name suffixes of the runs with TrainConfig(grad_kernel=...) (--grad-kernel).
+# Case-name suffixes of the runs with atmom_cpu's plug-in step (--grad-kernel).
 _SUFFIX = {None: "", "cpu": ", grad kernel", "cpu_step": ", step kernel"}
 
 
-def _config(name: str, args, grad_kernel: str | None = None) -> object:
+def _step(cfg, kernel: str | None):
+    """The plug-in step of ``kernel`` for ``cfg`` (None: the built-in step)."""
+    if kernel is None:
+        return None
+    import atmom_cpu  # the opt-in plug-in, only for --grad-kernel
+
+    update = (cfg.optimizer, cfg.optimizer_kwargs, cfg.learning_rate) \
+        if kernel == "cpu_step" else None
+    return atmom_cpu.make_step(cfg.policy(OBS_DIM, ACT_DIM), cfg.make_optimizer(), update=update)
+
+
+def _config(name: str, args) -> object:
     cfg = train_config(
         PAPER_ROWS[name],
         num_steps=args.steps,
@@ -101,8 +112,6 @@ def _config(name: str, args, grad_kernel: str | None = None) -> object:
         log_dof_every=args.eval_every // 5,
         chunk_size=args.steps,
         obs_noise=0.03,
-        fused_step=args.fused_step,
-        grad_kernel=grad_kernel,
     )
     if args.mu_dtype is None:
         return cfg
@@ -116,8 +125,9 @@ def bench_seeds(args, data) -> list[dict]:
 
     rows = []
     kernels = [None, *args.grad_kernel]
-    trains = [make_train(_config(args.scale_optimizer, args, k), data) for k in kernels]
-    case = "seeds (fused step)" if args.fused_step else "seeds"
+    cfg = _config(args.scale_optimizer, args)
+    trains = [make_train(cfg, data, step=_step(cfg, k)) for k in kernels]
+    case = "seeds"
     for n in args.seeds:
         keys = seed_keys(range(1, n + 1))
         fns = [jax.jit(jax.vmap(train)) for train in trains]
@@ -151,8 +161,11 @@ def bench_grid(args, data) -> list[dict]:
     n = args.grid_seeds
     keys = seed_keys(range(1, n + 1))
     kernels = [None, *args.grad_kernel]
-    configs = {k: [_config(name, args, k) for name in PAPER_ROWS] for k in kernels}
-    trains = {k: [jax.vmap(make_train(c, data)) for c in configs[k]] for k in kernels}
+    configs = [_config(name, args) for name in PAPER_ROWS]
+    steps = {k: [_step(c, k) for c in configs] for k in kernels}
+    trains = {k: [jax.vmap(make_train(c, data, step=s)) for c, s in zip(configs, steps[k],
+                                                                        strict=True)]
+              for k in kernels}
     total_models = n * len(PAPER_ROWS)
     rows = []
     base = dict(optimizer="+".join(PAPER_ROWS), models=total_models, steps=args.steps)
@@ -168,7 +181,7 @@ def bench_grid(args, data) -> list[dict]:
                              cores_used=float(np.mean([t[j][2] for t in timed])),
                              model_steps_per_s=total_models * args.steps / run_s))
             _print(rows[-1])
-    many = {k: make_train_many(configs[k], data) for k in kernels}
+    many = {k: make_train_many(configs, data, steps=steps[k]) for k in kernels}
     cases = [
         # Four scans in one program, run one after the other ...
         ("jit", "grid: 1 jit", lambda k: jax.jit(lambda key: tuple(t(key) for t in trains[k]))),
@@ -311,11 +324,9 @@ def parse_args(argv=None):
                    help="jax_default_matmul_precision (GPU: 'default' allows TF32)")
     p.add_argument("--mu-dtype", choices=["bfloat16", "float32"], default=None,
                    help="dtype of the first moment (default: that of the params, float32)")
-    p.add_argument("--fused-step", action="store_true",
-                   help="the step as Pallas kernels (TrainConfig.fused_step; GPU)")
     p.add_argument("--grad-kernel", nargs="*", choices=("cpu", "cpu_step"), default=None,
                    metavar="KERNEL",
-                   help="also time each case with TrainConfig(grad_kernel=KERNEL): 'cpu' (the "
+                   help="also time each case with atmom_cpu's plug-in step: 'cpu' (the "
                         "hand-fused CPU gradient kernel) and/or 'cpu_step' (gradients and "
                         "optimizer update in one call); the bare flag times both. Their runs "
                         "alternate with the XLA case's")

@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     config = TrainConfig(optimizer="at_adam", optimizer_kwargs={"dof_decay": 0.999},
                          num_steps=args.steps, eval_every=20, log_dof_every=20, chunk_size=20)
     seeds = list(range(1, args.seeds + 1))
-    prog = _program(config, data)
+    prog = _program(config, (data.obs.shape[1], data.actions.shape[1]))
     state = jax.device_get(jax.vmap(prog.init)(seed_keys(seeds)))
     history = {"val_nll": np.zeros((len(seeds), 10), np.float32)}
     tree = {"state": state, "history": history}

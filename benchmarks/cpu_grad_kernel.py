@@ -1,7 +1,7 @@
-"""The hand-fused CPU gradient kernel (``atmom.bc.cpu_grad``) against ``jax.value_and_grad``.
+"""The hand-fused CPU gradient kernel (``atmom_cpu``) against ``jax.value_and_grad``.
 
 The kernel computes the Gaussian NLL of the 5x100 Linear -> LayerNorm -> ReLU policy and all its
-gradients for a batch of models in one XLA FFI call (``atmom/bc/cpu_grad.cc``). This times it in
+gradients for a batch of models in one XLA FFI call (``atmom_cpu/kernel.cc``). This times it in
 the harness of ``grad_step_batching.py`` (fixed batch of 32, SGD update in XLA, N models
 vmapped) against flax's autodiff, the repeats alternating, per process CPU second, and compares
 their losses and gradients.
@@ -17,16 +17,18 @@ import platform
 import grad_step_batching as gsb  # benchmarks/grad_step_batching.py, beside this script
 import jax
 
-from atmom.bc import cpu_grad
+import atmom_cpu
+from atmom_cpu import _build
 
 
 def main(argv=None) -> None:
     args = gsb.parse_args(__doc__.split("\n")[0], argv, [50, 200], 5)
-    cpu_grad.check_usable()
+    _build.check_usable()
     print(f"jax {jax.__version__}, {os.cpu_count()} CPU cores, "
           f"{platform.processor() or platform.machine()}; load average "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
-    variants = {"flax": gsb.flax_value_and_grad, "kernel": cpu_grad.value_and_grad}
+    # The kernel's loss and gradients alone (make_step wraps them with the optimizer's update).
+    variants = {"flax": gsb.flax_value_and_grad, "kernel": atmom_cpu._value_and_grad}
 
     def line(n, r):
         xla, ker = r["flax_model_steps_per_cpu_s"], r["kernel_model_steps_per_cpu_s"]

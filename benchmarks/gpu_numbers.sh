@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU numbers of docs/benchmarks.md in one batched run (about 8 min on one H100/H200).
+# The GPU numbers of docs/benchmarks.md in one batched run (about 3 min on one H100/H200).
 #   OUT=results_dir bash benchmarks/gpu_numbers.sh
 # Each step has its own time limit so one that stalls does not take the others with it; the
 # results are JSON files in $OUT and a log of everything printed.
@@ -13,14 +13,8 @@ cd "$(dirname "$0")/.."
   python3 -c "import jax, scipy, h5py; print('jax', jax.__version__, jax.devices())"
   python3 -c "import torch; print('torch', torch.__version__, torch.cuda.is_available())" \
     || echo "torch: not importable here (no PyTorch peer on this machine)"
-  timeout 100 python3 benchmarks/fused_step_check.py --seeds 64 --steps 500 \
-    --out "$OUT/fused_check.json" || echo "fused_step_check: rc=$?"
   timeout 90 python3 benchmarks/bc_train.py --seeds 1 1000 4000 --grid-seeds 50 --no-torch \
     --steps 500 --repeats 2 --out "$OUT/bc_xla.json" || echo "bc_train xla: rc=$?"
-  timeout 70 python3 benchmarks/bc_train.py --seeds 4000 --grid-seeds 0 --no-torch \
-    --steps 500 --repeats 2 --fused-step --out "$OUT/bc_fused.json" || echo "bc_train fused: rc=$?"
-  timeout 120 python3 benchmarks/fused_step_warps.py --seeds 4000 --steps 500 \
-    --warps 8,16 4,8 8,8 4,4 --out "$OUT/fused_warps.json" || echo "fused_step_warps: rc=$?"
   timeout 90 python3 benchmarks/env_step.py --task all --batch 1024,8192 --steps 50 --no-c \
     --timeout 40 --json "$OUT/env_step.json" || echo "env_step: rc=$?"
   date -u

@@ -7,8 +7,9 @@ model-step, which a shared machine's load changes less than wall time. The cases
 piece each, so their differences are the pieces' costs:
 
 * ``xla``: XLA's autodiff and the optax updates (the default);
-* ``cpu``: the gradient kernel (``grad_kernel="cpu"``) and the optax updates;
-* ``cpu_step``: the step kernel, gradients and updates in one call (``grad_kernel="cpu_step"``);
+* ``cpu``: the gradient kernel (``atmom_cpu.make_step``) and the optax updates;
+* ``cpu_step``: the step kernel, gradients and updates in one call (``make_step(...,
+  update=...)``);
 * ``cpu + sgd``: the gradient kernel with four plain SGD rows (optax's ``sgd``, one multiply per
   parameter): ``cpu`` minus this is the four optimizers' update in optax, and ``cpu_step`` minus
   this their update inside the kernel;
@@ -34,6 +35,7 @@ import jax.numpy as jnp
 import optax
 from bc_train import ACT_DIM, OBS_DIM, synthetic_data  # beside this script
 
+import atmom_cpu
 from atmom._io import atomic_write_bytes
 from atmom.bc.policy import Policy
 from atmom.bc.train import TrainConfig, make_train_many, seed_keys
@@ -43,14 +45,21 @@ from experiments.rows import PAPER_ROWS
 CASES = ("xla", "cpu", "cpu_step", "cpu + sgd", "cpu + sgd, no noise")
 
 
-def _configs(case: str, steps: int) -> list[TrainConfig]:
+def _configs(case: str, steps: int) -> tuple[list[TrainConfig], list]:
+    """The case's four configs and their plug-in steps (None: XLA's)."""
     kernel = {"xla": None, "cpu_step": "cpu_step"}.get(case, "cpu")
     noise = 0.0 if case.endswith("no noise") else 0.03
     rows = [("sgd", {})] * 4 if "sgd" in case else [(r.optimizer, dict(r.kwargs))
                                                        for r in PAPER_ROWS.values()]
-    return [TrainConfig(optimizer=o, optimizer_kwargs=kw, num_steps=steps, eval_every=steps,
-                        log_dof_every=steps // 5, chunk_size=steps, obs_noise=noise,
-                        grad_kernel=kernel) for o, kw in rows]
+    configs = [TrainConfig(optimizer=o, optimizer_kwargs=kw, num_steps=steps, eval_every=steps,
+                           log_dof_every=steps // 5, chunk_size=steps, obs_noise=noise)
+               for o, kw in rows]
+    if kernel is None:
+        return configs, [None] * 4
+    policy = Policy(OBS_DIM, ACT_DIM)
+    return configs, [atmom_cpu.make_step(policy, c.make_optimizer(), update=(
+        c.optimizer, c.optimizer_kwargs, c.learning_rate) if kernel == "cpu_step" else None)
+        for c in configs]
 
 
 def _cpu_us(fns, args, repeats: int, model_steps: int) -> list[float]:
@@ -68,7 +77,10 @@ def _cpu_us(fns, args, repeats: int, model_steps: int) -> list[float]:
 def grid(models: int, steps: int, repeats: int) -> dict[str, float]:
     data = synthetic_data(20_000, 2_000)
     keys = seed_keys(range(1, models + 1))
-    fns = [jax.jit(jax.vmap(make_train_many(_configs(c, steps), data))) for c in CASES]
+    fns = []
+    for case in CASES:
+        configs, steps_ = _configs(case, steps)
+        fns.append(jax.jit(jax.vmap(make_train_many(configs, data, steps=steps_))))
     return dict(zip(CASES, _cpu_us(fns, (keys,), repeats, 4 * models * steps), strict=True))
 
 
