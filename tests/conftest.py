@@ -134,7 +134,7 @@ SPLIT_TESTS = ("tests/test_notebooks.py::test_notebook_runs",)
 HEAVY = ("experiments", "test_qbchain.py", "test_mjx_impl.py",
          "test_faults.py", "test_family.py", "test_dclaw.py", "test_demos.py",
          "tests/test_notebooks.py::test_notebook_runs[01_at_momentum.ipynb]",
-         "test_train.py", "test_fused_step.py", "test_sharding.py",
+         "test_train.py", "test_atmom_cpu.py", "test_sharding.py",
          "tests/test_notebooks.py::test_notebook_runs[02_envs_and_demos.ipynb]",
          "test_optimizers.py", "test_tmomentum_fused.py")
 

@@ -20,7 +20,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 PROJECT = PYPROJECT["project"]
-OWN = {"atmom", "envs", "experiments"}
+OWN = {"atmom", "atmom_cpu", "envs", "experiments"}
 
 # A Python run in which the named top-level packages cannot be imported, as if not installed.
 _BLOCK = """
@@ -103,7 +103,7 @@ def test_optimizers_need_only_the_core_dependencies():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("module", ["atmom.bc.policy", "atmom.bc.data", "atmom.bc.checkpoint",
-                                    "atmom.bc.train", "atmom.bc.bcnd", "atmom.bc.fused_step"])
+                                    "atmom.bc.train", "atmom.bc.bcnd", "atmom.bc.step"])
 def test_bc_stack_without_its_extra_names_the_extra(module):
     proc = run_without(BC, f"import {module}")
     assert proc.returncode == 1
