@@ -196,6 +196,9 @@ def test_trace_refusals():
     step = trainlib.make_step(cfg.policy(3, 2), cfg.make_optimizer())
     with pytest.raises(ValueError, match=r"^trace_steps needs the built-in step's gradients"):
         make_train(cfg, data, step=step, trace_steps=True)
+    no_flags = trainlib.train_arrays(data)  # arrays without the flags the counts need
+    with pytest.raises(ValueError, match=r"pair flags: atmom.bc.arrays.train_arrays\(data, trace"):
+        trainlib.make_train_fn(cfg, (3, 2), trace_steps=True)(seed_keys([1])[0], no_flags)
     with pytest.raises(ValueError, match="trace_steps must be a bool"):
         make_train(cfg, data, trace_steps="yes")
 

@@ -73,6 +73,9 @@ def make_tracer(config, has_dof: bool, batch_indices: Callable, grad: Callable) 
     weight_fn = _weight_fn(config, has_dof)
 
     def tracer(arr, state, new_opt_state, batch, loss) -> StepTrace:
+        if arr.deviation is None or arr.is_amateur is None:
+            raise ValueError("trace_steps needs the arrays' pair flags: "
+                             "atmom.bc.arrays.train_arrays(data, trace=True)")
         # The same indices as sample() draws for this state (same key, same op).
         idx, _ = batch_indices(arr, state)
         n_dev = jnp.sum(arr.deviation[idx], dtype=jnp.int32)
