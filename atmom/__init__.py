@@ -36,6 +36,14 @@ from atmom.optim.optimizers import (
     t_adamw,
     t_momentum_states,
 )
+from atmom.optim.per_example import (
+    ScaleByPerExampleTAdamState,
+    per_example_at_adam,
+    per_example_t_adam,
+    per_example_weights,
+    scale_by_per_example_at_adam,
+    scale_by_per_example_t_adam,
+)
 from atmom.optim.tmomentum import TMomentumStats, t_momentum
 
 __version__ = "0.2.0"
@@ -45,6 +53,7 @@ __all__ = [
     "AtMomentumState",
     "ScaleByAdaTermState",
     "ScaleByAtAdamState",
+    "ScaleByPerExampleTAdamState",
     "ScaleByTAdamState",
     "TMomentumState",
     "TMomentumStats",
@@ -58,10 +67,15 @@ __all__ = [
     "at_yogi",
     "dof_factors",
     "optimizer_by_name",
+    "per_example_at_adam",
+    "per_example_t_adam",
+    "per_example_weights",
     "scale_by_adaterm",
     "scale_by_at_adabelief",
     "scale_by_at_adam",
     "scale_by_at_radam",
+    "scale_by_per_example_at_adam",
+    "scale_by_per_example_t_adam",
     "scale_by_at_sgd",
     "scale_by_at_yogi",
     "scale_by_t_adabelief",

@@ -8,5 +8,7 @@ are re-exported by :mod:`atmom` (``atmom.t_adam``, ``atmom.at_adam``, ``atmom.do
 - :mod:`atmom.optim.optimizers`: t-Adam, At-Adam (and their AdamW forms), the optimizer registry
   and ``dof_factors``.
 - :mod:`atmom.optim.family`: the same first moment under SGD, AdaBelief, Yogi and RAdam.
+- :mod:`atmom.optim.per_example`: t-Adam / At-Adam that weight every example of a batch (from
+  per-example gradients).
 - :mod:`atmom.optim.adaterm`: AdaTerm, the later all-moments Student-t method.
 """

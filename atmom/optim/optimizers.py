@@ -453,6 +453,9 @@ OPTIMIZER_REGISTRY: MappingProxyType[str, tuple[str, str]] = MappingProxyType(
         "t_radam": ("atmom.optim.family", "t_radam"),
         "at_radam": ("atmom.optim.family", "at_radam"),
         "adaterm": ("atmom.optim.adaterm", "adaterm"),
+        # Need per-example gradients (a leading batch axis); a batch gradient fails at update.
+        "per_example_t_adam": ("atmom.optim.per_example", "per_example_t_adam"),
+        "per_example_at_adam": ("atmom.optim.per_example", "per_example_at_adam"),
     }
 )
 
