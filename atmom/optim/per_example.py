@@ -190,11 +190,13 @@ def _scale_by_per_example(b1, b2, eps, k0, dof_decay, mu_dtype) -> optax.Gradien
                 nu.append(v)
                 s2.append(s)
                 continue
-            p = share[:, i].reshape((batch,) + (1,) * (g.ndim - 1)).astype(g.dtype)
-            g_bar = jnp.sum(p * g, axis=0)
+            # Sums over the batch as contractions: XLA's CPU reductions over the batch axis are
+            # several times slower, and far slower under a vmap over seeds.
+            g_bar = jnp.tensordot(share[:, i].astype(g.dtype), g, axes=1)
+            g2 = jnp.tensordot(jnp.full((batch,), 1.0 / batch, g.dtype), g * g, axes=1)
             m = tmomentum.mix_moment(g_bar, m, beta[i], one_minus[i])
             v = adam_second_moment(g_bar, v, b2)
-            s = jnp.minimum((1 - b2) * jnp.mean(g * g, axis=0) + b2 * s, jnp.finfo(s.dtype).max)
+            s = jnp.minimum((1 - b2) * g2 + b2 * s, jnp.finfo(s.dtype).max)
             out.append(adam_direction(m, v, bc1, bc2, eps))
             mu.append(m if mu_dtype is None else m.astype(mu_dtype))
             nu.append(v)
