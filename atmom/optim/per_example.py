@@ -30,27 +30,22 @@ examples :math:`g_1 \dots g_B`, the previous first moment :math:`m`, Adam's seco
         u = \frac{m / (1-\beta_1^t)}{\sqrt{v / (1-\beta_2^t)} + \epsilon}
 
 Line numbers are those of Algorithm 1 of Ilboudo et al. (2021), equations those of its Section
-III. The first moment treats each example as an observation of weight :math:`1/B` in the
-t-EMA's weighted mean, :math:`m \leftarrow (W m + \frac1B \sum_b w_b g_b) / (W + \bar w)`: the
-:math:`1/B` keeps :math:`\nu \to \infty` (all :math:`w_b = 1`) at Adam's EMA of the batch mean,
-as the paper requires of :math:`W`'s decay (Eq. tadam_modW), and :math:`B = 1` is Algorithm 1
-itself. :math:`\tilde z, \bar z` pool the batch's :math:`z_b` as one group of weight
-:math:`1 - \lambda` (the pooled-variance formula of Chan, Golub & LeVeque 1983), so that
-:math:`\lambda` keeps its time constant in steps and :math:`V_B` (0 at :math:`B = 1`) brings
-the per-example spread of :math:`\log D` that Aeschliman's estimator reads. Two second moments:
-:math:`s` is the metric of :math:`D` because the examples spread about :math:`B` times more than
-their mean (Adam's :math:`v` would put every :math:`D_b` near :math:`B d`, deep in the robust
-regime whatever :math:`\nu`); :math:`v` is Adam's on the gradient stepped with, so the step size
-is Adam's. At :math:`B = 1`, :math:`s = v` and the transform is At-Adam (t-Adam for a fixed
-:math:`k`) to float rounding; with ``k_dof=inf`` it is Adam on the batch mean.
+III. Each example is an observation of weight :math:`1/B` in the t-EMA's weighted mean, so that
+:math:`\nu \to \infty` is Adam's EMA of the batch mean (what fixes :math:`W`'s decay, Eq.
+tadam_modW) and :math:`B = 1` is Algorithm 1. :math:`\tilde z, \bar z` pool the batch as one group
+of weight :math:`1 - \lambda` (the pooled variance of Chan, Golub & LeVeque 1983): :math:`\lambda`
+keeps its time constant in steps, and :math:`V_B` brings the spread of :math:`\log D` across
+examples. :math:`s`, not Adam's :math:`v`, is the metric of :math:`D` since examples spread about
+:math:`B` times more than their mean; :math:`v` is Adam's on :math:`\bar g`, so the step size is
+Adam's. At :math:`B = 1` this is At-Adam (t-Adam for a fixed :math:`k`) to float rounding; with
+``k_dof=inf``, Adam on the batch mean. The reasons at length: ``docs/optimizers.md``.
 
 Guards: an all-tiny batch (:math:`\sum_b w_b` below the smallest normal float32) is averaged
 uniformly; leaves of size 0 or of a non-float dtype (an int parameter's gradient may be float0)
-keep their statistics and get a zero update in the params' dtype;
-:math:`D_b, v, s` saturate and :math:`W` is floored as in :mod:`atmom.optim.tmomentum`. A
-gradient tree without the batch axis (a batch-gradient caller) fails at its first update with a
-one-line ``ValueError``: each leaf must be shaped ``(B, *params_leaf.shape)``. Use the
-transform first in a chain (later transforms see one, reduced gradient).
+keep their statistics and get a zero update in the params' dtype; :math:`D_b, v, s` saturate and
+:math:`W` is floored as in :mod:`atmom.optim.tmomentum`. A gradient without the batch axis (from
+a batch-gradient caller) fails at the first update with a one-line ``ValueError``: every leaf
+must be shaped ``(B, *params_leaf.shape)``. Put the transform first in a chain.
 
 References:
     Ilboudo, Kobayashi, Sugimoto, IROS 2021 (At-momentum, Algorithm 1); Ilboudo et al., IEEE
@@ -182,13 +177,10 @@ def _scale_by_per_example(b1, b2, eps, k0, dof_decay, mu_dtype) -> optax.Gradien
             state.weight_sum, jnp.mean(w, axis=0), k, b1)
         count = optax.safe_increment(state.count)
         bc1, bc2 = 1 - b1**count, 1 - b2**count
-        out, mu, nu, s2 = [], [], [], []
+        leaves = []  # (update, m, v, s) per leaf
         for i, (g, m, v, s) in enumerate(zip(g_leaves, mu_l, nu_l, s_l, strict=True)):
-            if not active[i]:
-                out.append(jnp.zeros_like(v))  # in the params' dtype: float0 takes no arithmetic
-                mu.append(m)
-                nu.append(v)
-                s2.append(s)
+            if not active[i]:  # a zero update in the params' dtype: float0 takes no arithmetic
+                leaves.append((jnp.zeros_like(v), m, v, s))
                 continue
             # Sums over the batch as contractions: XLA's CPU reductions over the batch axis are
             # several times slower, and far slower under a vmap over seeds.
@@ -197,17 +189,15 @@ def _scale_by_per_example(b1, b2, eps, k0, dof_decay, mu_dtype) -> optax.Gradien
             m = tmomentum.mix_moment(g_bar, m, beta[i], one_minus[i])
             v = adam_second_moment(g_bar, v, b2)
             s = jnp.minimum((1 - b2) * g2 + b2 * s, jnp.finfo(s.dtype).max)
-            out.append(adam_direction(m, v, bc1, bc2, eps))
-            mu.append(m if mu_dtype is None else m.astype(mu_dtype))
-            nu.append(v)
-            s2.append(s)
+            leaves.append((adam_direction(m, v, bc1, bc2, eps),
+                           m if mu_dtype is None else m.astype(mu_dtype), v, s))
+        out, mu, nu, s2 = (treedef.unflatten([x[j] for x in leaves]) for j in range(4))
 
         def keep(new, old):  # inactive leaves keep their statistics
             return jnp.where(active, new, old)
 
-        unflat = treedef.unflatten
-        return unflat(out), ScaleByPerExampleTAdamState(
-            count, unflat(mu), unflat(nu), unflat(s2), keep(weight_sum, state.weight_sum),
+        return out, ScaleByPerExampleTAdamState(
+            count, mu, nu, s2, keep(weight_sum, state.weight_sum),
             keep(z_mean, state.z_mean), keep(z_var, state.z_var), keep(k, state.k))
 
     return optax.GradientTransformation(init_fn, update_fn)
