@@ -23,7 +23,7 @@ from atmom.bc.train import (
     make_train_many,
     seed_keys,
 )
-from atmom.optim.optimizers import OPTIMIZER_REGISTRY
+from atmom.optim.optimizers import OPTIMIZER_REGISTRY, PER_EXAMPLE
 
 SEEDS = (1, 2, 3)
 TINY = TINY_TRAIN
@@ -303,7 +303,8 @@ def test_config_is_frozen_and_serialisable():
 def test_every_registry_name_builds():
     assert OPTIMIZER_NAMES == tuple(OPTIMIZER_REGISTRY)
     for name in OPTIMIZER_NAMES:
-        assert TrainConfig(optimizer=name).optimizer == name
+        per_example = name in PER_EXAMPLE
+        assert TrainConfig(optimizer=name, per_example_grads=per_example).optimizer == name
     with pytest.raises(ValueError, match=r"\['k_dof'\] are not arguments of radam"):
         TrainConfig(optimizer="radam", optimizer_kwargs={"k_dof": 1.0})
 
@@ -401,7 +402,8 @@ def test_a_plug_in_step_is_the_step_that_runs(data):
     with pytest.raises(ValueError, match="step must be a function"):
         make_train(cfg, data, step="cpu")
     with pytest.raises(ValueError, match="^per_example_grads needs the built-in step"):
-        make_train(TrainConfig(**SHORT, per_example_grads=True), data, step=sgd_step)
+        make_train(TrainConfig(**SHORT, optimizer="per_example_t_adam", per_example_grads=True),
+                   data, step=sgd_step)
     with pytest.raises(ValueError, match="steps has 1 entries for 2 configs"):
         make_train_many([cfg, cfg], data, steps=[sgd_step])
 
@@ -436,6 +438,27 @@ def test_per_example_gradients_reduced_by_the_optimizer_equal_the_batch_step(dat
     assert seen[0] == [(per_example.batch_size, *x.shape) for x in net]
 
 
+@pytest.mark.slow
+def test_per_example_at_adam_trains_and_at_batch_1_is_at_adam(data):
+    # At B = 1 the per-example transform is Algorithm 1 on the one example's gradient.
+    kw = {**SHORT, "batch_size": 1, "optimizer_kwargs": {"dof_decay": 0.999}}
+    arrays, key = train_arrays(data), seed_keys([3])[0]
+    got = jax.jit(make_train_fn(TrainConfig(**kw, optimizer="per_example_at_adam",
+                                            per_example_grads=True), (12, 4)))(key, arrays)
+    want = jax.jit(make_train_fn(TrainConfig(**kw, optimizer="at_adam"), (12, 4)))(key, arrays)
+    for g, w in zip(jax.tree.leaves(got.params), jax.tree.leaves(want.params), strict=True):
+        np.testing.assert_allclose(g, w, rtol=2e-3, atol=2e-5)
+    assert np.isfinite(float(got.best_val_nll))
+
+
+def test_per_example_optimizers_need_per_example_grads():
+    with pytest.raises(ValueError, match="'per_example_at_adam' needs per_example_grads=True"):
+        TrainConfig(optimizer="per_example_at_adam")
+    # A batch optimizer would broadcast per-example gradients over the parameters silently.
+    with pytest.raises(ValueError, match="'adam' needs per_example_grads=False"):
+        TrainConfig(optimizer="adam", per_example_grads=True)
+
+
 def test_per_example_step_hands_each_samples_gradient():
     policy = Policy(3, 2, (8,))
     net = policy.init_net(jax.random.PRNGKey(0))
@@ -461,7 +484,8 @@ def test_descriptions_keep_their_fields():
         "batch_size", "chunk_size", "eval_every", "fused_step", "hidden_sizes", "learning_rate",
         "log_dof_every", "log_std_max", "log_std_min", "num_steps", "obs_noise", "optimizer",
         "optimizer_kwargs", "val_batch_size"]
-    assert TrainConfig(per_example_grads=True).to_dict()["per_example_grads"] is True
+    per_example = TrainConfig(optimizer="per_example_at_adam", per_example_grads=True)
+    assert per_example.to_dict()["per_example_grads"] is True
     assert hash(TrainConfig(optimizer_kwargs={"b1": 0.8})) == hash(
         TrainConfig(optimizer_kwargs={"b1": 0.8}))
     with pytest.raises(ValueError, match="per_example_grads must be a bool"):

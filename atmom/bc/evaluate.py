@@ -22,12 +22,9 @@ Protocol
   of :data:`SUCCESS_RULES`:
 
   - ``"ever"``: the run succeeds when ``metrics["success"]`` holds after some step within the
-    budget. Both tasks of the paper are judged so: D'Claw succeeds "if the imitator is capable of
-    bringing the object's position within the range of the target position" in its 200 steps,
-    qbchain fails "if it is not able to complete the task within this number of steps" (40).
+    budget (the paper's rule for both of its tasks).
   - ``"last_step"``: it succeeds when ``metrics["success"]`` holds after the budget's last step
-    (the cube must still rest in the box, the valve still be within tolerance). The default for
-    an env that declares no rule.
+    (the task must still be solved then). The default for an env that declares no rule.
 
   :class:`Rollouts` carries all three views, each bool ``[M, R]``: ``success`` (the primary
   rule), ``success_last_step`` and ``ever_success``. If the env signals ``done`` earlier, its
@@ -222,12 +219,12 @@ def make_evaluate(env, act_fn: ActFn, *, budget: int, record_qpos: bool = False,
     jit (``jax.lax.map`` with ``batch_size``, see :func:`map_in_groups`), the last group padded
     with copies of the last model. ``None`` (the default)
     steps all ``M x R`` envs at once, which is fastest on a GPU. On a multi-core CPU, XLA can stall
-    for good on a vmapped MJX step of 1 024 or more envs of a model with box-box contacts (the
-    qbchain arm; ``docs/benchmarks.md``, "Env step"): use ``max_envs=512`` there.
+    for good on a vmapped MJX step of 1 024 or more envs of a model with box-box contacts
+    (``docs/benchmarks.md``, "Env step"): use ``max_envs=512`` there.
 
     Envs of either MJX implementation work. Under MuJoCo Warp (``impl="warp"``) the env's
     ``naconmax`` is the contact pool of one vmapped env step, i.e. of ``M x R`` envs (of one
-    group with ``max_envs``): size it for that, e.g. 16 per env for qbchain.
+    group with ``max_envs``): size it for that (``docs/envs.md``).
     """
     if not isinstance(budget, int) or isinstance(budget, bool) or budget <= 0:
         raise ValueError(f"budget must be a positive int (steps per run), got {budget!r}")
@@ -304,7 +301,7 @@ def evaluate(
       policy_params: parameter pytree with a leading model axis ``M`` on every leaf.
       act_fn: ``act_fn(params, obs) -> action`` for one model and one observation, deterministic.
       eval_seeds: ``R`` distinct integer seeds; run ``r`` starts from ``eval_keys(eval_seeds)[r]``.
-      budget: steps per run (qbchain 40, D'Claw 200).
+      budget: steps per run (the task's episode budget).
       record_qpos: also return the joint positions of every step, for rendering.
       max_envs: at most this many envs per vmapped env step (see :func:`make_evaluate`).
       success_rule: overrides the env's ``success_rule`` (see the module docstring).

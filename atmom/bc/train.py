@@ -14,7 +14,7 @@ Training step ``t`` (batch ``B``, noise scale ``eta``), after the paper's BC rec
     L(theta) = 1/B sum_b -log pi_theta(a_{i_b} | s~_b),     theta <- optimizer(grad L)
 
 The noise is added in raw observation units (before normalisation), as the paper writes it,
-``s + eta * N(0, 1)``: eta = 0.03 for qbchain, 0 for D'Claw.
+``s + eta * N(0, 1)``.
 
 Each optimizer step is one call of ``step(net, opt_state, batch)`` (:mod:`atmom.bc.step`): the
 built-in one, or a plug-in given as ``make_train(..., step=...)`` (e.g. ``atmom_cpu``'s C++
@@ -39,7 +39,12 @@ from atmom.bc.arrays import TrainArrays, dims_of, train_arrays
 from atmom.bc.policy import Policy, gaussian_nll
 from atmom.bc.step import Batch, StepFn, batch_nll, make_step
 from atmom.bc.step_trace import StepTrace, make_tracer  # noqa: F401 (train.StepTrace)
-from atmom.optim.optimizers import OPTIMIZER_REGISTRY, dof_factors, optimizer_by_name
+from atmom.optim.optimizers import (
+    OPTIMIZER_REGISTRY,
+    PER_EXAMPLE,
+    dof_factors,
+    optimizer_by_name,
+)
 
 # Every name a TrainConfig accepts: the optimizer registry's (optax's and atmom's).
 OPTIMIZER_NAMES = tuple(OPTIMIZER_REGISTRY)
@@ -59,11 +64,9 @@ class TrainConfig:
     """Everything that defines a BC run except the data and the seeds.
 
     Attributes:
-      optimizer: a name of :data:`OPTIMIZER_NAMES` (``atmom.optim.optimizers.OPTIMIZER_REGISTRY``:
-        ``"adam"``, ``"t_adam"``, ``"at_adam"``, ``"adaterm"``, the t-momentum family, optax's
-        ``"sgd"``, ``"radam"``, ...), or any ``optax.GradientTransformation`` (then
-        ``learning_rate`` and ``optimizer_kwargs`` are not used: the transformation carries its
-        own).
+      optimizer: a name of :data:`OPTIMIZER_NAMES` (``"adam"``, ``"t_adam"``, ``"at_adam"``, ...:
+        ``atmom.optim.optimizers.OPTIMIZER_REGISTRY``), or any ``optax.GradientTransformation``
+        (which carries its own ``learning_rate`` and hyperparameters).
       optimizer_kwargs: extra keyword arguments of the named optimizer, e.g. ``{"k_dof": 1.0}`` for
         t-Adam or ``{"k_init": 1.0, "dof_decay": 0.999}`` for At-Adam.
       learning_rate: Adam's usual default (Kingma & Ba, 2015); with LayerNorm after every layer the
@@ -81,8 +84,8 @@ class TrainConfig:
       hidden_sizes, log_std_min, log_std_max: the policy network (see ``atmom.bc.policy``).
       per_example_grads: the built-in step hands the optimizer one gradient per sample of the
         mini-batch (every leaf with a leading batch axis ``B``, from ``jax.vmap(jax.grad)``),
-        and the transformation reduces them (a custom ``optimizer`` built for it). Default
-        False: the gradient of the batch mean.
+        and the transformation reduces them (``"per_example_t_adam"``, ``"per_example_at_adam"``
+        or a custom ``optimizer`` built for it). Default False: the gradient of the batch mean.
     """
 
     optimizer: str | optax.GradientTransformation = "adam"
@@ -145,6 +148,11 @@ class TrainConfig:
             raise ValueError(f"obs_noise must be a finite number >= 0, got {self.obs_noise!r}")
         if not isinstance(self.per_example_grads, bool):
             raise ValueError(f"per_example_grads must be a bool, got {self.per_example_grads!r}")
+        # A batch optimizer handed per-example gradients would broadcast them silently.
+        named = isinstance(self.optimizer, str)
+        if named and (self.optimizer in PER_EXAMPLE) != self.per_example_grads:
+            raise ValueError(f"optimizer {self.optimizer!r} needs per_example_grads="
+                             f"{self.optimizer in PER_EXAMPLE}")
         # Policy validates the network fields; build one now so bad ones fail at config time.
         self.policy(1, 1)
         if isinstance(self.optimizer, str):
@@ -490,10 +498,8 @@ def make_train(config: TrainConfig, data, *, step: StepFn | None = None,
         result = train(seed_keys(range(1, 11)))   # ten models, one compiled program
 
     ``step`` replaces the built-in optimizer step (:data:`StepFn`; e.g. ``atmom_cpu.make_step``).
-    ``trace_steps=True`` also records a :class:`StepTrace` of every step in ``result.trace``:
-    the mini-batch's deviation-flagged and amateur pair counts (``data.deviation`` and
-    ``data.is_amateur`` needed) and, for t-Adam / At-Adam, each leaf's Student-t weight and dof
-    factor; the training itself is unchanged (on the CPU the same parameters bit for bit).
+    ``trace_steps=True`` also records a :class:`StepTrace` of every step (:mod:`atmom.bc.
+    step_trace`; ``data.deviation`` and ``data.is_amateur`` needed); the training is unchanged.
     """
     arrays = train_arrays(data, trace=trace_steps)
     train_on = make_train_fn(config, dims_of(arrays), step=step, trace_steps=trace_steps)
@@ -525,8 +531,7 @@ def make_train_many(
         if not isinstance(c, TrainConfig):
             raise ValueError(f"configs[{i}] must be a TrainConfig, got {type(c).__name__}")
         for name in ("num_steps", "eval_every", "log_dof_every"):
-            first, this = getattr(configs[0], name), getattr(c, name)
-            if this != first:
+            if (this := getattr(c, name)) != (first := getattr(configs[0], name)):
                 raise ValueError(f"configs must share {name}: configs[0] has {first}, "
                                  f"configs[{i}] has {this}")
     steps = (None,) * len(configs) if steps is None else tuple(steps)

@@ -458,6 +458,8 @@ OPTIMIZER_REGISTRY: MappingProxyType[str, tuple[str, str]] = MappingProxyType(
         "per_example_at_adam": ("atmom.optim.per_example", "per_example_at_adam"),
     }
 )
+# The registry's optimizers that take per-example gradients (and only those).
+PER_EXAMPLE = frozenset({"per_example_t_adam", "per_example_at_adam"})
 
 
 def optimizer_by_name(name: str) -> Callable[..., optax.GradientTransformation]:
