@@ -32,6 +32,9 @@ class TrainArrays(NamedTuple):
     # The pairs' bool flags (N,) that step traces count; only with trace_steps.
     deviation: jax.Array | None = None
     is_amateur: jax.Array | None = None
+    # Per-pair weights (n_val,) of the validation NLL (0: a padding pair), or None for the plain
+    # mean: datasets whose validation sets differ in size then share one compiled program.
+    val_weights: jax.Array | None = None
 
 
 def check_data(data) -> tuple[int, int]:

@@ -391,7 +391,10 @@ def _program(config: TrainConfig, dims: tuple[int, int], step: StepFn | None = N
         # (a second, cheap trace of the MLP).
         nll = jax.lax.map(one, (arr.val_obs, arr.val_actions),
                           batch_size=min(config.val_batch_size, _VAL_PASS))
-        return jnp.mean(nll)
+        if arr.val_weights is None:
+            return jnp.mean(nll)
+        w = arr.val_weights
+        return jnp.sum(jnp.where(w > 0, w * nll, 0.0)) / jnp.sum(w)
 
     def init(key: jax.Array) -> TrainState:
         net = policy.init_net(jax.random.fold_in(key, _INIT))
@@ -477,6 +480,17 @@ def make_train_fn(config: TrainConfig, dims: tuple[int, int], *, step: StepFn | 
         return prog.finish(state, chunk, arrays)
 
     return train
+
+
+def make_train_chunks(config: TrainConfig, dims: tuple[int, int], *,
+                      step: StepFn | None = None) -> tuple[Callable, Callable]:
+    """``(init, run)``: :func:`make_train_fn`'s run cut into pieces of validation blocks, for a
+    caller that keeps what the run holds part-way (e.g. the best parameters as of step ``t``):
+    ``init(key) -> TrainState`` and ``run(state, arrays, n_blocks) -> (TrainState, curves)``,
+    ``curves.val_nll`` one value per block. Chained pieces are the same run (step ``t``'s
+    randomness is ``fold_in(data_key, t)``)."""
+    prog = _program(config, dims, step)
+    return prog.init, prog.run_blocks
 
 
 def make_train(config: TrainConfig, data, *, step: StepFn | None = None,
