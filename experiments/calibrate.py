@@ -366,16 +366,28 @@ def load_stage(path: str, identity: dict) -> dict | None:
 # ------------------------------------------------------------------------------ computing a stage
 
 
+def _compile(fn, args) -> tuple[Any, float]:
+    t = timer()
+    return fn.lower(*args).compile(), t()
+
+
 class Programs:
     """What one process compiles once and reuses: per task its training init and chunk (data as
-    arguments), per env config its evaluator and demo generator (``runner.Cache``)."""
+    arguments), per env config its evaluator and demo generator (``runner.Cache``).
+
+    Compilation runs on a background thread (XLA compiles without Python's lock): a stage starts
+    its training and evaluation programs from their shapes before it makes its dataset, so on a
+    GPU their compiling overlaps the demo rollouts and the training."""
 
     def __init__(self, cache=None):
+        from concurrent.futures import ThreadPoolExecutor
+
         from experiments.runner import Cache
 
         self.cache = Cache() if cache is None else cache
         self._train: dict = {}
         self._compiled: dict = {}
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="calibrate-compile")
 
     def training(self, tc, dims: tuple[int, int]):
         """Jitted ``init(keys [mixes, models])`` and ``chunk(state, arrays [mixes])`` (one length
@@ -392,23 +404,89 @@ class Programs:
             self._train[key] = (jax.jit(jax.vmap(jax.vmap(init))), jax.jit(jax.vmap(per_mix)))
         return self._train[key]
 
-    def compiled(self, kind: str, fn, *args):
-        """``(fn compiled for args' shapes, seconds spent compiling now)``."""
+    def _key(self, kind: str, fn, args) -> tuple:
         import jax
 
-        shapes = tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(args))
-        key = (kind, id(fn), str(jax.tree.structure(args)), shapes)
-        if key in self._compiled:
-            return self._compiled[key][0], 0.0
+        shapes = tuple((tuple(x.shape), str(x.dtype)) for x in jax.tree.leaves(args))
+        return kind, id(fn), str(jax.tree.structure(args)), shapes
+
+    def prefetch(self, kind: str, fn, *args) -> None:
+        """Start compiling ``fn`` for ``args`` (arrays or ``jax.ShapeDtypeStruct``) unless done."""
+        key = self._key(kind, fn, args)
+        if key not in self._compiled:  # fn is kept too: its id stays unique
+            self._compiled[key] = (self._pool.submit(_compile, fn, args), fn)
+
+    def compiled(self, kind: str, fn, *args) -> tuple[Any, float]:
+        """``(fn compiled for args' shapes, seconds waited for it now)``."""
+        self.prefetch(kind, fn, *args)
         t = timer()
-        self._compiled[key] = (fn.lower(*args).compile(), fn)  # fn kept: its id stays unique
-        return self._compiled[key][0], t()
+        return self._compiled[self._key(kind, fn, args)][0].result()[0], t()
 
     def counts(self) -> dict[str, int]:
         kinds = [k[0] for k in self._compiled]
         return {"training_init": kinds.count("init"), "training_chunk": kinds.count("chunk"),
                 "evaluator": kinds.count("evaluate"),
                 "demo_generator": len(self.cache.generators)}
+
+    def compile_seconds(self) -> dict[str, float]:
+        """Seconds spent compiling each kind (finished compilations), on either thread."""
+        out: dict[str, float] = {}
+        for key, (future, _) in self._compiled.items():
+            if future.done() and future.exception() is None:
+                out[key[0]] = out.get(key[0], 0.0) + future.result()[1]
+        return out
+
+
+def stage_shapes(task: str, rules: Rules, gen, tc):
+    """``(keys, abstract arrays, abstract evaluation params, evaluation keys)`` of a stage, known
+    before its dataset: the pairs tiled to ``fixed_pairs``, the validation pairs padded to
+    ``n_valid x budget``, the dims from the task's facts."""
+    import jax
+    import jax.numpy as jnp
+
+    from atmom.bc import evaluate as ev
+    from atmom.bc.arrays import TrainArrays
+    from atmom.bc.train import seed_keys
+    from envs.tasks import get
+
+    spec = get(task)
+    facts = spec.facts()
+    ds, da, n_val = facts["obs_dim"], facts["action_dim"], gen.n_valid * spec.episode_budget
+
+    def f32(*shape):
+        return jax.ShapeDtypeStruct((len(mixes(task, rules)), *shape), jnp.float32)
+
+    arrays = TrainArrays(f32(rules.fixed_pairs, ds), f32(rules.fixed_pairs, da), f32(n_val, ds),
+                         f32(n_val, da), f32(ds), f32(ds), val_weights=f32(n_val))
+    keys = seed_keys(range(1, rules.models + 1))
+    keys = jnp.stack([keys] * len(mixes(task, rules)))  # the same seeds on every mix (paired)
+    g = rules.max_steps_of(short_name(task)) // rules.length_step \
+        if rules.success_at == "all" else 1
+    n = g * rules.models
+    net = jax.eval_shape(tc.policy(ds, da).init_net, jax.random.PRNGKey(0))
+    params = {"net": jax.tree.map(lambda x: jax.ShapeDtypeStruct((n, *x.shape), x.dtype), net),
+              "obs_mean": jax.ShapeDtypeStruct((n, ds), jnp.float32),
+              "obs_std": jax.ShapeDtypeStruct((n, ds), jnp.float32)}
+    eval_keys = ev.fresh_keys(range(1, rules.models + 1), rules.runs, dataset=gen.seed)
+    eval_keys = jnp.tile(eval_keys, (g,) + (1,) * (eval_keys.ndim - 1))  # each length, same starts
+    return keys, arrays, params, eval_keys
+
+
+def stage_programs(task: str, s, rules: Rules, programs: Programs, gen, tc):
+    """The stage's training init and chunk and its evaluator, their compilation started."""
+    import jax
+
+    from envs.demos import episode_budget
+
+    keys, arrays, params, eval_keys = stage_shapes(task, rules, gen, tc)
+    init, chunk = programs.training(tc, (arrays.obs.shape[-1], arrays.actions.shape[-1]))
+    programs.prefetch("init", init, keys)
+    programs.prefetch("chunk", chunk, jax.eval_shape(init, keys), arrays)
+    env = programs.cache.env(task, env_config(task, s))
+    policy = tc.policy(env.observation_size, env.action_size)
+    evaluate = programs.cache.evaluator(env, policy, episode_budget(env))
+    programs.prefetch("evaluate", evaluate, params, eval_keys)
+    return init, chunk, keys, evaluate, eval_keys
 
 
 def file_sha256(path: str) -> str:
@@ -447,20 +525,16 @@ def padded_arrays(data, n_val: int):
                         val_weights=(jnp.arange(n_val) < n).astype(jnp.float32))
 
 
-def train_stage(tc, arrays, rules: Rules, programs: Programs, dims, grid: list[int]):
-    """Both mixes' models (seeds ``1..models``) for ``L_max`` steps in chunks of one length step.
+def train_stage(init, chunk, keys, arrays, programs: Programs, grid: list[int]):
+    """Every mix's models (seeds ``1..models``) for ``L_max`` steps in chunks of one length step.
     Returns the validation curves ``[mixes, models, records]``, the experts-only mix's best
     parameters (net) as of each grid length ``[G, models, ...]``, their best steps ``[G,
     models]`` and timings."""
     import jax
     import jax.numpy as jnp
 
-    from atmom.bc.train import seed_keys
     from atmom.cli import check_terminated
 
-    init, chunk = programs.training(tc, dims)
-    keys = seed_keys(range(1, rules.models + 1))
-    keys = jnp.stack([keys, keys])  # the same seeds on both mixes (paired, as the study's rows)
     init_c, c0 = programs.compiled("init", init, keys)
     state = init_c(keys)
     chunk_c, c1 = programs.compiled("chunk", chunk, state, arrays)
@@ -475,38 +549,31 @@ def train_stage(tc, arrays, rules: Rules, programs: Programs, dims, grid: list[i
     val_nll = np.concatenate([np.asarray(c) for c in curves], axis=-1)
     nets = jax.tree.map(lambda *x: jnp.stack(x), *nets)
     jax.block_until_ready(nets)
-    return val_nll, nets, np.asarray(jnp.stack(best_steps)), {"train_compile_s": c0 + c1,
+    return val_nll, nets, np.asarray(jnp.stack(best_steps)), {"train_compile_wait_s": c0 + c1,
                                                               "train_s": t()}
 
 
-def evaluate_stage(task: str, s, seed: int, rules: Rules, programs: Programs, tc, nets, arrays,
-                   picks: list[int]) -> tuple[np.ndarray, np.ndarray, dict]:
+def evaluate_stage(rules: Rules, programs: Programs, evaluate, eval_keys, nets, arrays,
+                   picks: list[int], budget: int) -> tuple[np.ndarray, np.ndarray, dict]:
     """Success ``[len(picks), models, runs]`` (and non-finite runs) of the experts-only models'
     snapshots ``picks`` (grid indices), each model on its fresh starts; one evaluator call."""
     import jax
     import jax.numpy as jnp
 
-    from atmom.bc import evaluate as ev
-    from envs.demos import episode_budget
     from experiments.runner import success_flags
 
-    env = programs.cache.env(task, env_config(task, s))
-    policy = tc.policy(env.observation_size, env.action_size)
-    fn = programs.cache.evaluator(env, policy, episode_budget(env))
     g, m = len(picks), rules.models
     net = jax.tree.map(lambda x: x[jnp.asarray(picks)].reshape(g * m, *x.shape[2:]), nets)
     params = {"net": net, "obs_mean": jnp.tile(arrays.obs_mean[0], (g * m, 1)),
               "obs_std": jnp.tile(arrays.obs_std[0], (g * m, 1))}
-    keys = ev.fresh_keys(range(1, m + 1), rules.runs, dataset=seed)
-    keys = jnp.tile(keys, (g,) + (1,) * (keys.ndim - 1))  # each length on the same starts
-    compiled, c = programs.compiled("evaluate", fn, params, keys)
+    compiled, c = programs.compiled("evaluate", evaluate, params, eval_keys)
     t = timer()
-    rollouts = jax.device_get(compiled(params, keys))
+    rollouts = jax.device_get(compiled(params, eval_keys))
     shape = (g, m, rules.runs)
     success = success_flags(rollouts)["success"].reshape(shape)
     bad = np.asarray(rollouts.nonfinite, bool).reshape(shape)
-    return success, bad, {"eval_compile_s": c, "eval_s": t(), "eval_env_steps":
-                          g * m * rules.runs * episode_budget(env)}
+    return success, bad, {"eval_compile_wait_s": c, "eval_s": t(),
+                          "eval_env_steps": g * m * rules.runs * budget}
 
 
 def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
@@ -523,7 +590,9 @@ def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
     total, t = timer(), timer()
     entry: dict[str, Any] = {"task": short_name(task), "s": s, "seed": seed,
                              "env_config": env_config(task, s)}
-    gen = generator_config(task, s, seed, rules)
+    gen, spec, tc = generator_config(task, s, seed, rules), get(task), train_config(task, rules)
+    # Compiling starts now, from the shapes, and goes on while the dataset is made.
+    init, chunk, keys, evaluate, eval_keys = stage_programs(task, s, rules, programs, gen, tc)
     try:
         dataset, path = programs.cache.dataset(out, gen, progress)
     except demos.GenerationError as err:
@@ -541,7 +610,6 @@ def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
         log(progress, f"[calibrate] {label}: expert below {rules.min_expert_success:.0%}: "
                       "the grid stops here")
         return {**entry, "status": "expert_failed", "timings": {**timings, "total_s": total()}}
-    spec, tc = get(task), train_config(task, rules)
     made, arrays, entry["mixes"] = [], [], {}
     for m in mixes(task, rules):
         mix = atdata.mix(dataset, m[0], m[1], seed=seed)
@@ -553,18 +621,19 @@ def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
     entry["val_pairs"] = int(made[0].val_obs.shape[0])
     arrays = _stack(arrays)
     grid = list(range(rules.length_step, tc.num_steps + 1, rules.length_step))
-    dims = (made[0].obs.shape[1], made[0].actions.shape[1])
-    val_nll, nets, best_steps, tt = train_stage(tc, arrays, rules, programs, dims, grid)
+    val_nll, nets, best_steps, tt = train_stage(init, chunk, keys, arrays, programs, grid)
     timings.update(tt)
     steps = [rules.eval_every * (i + 1) for i in range(val_nll.shape[-1])]
     labels = [mix_label(m) for m in mixes(task, rules)]
     stars = {lab: nll_star(val_nll[i]) for i, lab in enumerate(labels)}
     length = length_rule(steps, stars, grid, rules.tolerance)
     log(progress, f"[calibrate] {label}: trained {len(labels)} mixes x {rules.models} models x "
-                  f"{tc.num_steps} steps in {tt['train_s']:.1f} s (+{tt['train_compile_s']:.1f} s "
-                  f"compiling); L = {length.steps}" + ("" if length.met else " (rule not met)"))
+                  f"{tc.num_steps} steps in {tt['train_s']:.1f} s (+"
+                  f"{tt['train_compile_wait_s']:.1f} s waiting for its compilation); L = "
+                  f"{length.steps}" + ("" if length.met else " (rule not met)"))
     picks = list(range(len(grid))) if rules.success_at == "all" else [grid.index(length.steps)]
-    success, bad, te = evaluate_stage(task, s, seed, rules, programs, tc, nets, arrays, picks)
+    success, bad, te = evaluate_stage(rules, programs, evaluate, eval_keys, nets, arrays, picks,
+                                      spec.episode_budget)
     timings.update(te)
     per_length = []
     for j, g in enumerate(picks):
@@ -574,7 +643,7 @@ def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
     at_length = next(p for p in per_length if p["steps"] == length.steps)
     log(progress, f"[calibrate] {label}: Adam {labels[0]} success at L={length.steps}: "
                   f"{_fmt_rate(at_length)}; evaluated in {te['eval_s']:.1f} s "
-                  f"(+{te['eval_compile_s']:.1f} s compiling)")
+                  f"(+{te['eval_compile_wait_s']:.1f} s waiting for its compilation)")
     return {**entry, "status": "done",
             "nll_star": {"step": steps, **{k: [_finite(v) for v in x] for k, x in stars.items()}},
             "val_nll_per_model": {lab: [[_finite(v) for v in row] for row in val_nll[i]]
@@ -682,6 +751,7 @@ def payload(tasks: Mapping[str, dict], rules: Rules, programs: Programs, total_s
            for t, d in details.items() if d["chosen"] is not None}
     return {**top, "schema_version": SCHEMA_VERSION, "rules": rules.to_dict(),
             "environment": results.environment_info(), "compiled_programs": programs.counts(),
+            "compile_s": programs.compile_seconds(),
             "timings": {"total_s": total_s, **{t: d["seconds"] for t, d in tasks.items()}},
             "tasks": details}
 
@@ -745,14 +815,16 @@ def run(tasks: Sequence[str], rules: Rules, out: str, *, progress: bool = True,
 def projection(tasks: Sequence[str], rules: Rules) -> list[str]:
     """What a run costs per stage and in all, projected for one H100 at
     :data:`PROJECTED_MODEL_STEPS_S` and :data:`PROJECTED_ENV_STEPS_S` with
-    :data:`PROJECTED_COMPILE_S` per program: D'Claw from one stage (its first knob value in the
-    band) to every grid value and the midpoint."""
+    :data:`PROJECTED_COMPILE_S` per program and :data:`PROJECTED_DATASET_S` per dataset: serial
+    (an upper bound) and with the training and evaluation programs compiling behind the dataset
+    and the training (:class:`Programs`). D'Claw takes one stage (its first knob value in the band)
+    up to every grid value and the midpoint."""
     from envs.tasks import get
 
     lines = ["| task | stages | model-steps a stage | evaluation env-steps a stage | "
-             "demo env-steps a stage (at least) | projected s: first stage, each further |",
+             "demo env-steps a stage (at least) | projected s a stage: serial, overlapped |",
              "|---|---|---|---|---|---|"]
-    best = worst = 0.0
+    low = mid = high = 0.0
     n_min = n_max = 0
     for task in tasks:
         spec, name = get(task), short_name(task)
@@ -764,22 +836,26 @@ def projection(tasks: Sequence[str], rules: Rules) -> list[str]:
         gen = generator_config(task, 1.0 if name == KNOB_TASK else None, 0, rules)
         gen_steps = -(-(gen.n_expert + gen.n_amateur) // gen.batch_size) * gen.batch_size \
             * spec.episode_budget
-        stage_s = (model_steps / PROJECTED_MODEL_STEPS_S + (eval_steps + gen_steps)
-                   / PROJECTED_ENV_STEPS_S + PROJECTED_COMPILE_S["evaluator"]
-                   + PROJECTED_DATASET_S[name])
-        first = stage_s + PROJECTED_COMPILE_S["training"]
+        data_s = PROJECTED_DATASET_S[name] + gen_steps / PROJECTED_ENV_STEPS_S
+        train_s, eval_s = model_steps / PROJECTED_MODEL_STEPS_S, eval_steps / PROJECTED_ENV_STEPS_S
+        serial = data_s + train_s + eval_s + sum(PROJECTED_COMPILE_S.values())
+        overlapped = data_s + max(train_s, PROJECTED_COMPILE_S["training"] - data_s + train_s) \
+            + eval_s + max(0.0, PROJECTED_COMPILE_S["evaluator"] - data_s - train_s)
         lines.append(f"| {name} | {'1' if n_stages == 1 else f'1-{n_stages}'} | "
                      f"{model_steps:.3g} | {eval_steps:.3g} ({g} lengths x {rules.models} models "
                      f"x {rules.runs} runs x {spec.episode_budget}) | {gen_steps:.3g} | "
-                     f"{first:.0f}, {stage_s:.0f} |")
-        best, worst = best + first, worst + first + (n_stages - 1) * stage_s
+                     f"{serial:.0f}, {overlapped:.0f} |")
+        low, mid = low + overlapped, mid + n_stages * overlapped
+        high += n_stages * serial - (n_stages - 1) * PROJECTED_COMPILE_S["training"]
         n_min, n_max = n_min + 1, n_max + n_stages
     lines += [f"compiled programs: {len(tasks)} training chunk programs (one per task, each with "
               f"its init), {n_min}-{n_max} evaluators and {n_min}-{n_max} demo generators (one "
               "per stage: the knob values are constants of the env)",
-              f"projected on one H100: {best:.0f} s ({best / 60:.1f} min) to {worst:.0f} s "
-              f"({worst / 60:.1f} min) at {PROJECTED_MODEL_STEPS_S:.2g} model-steps/s and "
-              f"{PROJECTED_ENV_STEPS_S:.2g} env-steps/s, compiling " +
+              f"projected on one H100: {low:.0f} s ({low / 60:.1f} min) for one stage a task, "
+              f"{mid:.0f} s ({mid / 60:.1f} min) for every stage, overlapped ({high:.0f} s "
+              f"serial) at "
+              f"{PROJECTED_MODEL_STEPS_S:.2g} model-steps/s and {PROJECTED_ENV_STEPS_S:.2g} "
+              "env-steps/s, compiling " +
               ", ".join(f"{k} {v:.0f} s" for k, v in PROJECTED_COMPILE_S.items()) +
               ", datasets " + ", ".join(f"{k} {v:.0f} s" for k, v in PROJECTED_DATASET_S.items())]
     return lines
