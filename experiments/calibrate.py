@@ -244,8 +244,9 @@ def choose_knob(rates: Mapping[float, float | None], grid: Sequence[float],
             return Decision(s, None, False, f"try s={s:g}")
         r = rates[s]
         if r is None:
-            return _nearest(rates, target, f"the expert fails too often at s={s:g}: the grid "
-                                           "stops there")
+            return _nearest(rates, target, f"no calibration data at s={s:g} (the expert below "
+                                           "its success share, or the generator gave up): the "
+                                           "grid stops there")
         if lo <= r <= hi:
             return Decision(None, s, True, f"s={s:g} is the smallest value in the band")
         if r < lo:

@@ -96,11 +96,10 @@ def test_knob_bracket_tries_the_midpoint_once():
     # Midpoint still above: nearest 72.5 % of 0.95, 0.90, 0.40 and 0.88 is 0.88 (s=2.5).
     d = cal.choose_knob({**rates, 2.5: 0.88}, GRID, BAND, TARGET)
     assert (d.next, d.chosen, d.in_band) == (None, 2.5, False)
-    # Midpoint below: |0.50 - 0.725| = 0.225 beats 0.90's 0.175? No: 0.175 < 0.225, so s=2.
+    # Midpoint below: 0.90 (s=2) is 0.175 from 72.5 %, 0.50 (s=2.5) 0.225. The grid stops at
+    # its first value below the band: 4 and 6 are never tried.
     d = cal.choose_knob({**rates, 2.5: 0.50}, GRID, BAND, TARGET)
     assert (d.next, d.chosen, d.in_band) == (None, 2.0, False)
-    # The grid stops at the first value below the band: 4 and 6 are never asked for.
-    assert 4.0 not in (cal.choose_knob({**rates, 2.5: 0.5}, GRID, BAND, TARGET).next,)
 
 
 def test_knob_nearest_when_no_bracket():
@@ -113,7 +112,7 @@ def test_knob_nearest_when_no_bracket():
 
 def test_knob_expert_failure_stops_the_grid():
     d = cal.choose_knob({1.0: 0.95, 2.0: 0.90, 3.0: None}, GRID, BAND, TARGET)
-    assert (d.next, d.chosen, d.in_band) == (None, 2.0, False) and "expert" in d.why
+    assert (d.next, d.chosen, d.in_band) == (None, 2.0, False) and "grid stops" in d.why
     d = cal.choose_knob({1.0: None}, GRID, BAND, TARGET)
     assert (d.next, d.chosen) == (None, None)
 
