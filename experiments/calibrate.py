@@ -27,6 +27,11 @@ The rules (:class:`Rules`, recorded in the output):
   lower value); else the ``s`` nearest 72.5 %, marked outside the band. The grid stops at the first
   value below the band, and where the scripted expert succeeds in fewer than
   ``min_expert_success`` of its attempts (or the generator gives up).
+* **Or D'Claw's evaluation budget** (``--knob budget``, :func:`choose_budget`): the default
+  reset (s = 1), one stage; success within each budget of ``budget_grid`` (200, 190, ..., 50
+  steps) from the rollout of the task's own 200 (the first success counts, as the ``"ever"``
+  rule does); the largest budget in the band is chosen, else the one nearest 72.5 %. The demos
+  keep the task's budget: only the evaluation is shortened.
 
 Each (task, s) stage lands in ``<out>/stages/`` atomically; a rerun reuses a stage of the same
 settings and refuses one of other settings (``--force`` recomputes). ``<out>/calibration.json``
@@ -98,6 +103,10 @@ class Rules:
     skill: float = 0.5
     band: tuple[float, float] = (0.60, 0.85)
     knob_grid: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 6.0)
+    # "reset": D'Claw's knob scales its reset randomization (knob_grid); "budget": it is the
+    # evaluation budget, the largest of budget_grid in the band (the demos keep the task's own).
+    knob: str = "reset"
+    budget_grid: tuple[int, ...] = tuple(range(200, 40, -10))
     min_expert_success: float = 0.95
     demo_batch_size: int = 32
     success_at: str = "all"
@@ -133,6 +142,14 @@ class Rules:
         object.__setattr__(self, "band", (float(lo), float(hi)))
         if self.success_at not in ("all", "length"):
             raise ValueError(f"success_at must be 'all' or 'length', got {self.success_at!r}")
+        if self.knob not in ("reset", "budget"):
+            raise ValueError(f"knob must be 'reset' or 'budget', got {self.knob!r}")
+        budgets = tuple(int(b) for b in self.budget_grid)
+        if not budgets or any(a <= b for a, b in zip(budgets[:-1], budgets[1:], strict=True)) \
+                or budgets[-1] < 1:
+            raise ValueError(f"the budget grid must be positive and strictly decreasing, got "
+                             f"{list(self.budget_grid)}")
+        object.__setattr__(self, "budget_grid", budgets)
 
     def max_steps_of(self, task: str) -> int:
         return MAX_STEPS[task] if self.max_steps is None else self.max_steps
@@ -266,6 +283,21 @@ def choose_knob(rates: Mapping[float, float | None], grid: Sequence[float],
     return _nearest(rates, target, "every grid value is above the band")
 
 
+def choose_budget(rates: Mapping[int, float], band: tuple[float, float],
+                  target: float) -> Decision:
+    """The budget rule on the success within each budget (one rollout of the task's own budget
+    gives them all): the largest budget whose success lies in the band, else the one nearest
+    ``target``. Success can only fall as the budget shrinks, so the first in the band is the
+    largest."""
+    lo, hi = band
+    for b in sorted(rates, reverse=True):
+        if lo <= rates[b] <= hi:
+            return Decision(None, b, True, f"budget {b} is the largest in the band")
+    b = min(rates, key=lambda k: (abs(rates[k] - target), -k))
+    return Decision(None, b, False, f"no budget in the band; {b} is nearest {target:.1%} "
+                                    "(outside the band)")
+
+
 # ------------------------------------------------------------------------------- stage settings
 
 
@@ -335,6 +367,8 @@ def stage_identity(task: str, s: float | None, seed: int, rules: Rules) -> dict:
         "success_at": rules.success_at, "budget": spec.episode_budget,
         "success_rule": spec.success_rule,
         "min_expert_success": rules.min_expert_success if s is not None else None,
+        **({"knob": "budget", "budget_grid": list(rules.budget_grid)}
+           if rules.knob == "budget" and s is not None else {}),
     }
 
 
@@ -576,8 +610,9 @@ def evaluate_stage(rules: Rules, programs: Programs, evaluate, eval_keys, nets, 
     shape = (g, m, rules.runs)
     success = success_flags(rollouts)["success"].reshape(shape)
     bad = np.asarray(rollouts.nonfinite, bool).reshape(shape)
-    return success, bad, {"eval_compile_wait_s": c, "eval_s": t(),
-                          "eval_env_steps": g * m * rules.runs * budget}
+    steps = np.asarray(rollouts.success_steps, bool).reshape(*shape, -1) & ~bad[..., None]
+    return success, bad, steps, {"eval_compile_wait_s": c, "eval_s": t(),
+                                 "eval_env_steps": g * m * rules.runs * budget}
 
 
 def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
@@ -636,8 +671,8 @@ def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
                   f"{tt['train_compile_wait_s']:.1f} s waiting for its compilation); L = "
                   f"{length.steps}" + ("" if length.met else " (rule not met)"))
     picks = list(range(len(grid))) if rules.success_at == "all" else [grid.index(length.steps)]
-    success, bad, te = evaluate_stage(rules, programs, evaluate, eval_keys, nets, arrays, picks,
-                                      spec.episode_budget)
+    success, bad, per_step, te = evaluate_stage(rules, programs, evaluate, eval_keys, nets,
+                                                arrays, picks, spec.episode_budget)
     timings.update(te)
     per_length = []
     for j, g in enumerate(picks):
@@ -645,6 +680,12 @@ def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
         per_length.append({"steps": grid[g], **summary, "nonfinite_runs": int(bad[j].sum()),
                            "best_step_per_model": best_steps[g].tolist()})
     at_length = next(p for p in per_length if p["steps"] == length.steps)
+    if rules.knob == "budget" and s is not None:
+        # Success within each budget, from the rollout of the task's own (ever reached by then).
+        j = picks.index(grid.index(length.steps))
+        at_length["within_budget"] = [
+            {"budget": b, **ev.summarize(per_step[j][..., :b].any(-1)).to_dict()}
+            for b in rules.budget_grid if b <= per_step.shape[-1]]
     log(progress, f"[calibrate] {label}: Adam {labels[0]} success at L={length.steps}: "
                   f"{_fmt_rate(at_length)}; evaluated in {te['eval_s']:.1f} s "
                   f"(+{te['eval_compile_wait_s']:.1f} s waiting for its compilation)")
@@ -719,6 +760,13 @@ def calibrate_task(task: str, rules: Rules, out: str, programs: Programs, progre
                if rate is not None else "no success rate")
         decision = Decision(None, None, in_band, why)
         stages, chosen = [stage], (stage if rate is not None else None)
+    elif rules.knob == "budget":
+        stage = run_stage(task, 1.0, rules.data_seed, rules, out, programs, progress, force)
+        rates = {w["budget"]: w["rate"] for w in stage.get("success_at_length", {}).get(
+            "within_budget", [])}
+        decision = (choose_budget(rates, rules.band, rules.target) if rates else
+                    Decision(None, None, False, "no success rate"))
+        stages, chosen = [stage], (stage if rates else None)
     else:
         rates: dict[float, float | None] = {}
         found: dict[float, dict] = {}
@@ -734,10 +782,15 @@ def calibrate_task(task: str, rules: Rules, out: str, programs: Programs, progre
     result = {"in_band": decision.in_band, "outcome": decision.why, "chosen": None,
               "stages": stages, "seconds": t()}
     if chosen is not None:
+        at = chosen["success_at_length"]
+        if rules.knob == "budget" and short_name(task) == KNOB_TASK:
+            at = next(w for w in at["within_budget"] if w["budget"] == decision.chosen)
         result["chosen"] = {"s": chosen["s"], "steps": chosen["length"]["steps"],
                             "env_config": chosen["env_config"], "seed": chosen["seed"],
-                            "success_at_length": {k: chosen["success_at_length"][k] for k in
+                            "success_at_length": {k: at[k] for k in
                                                   ("rate", "bootstrap_95", "wilson_95")}}
+        if rules.knob == "budget" and short_name(task) == KNOB_TASK:
+            result["chosen"]["budget"] = decision.chosen
     return result
 
 
@@ -751,7 +804,7 @@ def payload(tasks: Mapping[str, dict], rules: Rules, programs: Programs, total_s
     kept = {} if previous is None or previous.get("schema_version") != SCHEMA_VERSION else {
         t: previous["tasks"][t] for t in previous.get("tasks", {}) if t not in tasks}
     details = {**kept, **tasks}
-    top = {t: {"steps": d["chosen"]["steps"], "env_config": d["chosen"]["env_config"]}
+    top = {t: {k: d["chosen"][k] for k in ("steps", "env_config", "budget") if k in d["chosen"]}
            for t, d in details.items() if d["chosen"] is not None}
     return {**top, "schema_version": SCHEMA_VERSION, "rules": rules.to_dict(),
             "environment": results.environment_info(), "compiled_programs": programs.counts(),
@@ -890,6 +943,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", type=float, nargs="+", default=None, metavar="S",
                    help=f"D'Claw's knob values, increasing (default "
                         f"{' '.join(f'{s:g}' for s in defaults.knob_grid)})")
+    p.add_argument("--knob", choices=("reset", "budget"), default=defaults.knob,
+                   help="D'Claw's knob: its reset randomization (--grid) or its evaluation "
+                        "budget (the largest of 200, 190, ..., 50 steps in the band)")
     p.add_argument("--success-at", choices=("all", "length"), default=defaults.success_at,
                    help="evaluate every grid length (default) or only L")
     p.add_argument("--force", action="store_true", help="recompute stages already stored")
@@ -910,7 +966,7 @@ def main(argv=None) -> int:
     if args.grid is not None and KNOB_TASK not in tasks:
         parser.error(f"--grid only applies to {KNOB_TASK}")
     fields = {k: getattr(args, k) for k in ("models", "runs", "max_steps", "length_step",
-                                            "eval_every", "success_at")}
+                                            "eval_every", "success_at", "knob")}
     try:
         rules = Rules(**fields, **({} if args.grid is None else {"knob_grid": tuple(args.grid)}))
     except ValueError as err:

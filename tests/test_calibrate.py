@@ -117,6 +117,31 @@ def test_knob_expert_failure_stops_the_grid():
     assert (d.next, d.chosen) == (None, None)
 
 
+def test_budget_rule_takes_the_largest_budget_in_the_band():
+    rates = {200: 0.99, 150: 0.95, 100: 0.84, 80: 0.70, 60: 0.30}
+    d = cal.choose_budget(rates, BAND, TARGET)
+    assert (d.next, d.chosen, d.in_band) == (None, 100, True)
+    # None in the band (a jump from above to below it): the nearest to 72.5 %.
+    d = cal.choose_budget({200: 0.99, 100: 0.90, 90: 0.55, 50: 0.1}, BAND, TARGET)
+    assert (d.chosen, d.in_band) == (90, False) and "outside the band" in d.why
+    assert cal.choose_budget({200: 0.99}, BAND, TARGET).chosen == 200
+
+
+def test_budget_rules_are_checked():
+    assert cal.Rules(knob="budget").budget_grid[:3] == (200, 190, 180)
+    assert cal.Rules().budget_grid[-1] == 50
+    with pytest.raises(ValueError, match="knob must be 'reset' or 'budget'"):
+        cal.Rules(knob="tolerance")
+    with pytest.raises(ValueError, match="strictly decreasing"):
+        cal.Rules(budget_grid=(50, 100))
+    # The knob mode is part of a D'Claw stage's identity (not of qbchain's).
+    budget = cal.Rules(knob="budget")
+    assert cal.stage_identity("dclaw", 1.0, 900, budget) != cal.stage_identity(
+        "dclaw", 1.0, 900, cal.Rules())
+    assert cal.stage_identity("qbchain", None, 900, budget) == cal.stage_identity(
+        "qbchain", None, 900, cal.Rules())
+
+
 def test_knob_values_and_seeds():
     assert cal.knob_env_config(1.0) == {"finger_noise": 0.05, "valve_noise": 0.15,
                                         "damping_noise": 0.2}
@@ -275,3 +300,20 @@ def test_tiny_dclaw_calibration_end_to_end(tmp_path, experiment_cache):
     before = programs.counts()
     again = cal.run(["dclaw"], TINY, out, progress=False, programs=programs)
     assert programs.counts() == before and again["dclaw"] == pay["dclaw"]
+
+
+@pytest.mark.slow
+def test_tiny_dclaw_budget_calibration_end_to_end(tmp_path, experiment_cache):
+    rules = cal.Rules(**{**TINY.__dict__, "knob": "budget", "budget_grid": (200, 100, 50, 20)})
+    pay = cal.run(["dclaw"], rules, str(tmp_path), progress=False,
+                  programs=cal.Programs(experiment_cache))
+    (stage,) = pay["tasks"]["dclaw"]["stages"]
+    within = stage["success_at_length"]["within_budget"]
+    assert [w["budget"] for w in within] == [200, 100, 50, 20]
+    # Within the task's own budget it is the primary success; it never rises as the budget falls.
+    assert within[0]["rate"] == stage["success_at_length"]["rate"]
+    assert all(a["rate"] >= b["rate"] for a, b in zip(within[:-1], within[1:], strict=True))
+    decision = cal.choose_budget({w["budget"]: w["rate"] for w in within}, rules.band,
+                                 rules.target)
+    assert pay["dclaw"]["budget"] == decision.chosen == pay["tasks"]["dclaw"]["chosen"]["budget"]
+    assert pay["dclaw"]["env_config"] == cal.knob_env_config(1.0)
