@@ -5,7 +5,8 @@ A test module describes its optimizers as :class:`Case` objects and calls
 module, each parametrized over the cases. The checks are the ones t-Adam / At-Adam pass in
 ``test_optimizers.py`` (jit stability, dtypes, ``lax.cond``, extra args, ``inject_hyperparams``,
 ``MultiSteps``, ``map_params``, abstract init, vmap over seeds, convergence on optax's test
-problems, finite state under any finite gradient magnitude, ``apply_if_finite``, NaN propagation),
+problems, finite state under any finite gradient magnitude, ``apply_if_finite``, NaN propagation,
+int and empty leaves passed through),
 written once here so that every optimizer is held to the same standard.
 """
 
@@ -316,6 +317,61 @@ def check_nan_propagates(tx) -> None:
     assert bool(jnp.isnan(u["s"]))
 
 
+# Float leaves, an int leaf (a counter kept among the params) and an empty leaf.
+MIXED_PARAMS = {"w": jnp.arange(6.0).reshape(2, 3) / 10, "count": jnp.zeros((4,), jnp.int32),
+                "empty": jnp.zeros((0, 3)), "b": jnp.ones((5,))}
+_PASS_THROUGH = ("count", "empty")
+
+
+def check_int_and_empty_leaves(tx) -> None:
+    """An int leaf and an empty leaf pass through: a zero update, the float leaves' steps as
+    without them, a finite state of stable dtypes under ``lax.scan``, and the per-leaf statistics
+    of the two leaves (dof_factors included) as at init.
+
+    ``optax.adam`` on such a tree updates the int leaf as if it were float, and its state changes
+    dtype (int32 -> float32), so a ``lax.scan`` over its steps fails; the zero update is ours
+    (atmom.optim._common._live_leaves). The int params are 0 so that the AdamW variants' decay,
+    optax's own, adds nothing either."""
+    p = MIXED_PARAMS
+    floats = {k: v for k, v in p.items() if k not in _PASS_THROUGH}
+    stream = grad_stream(floats, 4, seed=7)
+    mixed = {**stream, "count": jnp.tile(jnp.asarray([1, -2, 3, 40], jnp.int32), (4, 1)),
+             "empty": jnp.zeros((4, 0, 3))}
+
+    def steps(q, gs):
+        def step(carry, g):
+            q, s = carry
+            u, s = tx.update(g, s, q)
+            return (optax.apply_updates(q, u), s), u
+
+        return jax.lax.scan(step, (q, tx.init(q)), gs)
+
+    (q, s), u = jax.jit(steps)(p, mixed)
+    (q_ref, s_ref), u_ref = jax.jit(steps)(floats, stream)
+    assert bool(jnp.all(u["count"] == 0)) and u["empty"].shape == (4, 0, 3)
+    assert q["count"].dtype == jnp.int32 and bool(jnp.all(q["count"] == 0))
+    for key in floats:
+        # Other programs, so XLA may round differently: equal to float32 rounding, not bitwise.
+        np.testing.assert_allclose(u[key], u_ref[key], rtol=1e-5, atol=1e-8)
+    s0 = tx.init(p)
+    for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(s0), strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+    assert finite_tree(s)
+    k, k0, k_ref = (atmom.dof_factors(x, like=t) for x, t in ((s, p), (s0, p), (s_ref, floats)))
+    for key in _PASS_THROUGH:
+        np.testing.assert_array_equal(k[key], k0[key])
+    for key in floats:
+        np.testing.assert_allclose(k[key], k_ref[key], rtol=1e-5)
+    for t_state, t_ref in zip(atmom.t_momentum_states(s), atmom.t_momentum_states(s0),
+                              strict=True):
+        for field in ("weight_sum", "z_mean", "z_var", "bias1", "bias2"):
+            if hasattr(t_state, field):
+                vec = getattr(t_state, field)
+                assert bool(jnp.all(jnp.isfinite(vec))), field
+                # Leaves 0 ("b") and 3 ("w") are float; 1 ("count") and 2 ("empty") pass through.
+                np.testing.assert_array_equal(vec[1:3], getattr(t_ref, field)[1:3])
+
+
 # -------------------------------------------------------------------------- robust regression
 
 
@@ -432,6 +488,10 @@ def battery_tests(cases: Mapping[str, Case], fast: tuple[str, ...] | None = None
     @over
     def test_battery_nan_propagates(name):
         check_nan_propagates(cases[name].make())
+
+    @over
+    def test_battery_int_and_empty_leaves(name):
+        check_int_and_empty_leaves(cases[name].make())
 
     tests = [v for k, v in locals().items() if k.startswith("test_")]
     return {f.__name__: f for f in tests}

@@ -37,11 +37,21 @@ globals().update(battery_tests(CASES, fast=("t_sgd", "at_yogi")))
 # ---------------------------------------------------------------------------- optax equivalence
 
 
+def _mu_from_zero(tx: optax.GradientTransformation) -> optax.GradientTransformation:
+    """``tx`` (an optax Yogi) with its first moment started at 0, as the t-momentum starts it and
+    optax >= 0.2.9 does; optax 0.2.5-0.2.8 start it at ``initial_accumulator_value``."""
+
+    def init(p):
+        return optax.tree_utils.tree_set(tx.init(p), mu=optax.tree.zeros_like(p))
+
+    return optax.GradientTransformation(init, tx.update)
+
+
 EQUIVALENT = {
     "sgd": (lambda: atmom.t_sgd(1e-2, momentum=0.9, k_dof=INF),
             lambda: optax.sgd(1e-2, momentum=0.9)),
     "adabelief": (lambda: atmom.t_adabelief(1e-2, k_dof=INF), lambda: optax.adabelief(1e-2)),
-    "yogi": (lambda: atmom.t_yogi(1e-2, k_dof=INF), lambda: optax.yogi(1e-2)),
+    "yogi": (lambda: atmom.t_yogi(1e-2, k_dof=INF), lambda: _mu_from_zero(optax.yogi(1e-2))),
     "radam": (lambda: atmom.t_radam(1e-2, k_dof=INF), lambda: optax.radam(1e-2)),
     "adabelief_b08": (lambda: atmom.t_adabelief(3e-2, b1=0.8, b2=0.99, eps=1e-8, k_dof=INF),
                       lambda: optax.adabelief(3e-2, b1=0.8, b2=0.99, eps=1e-8)),
@@ -69,7 +79,8 @@ def test_yogi_initial_accumulator_and_eps_root_follow_optax():
     ours, _ = run(optax.chain(atmom.scale_by_t_yogi(eps_root=1e-8, initial_accumulator_value=0.1,
                                                     k_dof=INF),
                               optax.scale_by_learning_rate(1e-2)), p, 30)
-    ref, _ = run(optax.chain(optax.scale_by_yogi(eps_root=1e-8, initial_accumulator_value=0.1),
+    ref, _ = run(optax.chain(_mu_from_zero(optax.scale_by_yogi(eps_root=1e-8,
+                                                               initial_accumulator_value=0.1)),
                              optax.scale_by_learning_rate(1e-2)), p, 30)
     jax.tree.map(np.testing.assert_array_equal, ours, ref)
 

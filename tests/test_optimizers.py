@@ -14,7 +14,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from optimizer_battery import Case, battery_tests, grads, params, regression_errors, run
+from optimizer_battery import (
+    MIXED_PARAMS,
+    Case,
+    battery_tests,
+    grads,
+    params,
+    regression_errors,
+    run,
+)
 
 import atmom
 
@@ -139,6 +147,24 @@ def test_dof_factors():
     assert len(atmom.t_momentum_states(both.init(p))) == 2
     with pytest.raises(ValueError, match="leaves"):
         atmom.dof_factors(t, like={"only": 1.0})
+
+
+def test_student_t_weights_pass_the_int_and_empty_leaves_through():
+    floats = {"b": MIXED_PARAMS["b"], "w": MIXED_PARAMS["w"]}
+    g_floats = grads(jax.random.PRNGKey(5), floats)
+    g = {**g_floats, "count": jnp.asarray([1, 2, 3, 4], jnp.int32), "empty": jnp.zeros((0, 3))}
+    tx = atmom.scale_by_at_adam(dof_decay=0.9)
+    weights = []
+    for p, grad in ((MIXED_PARAMS, g), (floats, g_floats)):
+        s = tx.init(p)
+        _, s = tx.update(grad, s)  # a second step, so that D is not dominated by v = 0
+        _, new = tx.update(grad, s)
+        weights.append(atmom.student_t_weights(grad, s, new))
+    w, w_ref = weights
+    # Leaves in order b, count, empty, w.
+    np.testing.assert_array_equal(w[1:3], [1.0, 1.0])
+    np.testing.assert_allclose(w[jnp.asarray([0, 3])], w_ref, rtol=1e-6)
+    assert bool(jnp.all(w_ref < 1))
 
 
 def test_map_params_leaves_the_statistics_alone():

@@ -3,6 +3,8 @@
 
 - hyperparameter checks that work on Python numbers and pass traced values through
   (``_check``, ``_check_common``, ``_check_eps_dtype``, ``_dof_args``);
+- ``_live_leaves``, ``_take``, ``_put``: the leaves an optimizer updates (float and non-empty) and
+  the others, which pass through;
 - ``_Rule``: what a base method (Adam, SGD, AdaBelief, Yogi, RAdam) adds around the first moment;
 - ``_t_momentum_transform``: any ``_Rule`` with its first moment replaced by t-momentum
   (:mod:`atmom.optim.tmomentum`), fixed or adaptive dof, as one optax transformation;
@@ -12,11 +14,12 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from atmom.optim import tmomentum
@@ -82,13 +85,49 @@ def _dof_args(k_dof: Any, k_init: Any, dof_decay: Any, adaptive: bool) -> tuple[
     return k_dof, None
 
 
+def _live_leaves(leaves: Sequence[Any]) -> tuple[int, ...] | None:
+    """Indices of the leaves an optimizer updates, or None when it is every leaf.
+
+    Integer and boolean leaves (a step counter or a mask kept among the params) and empty ones
+    pass through: a zero update, their moments and per-leaf statistics as they were. So an int
+    leaf never changes the float leaves' steps, and an empty one (d = 0, where the per-leaf
+    statistics would be 0 / 0) keeps them finite. ``optax.adam`` updates an int leaf as if it
+    were float and apply_updates truncates the result back into it (its state changes dtype
+    under ``lax.scan``); a zero update is the well-defined form of leaving it alone.
+    """
+    live = tuple(i for i, x in enumerate(leaves)
+                 if jnp.issubdtype(jnp.result_type(x), jnp.inexact) and np.size(x) > 0)
+    return None if len(live) == len(leaves) else live
+
+
+def _take(xs: Any, live: tuple[int, ...] | None) -> Any:
+    """The live entries of a list of leaves, or of a per-leaf vector (last axis)."""
+    if live is None:
+        return xs
+    if isinstance(xs, list):
+        return [xs[i] for i in live]
+    return xs[..., np.asarray(live, np.int32)]
+
+
+def _put(old: Any, live: tuple[int, ...] | None, new: Any) -> Any:
+    """``old`` with its live entries replaced by ``new`` (lists of leaves or per-leaf vectors)."""
+    if live is None:
+        return new
+    if isinstance(old, list):
+        out = list(old)
+        for i, x in zip(live, new, strict=True):
+            out[i] = x
+        return out
+    return old.at[..., np.asarray(live, np.int32)].set(new)
+
+
 class _Rule(NamedTuple):
     """What distinguishes one optimizer with a t-momentum first moment (this module, family.py).
 
     init_nu: params -> the initial variance tree.
     finish: (grads, new_mu, old_mu, old_nu, count) -> (updates, new_nu, count + 1): the
         optimizer's own second moment and update (as optax writes them), given the new first
-        moment.
+        moment; each tree is the list of the live leaves (:func:`_live_leaves`).
     trace_form: the stored first moment is optax's trace ``m / (1 - b1)`` (SGD) rather than m.
     eps_terms: ``(name, value)`` of the stabilising constants that ``finish`` adds in the params'
         dtype, checked at init against that dtype (:func:`_check_eps_dtype`).
@@ -167,9 +206,9 @@ def _t_momentum_transform(
 
     def update_fn(updates, state, params=None):
         del params
-        g_leaves, treedef = jax.tree.flatten(updates)
-        mu_leaves = treedef.flatten_up_to(state.mu)
-        nu_leaves = treedef.flatten_up_to(state.nu)
+        g_all, treedef = jax.tree.flatten(updates)
+        mu_all = treedef.flatten_up_to(state.mu)
+        nu_all = treedef.flatten_up_to(state.nu)
         if adaptive:
             stats = tmomentum.TMomentumStats(state.weight_sum, state.z_mean, state.z_var, state.k)
         else:
@@ -178,14 +217,21 @@ def _t_momentum_transform(
             zeros = jnp.zeros_like(state.weight_sum)
             stats = tmomentum.TMomentumStats(state.weight_sum, zeros, zeros,
                                              jnp.full_like(state.k, k0))
-        new_mu, new_stats = _first_moment(g_leaves, mu_leaves, nu_leaves, stats, b1=b1, eps=eps,
-                                          dof_decay=dof_decay, weight_rule=weight_rule,
+        live = _live_leaves(g_all)
+        g, old_mu, old_nu = _take(g_all, live), _take(mu_all, live), _take(nu_all, live)
+        new_mu, new_stats = _first_moment(g, old_mu, old_nu,
+                                          jax.tree.map(lambda v: _take(v, live), stats), b1=b1,
+                                          eps=eps, dof_decay=dof_decay, weight_rule=weight_rule,
                                           trace_form=rule.trace_form, reduction=reduction)
-        mu = jax.tree.unflatten(treedef, new_mu)
-        out, nu, count = rule.finish(updates, mu, state.mu, state.nu, state.count)
-        mu = optax.tree.cast(mu, mu_dtype)
-        nu = optax.tree.cast_like(_saturate(nu), state.nu)
-        return out, make_state(count, mu, nu, new_stats)
+        out, nu, count = rule.finish(g, new_mu, old_mu, old_nu, state.count)
+        mu = optax.tree.cast(new_mu, mu_dtype)
+        nu = optax.tree.cast_like(_saturate(nu), old_nu)
+        if live is not None:
+            out = _put([jnp.zeros_like(x) for x in g_all], live, out)
+            mu, nu = _put(mu_all, live, mu), _put(nu_all, live, nu)
+            new_stats = jax.tree.map(lambda o, n: _put(o, live, n), stats, new_stats)
+        unflat = lambda xs: jax.tree.unflatten(treedef, xs)
+        return unflat(out), make_state(count, unflat(mu), unflat(nu), new_stats)
 
     return optax.GradientTransformation(init_fn, update_fn)
 

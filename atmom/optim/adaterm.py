@@ -82,7 +82,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from atmom.optim._common import ScalarOrSchedule, _check, _check_eps_dtype, _concrete
+from atmom.optim._common import (
+    ScalarOrSchedule,
+    _check,
+    _check_eps_dtype,
+    _concrete,
+    _live_leaves,
+    _put,
+    _take,
+)
 
 _F32 = jnp.float32
 _F32_MAX = float(np.finfo(np.float32).max)
@@ -209,28 +217,33 @@ def scale_by_adaterm(
 
     def update_fn(updates, state, params=None):
         del params
-        g_leaves, treedef = jax.tree.flatten(updates)
-        m_leaves = treedef.flatten_up_to(state.mu)
-        v_leaves = treedef.flatten_up_to(state.nu)
-        s_leaves = treedef.flatten_up_to(state.floor)
+        g_all, treedef = jax.tree.flatten(updates)
+        m_all = treedef.flatten_up_to(state.mu)
+        v_all = treedef.flatten_up_to(state.nu)
+        s_all = treedef.flatten_up_to(state.floor)
         b1_, b2_ = jnp.asarray(b1, _F32), jnp.asarray(b2, _F32)
         eps_ = jnp.asarray(eps, _F32)
         eps2 = eps_ * eps_
         count = optax.safe_increment(state.count)
+        # Integer and empty leaves pass through (atmom.optim._common._live_leaves).
+        live = _live_leaves(g_all)
+        g_leaves, m_leaves, v_leaves, s_leaves = (_take(x, live)
+                                                  for x in (g_all, m_all, v_all, s_all))
         if not g_leaves:
-            return updates, state._replace(count=count)
+            return jax.tree.map(jnp.zeros_like, updates), state._replace(count=count)
+        k_old, bias1_old, bias2_old = (_take(x, live) for x in (state.k, state.bias1, state.bias2))
         steps = [
-            _leaf_step(g, m, v, s, state.k[i], b1_, b2_, eps_, eps2)
+            _leaf_step(g, m, v, s, k_old[i], b1_, b2_, eps_, eps2)
             for i, (g, m, v, s) in enumerate(zip(g_leaves, m_leaves, v_leaves, s_leaves,
                                                  strict=True))
         ]
         dbar = jnp.stack([x[3] for x in steps])
         tau1 = jnp.stack([x[4] for x in steps])
         tau2 = jnp.stack([x[5] for x in steps])
-        k = _dof_step(state.k, dbar, jnp.asarray(k_dof, _F32), eps_,
+        k = _dof_step(k_old, dbar, jnp.asarray(k_dof, _F32), eps_,
                       jnp.asarray(dof_decay, _F32))
-        bias1 = (1 - tau1) * state.bias1 + tau1
-        bias2 = (1 - tau2) * state.bias2 + tau2
+        bias1 = (1 - tau1) * bias1_old + tau1
+        bias2 = (1 - tau2) * bias2_old + tau2
         if adaptive_bias_correction:
             c1, c2 = bias1, bias2
         else:
@@ -246,6 +259,11 @@ def scale_by_adaterm(
             mus.append(new_m.astype(m.dtype))
             vs.append(new_v.astype(v.dtype))
             ss.append(new_s.astype(s.dtype))
+        if live is not None:
+            out = _put([jnp.zeros_like(x) for x in g_all], live, out)
+            mus, vs, ss = _put(m_all, live, mus), _put(v_all, live, vs), _put(s_all, live, ss)
+            k = _put(state.k, live, k)
+            bias1, bias2 = _put(state.bias1, live, bias1), _put(state.bias2, live, bias2)
         unflat = lambda xs: jax.tree.unflatten(treedef, xs)
         new_state = ScaleByAdaTermState(count, unflat(mus), unflat(vs), unflat(ss), k, bias1,
                                         bias2)

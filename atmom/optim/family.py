@@ -14,7 +14,9 @@ variance estimate *before* this step,
 
 and :math:`W` as in :mod:`atmom.optim.tmomentum`. With ``k_dof=inf`` the weight is 1, the mixing
 coefficients are exactly :math:`\beta_1, 1-\beta_1` and every optimizer here is bit-identical to
-its optax counterpart (tested with ``assert_array_equal``).
+its optax counterpart (tested with ``assert_array_equal``; Yogi's from optax 0.2.9 on, which starts
+its first moment at 0 as the t-momentum does, where 0.2.5-0.2.8 start it at
+``initial_accumulator_value``).
 
 The second moments and updates (optax 0.2 definitions):
 

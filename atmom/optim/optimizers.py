@@ -48,8 +48,11 @@ from atmom.optim._common import (
     ScalarOrSchedule,
     _check_common,
     _dof_args,
+    _live_leaves,
+    _put,
     _Rule,
     _t_momentum_transform,
+    _take,
     _with_lr,
 )
 from atmom.optim.tmomentum import WeightRule
@@ -409,7 +412,7 @@ def student_t_weights(
 
     Returns:
         A float32 vector, one :math:`w` per leaf in ``jax.tree.leaves`` order (1 where
-        :math:`k = \infty`).
+        :math:`k = \infty`, and for the integer and empty leaves, which the step passes through).
 
     Raises:
         ValueError: unless both states hold exactly one t-Adam / At-Adam state (the t-momentum
@@ -426,10 +429,12 @@ def student_t_weights(
         found.append(states[0])
     old, new = found
     g_leaves, treedef = jax.tree.flatten(grads)
-    mu_leaves = treedef.flatten_up_to(old.mu)
-    nu_leaves = treedef.flatten_up_to(old.nu)
+    live = _live_leaves(g_leaves)
+    g_leaves, mu_leaves, nu_leaves = (_take(x, live) for x in (
+        g_leaves, treedef.flatten_up_to(old.mu), treedef.flatten_up_to(old.nu)))
     dist = tmomentum.leaf_mahalanobis_sq(g_leaves, mu_leaves, nu_leaves, eps, reduction)
-    return tmomentum.student_t_weight(dist, new.k, tmomentum.leaf_sizes(g_leaves))
+    w = tmomentum.student_t_weight(dist, _take(new.k, live), tmomentum.leaf_sizes(g_leaves))
+    return _put(jnp.ones_like(new.k), live, w)
 
 # Every optimizer a config or a command line may name: name -> (module, factory). Each factory
 # takes ``learning_rate`` first. Resolved lazily so that naming one imports only its module.

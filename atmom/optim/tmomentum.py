@@ -187,7 +187,8 @@ def init_stats(
     weight_sum = jnp.full((n,), b1 / (1 - b1), _F32)
     k_vec = jnp.full((n,), k, _F32)
     z_mean = jnp.zeros((n,), _F32)
-    z_var = initial_z_var(k, sizes) if adaptive else jnp.zeros((n,), _F32)
+    # psi_1(0) is inf: an empty leaf's statistics are never updated, and d = 1 keeps them finite.
+    z_var = (initial_z_var(k, np.maximum(sizes, 1)) if adaptive else jnp.zeros((n,), _F32))
     return TMomentumStats(weight_sum=weight_sum, z_mean=z_mean, z_var=z_var, k=k_vec)
 
 
