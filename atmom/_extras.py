@@ -9,13 +9,16 @@ imports it inside :func:`needs_extra`::
         import flax.linen as nn
 
 so that, without the extra, the import fails with one line naming it instead of a bare
-``No module named 'flax'``.
+``No module named 'flax'``. The console scripts start here too (:func:`export_command`), so that
+a missing extra stops them in one line before anything is imported.
 """
 
 from __future__ import annotations
 
 import contextlib
+import importlib
 import importlib.util
+import sys
 from collections.abc import Iterator
 
 # Top-level import name -> the extra that installs it (and the distribution's name, for messages).
@@ -113,3 +116,21 @@ def require(extra: str, what: str | None = None, *, not_needed: tuple[str, ...] 
             f"{who} needs {', '.join(absent)}, which {'is' if len(absent) == 1 else 'are'} "
             f"not installed: {install_hint(extra)}"
         )
+
+
+def _command(prog: str, module: str, extra: str, not_needed: tuple[str, ...] = ()) -> int:
+    """Run ``module``'s ``main()`` as the console script ``prog``, or say in one line on stderr
+    which packages of ``extra`` are missing (exit status 2, as for a bad command line)."""
+    try:
+        require(extra, prog, not_needed=not_needed)
+    except MissingExtraError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return importlib.import_module(module).main()
+
+
+def export_command() -> int:
+    """``atmom-export``: ``python -m atmom.bc.export`` (needs ``atmom[minari]``; of ``[bc]`` only
+    h5py)."""
+    return _command("atmom-export", "atmom.bc.export", "minari",
+                    not_needed=("flax", "orbax-checkpoint", "tqdm"))

@@ -33,6 +33,8 @@ import platform
 import sys
 import time
 
+import _checkout  # noqa: F401  (envs/, experiments/ from the checkout)
+
 TASKS = ("qbchain_pick_drop", "dclaw_turn")
 
 

@@ -32,6 +32,7 @@ import sys
 import tempfile
 import time
 
+import _checkout  # noqa: F401  (envs/, experiments/ from the checkout)
 import jax
 import jax.numpy as jnp
 

@@ -32,6 +32,7 @@ import tempfile
 import time
 import types
 
+import _checkout  # noqa: F401  (envs/, experiments/ from the checkout)
 import jax
 import numpy as np
 

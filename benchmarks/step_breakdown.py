@@ -29,6 +29,7 @@ import os
 import platform
 import time
 
+import _checkout  # noqa: F401  (envs/, experiments/ from the checkout)
 import jax
 import jax.numpy as jnp
 import optax

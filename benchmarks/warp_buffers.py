@@ -20,6 +20,7 @@ import argparse
 import json
 import time
 
+import _checkout  # noqa: F401  (envs/, experiments/ from the checkout)
 import jax
 import numpy as np
 

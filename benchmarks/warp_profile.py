@@ -30,6 +30,8 @@ import json
 import os
 import time
 
+import _checkout  # noqa: F401  (envs/, experiments/ from the checkout)
+
 # JAX only makes the reset states; hand its memory back before Warp allocates the big batch.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("XLA_PYTHON_CLIENT_ALLOCATOR", "platform")

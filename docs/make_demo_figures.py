@@ -17,6 +17,8 @@ import sys
 
 import matplotlib
 
+# envs/ is not installed: it runs from this checkout.
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import mujoco  # noqa: E402

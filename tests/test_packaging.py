@@ -4,15 +4,19 @@ every import of the project is declared in pyproject.toml."""
 from __future__ import annotations
 
 import ast
+import configparser
 import functools
+import importlib
 import importlib.metadata
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import textwrap
 import tomllib
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -103,7 +107,7 @@ def test_optimizers_need_only_the_core_dependencies():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("module", ["atmom.bc.policy", "atmom.bc.data", "atmom.bc.checkpoint",
-                                    "atmom.bc.train", "atmom.bc.bcnd", "atmom.bc.fused_step"])
+                                    "atmom.bc.train", "atmom.bc.bcnd"])
 def test_bc_stack_without_its_extra_names_the_extra(module):
     proc = run_without(BC, f"import {module}")
     assert proc.returncode == 1
@@ -113,6 +117,33 @@ def test_bc_stack_without_its_extra_names_the_extra(module):
     # One line: the message, with no chained "During handling ..." traceback above it.
     assert "During handling" not in proc.stderr
     assert proc.stderr.count("Traceback") == 1
+
+
+@pytest.mark.slow
+def test_bc_submodules_load_on_first_use_and_name_a_missing_extra():
+    proc = run_without(BC, """
+        import sys
+        import atmom.bc
+        assert not [m for m in sys.modules if m.startswith("atmom.bc.")], "imported at once"
+        assert {"policy", "data", "train", "stats"} <= set(dir(atmom.bc))
+        atmom.bc.policy
+    """)
+    assert proc.returncode == 1
+    assert last_line(proc.stderr) == ("atmom._extras.MissingExtraError: atmom.bc.policy needs "
+                                      'flax, which is not installed: pip install "atmom[bc]"')
+    assert "During handling" not in proc.stderr and proc.stderr.count("Traceback") == 1
+
+
+def test_bc_submodules_are_attributes_of_the_package():
+    import atmom.bc
+
+    assert atmom.bc.stats is importlib.import_module("atmom.bc.stats")
+    assert atmom.bc.policy.Policy is importlib.import_module("atmom.bc.policy").Policy
+    assert {"checkpoint", "data", "evaluate", "export", "fit", "policy", "stats", "train"} <= set(
+        dir(atmom.bc))
+    assert not any(name.startswith("_") for name in atmom.bc._SUBMODULES)
+    with pytest.raises(AttributeError, match="module 'atmom.bc' has no attribute 'nope'"):
+        atmom.bc.nope  # noqa: B018
 
 
 def test_each_missing_bc_package_is_named():
@@ -302,17 +333,114 @@ def test_typing_marker_ships():
     assert "Typing :: Typed" in PROJECT["classifiers"]
 
 
-@pytest.mark.parametrize(("script", "target"), [("atmom-reproduce", "experiments.reproduce:main"),
-                                                ("atmom-demos", "envs.demos:main")])
-def test_console_scripts(script, target, capsys):
-    assert PROJECT["scripts"][script] == target
-    (ep,) = [e for e in importlib.metadata.entry_points(group="console_scripts")
-             if e.name == script]  # the installed metadata, as pip wrote the script from it
-    assert ep.value == target
+# Each console script, the extra it needs and a command line that would do work.
+SCRIPTS = {"atmom-export": ("minari", ["demos.hdf5", "--minari", "atmom/demos-v0"])}
+
+
+def test_console_scripts_are_atmom_commands_of_an_extra():
+    assert set(PROJECT["scripts"]) == set(SCRIPTS)
+    for script, target in PROJECT["scripts"].items():
+        # In the wheel: nothing of envs/ or experiments/, which are not installed.
+        assert target.startswith("atmom."), (script, target)
+        assert SCRIPTS[script][0] in PROJECT["optional-dependencies"]
+
+
+def test_export_command_runs_the_export(monkeypatch, capsys):
+    from atmom import _extras
+
+    monkeypatch.setattr(sys, "argv", ["atmom-export", "--help"])
     with pytest.raises(SystemExit) as info:
-        ep.load()(["--help"])
+        _extras.export_command()
     assert info.value.code == 0
-    assert "usage:" in capsys.readouterr().out
+    assert "--minari" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", sorted(SCRIPTS))
+def test_console_script_from_the_core_install_fails_in_one_line(script):
+    # As after `pip install atmom` with no extra: none of the extras' packages are there.
+    extra, argv = SCRIPTS[script]
+    blocked = _extras_tops()
+    proc = run_without(blocked, f"""
+        import sys
+        from importlib.metadata import EntryPoint
+        sys.argv = [{script!r}, *{argv!r}]
+        sys.exit(EntryPoint({script!r}, {PROJECT["scripts"][script]!r}, "console_scripts").load()())
+    """)
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    assert proc.stderr.strip().count("\n") == 0, proc.stderr
+    line = proc.stderr.strip()
+    assert line.startswith(f"error: {script} needs ") and "minari" in line, line
+    assert line.endswith(f'not installed: pip install "atmom[{extra}]"'), line
+    assert "flax" not in line  # the export needs only h5py of [bc]
+
+
+def _extras_tops() -> list[str]:
+    from atmom import _extras
+
+    return sorted(_extras.PROVIDED_BY)
+
+
+# --- the wheel -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> zipfile.ZipFile:
+    """The wheel `pip install .` would install, built from a copy of the sources (the build
+    writes into the source tree) with every top-level package of the repository in it."""
+    src = tmp_path_factory.mktemp("source")
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(ROOT / name, src / name)
+    for folder in ROOT.iterdir():
+        if (folder / "__init__.py").is_file():
+            shutil.copytree(folder, src / folder.name,
+                            ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    assert {"atmom", "envs", "experiments"} <= {p.name for p in src.iterdir()}
+    out = tmp_path_factory.mktemp("wheel")
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
+                           str(out), str(src)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    (path,) = out.glob("atmom-*.whl")
+    return zipfile.ZipFile(path)
+
+
+@pytest.mark.slow
+def test_the_wheel_claims_no_generic_top_level_names(wheel):
+    dist_info = f"atmom-{PROJECT['version']}.dist-info"
+    tops = {name.split("/")[0] for name in wheel.namelist()} - {dist_info}
+    assert "atmom" in tops and not tops & {"envs", "experiments"}
+    assert all(top == "atmom" or top.startswith("atmom_") for top in tops), tops
+    assert "atmom/py.typed" in wheel.namelist()
+    scripts = configparser.ConfigParser()
+    scripts.read_string(wheel.read(f"{dist_info}/entry_points.txt").decode())
+    assert dict(scripts["console_scripts"]) == PROJECT["scripts"]
+    for target in PROJECT["scripts"].values():
+        assert target.partition(":")[0].replace(".", "/") + ".py" in wheel.namelist(), target
+    metadata = wheel.read(f"{dist_info}/METADATA").decode()
+    core = [line.split(": ", 1)[1] for line in metadata.splitlines()
+            if line.startswith("Requires-Dist: ") and "extra ==" not in line]
+    assert sorted(core) == sorted(PROJECT["dependencies"])
+
+
+# --- the README's optax example ------------------------------------------------------------
+
+
+def readme_example() -> str:
+    """The Python block of the README's section "At-Adam in an optax chain"."""
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("## At-Adam in an optax chain"):]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+@pytest.mark.slow
+def test_readme_optax_example_runs():
+    # Also run by .ci/oldest_deps.sh on the oldest versions pyproject.toml allows.
+    proc = subprocess.run([sys.executable, "-c", readme_example()], capture_output=True,
+                          text=True, cwd=ROOT, env=_env(), timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    error = float(re.search(r"error on the true weights: (\S+)", proc.stdout).group(1))
+    assert error < 0.02, proc.stdout  # the README says about 0.005 (optax.adam: about 0.09)
 
 
 # --- the API reference ---------------------------------------------------------------------
