@@ -33,6 +33,8 @@ import platform
 import sys
 import time
 
+import _checkout  # noqa: F401  (envs/, experiments/ from the checkout)
+
 
 def _load(task: str, impl: str = "jax", n_envs: int = 1, contacts_per_env: int = 16,
           njmax: int | None = None):
