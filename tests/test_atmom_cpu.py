@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from setuptools import find_packages as setuptools_find
 from synthetic import synthetic_bc  # tests/synthetic.py, a helper beside the tests
 
 import atmom_cpu
@@ -243,7 +244,9 @@ def test_the_source_ships_with_the_package():
     pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
     setuptools = pyproject["tool"]["setuptools"]
     assert "kernel.cc" in setuptools["package-data"]["atmom_cpu"]
-    assert "atmom_cpu*" in setuptools["packages"]["find"]["include"]
+    found = setuptools_find(str(Path(__file__).parents[1]),
+                            include=setuptools["packages"]["find"]["include"])
+    assert "atmom_cpu" in found
     assert _build.SOURCE.is_file()
 
 
