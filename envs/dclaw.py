@@ -54,6 +54,8 @@ class DClawConfig:
       episode_length: control steps per episode (the operators' budget).
       n_substeps: physics steps (of the XML's 10 ms timestep) per control step.
       target: valve angle to reach, rad (ROBEL DClawTurnFixed: pi).
+      target_range: each episode's target is ``target + U(-target_range, target_range)`` (0:
+        the fixed target; ROBEL's DClawTurnRandom draws it too), rad in [0, pi].
       success_tol: success when ``|wrap(theta - target)| < success_tol``, rad.
       randomize: False starts every episode exactly at the reset pose, valve at 0, nominal
         damping; True applies the three perturbations below.
@@ -68,6 +70,7 @@ class DClawConfig:
     episode_length: int = 200
     n_substeps: int = 10
     target: float = math.pi
+    target_range: float = 0.0
     success_tol: float = 0.1
     randomize: bool = True
     finger_noise: float = 0.05
@@ -84,13 +87,15 @@ class DClawConfig:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
         if not isinstance(self.randomize, bool):
             raise ValueError(f"randomize must be a bool, got {self.randomize!r}")
-        for name in ("target", "success_tol", "finger_noise", "valve_noise", "damping_noise"):
+        for name in ("target", "target_range", "success_tol", "finger_noise", "valve_noise",
+                     "damping_noise"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ValueError(f"{name} must be a finite number, got {v!r}")
         # One turn either way is every distinct target; reset noise beyond these bounds is no
         # perturbation of the reset pose any more (fingers into the valve, the valve half a turn).
         check_number("target", self.target, -2 * math.pi, 2 * math.pi)
+        check_number("target_range", self.target_range, 0.0, math.pi)
         check_number("finger_noise", self.finger_noise, 0.0, 0.5)
         check_number("valve_noise", self.valve_noise, 0.0, math.pi)
         if not 0 < self.success_tol < math.pi:
@@ -183,6 +188,10 @@ class DClawTurn(MjxTaskEnv):
             valve = cfg.valve_noise * jax.random.uniform(k_v, (), minval=-1.0, maxval=1.0)
             damping = damping * (1.0 + cfg.damping_noise * jax.random.uniform(
                 k_d, (), minval=-1.0, maxval=1.0))
+        target = jnp.float32(cfg.target)
+        if cfg.target_range > 0:  # a key of its own: the fixed-target resets stay as they were
+            target = target + cfg.target_range * jax.random.uniform(
+                jax.random.fold_in(k_d, 1), (), minval=-1.0, maxval=1.0)
         qpos = jnp.zeros(N_JOINTS + 1, jnp.float32).at[:N_JOINTS].set(fingers)
         qpos = qpos.at[self._valve_qpos].set(valve)
         data = self._make_data()
@@ -191,15 +200,16 @@ class DClawTurn(MjxTaskEnv):
         info = {
             "valve_angle": data.qpos[self._valve_qpos],
             "valve_vel": data.qvel[self._valve_dof],
-            "target": jnp.float32(cfg.target),
+            "target": target,
             "tip_pos": data.site_xpos[self._tip_sites],
             "valve_damping": damping,
             "step": jnp.zeros((), jnp.int32),
             "rng": rng,
         }
-        metrics = self._metrics(data)
+        metrics = self._metrics(data, target)
         zero = jnp.zeros((), jnp.float32)
-        return State(pipeline_state=data, obs=self._obs(data), reward=self._reward(metrics),
+        return State(pipeline_state=data, obs=self._obs(data, target),
+                     reward=self._reward(metrics),
                      done=zero, metrics=metrics, info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -215,34 +225,32 @@ class DClawTurn(MjxTaskEnv):
         data = state.pipeline_state.replace(ctrl=ctrl)
         data = jax.lax.fori_loop(0, self._config.n_substeps, lambda _, d: mjx.step(model, d), data)
         step = state.info["step"] + 1
-        metrics = self._metrics(data)
+        metrics = self._metrics(data, state.info["target"])
         info = dict(state.info, valve_angle=data.qpos[self._valve_qpos],
                     valve_vel=data.qvel[self._valve_dof],
                     tip_pos=data.site_xpos[self._tip_sites], step=step)
         done = (step >= self._config.episode_length).astype(jnp.float32)
-        return state.replace(pipeline_state=data, obs=self._obs(data),
+        return state.replace(pipeline_state=data, obs=self._obs(data, state.info["target"]),
                              reward=self._reward(metrics), done=jnp.maximum(done, state.done),
                              metrics=metrics, info=info)
 
     # --- helpers --------------------------------------------------------------------------------
-    def _obs(self, data: mjx.Data) -> jax.Array:
+    def _obs(self, data: mjx.Data, target: jax.Array) -> jax.Array:
         cfg = self._config
         theta = data.qpos[self._valve_qpos]
-        err = angle_error(theta, cfg.target)
-        target = jnp.float32(cfg.target)
+        err = angle_error(theta, target)
         return jnp.concatenate([
             data.qpos[:N_JOINTS], data.qvel[:N_JOINTS],
             jnp.stack([target, jnp.cos(target), jnp.sin(target),
                        theta, jnp.cos(theta), jnp.sin(theta), data.qvel[self._valve_dof],
-                       is_success(theta, cfg.target, cfg.success_tol), err]),
+                       is_success(theta, target, cfg.success_tol), err]),
         ]).astype(jnp.float32)
 
-    def _metrics(self, data: mjx.Data) -> dict[str, jax.Array]:
-        cfg = self._config
+    def _metrics(self, data: mjx.Data, target: jax.Array) -> dict[str, jax.Array]:
         theta = data.qpos[self._valve_qpos]
-        err = angle_error(theta, cfg.target)
+        err = angle_error(theta, target)
         return {
-            "success": is_success(theta, cfg.target, cfg.success_tol),
+            "success": is_success(theta, target, self._config.success_tol),
             "valve_angle": theta,
             "angle_error": err,
             "abs_angle_error": jnp.abs(err),

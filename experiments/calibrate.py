@@ -27,6 +27,9 @@ The rules (:class:`Rules`, recorded in the output):
   lower value); else the ``s`` nearest 72.5 %, marked outside the band. The grid stops at the first
   value below the band, and where the scripted expert succeeds in fewer than
   ``min_expert_success`` of its attempts (or the generator gives up).
+* **Or D'Claw's random target** (``--knob target``): ``s`` is the half-width (rad) of each
+  episode's target, ``pi + U(-s, s)`` (ROBEL's DClawTurnRandom draws its target too), over the
+  grid 0.5, 1, 1.5, 2, 3, with the rule above (datasets 900 + index, midpoint, stops).
 * **Or D'Claw's evaluation budget** (``--knob budget``, :func:`choose_budget`): the default
   reset (s = 1), one stage; success within each budget of ``budget_grid`` (200, 190, ..., 50
   steps) from the rollout of the task's own 200 (the first success counts, as the ``"ever"``
@@ -72,6 +75,10 @@ MAX_STEPS = {"qbchain": 80_000, "dclaw": 120_000}
 KNOB_TASK = "dclaw"
 KNOB_FIELDS = ("finger_noise", "valve_noise", "damping_noise")
 DAMPING_CAP = 0.9
+# Each knob's grid, in increasing difficulty: the reset randomization's scale; the random
+# target's half-width (rad, at most pi); the budget's grid is Rules.budget_grid.
+KNOB_GRIDS = {"reset": (1.0, 2.0, 3.0, 4.0, 6.0), "target": (0.5, 1.0, 1.5, 2.0, 3.0),
+              "budget": (1.0,)}
 # The dry run's projection for one H100: training and MJX evaluation throughput, and seconds per
 # compiled program or dataset (docs/benchmarks.md: a training loop 5-12 s, a rollout 18-37 s, the
 # demo datasets 21-33 s for D'Claw and 39-53 s for qbchain, mostly compilation).
@@ -102,9 +109,10 @@ class Rules:
     midpoint_seed: int = 910
     skill: float = 0.5
     band: tuple[float, float] = (0.60, 0.85)
-    knob_grid: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 6.0)
-    # "reset": D'Claw's knob scales its reset randomization (knob_grid); "budget": it is the
-    # evaluation budget, the largest of budget_grid in the band (the demos keep the task's own).
+    knob_grid: tuple[float, ...] | None = None  # None: the knob's own (KNOB_GRIDS)
+    # D'Claw's knob: "reset" scales its reset randomization, "target" is the half-width of its
+    # random target (rad), both over knob_grid; "budget" is the evaluation budget, the largest of
+    # budget_grid in the band (the demos keep the task's own).
     knob: str = "reset"
     budget_grid: tuple[int, ...] = tuple(range(200, 40, -10))
     min_expert_success: float = 0.95
@@ -133,17 +141,17 @@ class Rules:
             raise ValueError(f"band must be 0 <= low <= high <= 1, got {self.band}")
         if not 0 < self.tolerance < 1 or not 0 <= self.min_expert_success <= 1:
             raise ValueError("tolerance must be in (0, 1) and min_expert_success in [0, 1]")
-        grid = tuple(float(s) for s in self.knob_grid)
+        if self.knob not in KNOB_GRIDS:
+            raise ValueError(f"knob must be one of {', '.join(KNOB_GRIDS)}, got {self.knob!r}")
+        grid = tuple(float(s) for s in (self.knob_grid or KNOB_GRIDS[self.knob]))
         rising = all(a < b for a, b in zip(grid[:-1], grid[1:], strict=True))
         if not grid or not rising or grid[0] <= 0:
             raise ValueError(f"the knob grid must be positive and strictly increasing, got "
-                             f"{list(self.knob_grid)}")
+                             f"{list(grid)}")
         object.__setattr__(self, "knob_grid", grid)
         object.__setattr__(self, "band", (float(lo), float(hi)))
         if self.success_at not in ("all", "length"):
             raise ValueError(f"success_at must be 'all' or 'length', got {self.success_at!r}")
-        if self.knob not in ("reset", "budget"):
-            raise ValueError(f"knob must be 'reset' or 'budget', got {self.knob!r}")
         budgets = tuple(int(b) for b in self.budget_grid)
         if not budgets or any(a <= b for a, b in zip(budgets[:-1], budgets[1:], strict=True)) \
                 or budgets[-1] < 1:
@@ -215,10 +223,14 @@ def length_rule(val_steps: Sequence[int], stars: Mapping[str, np.ndarray],
     return Length(steps, met, [int(t) for t in candidates], gaps, allowed)
 
 
-def knob_env_config(s: float) -> dict[str, float]:
-    """D'Claw's reset randomization scaled by ``s``: each of :data:`KNOB_FIELDS` is its
-    ``DClawConfig`` default times ``s``, the damping noise at most :data:`DAMPING_CAP`."""
+def knob_env_config(s: float, knob: str = "reset") -> dict[str, float]:
+    """D'Claw's env at knob value ``s``: with ``"reset"`` (and ``"budget"``, at s = 1) each of
+    :data:`KNOB_FIELDS` is its ``DClawConfig`` default times ``s``, the damping noise at most
+    :data:`DAMPING_CAP`; with ``"target"`` the defaults and a random target of half-width ``s``."""
     from envs.dclaw import DClawConfig
+
+    if knob == "target":
+        return {**knob_env_config(1.0), "target_range": float(s)}
 
     base = DClawConfig()
     out = {f: round(getattr(base, f) * s, 10) for f in KNOB_FIELDS}
@@ -307,13 +319,13 @@ def short_name(task: str) -> str:
     return get(task).short_name
 
 
-def env_config(task: str, s: float | None) -> dict:
+def env_config(task: str, s: float | None, knob: str = "reset") -> dict:
     """The env config of a stage: the task's calibrated config, with D'Claw's knob at ``s``."""
     from experiments.config import calibrated_env
 
     if (s is None) != (short_name(task) != KNOB_TASK):
         raise ValueError(f"the knob applies to {KNOB_TASK} only (task {task}, s={s})")
-    return {**calibrated_env(task), **({} if s is None else knob_env_config(s))}
+    return {**calibrated_env(task), **({} if s is None else knob_env_config(s, knob))}
 
 
 def generator_config(task: str, s: float | None, seed: int, rules: Rules):
@@ -322,7 +334,8 @@ def generator_config(task: str, s: float | None, seed: int, rules: Rules):
     sizes = (rules.sizes or {}).get(short_name(task))
     counts = {} if sizes is None else {"n_expert": sizes[0] + sizes[1], "n_valid": sizes[1],
                                        "n_amateur": sizes[2]}
-    return GeneratorConfig(task, seed=seed, skill=rules.skill, env_config=env_config(task, s),
+    return GeneratorConfig(task, seed=seed, skill=rules.skill,
+                           env_config=env_config(task, s, rules.knob),
                            batch_size=rules.demo_batch_size, **counts)
 
 
@@ -372,8 +385,9 @@ def stage_identity(task: str, s: float | None, seed: int, rules: Rules) -> dict:
     }
 
 
-def stage_path(out: str, task: str, s: float | None) -> str:
-    name = short_name(task) if s is None else f"{short_name(task)}_s{s:g}"
+def stage_path(out: str, task: str, s: float | None, knob: str = "reset") -> str:
+    mode = "" if knob == "reset" else f"_{knob}"
+    name = short_name(task) if s is None else f"{short_name(task)}{mode}_s{s:g}"
     return os.path.join(out, "stages", f"{name}.json")
 
 
@@ -520,7 +534,7 @@ def stage_programs(task: str, s, rules: Rules, programs: Programs, gen, tc):
     init, chunk = programs.training(tc, (arrays.obs.shape[-1], arrays.actions.shape[-1]))
     programs.prefetch("init", init, keys)
     programs.prefetch("chunk", chunk, jax.eval_shape(init, keys), arrays)
-    env = programs.cache.env(task, env_config(task, s))
+    env = programs.cache.env(task, env_config(task, s, rules.knob))
     policy = tc.policy(env.observation_size, env.action_size)
     evaluate = programs.cache.evaluator(env, policy, episode_budget(env))
     programs.prefetch("evaluate", evaluate, params, eval_keys)
@@ -628,7 +642,7 @@ def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
     label = short_name(task) + ("" if s is None else f" s={s:g}")
     total, t = timer(), timer()
     entry: dict[str, Any] = {"task": short_name(task), "s": s, "seed": seed,
-                             "env_config": env_config(task, s)}
+                             "env_config": env_config(task, s, rules.knob)}
     gen, spec, tc = generator_config(task, s, seed, rules), get(task), train_config(task, rules)
     # Compiling starts now, from the shapes, and goes on while the dataset is made.
     init, chunk, keys, evaluate, eval_keys = stage_programs(task, s, rules, programs, gen, tc)
@@ -724,7 +738,7 @@ def run_stage(task, s, seed, rules, out, programs, progress, force) -> dict:
     from atmom._io import atomic_write_bytes
 
     identity = stage_identity(task, s, seed, rules)
-    path = stage_path(out, task, s)
+    path = stage_path(out, task, s, rules.knob)
     if not force:
         stored = load_stage(path, identity)
         if stored is not None:
@@ -941,11 +955,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-every", type=positive_int, default=defaults.eval_every,
                    help="steps between validations")
     p.add_argument("--grid", type=float, nargs="+", default=None, metavar="S",
-                   help=f"D'Claw's knob values, increasing (default "
-                        f"{' '.join(f'{s:g}' for s in defaults.knob_grid)})")
-    p.add_argument("--knob", choices=("reset", "budget"), default=defaults.knob,
-                   help="D'Claw's knob: its reset randomization (--grid) or its evaluation "
-                        "budget (the largest of 200, 190, ..., 50 steps in the band)")
+                   help="D'Claw's knob values, increasing (default: reset " +
+                        " ".join(f"{s:g}" for s in KNOB_GRIDS["reset"]) + ", target " +
+                        " ".join(f"{s:g}" for s in KNOB_GRIDS["target"]) + ")")
+    p.add_argument("--knob", choices=tuple(KNOB_GRIDS), default=defaults.knob,
+                   help="D'Claw's knob: its reset randomization's scale or its random target's "
+                        "half-width (over --grid), or its evaluation budget (the largest of "
+                        "200, 190, ..., 50 steps in the band)")
     p.add_argument("--success-at", choices=("all", "length"), default=defaults.success_at,
                    help="evaluate every grid length (default) or only L")
     p.add_argument("--force", action="store_true", help="recompute stages already stored")
@@ -976,7 +992,7 @@ def main(argv=None) -> int:
 
         for s in rules.knob_grid:
             try:
-                make_config(**knob_env_config(s))
+                make_config(**knob_env_config(s, rules.knob))
             except ValueError as err:
                 parser.error(f"--grid {s:g}: {err}")
     if args.dry_run:

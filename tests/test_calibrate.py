@@ -130,7 +130,7 @@ def test_budget_rule_takes_the_largest_budget_in_the_band():
 def test_budget_rules_are_checked():
     assert cal.Rules(knob="budget").budget_grid[:3] == (200, 190, 180)
     assert cal.Rules().budget_grid[-1] == 50
-    with pytest.raises(ValueError, match="knob must be 'reset' or 'budget'"):
+    with pytest.raises(ValueError, match="knob must be one of reset, target, budget"):
         cal.Rules(knob="tolerance")
     with pytest.raises(ValueError, match="strictly decreasing"):
         cal.Rules(budget_grid=(50, 100))
@@ -140,6 +140,17 @@ def test_budget_rules_are_checked():
         "dclaw", 1.0, 900, cal.Rules())
     assert cal.stage_identity("qbchain", None, 900, budget) == cal.stage_identity(
         "qbchain", None, 900, cal.Rules())
+
+
+def test_target_knob_values_and_stage_names():
+    rules = cal.Rules(knob="target")
+    assert rules.knob_grid == (0.5, 1.0, 1.5, 2.0, 3.0) and cal.Rules().knob_grid[0] == 1.0
+    assert cal.knob_env_config(1.5, "target") == {**cal.knob_env_config(1.0),
+                                                 "target_range": 1.5}
+    assert cal.env_config("dclaw", 1.5, "target")["target_range"] == 1.5
+    assert [cal.knob_seed(s, rules) for s in rules.knob_grid] == [900, 901, 902, 903, 904]
+    # Each knob's stages have their own files.
+    assert cal.stage_path("o", "dclaw", 1.0) != cal.stage_path("o", "dclaw", 1.0, "target")
 
 
 def test_knob_values_and_seeds():

@@ -338,3 +338,29 @@ def test_registry_entry(env):
     assert env.episode_length == spec.episode_budget == T_EPISODE
     assert isinstance(spec.make_expert(env), DClawExpert)
     assert spec.demo_hold_steps > 0  # the observation holds a success flag
+
+
+@pytest.mark.slow
+def test_random_targets_and_the_expert_reaching_them():
+    wide = DClawTurn(target_range=1.5)
+    keys = jax.random.split(jax.random.PRNGKey(7), 16)
+    s = jax.jit(jax.vmap(wide.reset))(keys)
+    target = np.asarray(s.info["target"])
+    assert np.all(np.abs(target - math.pi) <= 1.5 + 1e-6) and target.std() > 0.3
+    # The observation and the metrics measure against the episode's own target.
+    np.testing.assert_allclose(np.asarray(s.obs[:, 18]), target, rtol=1e-6)
+    theta = np.asarray(s.info["valve_angle"])
+    np.testing.assert_allclose(np.asarray(s.metrics["angle_error"]),
+                               np.asarray(angle_error(theta, target)), atol=1e-6)
+    # The rest of the reset draws exactly what a fixed-target env's does from the same keys.
+    fixed = jax.jit(jax.vmap(DClawTurn().reset))(keys)
+    np.testing.assert_array_equal(np.asarray(s.obs[:, :18]), np.asarray(fixed.obs[:, :18]))
+    np.testing.assert_array_equal(np.asarray(s.info["valve_damping"]),
+                                  np.asarray(fixed.info["valve_damping"]))
+    # The scripted expert reads the target from the state and reaches it.
+    expert = DClawExpert(wide)
+    run = jax.jit(jax.vmap(lambda k: rollout(wide, expert, k, False, length=T_EPISODE)[0]))
+    success = np.asarray(run(keys))
+    assert success.any(axis=1).mean() >= 15 / 16, f"reached {success.any(axis=1).mean():.2f}"
+    with pytest.raises(ValueError, match="target_range"):
+        DClawConfig(target_range=4.0)
