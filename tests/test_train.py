@@ -371,6 +371,25 @@ def test_data_as_arguments_compile_once_for_every_dataset_of_a_shape(data, two_d
 
 
 @pytest.mark.slow
+def test_zero_weighted_validation_pairs_change_nothing(data, two_datasets):
+    # The validation split padded with copies of its pairs weighted 0 (TrainArrays.val_weights:
+    # how replicates whose splits differ in length stack) gives the unpadded run's NLL curve and
+    # selects its model.
+    _, _, keys, train, first, _ = two_datasets
+    arr = train_arrays(data)
+    idx = np.arange(160) % 100
+    padded = arr._replace(val_obs=arr.val_obs[idx], val_actions=arr.val_actions[idx],
+                          val_weights=jnp.asarray(np.arange(160) < 100, jnp.float32))
+    got = train(keys, padded)
+    np.testing.assert_allclose(got.metrics.val_nll, first.metrics.val_nll, rtol=1e-6)
+    np.testing.assert_array_equal(got.best_step, first.best_step)
+    _assert_same(got.best_params, first.best_params)
+    # Unweighted, the copies count: another NLL.
+    plain = train(keys, padded._replace(val_weights=None))
+    assert not np.allclose(plain.metrics.val_nll, first.metrics.val_nll, rtol=1e-6)
+
+
+@pytest.mark.slow
 def test_data_as_arguments_give_make_trains_numbers_and_stack(data, two_datasets):
     cfg, other, keys, _, first, second = two_datasets
     # What make_train, which holds the data as constants, gives.

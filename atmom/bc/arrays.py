@@ -32,6 +32,9 @@ class TrainArrays(NamedTuple):
     # The pairs' bool flags (N,) that step traces count; only with trace_steps.
     deviation: jax.Array | None = None
     is_amateur: jax.Array | None = None
+    # Per-pair weights of the validation NLL (e.g. 0 for padding, so that datasets of other
+    # validation counts stack), or None for the plain mean.
+    val_weights: jax.Array | None = None
 
 
 def check_data(data) -> tuple[int, int]:

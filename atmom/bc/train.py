@@ -391,7 +391,9 @@ def _program(config: TrainConfig, dims: tuple[int, int], step: StepFn | None = N
         # (a second, cheap trace of the MLP).
         nll = jax.lax.map(one, (arr.val_obs, arr.val_actions),
                           batch_size=min(config.val_batch_size, _VAL_PASS))
-        return jnp.mean(nll)
+        if arr.val_weights is None:
+            return jnp.mean(nll)
+        return jnp.sum(arr.val_weights * nll) / jnp.sum(arr.val_weights)
 
     def init(key: jax.Array) -> TrainState:
         net = policy.init_net(jax.random.fold_in(key, _INIT))
