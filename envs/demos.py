@@ -411,16 +411,26 @@ def metadata(config: GeneratorConfig, summary: Summary, env=None) -> dict[str, A
 
 
 def write_dataset(
-    path, config: GeneratorConfig, *, progress: bool = False, generator: Generator | None = None
+    path, config: GeneratorConfig, *, progress: bool = False, generator: Generator | None = None,
+    compact: bool = False,
 ) -> Summary:
-    """Generate per ``config`` (with ``generator``, if given) and write ``path`` atomically."""
+    """Generate per ``config`` (with ``generator``, if given) and write ``path`` atomically.
+
+    ``compact`` leaves out what training never reads (the simulator states, next observations
+    and rewards) and gzips the arrays: the same pairs in a file of 0.26-0.41 the size (D'Claw
+    and qbchain, paper sizes), for a study that commits its datasets (rendering a demo needs its
+    states: write it in full)."""
     t0 = time.perf_counter()
     generator = Generator(config.task, config.env_config) if generator is None else generator
     episodes, summary = generator.generate(config, progress=progress)
     summary = dataclasses.replace(summary, seconds=time.perf_counter() - t0)
     meta = metadata(config, summary, generator.env)
     env_args = {"env_name": config.task, "type": ENV_TYPE, "env_kwargs": dict(config.env_config)}
-    atdata.write(path, episodes, meta, n_valid_expert=config.n_valid, env_args=env_args)
+    if compact:
+        episodes = [dataclasses.replace(e, states=None, next_obs=None, rewards=None)
+                    for e in episodes]
+    atdata.write(path, episodes, meta, n_valid_expert=config.n_valid, env_args=env_args,
+                 compress=compact)
     return summary
 
 
@@ -445,12 +455,14 @@ def check_current(ds: atdata.Dataset, path="dataset") -> atdata.Dataset:
 
 
 def load_or_generate(
-    path, config: GeneratorConfig, *, progress: bool = False, generator: Generator | None = None
+    path, config: GeneratorConfig, *, progress: bool = False, generator: Generator | None = None,
+    compact: bool = False,
 ) -> atdata.Dataset:
     """The dataset at ``path`` if this generator version made it from ``config``; else generate
     it there first (an old or unreadable file is replaced, with a one-line note on stderr).
 
-    For experiments that build their data on the fly and cache it to a file.
+    For experiments that build their data on the fly and cache it to a file; ``compact`` as in
+    :func:`write_dataset`.
     """
     if os.path.exists(path):
         try:
@@ -465,7 +477,7 @@ def load_or_generate(
             json.dumps(config.to_dict())
         ):
             return ds
-    write_dataset(path, config, progress=progress, generator=generator)
+    write_dataset(path, config, progress=progress, generator=generator, compact=compact)
     return atdata.read(path, task=config.task)
 
 

@@ -97,6 +97,23 @@ def test_same_input_same_bytes(tmp_path, written):
     assert _sha(other) != _sha(path)
 
 
+def test_compressed_file_reads_the_same_and_is_reproducible(tmp_path, written):
+    # write(compress=True): gzip under the same layout, plain h5py and read() see the same arrays,
+    # the same input gives the same bytes.
+    path, episodes = written
+    first, again = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
+    for p in (first, again):
+        data.write(p, episodes, META, n_valid_expert=2, compress=True)
+    assert _sha(first) == _sha(again) != _sha(path)
+    with h5py.File(first, "r") as f:
+        assert f["data/demo_0/actions"].compression == "gzip"
+    plain, packed = data.read(path), data.read(first)
+    for a, b in zip(plain.episodes, packed.episodes, strict=True):
+        for field in ("obs", "actions", "deviation", "states", "rewards", "next_obs"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    assert data.mix(plain, 3, 3, seed=1).digest == data.mix(packed, 3, 3, seed=1).digest
+
+
 def test_truncated_and_corrupt_files(tmp_path, written):
     path, _ = written
     raw = path.read_bytes()

@@ -238,6 +238,19 @@ def test_qbchain_same_seed_same_bytes(qbchain, tmp_path):
 
 
 @pytest.mark.slow
+def test_compact_file_keeps_the_pairs_and_drops_the_rest(qbchain, tmp_path):
+    gen, config, _, _ = qbchain
+    full, compact = tmp_path / "full.hdf5", tmp_path / "compact.hdf5"
+    demos.write_dataset(full, config, generator=gen)
+    demos.write_dataset(compact, config, generator=gen, compact=True)
+    a, b = atdata.read(full), atdata.read(compact)
+    assert all(e.states is None and e.next_obs is None and e.rewards is None for e in b.episodes)
+    assert a.metadata == b.metadata and a.masks == b.masks
+    assert atdata.mix(a, 4, 6).digest == atdata.mix(b, 4, 6).digest
+    assert compact.stat().st_size < 0.6 * full.stat().st_size  # 12 tiny episodes: 0.50
+
+
+@pytest.mark.slow
 def test_load_or_generate_caches(qbchain, tmp_path):
     gen, config, _, _ = qbchain
     path = tmp_path / "cache.hdf5"

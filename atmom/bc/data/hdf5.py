@@ -37,6 +37,9 @@ _LIBVER = ("v110", "v110")
 # Fletcher-32 checksums on every array, so a damaged file fails to read instead of loading noise
 # (the v110 format already checksums its metadata); no timestamps, so bytes are reproducible.
 _DSET = {"track_times": False, "fletcher32": True}
+# write(..., compress=True): gzip (deflate, deterministic) after the byte shuffle, for files a
+# study commits.
+_GZIP = {"compression": "gzip", "compression_opts": 9, "shuffle": True}
 # How to make a file of the current version from an old one.
 _REGENERATE = "regenerate it with `python -m envs.demos --task TASK --out PATH`"
 
@@ -71,6 +74,7 @@ def write(
     *,
     n_valid_expert: int = 0,
     env_args: Mapping[str, Any] | None = None,
+    compress: bool = False,
 ) -> None:
     """Write ``episodes`` to ``path`` atomically (temporary file in the same folder, then rename).
 
@@ -85,6 +89,7 @@ def write(
       n_valid_expert: how many expert episodes (the last ones) form the validation split.
       env_args: robomimic's ``{"env_name", "type", "env_kwargs"}``; default the task, type
         ``None``, no keywords.
+      compress: gzip every array (any HDF5 reader decompresses it; the bytes stay reproducible).
     """
     episodes = tuple(episodes)
     if "task" not in metadata or not isinstance(metadata["task"], str):
@@ -99,6 +104,7 @@ def write(
     masks = make_masks(episodes, n_valid_expert)
     masks.update(_robomimic_masks(masks))
     bounds = np.cumsum([0] + [w for _, w in keys])
+    dset = {**_DSET, **(_GZIP if compress else {})}
 
     # Never leave a half-written file behind, whatever interrupts the write (atmom._io).
     with atomic_path(path, suffix=".hdf5") as tmp:
@@ -122,16 +128,16 @@ def write(
                         continue
                     og = g.create_group(group)
                     for j, (k, _) in enumerate(keys):
-                        og.create_dataset(k, data=x[:, bounds[j] : bounds[j + 1]], **_DSET)
-                g.create_dataset("actions", data=e.actions, **_DSET)
+                        og.create_dataset(k, data=x[:, bounds[j] : bounds[j + 1]], **dset)
+                g.create_dataset("actions", data=e.actions, **dset)
                 if e.rewards is not None:
-                    g.create_dataset("rewards", data=e.rewards, **_DSET)
+                    g.create_dataset("rewards", data=e.rewards, **dset)
                 dones = np.zeros(e.num_samples, np.int64)
                 dones[-1] = 1
-                g.create_dataset("dones", data=dones, **_DSET)
-                g.create_dataset("deviation", data=e.deviation, **_DSET)
+                g.create_dataset("dones", data=dones, **dset)
+                g.create_dataset("deviation", data=e.deviation, **dset)
                 if e.states is not None:
-                    g.create_dataset("states", data=e.states, **_DSET)
+                    g.create_dataset("states", data=e.states, **dset)
                 g.attrs["num_samples"] = np.int64(e.num_samples)
                 g.attrs["success"] = np.bool_(e.success)
                 g.attrs["operator"] = e.operator
