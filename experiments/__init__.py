@@ -26,5 +26,7 @@ EXTRA_NAMES = ("qbchain_lr", "dclaw_lr")
 # in every preset (their size is many times a figure's).
 DOSE_NAMES = ("qbchain_dose", "dclaw_dose")
 ALL_NAMES = NAMES + EXTRA_NAMES + DOSE_NAMES
+# The v2 study's experiments (experiments.specs.V2_SPECS): run by reproduce --preset v2.
+V2_NAMES = ("v2_qbchain", "v2_qbchain_clean", "v2_dclaw")
 
-__all__ = ["ALL_NAMES", "DOSE_NAMES", "EXTRA_NAMES", "NAMES"]
+__all__ = ["ALL_NAMES", "DOSE_NAMES", "EXTRA_NAMES", "NAMES", "V2_NAMES"]

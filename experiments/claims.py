@@ -15,6 +15,14 @@ Metrics, per model, oriented so that larger is better:
 * ``val_nll``, ``action_mse``: offline, on the held-out expert pairs (lower is better, so negated);
 * ``median_k``: the median over parameter leaves of the dof factor k of the model's last record,
   compared with the constant ``reference`` (``b`` is then ``None``).
+
+With dataset replicates or fresh starts (conditions with a ``replicates`` section, from
+``experiments.runner.conditions``) a claim is estimated over datasets, the models paired by seed
+within each, and starts (:func:`atmom.bc.stats.hierarchical_comparison`: nested with fresh
+starts, crossed with shared ones), on the 0/1 outcome of every run for the success metrics and
+on per-model values for the others; the per-dataset estimates are kept beside the pooled one,
+with the claim's own variance components, from which :func:`verdicts` reports its power at
+Holm's first step (:data:`POWER_EFFECT`, and TOST at a true 0).
 """
 
 from __future__ import annotations
@@ -35,6 +43,9 @@ FAMILIES = ("primary", "secondary")
 MARGIN = 0.05
 HALF_WIDTH = 0.05
 ALPHA = 0.05
+# The true difference whose power a hierarchical claim reports (success points), beside TOST's at
+# a true 0 within its margin.
+POWER_EFFECT = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,10 +142,14 @@ def paired_values(claim: Claim, mixes: Sequence, conditions: dict[str, dict]):
 
 
 def compare(claim: Claim, mixes: Sequence, conditions: dict[str, dict], *, seed: int = 0) -> dict:
-    """The claim's paired comparison, without a verdict (that needs the study: :func:`verdicts`)."""
+    """The claim's paired comparison, without a verdict (that needs the study: :func:`verdicts`);
+    over datasets, models and starts where the conditions have replicates."""
     from atmom.bc import stats
 
     claim = claim.resolved(len(mixes))
+    keys = arm_keys(claim, mixes)
+    if keys[0] in conditions and "replicates" in conditions[keys[0]]:
+        return _compare_hierarchical(claim, keys, conditions)
     a, b, key_a, key_b = paired_values(claim, mixes, conditions)
     ok = np.isfinite(a) & np.isfinite(b)
     # An equivalence margin in success points; the other metrics have no such scale here.
@@ -166,6 +181,94 @@ def compare(claim: Claim, mixes: Sequence, conditions: dict[str, dict], *, seed:
     }
 
 
+def replicate_outcomes(entry: dict, metric: str) -> dict[int, np.ndarray]:
+    """A replicated condition's outcomes per dataset seed, ``[models, runs]`` oriented
+    larger-is-better: every run's 0/1 success for the success metrics, else the per-model value
+    as one "run" (NaN: missing)."""
+    if metric in ("success", "success_last_step"):
+        values = np.asarray(entry[f"{metric}_per_run"], float)
+    else:
+        values = per_model(entry, metric)[:, None]
+    reps = entry["replicates"]
+    parts = np.split(values, np.cumsum([r["models"] for r in reps])[:-1])
+    return {r["dataset_seed"]: x for r, x in zip(reps, parts, strict=True)}
+
+
+def _compare_hierarchical(claim: Claim, keys: list[str], conditions: dict[str, dict]) -> dict:
+    """:func:`compare` over datasets, paired models and starts (module docstring)."""
+    from atmom.bc import stats
+
+    for key in keys:
+        if key not in conditions:
+            raise ValueError(f"claim {claim.text!r} refers to {key!r}, not a condition of this run")
+    xa = replicate_outcomes(conditions[keys[0]], claim.metric)
+    xb = (replicate_outcomes(conditions[keys[1]], claim.metric) if claim.b is not None else
+          {d: np.full_like(x, claim.reference) for d, x in xa.items()})
+    seeds, a, b = [], [], []
+    for d in (d for d in xa if d in xb):  # models 1..n on every dataset: the first n pair up
+        n = min(len(xa[d]), len(xb[d]))
+        ok = np.isfinite(xa[d][:n]).all(1) & np.isfinite(xb[d][:n]).all(1)
+        if ok.sum() >= 2:
+            seeds, a, b = [*seeds, d], [*a, xa[d][:n][ok]], [*b, xb[d][:n][ok]]
+    if not seeds:
+        raise ValueError(f"claim {claim.text!r}: no dataset replicate has two models with "
+                         "finite values in both arms")
+    per_run = a[0].shape[1] > 1
+    fresh = conditions[keys[0]].get("starts") == "fresh"
+    starts = "crossed" if per_run and not fresh else "nested"
+    margin = claim.margin if claim.metric in ("success", "success_last_step") else None
+    c = stats.hierarchical_comparison(a, b, starts=starts, margin=margin)
+    components = None
+    if per_run:
+        v = stats.variance_components(a, b, starts=starts)
+        components = {k: (None if math.isnan(x) else float(x)) for k, x in v._asdict().items()}
+    sign = METRICS[claim.metric]
+    pair_means = np.concatenate([x.mean(1) - y.mean(1) for x, y in zip(a, b, strict=True)])
+    return {
+        "text": claim.text, "kind": claim.kind, "metric": claim.metric, "family": claim.family,
+        "central": claim.central, "paper_lines": claim.paper_lines, "a": keys[0],
+        "b": keys[1] if claim.b is not None else None, "reference": claim.reference,
+        "margin": margin,
+        "value_a": float(sign * np.mean(np.concatenate(a))),
+        "value_b": float(sign * np.mean(np.concatenate(b))),
+        "n_models": int(c.n),
+        "difference": float(c.point),
+        "ci_95": [float(c.low), float(c.high)],
+        "half_width": float(c.half_width),
+        "p": float(c.p),
+        "p_equiv": None if c.p_equiv is None else float(c.p_equiv),
+        "per_seed_difference_sd": float(np.std(pair_means, ddof=1)),
+        "se": float(c.se), "df": float(c.df),
+        "design": {"datasets": len(seeds), "models": int(min(len(x) for x in a)),
+                   "runs": int(a[0].shape[1]), "starts": starts},
+        "per_dataset": [{"dataset_seed": d, "difference": float(p.point),
+                         "ci_95": [float(p.low), float(p.high)], "n_models": int(p.n)}
+                        for d, p in zip(seeds, c.per_dataset, strict=True)],
+        "variance_components": components,
+    }
+
+
+def claim_power(judged: dict, family: int, alpha: float = ALPHA) -> dict | None:
+    """A hierarchical claim's power at Holm's first-step level ``alpha / family`` from its own
+    variance components: of the two-sided test at a true :data:`POWER_EFFECT`, and of TOST at a
+    true 0 within its margin (``atmom.bc.stats.power``); None without components."""
+    from atmom.bc import stats
+
+    comps, design = judged.get("variance_components"), judged.get("design")
+    if comps is None or design is None:
+        return None
+    c = stats.Components(*(math.nan if comps[k] is None else comps[k]
+                           for k in stats.Components._fields))
+    try:
+        p = stats.power(c, datasets=design["datasets"], models=design["models"],
+                        runs=design["runs"], starts=design["starts"], effect=POWER_EFFECT,
+                        margin=judged.get("margin") or MARGIN, family=family, alpha=alpha)
+    except ValueError:  # no variance at all (every run of both arms alike): nothing to say
+        return None
+    return {"effect": POWER_EFFECT, "level": alpha / family, "difference": float(p.difference),
+            "equivalence": float(p.equivalence)}
+
+
 def verdicts(judged: Sequence[dict], *, alpha: float = ALPHA, scope: str = "study") -> list[dict]:
     """``judged`` (from :func:`compare`) with Holm-adjusted p-values and verdicts
     (:func:`atmom.bc.stats.verdicts`), each family adjusted across all of ``judged`` together.
@@ -173,7 +276,8 @@ def verdicts(judged: Sequence[dict], *, alpha: float = ALPHA, scope: str = "stud
     A ``greater`` claim is *reproduced* when the adjusted test finds ``a`` above ``b``,
     *contradicted* when below, *equivalent* when the two are shown to be within the margin, else
     *inconclusive*; an ``equivalent`` claim is *reproduced* when equivalence is shown,
-    *contradicted* when a difference is.
+    *contradicted* when a difference is. A hierarchical claim also gets its ``power`` at its
+    family's Holm first-step level (:func:`claim_power`).
     """
     from atmom.bc import stats
 
@@ -189,4 +293,6 @@ def verdicts(judged: Sequence[dict], *, alpha: float = ALPHA, scope: str = "stud
         for i, word, p in zip(idx, words, p_holm, strict=True):
             out[i].update(verdict=word, p_holm=float(p),
                           holm_scope=f"{scope}, {family} family of {len(idx)} claims")
+            if "variance_components" in out[i]:
+                out[i]["power"] = claim_power(out[i], len(idx), alpha)
     return out

@@ -18,13 +18,13 @@ from experiments.config import ExperimentConfig
 
 # Flags that override config fields of the same name.
 _FIELD_FLAGS = ("seeds", "runs", "steps", "batch_size", "learning_rate", "params", "impl",
-                "grad_kernel", "pad_models")
+                "grad_kernel", "pad_models", "dataset_seeds", "starts")
 _POSITIVE = ("seeds", "runs", "steps", "batch_size", "bcnd_rounds", "devices", "max_models",
              "pilot_models")
 # Flags that only matter when experiments run: an error with --summary-only.
 _RUN_FLAGS = ("seeds", "runs", "steps", "batch_size", "learning_rate", "params", "optimizers",
               "methods", "bcnd_rounds", "devices", "impl", "max_models", "pilot_models", "skills",
-              "grad_kernel", "pad_models")
+              "grad_kernel", "pad_models", "dataset_seeds", "starts")
 
 
 def build_parser(prog: str, description: str, *, study: bool = False) -> argparse.ArgumentParser:
@@ -56,6 +56,13 @@ def build_parser(prog: str, description: str, *, study: bool = False) -> argpars
                    help="pow2: train and evaluate each chunk of models as the next power of two "
                         "(at least 32), the padding models dropped, so chunks of other sizes "
                         "reuse the compiled programs; auto (default): pow2 on a GPU, off on a CPU")
+    p.add_argument("--dataset-seeds", type=int, nargs="+", default=None, metavar="S",
+                   help="generator seeds of the dataset replicates: every row trains its models "
+                        "on each, and claims are estimated across them (default: the preset's; "
+                        "seed 0 alone except in the v2 preset)")
+    p.add_argument("--starts", choices=cfglib.STARTS, default=None,
+                   help="shared: every model on the evaluation seeds 1..runs; fresh: each model "
+                        "on its own starts (default: the preset's; fresh in the v2 preset)")
     p.add_argument("--deterministic", action="store_true",
                    help="ask XLA for deterministic GPU kernels and highest matmul precision "
                         "(set before JAX starts; recorded in the results)")
@@ -84,6 +91,9 @@ def build_parser(prog: str, description: str, *, study: bool = False) -> argpars
     if study:
         p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run only these")
         p.add_argument("--summary-only", action="store_true", help="only rebuild summary.md")
+        p.add_argument("--dry-run", action="store_true",
+                       help="print the compiled programs, model-steps and env-steps the run "
+                            "would take, and run nothing")
     else:
         p.add_argument("--video", type=int, default=None, metavar="MODEL_INDEX",
                        help="render this model's first evaluation run of every condition")
@@ -139,6 +149,13 @@ def check_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> No
         for flag in ("max_models", "pilot_models"):
             if getattr(args, flag) is not None:
                 parser.error(f"--{flag.replace('_', '-')} only applies to --preset decisive")
+    elif args.dataset_seeds is not None or args.starts is not None:
+        parser.error("--dataset-seeds and --starts do not apply to --preset decisive (its pilot "
+                     "sizes each claim on one dataset with shared starts)")
+    seeds = args.dataset_seeds or ()
+    if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        parser.error(f"--dataset-seeds must be distinct non-negative ints, got "
+                     f"{' '.join(map(str, seeds))}")
     if args.devices is not None and args.devices > 1:
         import jax
 
@@ -200,9 +217,10 @@ def parse_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> a
 
 
 def configs_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace,
-                      presets: Sequence[tuple[str, Callable[[str], ExperimentConfig]]]
-                      ) -> list[ExperimentConfig]:
-    """Each ``(name, preset function)``'s config under the flags; errors name the experiment."""
+                      presets: Sequence[tuple[str, Callable[[str], ExperimentConfig]]], *,
+                      check_out: bool = True) -> list[ExperimentConfig]:
+    """Each ``(name, preset function)``'s config under the flags; errors name the experiment.
+    ``check_out`` then creates ``--out`` (or says why it cannot)."""
     configs = []
     for name, preset_fn in presets:
         try:
@@ -215,7 +233,8 @@ def configs_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace,
         parser.error(problem)
     # Last, so that a rejected command line creates no folder.
     try:
-        results.check_out_dir(args.out)
+        if check_out:
+            results.check_out_dir(args.out)
     except ValueError as err:
         parser.error(str(err))
     return configs

@@ -9,12 +9,14 @@ import JAX.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
 from typing import Any, NamedTuple
 
 from experiments import rows as rowtable
 
-PRESETS = ("quick", "paper", "decisive")
+PRESETS = ("quick", "paper", "decisive", "v2")
 METHODS = rowtable.METHODS
 # The training steps of atmom_cpu a study can take (experiments.training.row_kernel): its gradient
 # kernel, or with the Adam/t-Adam/At-Adam update inside; None: the built-in XLA step.
@@ -22,6 +24,9 @@ GRAD_KERNELS = (None, "cpu", "cpu_step")
 IMPLS = ("jax", "warp")  # envs.mjx_env.IMPLS, spelled out to stay free of JAX at import
 # How a chunk's model count is padded for compilation (experiments.training.padded_models).
 PAD_MODELS = ("auto", "pow2", "off")
+# Where each model's evaluation starts come from (atmom.bc.evaluate): "shared" by every model (the
+# seeds 1..runs), or "fresh" per model (fresh_keys: per dataset replicate and training seed).
+STARTS = ("shared", "fresh")
 
 
 class Scale(NamedTuple):
@@ -49,6 +54,45 @@ DECISIVE_STEPS = {"dclaw": 60_000}
 # at least this many evaluation runs per model.
 DECISIVE_PILOT = 32
 DECISIVE_MIN_RUNS = 10
+
+
+class V2Sizes(NamedTuple):
+    """The v2 preset's sizes (docs/results/v2/PLAN.md fixes them; no pilot sizes anything)."""
+
+    dataset_seeds: tuple[int, ...]  # the replicates' generator seeds (0: the earlier studies')
+    runs: int  # fresh evaluation starts per model
+    models: int  # per replicate, of the primary rows
+    exploratory_models: int  # per replicate, of the exploratory rows
+    exploratory_rows: tuple[str, ...]
+
+
+# Provisional until the plan fixes them: 16 replicates (seeds 900+ are the calibration's), 50
+# fresh starts per model, 24 models per primary arm and replicate, 8 for t-Adam.
+V2 = V2Sizes(tuple(range(1, 17)), 50, 24, 8, ("t_adam",))
+# Each task's training steps and env config for the v2 preset, written by the calibration:
+# {"<task>": {"steps": int, "env_config": {...}}, ...}.
+V2_CALIBRATION = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                              "docs", "results", "v2", "calibration.json")
+
+
+def v2_calibration(task: str, path: str | None = None) -> tuple[int, dict]:
+    """``(steps, env_config)`` of ``task`` from the v2 calibration file (:data:`V2_CALIBRATION`);
+    a missing file or entry is a one-line ``ValueError``."""
+    path = V2_CALIBRATION if path is None else path
+    if not os.path.exists(path):
+        raise ValueError(f"the v2 preset takes each task's training steps and env config from "
+                         f"{path}, which does not exist: run the calibration first")
+    try:
+        with open(path) as f:
+            entry = json.load(f)[task]
+        steps, env_config = entry["steps"], entry["env_config"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: no steps and env_config for {task!r} ({type(err).__name__}: "
+                         f"{err})") from None
+    if not _positive_int(steps) or not isinstance(env_config, dict):
+        raise ValueError(f"{path}: {task!r} needs a positive int steps and an env_config object, "
+                         f"got {steps!r}, {env_config!r}")
+    return steps, env_config
 
 
 def calibrated_env(task: str) -> dict:
@@ -164,6 +208,22 @@ class ExperimentConfig:
         the same seeds' models, equal to an unpadded run's up to float rounding.
       out: result folder.
       video: render this model index's first evaluation run of every condition (``None``: none).
+      dataset_seeds: the generator seeds of the dataset replicates (``None``: ``dataset.seed``
+        alone); every (mix, row) trains its models on each, the same seeds ``1..M`` on every
+        one, and ``dataset`` is then replicate 0's generator (its seed the first of these).
+      starts: ``"shared"`` evaluates every model on the runs' seeds ``1..runs``; ``"fresh"`` each
+        model of replicate ``d`` and seed ``i`` on its own starts
+        (``atmom.bc.evaluate.fresh_keys(..., dataset=dataset_seeds[d])``).
+      row_seeds: ``((row key, models), ...)``: rows that train fewer (or more) models than
+        ``seeds`` (e.g. exploratory arms).
+      compact_datasets: datasets this run generates leave out the pairs' simulator states, next
+        observations and rewards, and are gzip-compressed (``envs.demos.write_dataset``); the
+        training pairs are the same. Not part of a row's fingerprint.
+
+    With several replicates or fresh starts (:attr:`hierarchical`) a claim's interval is
+    estimated over datasets, paired models and starts (``atmom.bc.stats.hierarchical_comparison``);
+    each replicate trains its models in one program with the others (``experiments.training.
+    train_replicates``), which supports the built-in step on one device and plain BC only.
     """
 
     name: str
@@ -193,6 +253,10 @@ class ExperimentConfig:
     deterministic: bool = False
     grad_kernel: str | None = None
     pad_models: str = "auto"
+    dataset_seeds: tuple[int, ...] | None = None
+    starts: str = "shared"
+    row_seeds: tuple[tuple[str, int], ...] = ()
+    compact_datasets: bool = False
 
     def __post_init__(self):
         from envs.demos import GeneratorConfig, task_name
@@ -233,6 +297,7 @@ class ExperimentConfig:
             raise ValueError(f"methods must hold 'bc' (the optimizers' rows, which the claims "
                              f"compare) and no repeats, got {', '.join(self.methods)}")
         self._check_dataset()
+        self._check_replicates()
         for name in ("seeds", "runs", "steps", "batch_size", "dof_records", "bcnd_rounds",
                      "devices"):
             v = getattr(self, name)
@@ -281,12 +346,62 @@ class ExperimentConfig:
                     f"({n_train} training expert, {self.dataset.n_amateur} amateur)"
                 )
 
-    def mix_dataset(self, i: int):
-        """The dataset mix ``i`` is drawn from: ``dataset``, at the mix's own skill if set."""
-        skill = self.mixes[i].skill
-        if skill is None or skill == self.dataset.skill:
+    def _check_replicates(self) -> None:
+        seeds = self.dataset_seeds
+        if seeds is None:
+            object.__setattr__(self, "dataset_seeds", (self.dataset.seed,))
+        else:
+            seeds = tuple(seeds)
+            if not seeds or len(set(seeds)) != len(seeds) or not all(
+                    isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
+                raise ValueError(f"dataset_seeds must be distinct non-negative ints, got {seeds!r}")
+            object.__setattr__(self, "dataset_seeds", seeds)
+            if self.dataset.seed != seeds[0]:
+                object.__setattr__(self, "dataset", dataclasses.replace(self.dataset,
+                                                                        seed=seeds[0]))
+        if self.starts not in STARTS:
+            raise ValueError(f"starts must be one of {', '.join(STARTS)}, got {self.starts!r}")
+        pairs = tuple(tuple(p) for p in self.row_seeds)
+        object.__setattr__(self, "row_seeds", pairs)
+        keys = [k for k, _ in pairs]
+        if len(set(keys)) != len(keys) or not all(_positive_int(n) for _, n in pairs):
+            raise ValueError(f"row_seeds must give each row once a positive model count, "
+                             f"got {pairs!r}")
+        unknown = set(keys) - {*self.optimizers, *self.extra_optimizers}
+        if unknown:
+            raise ValueError(f"row_seeds names rows this experiment does not train: "
+                             f"{', '.join(sorted(unknown))}")
+        if self.hierarchical:
+            why = ("devices > 1" if self.devices > 1 else
+                   f"grad_kernel={self.grad_kernel!r}" if self.grad_kernel is not None else
+                   "a BCND row" if "bcnd" in self.methods else None)
+            if why:
+                raise ValueError(f"dataset replicates and fresh starts train plain BC with the "
+                                 f"built-in step on one device: not with {why}")
+
+    @property
+    def hierarchical(self) -> bool:
+        """Several dataset replicates or fresh starts: claims over datasets, models, starts."""
+        return len(self.dataset_seeds) > 1 or self.starts == "fresh"
+
+    def models(self, row_key: str) -> int:
+        """Models per replicate of row ``row_key``: ``row_seeds``' count, else ``seeds``."""
+        return dict(self.row_seeds).get(row_key, self.seeds)
+
+    def replicate_dataset(self, replicate: int = 0):
+        """The generator of dataset replicate ``replicate``: ``dataset`` with its seed."""
+        if not replicate:
             return self.dataset
-        return dataclasses.replace(self.dataset, skill=float(skill))
+        return dataclasses.replace(self.dataset, seed=self.dataset_seeds[replicate])
+
+    def mix_dataset(self, i: int, replicate: int = 0):
+        """The dataset mix ``i`` is drawn from on replicate ``replicate``: that replicate's
+        (:meth:`replicate_dataset`), at the mix's own skill if set."""
+        base = self.replicate_dataset(replicate)
+        skill = self.mixes[i].skill
+        if skill is None or skill == base.skill:
+            return base
+        return dataclasses.replace(base, skill=float(skill))
 
     @property
     def rows(self) -> tuple[rowtable.Row, ...]:
@@ -313,6 +428,8 @@ class ExperimentConfig:
         for name in ("optimizers", "extra_optimizers", "methods"):
             d[name] = list(d[name])
         d["dataset"] = self.dataset.to_dict()
+        d["dataset_seeds"] = list(self.dataset_seeds)
+        d["row_seeds"] = dict(self.row_seeds)
         return d
 
 

@@ -1,11 +1,14 @@
 """Run the paper's experiments and write ``<out>/summary.md``: every success rate with its 95 %
 CIs next to the paper's claims, each judged with Holm's correction across the whole study.
 
-``python -m experiments.reproduce --preset quick`` (minutes on a CPU), ``--preset paper``, or
+``python -m experiments.reproduce --preset quick`` (minutes on a CPU), ``--preset paper``,
 ``--preset decisive`` (models per arm sized by a pilot so that each claim's 95 % interval is about
-±5 points; hours on a CPU, resumable). ``--only NAME ...`` runs a subset (the learning-rate
-experiments ``qbchain_lr``, ``dclaw_lr`` run by default only in the decisive preset, the
-exploratory dose-response experiments ``qbchain_dose``, ``dclaw_dose`` only when named);
+±5 points; hours on a CPU, resumable), or ``--preset v2`` (the v2 study's experiments,
+``experiments.specs.V2_SPECS``: every claim across dataset replicates with fresh starts, sizes
+fixed in advance; ``--dry-run`` prints what it would compile and compute). ``--only NAME ...``
+runs a subset (the learning-rate experiments ``qbchain_lr``, ``dclaw_lr`` run by default only
+in the decisive preset, the exploratory dose-response experiments ``qbchain_dose``,
+``dclaw_dose`` only when named);
 ``--summary-only`` rebuilds summary.md from the JSON files already in ``--out``. Every other flag
 is an experiment CLI's and applies to every experiment. One process runs everything, so
 datasets, environments and compiled evaluators are shared between the experiments; rows already
@@ -19,7 +22,7 @@ import sys
 import time
 from collections.abc import Sequence
 
-from experiments import ALL_NAMES, EXTRA_NAMES, NAMES, cli, results, runner
+from experiments import ALL_NAMES, EXTRA_NAMES, NAMES, V2_NAMES, cli, results, runner
 from experiments import claims as claimlib
 from experiments.specs import SPECS
 
@@ -124,6 +127,36 @@ def _claims_table(results_by_name: dict[str, dict]) -> list[str]:
     return lines
 
 
+def _replicate_table(results_by_name: dict[str, dict]) -> list[str]:
+    """The claims estimated across dataset replicates (or fresh starts): design, the pooled
+    estimate with its t interval, p (Holm), p of TOST, power at Holm's first step, and every
+    dataset's own estimate."""
+    rows = [(name, j) for name, j in study_claims(results_by_name) if "per_dataset" in j]
+    if not rows:
+        return []
+    lines = ["", "## Claims across dataset replicates", "",
+             "Pooled: the mean of the datasets' mean differences, 95 % t interval on its "
+             "variance over datasets (`ci_claims`); power: of the two-sided test at a true "
+             "difference of 5 points and of TOST at a true 0 within the margin, at the Holm "
+             "first-step level of the claim's family, from the claim's own variance components.",
+             "", "| experiment | claim | datasets x models x runs (starts) | A − B (95 % CI) | "
+             "p (Holm) | p TOST | power 5 pts / TOST | per dataset: seed A − B (95 % CI) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, j in rows:
+        d, (lo, hi) = j["design"], j["ci_95"]
+        power = j.get("power")
+        pw = "–" if not power else (f"{100 * power['difference']:.0f} % / "
+                                    f"{100 * power['equivalence']:.0f} %")
+        per = "; ".join(f"{p['dataset_seed']}: {_num(j, p['difference'], True)} "
+                        f"({_num(j, p['ci_95'][0], True)}, {_num(j, p['ci_95'][1], True)})"
+                        for p in j["per_dataset"])
+        p_equiv = "–" if j["p_equiv"] is None else f"{j['p_equiv']:.3g}"
+        lines.append(f"| {name} | {j['text']} | {d['datasets']} x {d['models']} x {d['runs']} "
+                     f"({d['starts']}) | {_num(j, j['difference'], True)} ({_num(j, lo, True)}, "
+                     f"{_num(j, hi, True)}) | {j['p_holm']:.3g} | {p_equiv} | {pw} | {per} |")
+    return lines
+
+
 def _dof_tables(results_by_name: dict[str, dict]) -> list[str]:
     lines = []
     for name, r in results_by_name.items():
@@ -147,7 +180,7 @@ def summary_markdown(results_by_name: dict[str, dict], wall_s: float | None = No
     if any_result is not None:
         lines += _header(any_result, wall_s)
     lines += _rates_table(results_by_name) + _claims_table(results_by_name)
-    lines += _dof_tables(results_by_name)
+    lines += _replicate_table(results_by_name) + _dof_tables(results_by_name)
     sized = [(name, s) for name, r in results_by_name.items()
              for s in r.get("decisive", {}).get("claims", []) if "models_per_arm" in s]
     if sized:
@@ -166,6 +199,78 @@ def summary_markdown(results_by_name: dict[str, dict], wall_s: float | None = No
         timing.append(f"| {name} | {r['timings']['total_s']:.0f} | "
                       + ("–" if rows_s is None else f"{rows_s:.0f}") + " |")
     return "\n".join(lines + timing) + "\n"
+
+
+def plan(configs: Sequence) -> dict:
+    """What running ``configs`` from nothing computes, with chunks padded as on a GPU
+    (``pad_models`` ``"auto"`` as ``"pow2"``): per experiment its training calls, model-steps
+    (padding models included) and evaluated env-steps; the distinct compiled programs (training:
+    one per row config, shape, replicates stacked and models; evaluation: one per env, models
+    and key shape; demo rollouts: one per task variant and batch size); the dataset files and
+    the fewest env-steps their generation takes (every episode to its budget, in whole
+    batches)."""
+    from envs.tasks import get as get_task
+    from experiments import training
+
+    programs = {"training": set(), "evaluation": set(), "demo rollouts": set()}
+    datasets, experiments = {}, []
+    for cfg in configs:
+        spec = get_task(cfg.task)
+        facts = spec.facts()
+        dims = (facts["obs_dim"], facts["action_dim"])
+        budget = cfg.budget or dict(cfg.dataset.env_config).get("episode_length",
+                                                                spec.episode_budget)
+        d = len(cfg.dataset_seeds)
+        stack, calls = (d, 1) if cfg.hierarchical else (1, d)
+        mode = "pow2" if cfg.pad_models == "auto" else cfg.pad_models
+        row = {"name": cfg.name, "task": cfg.task, "replicates": d, "steps": cfg.steps,
+               "training_calls": 0, "model_steps": 0, "kept_model_steps": 0, "env_steps": 0}
+        for i in range(len(cfg.mixes)):
+            for r in range(d):
+                g = cfg.mix_dataset(i, r)
+                datasets[training.dataset_filename(g)] = (g, budget)
+            for r in cfg.rows:
+                n = cfg.models(r.key)
+                n_run = training.padded_models(n, mode)
+                tc = training.train_config(cfg, r)
+                programs["training"].add((tc, dims, stack, n_run, cfg.fixed_pairs, r.method))
+                programs["evaluation"].add((cfg.task, repr(sorted(cfg.dataset.env_config.items())),
+                                            budget, stack * n_run, cfg.runs, cfg.starts))
+                row["training_calls"] += calls
+                row["model_steps"] += d * n_run * cfg.steps
+                row["kept_model_steps"] += d * n * cfg.steps
+                row["env_steps"] += d * n_run * cfg.runs * budget
+        experiments.append(row)
+    demo_steps = 0
+    for g, budget in datasets.values():
+        programs["demo rollouts"].add((g.task, repr(sorted(g.env_config.items())), g.batch_size))
+        episodes = g.n_expert + g.n_amateur
+        demo_steps += -(-episodes // g.batch_size) * g.batch_size * budget
+    return {"experiments": experiments, "programs": {k: len(v) for k, v in programs.items()},
+            "datasets": len(datasets), "demo_env_steps": demo_steps}
+
+
+def dry_run(configs: Sequence) -> str:
+    """:func:`plan` as text."""
+    p = plan(configs)
+    lines = ["| experiment | task | replicates | steps | training calls | model-steps "
+             "(kept models) | evaluated env-steps |", "|---|---|---|---|---|---|---|"]
+    for e in p["experiments"]:
+        lines.append(f"| {e['name']} | {e['task']} | {e['replicates']} | {e['steps']} | "
+                     f"{e['training_calls']} | {e['model_steps']:.3g} ({e['kept_model_steps']:.3g})"
+                     f" | {e['env_steps']:.3g} |")
+    total = {k: sum(e[k] for e in p["experiments"])
+             for k in ("training_calls", "model_steps", "kept_model_steps", "env_steps")}
+    progs = p["programs"]
+    lines += ["", f"compiled programs: {sum(progs.values())} ("
+              + ", ".join(f"{v} {k}" for k, v in progs.items()) + ")",
+              f"training: {total['training_calls']} calls, {total['model_steps']:.4g} model-steps "
+              f"({total['kept_model_steps']:.4g} of kept models; pad_models auto counted as on "
+              "a GPU)",
+              f"evaluation: {total['env_steps']:.4g} env-steps",
+              f"datasets: {p['datasets']} files, at least {p['demo_env_steps']:.3g} env-steps to "
+              "generate those not in --out yet"]
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -193,12 +298,19 @@ def _summary_only(parser, args) -> None:
 def _main(argv: Sequence[str] | None) -> int:
     parser = cli.build_parser("python -m experiments.reproduce", __doc__, study=True)
     args = cli.parse_args(parser, argv)
-    default = NAMES + EXTRA_NAMES if args.preset == "decisive" else NAMES
+    default = {"decisive": NAMES + EXTRA_NAMES, "v2": V2_NAMES}.get(args.preset, NAMES)
     names = tuple(args.only) if args.only else default
-    unknown = [n for n in names if n not in ALL_NAMES]
+    known = ALL_NAMES + V2_NAMES
+    unknown = [n for n in names if n not in known]
     if unknown:
-        parser.error(f"unknown experiment(s) {', '.join(unknown)}; known: {', '.join(ALL_NAMES)}")
+        parser.error(f"unknown experiment(s) {', '.join(unknown)}; known: {', '.join(known)}")
     t0 = time.perf_counter()
+    if args.dry_run:
+        if args.summary_only:
+            parser.error("--dry-run and --summary-only exclude each other")
+        print(dry_run(cli.configs_from_args(parser, args, [(n, SPECS[n].config) for n in names],
+                                            check_out=False)))
+        return 0
     if args.summary_only:
         _summary_only(parser, args)
     else:

@@ -3,8 +3,10 @@
 Layout under ``<out>``:
 
 * ``<name>/rows/<mix>__<row>__seeds<first>-<last>.json``: one trained and evaluated row (one
-  chunk of its seeds), with the fingerprint of everything that determines its numbers; written as
-  soon as the row is done, so an interrupted run loses at most the row it was on;
+  chunk of its seeds), with the fingerprint of everything that determines its numbers (the digest
+  of the pairs it trained on among them); written as soon as the row is done, so an interrupted
+  run loses at most the row it was on; ``data<seed>__<mix>__...`` for a dataset replicate of
+  generator seed ``<seed>`` other than 0;
 * ``<name>.json`` and ``figures/<name>.png``: assembled from the row files once every row is there.
 
 Every file lands by an atomic rename (:mod:`atmom._io`). Importing this module does not import JAX.
@@ -63,14 +65,20 @@ def fingerprint(identity: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def row_path(out: str, name: str, mix_label: str, row: str, first: int, last: int) -> str:
-    return os.path.join(out, name, "rows", f"{mix_label}__{row}__seeds{first}-{last}.json")
+def row_path(out: str, name: str, mix_label: str, row: str, first: int, last: int, *,
+             dataset_seed: int = 0) -> str:
+    """A row file's path; a dataset replicate of generator seed ``dataset_seed`` other than 0
+    (the seed of every study before replicates) prefixes the name with ``data<seed>__``."""
+    data = f"data{dataset_seed}__" if dataset_seed else ""
+    return os.path.join(out, name, "rows", f"{data}{mix_label}__{row}__seeds{first}-{last}.json")
 
 
-def stored_seed_ranges(out: str, name: str, mix_label: str, row: str) -> list[tuple[int, int]]:
+def stored_seed_ranges(out: str, name: str, mix_label: str, row: str, *,
+                       dataset_seed: int = 0) -> list[tuple[int, int]]:
     """The ``(first, last)`` seed ranges of the files of one row that :func:`row_path` names and
     that exist, sorted."""
-    prefix = row_path(out, name, mix_label, row, 0, 0).removesuffix("0-0.json")
+    prefix = row_path(out, name, mix_label, row, 0, 0,
+                      dataset_seed=dataset_seed).removesuffix("0-0.json")
     found = []
     for path in glob.glob(glob.escape(prefix) + "*.json"):
         m = re.fullmatch(r"(\d+)-(\d+)\.json", path[len(prefix):])

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from experiments import claims as claimlib
-from experiments import results, training
+from experiments import digests, results, training
 from experiments import rows as rowtable
 from experiments.config import ExperimentConfig, condition_key
 
@@ -43,6 +43,12 @@ WARP_CONTACTS_PER_ENV = 16
 CI_IN_FIGURE = "BCa bootstrap over models (95 %)"
 CI_CLAIMS = ("BCa bootstrap of the mean difference, paired over training seeds (95 %); "
              "two-sided paired test; Holm across the claims of each family")
+CI_CLAIMS_HIERARCHICAL = (
+    "t interval of the mean over dataset replicates of each one's mean difference, paired over "
+    "training seeds, its variance s^2/D on D-1 df (one dataset: over its models, starts nested "
+    "in pairs or crossed with models; atmom.bc.stats.hierarchical_comparison) (95 %); "
+    "two-sided t test and TOST; Holm across the claims of each family; power at Holm's "
+    "first-step level from the claim's own variance components")
 
 
 def log(enabled: bool, msg: str) -> None:
@@ -83,8 +89,10 @@ class Cache:
             self.envs[key] = envs.make(task, **env_config)
         return self.envs[key]
 
-    def dataset(self, out: str, generator, progress: bool):
-        """The dataset of ``generator``: from ``<out>/datasets/``, or generated there atomically."""
+    def dataset(self, out: str, generator, progress: bool, *, compact: bool = False):
+        """The dataset of ``generator``: from ``<out>/datasets/``, or generated there atomically
+        (``compact``: without the pairs' states, next observations and rewards, gzipped), pinned
+        by the folder's manifest (:func:`experiments.digests.load_dataset`)."""
         from envs import demos
 
         path = os.path.join(out, "datasets", training.dataset_filename(generator))
@@ -98,8 +106,9 @@ class Cache:
                 if gkey not in self.generators:
                     self.generators[gkey] = demos.Generator(generator.task, generator.env_config)
                 gen = self.generators[gkey]
-            self.datasets[key] = (demos.load_or_generate(path, generator, progress=progress,
-                                                         generator=gen), path)
+            self.datasets[key] = (digests.load_dataset(path, generator, lambda: (
+                demos.load_or_generate(path, generator, progress=progress, generator=gen,
+                                       compact=compact))), path)
         return self.datasets[key]
 
     def evaluator(self, env, policy, budget: int, record_qpos: bool = False, mesh=None):
@@ -129,18 +138,28 @@ def max_envs() -> int | None:
 
 
 class Context:
-    """One experiment's run: its config and the dataset, env, policy and rows it has so far."""
+    """One experiment's run on one dataset replicate (``cfg.dataset_seeds[replicate]``): its
+    config and the dataset, env, policy and rows it has so far. ``replicas`` are the contexts of
+    all the config's replicates, this one among them (:func:`prepare` makes them)."""
 
-    def __init__(self, cfg: ExperimentConfig, cache: Cache, progress: bool, force: bool):
+    def __init__(self, cfg: ExperimentConfig, cache: Cache, progress: bool, force: bool,
+                 replicate: int = 0):
         self.cfg, self.cache, self.progress, self.force = cfg, cache, progress, force
+        self.replicate, self.dataset_seed = replicate, cfg.dataset_seeds[replicate]
         t = timer()
-        self.dataset, self.dataset_path = cache.dataset(cfg.out, cfg.dataset, progress)
+        self.dataset, self.dataset_path = self._dataset(cfg.replicate_dataset(replicate))
         self.dataset_s = t()
         self.mesh = training.seed_mesh(cfg)
         self.train_configs = {r.key: training.train_config(cfg, r) for r in cfg.rows}
         self.done: dict[tuple[int, str], dict[tuple[int, int], dict]] = {}
         self._mixes: dict[tuple[int, str], tuple] = {}
+        self._digests: dict[tuple[int, str], str] = {}
         self._policy = None
+        self.replicas = [self]
+
+    def _dataset(self, generator):
+        return self.cache.dataset(self.cfg.out, generator, self.progress,
+                                  compact=self.cfg.compact_datasets)
 
     def env(self, n_models: int | None = None):
         """The evaluation env: the dataset's task variant under ``cfg.impl``; with MuJoCo Warp,
@@ -175,38 +194,51 @@ class Context:
         return self._policy
 
     def mix_source(self, i: int):
-        """The dataset of mix ``i`` (``cfg.mix_dataset(i)``, cached like the main one)."""
-        generator = self.cfg.mix_dataset(i)
-        if generator == self.cfg.dataset:
-            return self.dataset
-        return self.cache.dataset(self.cfg.out, generator, self.progress)[0]
+        """The dataset of mix ``i`` (``cfg.mix_dataset(i, replicate)``, cached like the main
+        one)."""
+        return self._mix_source(i)[0]
+
+    def _mix_source(self, i: int):
+        generator = self.cfg.mix_dataset(i, self.replicate)
+        if generator == self.cfg.replicate_dataset(self.replicate):
+            return self.dataset, self.dataset_path
+        return self._dataset(generator)
 
     def mix(self, i: int, data_filter: str = "all"):
         """``(training pairs, untiled pair count, alpha)`` of mix ``i`` as a row of
-        ``data_filter`` (``experiments.rows.DATA``) sees it: a dose mix is cut to its amateur
-        share first, the oracle's ``"unflagged"`` then drops the deviation-flagged pairs."""
+        ``data_filter`` (``experiments.rows.DATA``) sees it (``experiments.training.row_mix``),
+        tiled to ``fixed_pairs``; its digest (:meth:`digest`) is checked against the manifest."""
         if (i, data_filter) not in self._mixes:
-            from atmom.bc import data as atdata
-            from experiments import dose
-
             m = self.cfg.mixes[i]
-            seed = self.cfg.dataset.seed
-            data = atdata.mix(self.mix_source(i), m.n_expert, m.n_amateur, seed=seed)
-            if m.amateur_share is not None:
-                try:
-                    data = dose.meet_share(data, m.amateur_share, seed)
-                except ValueError as err:
-                    raise ValueError(f"{self.cfg.name}, mix {m.label}: {err}") from None
-            if data_filter == "unflagged":
-                data = dose.drop_flagged(data)
+            seed = self.dataset_seed
+            source, path = self._mix_source(i)
+            try:
+                data = training.row_mix(source, m, seed, data_filter)
+            except ValueError as err:
+                raise ValueError(f"{self.cfg.name}, mix {m.label}: {err}") from None
+            self._digests[(i, data_filter)] = data.digest
+            digests.pin_mix(path, digests.mix_key(m.label, data_filter), data.digest)
             n_pairs, alpha = data.num_pairs, data.alpha
             if self.cfg.fixed_pairs is not None:
                 data = training.tile_pairs(data, self.cfg.fixed_pairs, seed)
             self._mixes[(i, data_filter)] = (data, n_pairs, alpha)
         return self._mixes[(i, data_filter)]
 
+    def digest(self, i: int, data_filter: str = "all") -> str:
+        """The digest of exactly the pairs (untiled) and validation pairs mix ``i`` trains on as
+        a row of ``data_filter`` sees it (``atmom.bc.data.TrainingMix.digest``)."""
+        self.mix(i, data_filter)
+        return self._digests[(i, data_filter)]
+
+    @property
+    def val_pairs(self) -> int:
+        """The most validation pairs of any replicate: stacked replicates pad theirs to it."""
+        return max(sum(e.num_samples for e in r.dataset.split("valid_expert"))
+                   for r in self.replicas)
+
     def identity(self, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> dict:
-        """Everything that determines a row chunk's numbers (its fingerprint's input)."""
+        """Everything that determines a row chunk's numbers (its fingerprint's input): the
+        config, and the digest of the data it trains on."""
         cfg = self.cfg
         row_id = {"key": row.key, "optimizer": row.optimizer, "kwargs": dict(row.kwargs),
                   "method": row.method}
@@ -214,17 +246,23 @@ class Context:
             row_id["data"] = row.data
         # A row's plug-in step only when set: the rows stored before the field keep their identity.
         kernel = training.row_kernel(cfg, row)
+        # Replicates or fresh starts: the starts and the training keys (experiments.training.
+        # replicate_keys) differ from a single dataset's rows.
+        design = {"starts": cfg.starts, "train_keys": "seed x dataset seed"} \
+            if cfg.hierarchical else {}
         return {
             **({} if kernel is None else {"grad_kernel": kernel}),
             "task": cfg.task,
-            "dataset": cfg.mix_dataset(i).to_dict(),
+            "dataset": cfg.mix_dataset(i, self.replicate).to_dict(),
             "mix": cfg.mixes[i].label,
+            "digest": self.digest(i, row.data),
             "fixed_pairs": cfg.fixed_pairs,
             "row": row_id,
             "train": self.train_configs[row.key].to_dict(),
             "bcnd_rounds": cfg.bcnd_rounds if row.method == "bcnd" else None,
             "seeds": list(seeds),
             "runs": cfg.runs,
+            **design,
             "budget": self.budget,
             # What "success" means (envs.tasks): rows judged under another rule are recomputed.
             "success_rule": self.success_rule,
@@ -236,45 +274,126 @@ class Context:
 
     def row_file(self, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> str:
         return results.row_path(self.cfg.out, self.cfg.name, self.cfg.mixes[i].label, row.key,
-                                *seeds)
+                                *seeds, dataset_seed=self.dataset_seed)
 
     def load_stored(self, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> bool:
         """Put the unit's stored entry into ``done`` if its file was computed under the unit's
-        current identity; whether it was."""
-        entry = results.load_row(self.row_file(i, row, seeds), self.identity(i, row, seeds))
+        current identity; whether it was. A file of this identity but trained on other data (its
+        digest differs from today's) is refused with a one-line ``ValueError``; a row stored
+        before digests (none recorded) is taken by the rest of its identity."""
+        path, identity = self.row_file(i, row, seeds), self.identity(i, row, seeds)
+        entry = results.load_row(path, identity)
+        if entry is None:
+            entry = results.load_row(path, {k: v for k, v in identity.items() if k != "digest"})
+        if entry is None:
+            _refuse_other_data(path, identity)
         if entry is not None:
             self.done.setdefault((i, row.key), {})[seeds] = entry
         return entry is not None
 
 
+def _refuse_other_data(path: str, identity: dict) -> None:
+    """Raise if the row file at ``path`` has ``identity`` but for its data digest."""
+    try:
+        with open(path) as f:
+            stored = json.load(f)["identity"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    digest = stored.get("digest") if isinstance(stored, dict) else None
+    if digest in (None, identity["digest"]):
+        return
+    if results.fingerprint({**stored, "digest": identity["digest"]}) == results.fingerprint(
+            identity):
+        raise ValueError(f"{path} was trained on data of digest {digest}, today's data give "
+                         f"{identity['digest']}: refusing it (--force recomputes it)")
+
+
 def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> dict:
     """Train and evaluate one chunk of one row: its raw per-seed, per-run JSON entry."""
-    import jax
+    return compute_rows([ctx], i, row, seeds)[0]
+
+
+def _train(ctxs: Sequence[Context], i: int, row: rowtable.Row, seed_list: list[int],
+           n_run: int) -> list:
+    """Each replicate's :class:`experiments.training.RowResult`: one dataset as today
+    (``train_row``), replicates in one program together (``train_replicates``)."""
+    ctx = ctxs[0]
+    tc = ctx.train_configs[row.key]
+    datas = [c.mix(i, row.data)[0] for c in ctxs]
+    if not ctx.cfg.hierarchical:
+        return [training.train_row(ctx.cfg, row, datas[0], seed_list, ctx.mesh, tc,
+                                   pad_to=n_run)]
+    return training.train_replicates(ctx.cfg, row, datas, seed_list,
+                                     [c.dataset_seed for c in ctxs], tc, pad_to=n_run,
+                                     val_pairs=ctx.val_pairs)
+
+
+def eval_keys(ctxs: Sequence[Context], seeds: list[int]):
+    """The evaluation keys of ``seeds``' models on each of ``ctxs``' replicates: the shared
+    ``[R]`` (seeds ``1..runs``), or with fresh starts ``[D x M, R]``
+    (``atmom.bc.evaluate.fresh_keys`` of each replicate's dataset seed)."""
+    import jax.numpy as jnp
 
     from atmom.bc import evaluate as ev
+
+    cfg = ctxs[0].cfg
+    if cfg.starts == "shared":
+        return ev.eval_keys(cfg.eval_seeds)
+    return jnp.concatenate([ev.fresh_keys(seeds, cfg.runs, dataset=c.dataset_seed)
+                            for c in ctxs])
+
+
+def compute_rows(ctxs: Sequence[Context], i: int, row: rowtable.Row,
+                 seeds: tuple[int, int]) -> list[dict]:
+    """Train and evaluate one chunk of one row on each replicate of ``ctxs`` (contexts of one
+    config), all replicates in one training program and one rollout: their JSON entries."""
+    import jax
+    import jax.numpy as jnp
+
     from atmom.bc import sharding
 
-    cfg = ctx.cfg
-    mix = cfg.mixes[i]
-    data, n_pairs, alpha = ctx.mix(i, row.data)
+    ctx, cfg, k = ctxs[0], ctxs[0].cfg, len(ctxs)
     seed_list = list(range(seeds[0], seeds[1] + 1))
     n = len(seed_list)
     n_run = training.padded_models(n, cfg.pad_models)
     t = timer()
-    result = training.train_row(cfg, row, data, seed_list, ctx.mesh,
-                                ctx.train_configs[row.key], pad_to=n_run)
-    jax.block_until_ready(result.params)
+    trained = _train(ctxs, i, row, seed_list, n_run)
+    jax.block_until_ready([r.params for r in trained])
     train_s = t()
-    params = result.params if cfg.params == "final" else result.best_params
-    env = ctx.env(n_run)
+    params = [r.params if cfg.params == "final" else r.best_params for r in trained]
+    env = ctx.env(k * n_run)
     policy = ctx.policy(env)
     t = timer()
     # Rolled out at the padded count too (copies of the last model), so the compiled rollout of
-    # that count serves every chunk padded to it.
-    rollouts = jax.device_get(sharding.unpad_rows(
-        ctx.cache.evaluator(env, policy, ctx.budget, mesh=ctx.mesh)(
-            sharding.pad_rows(params, n_run), ev.eval_keys(cfg.eval_seeds)), n))
+    # that count serves every chunk padded to it; the replicates' models one after another.
+    stacked = jax.tree.map(lambda *x: jnp.concatenate(x),
+                           *(sharding.pad_rows(p, n_run) for p in params))
+    rollouts = jax.device_get(ctx.cache.evaluator(env, policy, ctx.budget, mesh=ctx.mesh)(
+        stacked, eval_keys(ctxs, training.padding_seeds(seed_list, n_run))))
     eval_s = t()
+    entries = []
+    for d, (c, result) in enumerate(zip(ctxs, trained, strict=True)):
+        mine = jax.tree.map(lambda x, d=d: x[d * n_run: d * n_run + n], rollouts)
+        entry = _entry(c, i, row, seed_list, result, params[d], mine, policy)
+        # A program's time, shared out: the conditions' sums stay the study's.
+        entry["timings"] = {"train_s": train_s / k, "eval_s": eval_s / k}
+        if k > 1:
+            entry["replicates_together"] = k
+        if n_run > n:  # the timings include the padding models (training.padded_models)
+            entry["padded_to"] = n_run
+        if cfg.video is not None and seeds[0] <= cfg.video + 1 <= seeds[1]:
+            entry["video"] = render_video(c, env, policy, params[d], cfg.video + 1 - seeds[0],
+                                          entry["key"])
+        entries.append(entry)
+    return entries
+
+
+def _entry(ctx: Context, i: int, row: rowtable.Row, seed_list: list[int], result, params,
+           rollouts, policy) -> dict:
+    """The JSON entry of one replicate's chunk from its training result and rollouts."""
+    cfg = ctx.cfg
+    mix = cfg.mixes[i]
+    data, n_pairs, alpha = ctx.mix(i, row.data)
     flags = success_flags(rollouts)
     entry = {
         "key": condition_key(mix.label, row.key),
@@ -283,6 +402,8 @@ def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int])
         "n_amateur": mix.n_amateur,
         "alpha": alpha,
         "n_pairs": n_pairs,
+        "dataset_seed": ctx.dataset_seed,
+        "digest": ctx.digest(i, row.data),
         "optimizer": row.key,
         "optimizer_label": row.label,
         "method": row.method,
@@ -297,14 +418,13 @@ def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int])
         "val_nll": result.val_nll,
         "action_mse": {"per_seed": training.action_mse(policy, params, data.val_obs,
                                                        data.val_actions)},
-        "timings": {"train_s": train_s, "eval_s": eval_s},
         # Where the chunk ran: not part of its identity (a rerun elsewhere reuses it), but two
         # runs of one identity differ in their numbers when this differs (docs/results/rerun/).
         "environment": results.environment_info(),
         **result.extra,
     }
-    if n_run > n:  # the timings include the padding models (training.padded_models)
-        entry["padded_to"] = n_run
+    if cfg.starts == "fresh":
+        entry["starts"] = "fresh"
     if mix.amateur_share is not None:
         entry["amateur_share"] = mix.amateur_share
     if mix.skill is not None:
@@ -314,9 +434,6 @@ def compute_row(ctx: Context, i: int, row: rowtable.Row, seeds: tuple[int, int])
         entry["n_pairs_dropped"] = ctx.mix(i)[1] - n_pairs
     if cfg.record_dof and result.dof is not None:
         entry["dof"] = training.dof_section(result.dof)
-    if cfg.video is not None and seeds[0] <= cfg.video + 1 <= seeds[1]:
-        entry["video"] = render_video(ctx, env, policy, params, cfg.video + 1 - seeds[0],
-                                      entry["key"])
     return entry
 
 
@@ -346,33 +463,43 @@ def log_skipped(ctx: Context, name: str, skipped: int, total: int) -> None:
 
 def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, int]]],
               desc: str | None = None) -> None:
-    """Load or compute each ``(mix index, row, (first seed, last seed))`` unit into ``ctx.done``:
-    a stored row with the same fingerprint is loaded (unless ``ctx.force``), any other is
-    computed and stored at once. One line tells how many were already complete; a tqdm bar with
-    an ETA follows the rest."""
-    todo = [(i, row, seeds, ctx.identity(i, row, seeds)) for i, row, seeds in units
-            if ctx.force or not ctx.load_stored(i, row, seeds)]
+    """Load or compute each ``(mix index, row, (first seed, last seed))`` unit on every
+    replicate (``ctx.replicas``) into its ``done``: a stored row with the same fingerprint is
+    loaded (unless ``ctx.force``), the replicates of a unit missing theirs are computed together
+    (:func:`compute_rows`) and each stored at once. One line tells how many were already
+    complete; a tqdm bar with an ETA follows the rest."""
+    todo = []
+    for i, row, seeds in units:
+        missing = [r for r in ctx.replicas if ctx.force or not r.load_stored(i, row, seeds)]
+        if missing:
+            todo.append((i, row, seeds, missing))
     name = desc or ctx.cfg.name
-    log_skipped(ctx, name, len(units) - len(todo), len(units))
+    total = len(units) * len(ctx.replicas)
+    log_skipped(ctx, name, total - sum(len(t[3]) for t in todo), total)
     if not todo:
         return
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(todo), desc=name, unit="row", disable=not ctx.progress, file=sys.stderr)
+    bar = tqdm(total=sum(len(t[3]) for t in todo), desc=name, unit="row",
+               disable=not ctx.progress, file=sys.stderr)
     try:
-        for i, row, seeds, identity in todo:
+        for i, row, seeds, missing in todo:
             key = condition_key(ctx.cfg.mixes[i].label, row.key)
             bar.set_postfix_str(f"{key} seeds {seeds[0]}-{seeds[1]}")
-            entry = compute_row(ctx, i, row, seeds)
-            results.write_row(ctx.row_file(i, row, seeds), identity, entry)
-            ctx.done.setdefault((i, row.key), {})[seeds] = entry
-            bar.update()
+            identities = [r.identity(i, row, seeds) for r in missing]
+            entries = ([compute_row(missing[0], i, row, seeds)] if len(missing) == 1
+                       else compute_rows(missing, i, row, seeds))
+            for r, identity, entry in zip(missing, identities, entries, strict=True):
+                results.write_row(r.row_file(i, row, seeds), identity, entry)
+                r.done.setdefault((i, row.key), {})[seeds] = entry
+            bar.update(len(missing))
             if ctx.progress:
-                s = merge_chunks([entry])
+                s = merge_chunks(entries)
                 bad = s["nonfinite_runs"]
-                bar.write(f"[{name}] {key:28s} seeds {seeds[0]}-{seeds[1]} "
-                          f"{fmt_rate(s['success'])}  train {entry['timings']['train_s']:.1f}s "
-                          f"eval {entry['timings']['eval_s']:.1f}s"
+                where = "" if len(ctx.replicas) == 1 else f" x {len(missing)} datasets"
+                bar.write(f"[{name}] {key:28s} seeds {seeds[0]}-{seeds[1]}{where} "
+                          f"{fmt_rate(s['success'])}  train {s['timings']['train_s']:.1f}s "
+                          f"eval {s['timings']['eval_s']:.1f}s"
                           + (f"  ({bad} runs with non-finite physics, counted as failures)"
                              if bad else ""), file=sys.stderr)
     finally:
@@ -430,15 +557,61 @@ def merge_chunks(chunks: list[dict]) -> dict:
 
 
 def conditions(ctx: Context) -> dict[str, dict]:
-    """Every condition of ``ctx.done`` pooled over its chunks, in mix x row order."""
+    """Every condition of ``ctx.done`` pooled over its chunks (and with replicates or fresh
+    starts over every replicate's, with a ``replicates`` section: ``_replicated``), in mix x row
+    order."""
     out = {}
     for i, mix in enumerate(ctx.cfg.mixes):
         for row in ctx.cfg.rows:
-            chunks = ctx.done.get((i, row.key))
-            if chunks:
-                out[condition_key(mix.label, row.key)] = merge_chunks(
-                    [chunks[s] for s in sorted(chunks)])
+            per = [(r, r.done.get((i, row.key))) for r in ctx.replicas]
+            per = [(r, [c[s] for s in sorted(c)]) for r, c in per if c]
+            if not per:
+                continue
+            entry = merge_chunks([c for _, chunks in per for c in chunks])
+            if ctx.cfg.hierarchical:
+                entry = _replicated(entry, per)
+            out[condition_key(mix.label, row.key)] = entry
     return out
+
+
+def _replicated(entry: dict, per: Sequence[tuple[Context, list[dict]]]) -> dict:
+    """A condition pooled over replicates: per replicate its dataset seed, digest, pairs, alpha,
+    models and success rate (models in that order in the per-model and per-run lists), the
+    mean alpha, and the secondary metric's runs too (the claims' hierarchical comparisons)."""
+    reps = []
+    for r, chunks in per:
+        runs = np.asarray(_concat(chunks, ["success_per_run"]), float)
+        reps.append({"dataset_seed": r.dataset_seed, "digest": chunks[0].get("digest"),
+                     "n_pairs": chunks[0]["n_pairs"], "alpha": chunks[0]["alpha"],
+                     "models": len(runs), "success": float(runs.mean())})
+    out = {k: v for k, v in entry.items() if k not in ("digest", "dataset_seed", "n_pairs")}
+    out["alpha"] = float(np.mean([r["alpha"] for r in reps]))
+    out["replicates"] = reps
+    out["success_last_step_per_run"] = _concat([c for _, cs in per for c in cs],
+                                               ["success_last_step_per_run"])
+    return out
+
+
+def check_claim_data(ctx: Context, claims: Sequence[claimlib.Claim]) -> None:
+    """Refuse (one-line ``ValueError``) a claim whose arms were not trained on one dataset per
+    replicate: every chunk of an arm on replicate ``d`` must carry the digest of its mix on
+    ``d`` today (so arms of one mix share one, and arms of two mixes each have their mix's).
+    Chunks stored before digests carry none and are not checked here
+    (``python -m experiments.digests`` checks them by pair count)."""
+    for claim in claims:
+        claim = claim.resolved(len(ctx.cfg.mixes))
+        for r in ctx.replicas:
+            for i, key in claim.arms():
+                row = rowtable.get(key)
+                want = r.digest(i, row.data)
+                for seeds, c in sorted(r.done.get((i, key), {}).items()):
+                    have = c.get("digest")
+                    if have is not None and have != want:
+                        raise ValueError(
+                            f"{ctx.cfg.name}: claim {claim.text!r}: arm "
+                            f"{condition_key(ctx.cfg.mixes[i].label, key)} seeds "
+                            f"{seeds[0]}-{seeds[1]} on dataset seed {r.dataset_seed} was trained "
+                            f"on digest {have}, the mix's data today are {want}")
 
 
 def judge(cfg: ExperimentConfig, claims: Sequence[claimlib.Claim],
@@ -492,6 +665,7 @@ def assemble(ctx: Context, claims: Sequence[claimlib.Claim], title: str, total_s
     """The experiment's payload from its rows (and ``extra`` top-level sections); writes
     ``<out>/<name>.json`` and its figure."""
     cfg = ctx.cfg
+    check_claim_data(ctx, claims)
     conds = conditions(ctx)
     judged = judge(cfg, claims, conds)
     for j in judged:
@@ -512,6 +686,10 @@ def assemble(ctx: Context, claims: Sequence[claimlib.Claim], title: str, total_s
             "episodes": len(ctx.dataset.episodes),
             "generator": cfg.dataset.to_dict(),
             **mix_datasets(cfg),
+            **({"replicates": [{"dataset_seed": r.dataset_seed,
+                                "path": os.path.relpath(r.dataset_path, cfg.out),
+                                "episodes": len(r.dataset.episodes)} for r in ctx.replicas]}
+               if cfg.hierarchical else {}),
         },
         "evaluation": {
             "budget": ctx.budget,
@@ -524,13 +702,15 @@ def assemble(ctx: Context, claims: Sequence[claimlib.Claim], title: str, total_s
             "params": cfg.params,
             "impl": cfg.impl,
             "ci_in_figure": CI_IN_FIGURE,
-            "ci_claims": CI_CLAIMS,
+            "ci_claims": CI_CLAIMS_HIERARCHICAL if cfg.hierarchical else CI_CLAIMS,
+            **({"starts": "fresh per model (atmom.bc.evaluate.fresh_keys: dataset seed, "
+                          "training seed, run)"} if cfg.starts == "fresh" else {}),
         },
         "conditions": list(conds.values()),
         "claims": judged,
         "figure": os.path.join("figures", f"{cfg.name}.png"),
         "rows": os.path.join(cfg.name, "rows"),
-        "timings": {"dataset_s": ctx.dataset_s, "total_s": total_s,
+        "timings": {"dataset_s": sum(r.dataset_s for r in ctx.replicas), "total_s": total_s,
                     "rows_compute_s": float(sum(c["timings"]["train_s"] + c["timings"]["eval_s"]
                                                 for c in conds.values()))},
         **(extra or {}),
@@ -545,22 +725,27 @@ def prepare(cfg: ExperimentConfig, cache: Cache | None = None, *, progress: bool
             force: bool = False) -> Context:
     results.code_revision()  # now, before the checkout can move on (cached for the payload)
     results.check_out_dir(cfg.out)
-    ctx = Context(cfg, Cache() if cache is None else cache, progress, force)
-    log(progress, f"[{cfg.name}] dataset {ctx.dataset_path} ({len(ctx.dataset.episodes)} "
-                  f"episodes, {ctx.dataset_s:.1f}s)")
-    return ctx
+    cache = Cache() if cache is None else cache
+    replicas = [Context(cfg, cache, progress, force, d) for d in range(len(cfg.dataset_seeds))]
+    for r in replicas:
+        r.replicas = replicas
+        log(progress, f"[{cfg.name}] dataset {r.dataset_path} ({len(r.dataset.episodes)} "
+                      f"episodes, {r.dataset_s:.1f}s)")
+    return replicas[0]
 
 
 def run(cfg: ExperimentConfig, claims: Sequence[claimlib.Claim] = (), *, title: str = "",
         progress: bool = True, cache: Cache | None = None, force: bool = False) -> dict:
-    """Train and evaluate every row on every mix (seeds ``1..cfg.seeds``), reusing rows already
-    stored under ``cfg.out`` with the same settings, judge the claims, write JSON and figure.
+    """Train and evaluate every row on every mix (seeds ``1..cfg.models(row)``) on every
+    dataset replicate, reusing rows already stored under ``cfg.out`` with the same settings,
+    judge the claims, write JSON and figure.
 
     Returns the payload written to ``<out>/<name>.json``.
     """
     total = timer()
     ctx = prepare(cfg, cache, progress=progress, force=force)
-    run_units(ctx, [(i, row, (1, cfg.seeds)) for i in range(len(cfg.mixes)) for row in cfg.rows])
+    run_units(ctx, [(i, row, (1, cfg.models(row.key))) for i in range(len(cfg.mixes))
+                    for row in cfg.rows])
     return assemble(ctx, claims, title, total())
 
 

@@ -50,7 +50,9 @@ class ExperimentSpec:
 
         ``quick``: :data:`experiments.config.QUICK`'s counts; ``paper``: the paper's models and
         runs; ``decisive``: a pilot of ``DECISIVE_PILOT`` models with at least
-        ``DECISIVE_MIN_RUNS`` runs each (``experiments.study`` sizes the rest).
+        ``DECISIVE_MIN_RUNS`` runs each (``experiments.study`` sizes the rest); ``v2``:
+        :data:`experiments.config.V2`'s replicates, fresh starts and models, the training steps
+        and env config of the v2 calibration file (:func:`experiments.config.v2_calibration`).
         """
         from envs.demos import GeneratorConfig
 
@@ -58,12 +60,23 @@ class ExperimentSpec:
             raise ValueError(f"unknown preset {preset!r}; known: {', '.join(cfglib.PRESETS)}")
         from envs.tasks import get as get_task
 
-        quick = cfglib.QUICK
+        quick, v2, v2_steps = cfglib.QUICK, {}, None
+        env_config = cfglib.calibrated_env(self.task)
+        if preset == "v2":
+            v2_steps, env_config = cfglib.v2_calibration(self.task)
+            sizes = cfglib.V2
+            # Every row config trains one model count (its primary or exploratory size), so
+            # padding would add no program but cost a third more models: off.
+            v2 = {"dataset_seeds": sizes.dataset_seeds, "starts": "fresh",
+                  "compact_datasets": True, "pad_models": "off",
+                  "row_seeds": tuple((r, sizes.exploratory_models) for r in self.rows
+                                     if r in sizes.exploratory_rows)}
         seeds, runs, steps = {
             "quick": (quick.seeds, quick.runs, quick.steps),
             "paper": (self.paper_seeds, self.paper_runs, cfglib.PAPER_STEPS),
             "decisive": (cfglib.DECISIVE_PILOT, max(self.paper_runs, cfglib.DECISIVE_MIN_RUNS),
                          cfglib.DECISIVE_STEPS.get(self.task, cfglib.PAPER_STEPS)),
+            "v2": (cfglib.V2.models, cfglib.V2.runs, v2_steps),
         }[preset]
         eta = get_task(self.task).obs_noise if self.obs_noise is None else self.obs_noise
         mixes = self.quick_mixes if preset == "quick" and self.quick_mixes else self.mixes
@@ -71,9 +84,9 @@ class ExperimentSpec:
             name=self.name, task=self.task, preset=preset, mixes=mixes, optimizers=self.rows,
             seeds=seeds, runs=runs, steps=steps, batch_size=32, obs_noise=eta,
             # The paper's dataset sizes in every preset: one file per task serves all experiments.
-            dataset=GeneratorConfig(self.task, seed=0, env_config=cfglib.calibrated_env(self.task),
+            dataset=GeneratorConfig(self.task, seed=0, env_config=env_config,
                                     **dict(self.dataset_fields)),
-            **dict(self.fields),
+            **dict(self.fields), **v2,
         )
         return dataclasses.replace(cfg, **overrides)
 
@@ -285,3 +298,79 @@ SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
     _dose_spec("qbchain", "qbchain pick-and-drop", 5, 5),
     _dose_spec("dclaw", "D'Claw turn", 5, 10),
 )}
+
+
+# ------------------------------------------------------------------------------ the v2 study
+# Its experiments as data (docs/results/v2/PLAN.md fixes them; these are provisional): the mixes
+# of the paper's claims on each task, the paper's four rows (t-Adam exploratory, with
+# experiments.config.V2's fewer models; its claims in the secondary family), every claim estimated
+# across dataset replicates with fresh starts. Run by ``--preset v2`` only; the mix indices below
+# are into each experiment's own mixes.
+
+
+def _v2_qbchain_claims() -> tuple[Claim, ...]:
+    central = Claim("{mix_a}: {a} > {b}", (0, "at_adam_0.999"), (0, "adam"), paper_lines="309",
+                    central=True)
+    gains = "{a} gains from amateur data: {mix_a} > {mix_b}"
+    return (central,
+            Claim("{mix_a}: {a} > {b}", (0, "at_adam_0.9"), (0, "adam"), paper_lines="309"),
+            Claim(gains, (2, "at_adam_0.999"), (1, "at_adam_0.999"), paper_lines="311",
+                  central=True),
+            Claim("{mix_a}: {a} > {b}", (0, "t_adam"), (0, "adam"), paper_lines="309",
+                  family="secondary"),
+            Claim(gains, (2, "t_adam"), (1, "t_adam"), paper_lines="311", family="secondary"),
+            *_secondary(central))
+
+
+def _v2_clean_claims() -> tuple[Claim, ...]:
+    central = Claim("clean data, η=0: {a} > {b}", (0, "at_adam_0.999"), (0, "adam"),
+                    paper_lines="322", central=True)
+    return (central,
+            Claim("clean data, η=0: {a} > {b}", (0, "adam"), (0, "t_adam"), paper_lines="320",
+                  family="secondary"),
+            Claim("clean data, η=0: {a} > {b}", (0, "at_adam_0.999"), (0, "t_adam"),
+                  paper_lines="322", family="secondary"),
+            *_secondary(central))
+
+
+def _v2_dclaw_claims() -> tuple[Claim, ...]:
+    # Mixes: 0 = 10E+0A, 1 = 10E+7A, 2 = 10E+14A, 3 = 0E+14A.
+    falls = "{a} falls with amateur data: {mix_a} > {mix_b}"
+    return (
+        Claim("{a} holds with half the amateur data: {mix_a} ≈ {mix_b}",
+              (1, "at_adam_0.999"), (0, "at_adam_0.999"), kind="equivalent", paper_lines="353",
+              central=True),
+        Claim("{a} deteriorates with all amateur data: {mix_a} > {mix_b}",
+              (0, "at_adam_0.999"), (2, "at_adam_0.999"), paper_lines="353", central=True),
+        Claim(falls, (0, "adam"), (2, "adam"), paper_lines="352"),
+        Claim(falls, (0, "at_adam_0.9"), (2, "at_adam_0.9"), paper_lines="352"),
+        Claim("amateur data only, {mix_a}: {a} > {b}", (3, "at_adam_0.999"), (3, "adam"),
+              paper_lines="364", central=True),
+        Claim("{a} on amateur data only does better: {mix_a} > {mix_b}",
+              (3, "at_adam_0.999"), (2, "at_adam_0.999"), paper_lines="365", central=True),
+        Claim("{a} rises with amateur data: {mix_a} > {mix_b}", (2, "t_adam"), (0, "t_adam"),
+              paper_lines="354", family="secondary"),
+        Claim("amateur data only, {mix_a}: {a} > {b}", (3, "at_adam_0.999"), (3, "t_adam"),
+              paper_lines="364", family="secondary"),
+    )
+
+
+V2_SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
+    ExperimentSpec(
+        "v2_qbchain", "v2: qbchain pick-and-drop, 36E+34A, 15E+0A and 15E+34A (eta = 0.03)",
+        "qbchain, v2 study: the mixed set (Fig. sr1) and the amateur advantage's ends (Fig. sr2) "
+        "across dataset replicates, fresh starts per model.",
+        "qbchain", (Mix(36, 34), Mix(15, 0), Mix(15, 34)), PAPER_FOUR, 10, 10, 0.03,
+        _v2_qbchain_claims()),
+    ExperimentSpec(
+        "v2_qbchain_clean", "v2: qbchain pick-and-drop, 36 expert demos only (eta = 0)",
+        "qbchain, v2 study: clean data, eta = 0 (Fig. sr3), across dataset replicates.",
+        "qbchain", (Mix(36, 0),), PAPER_FOUR, 5, 5, 0.0, _v2_clean_claims()),
+    ExperimentSpec(
+        "v2_dclaw", "v2: D'Claw turn, 10E+0A, 10E+7A, 10E+14A and 0E+14A",
+        "D'Claw valve turning, v2 study: the amateur mixes (Fig. dclaw_sr1) and amateur data only "
+        "(Fig. dclaw_sr2) across dataset replicates, fresh starts per model.",
+        "dclaw", (Mix(10, 0), Mix(10, 7), Mix(10, 14), Mix(0, 14)), PAPER_FOUR, 5, 10, 0.0,
+        _v2_dclaw_claims()),
+)}
+SPECS.update(V2_SPECS)

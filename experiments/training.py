@@ -76,6 +76,22 @@ def row_step(cfg: ExperimentConfig, row: rowtable.Row, tc, dims: tuple[int, int]
     return _kernel_steps[key]
 
 
+def row_mix(dataset, mix, seed: int, data_filter: str = "all"):
+    """The training mix (``atmom.bc.data.TrainingMix``, untiled) of ``mix`` on ``dataset`` as a
+    row of ``data_filter`` (``experiments.rows.DATA``) sees it, mixed with ``seed``: a dose mix
+    cut to its amateur share first (``experiments.dose``), the oracle's ``"unflagged"`` then
+    without the deviation-flagged pairs."""
+    from atmom.bc import data as atdata
+    from experiments import dose
+
+    data = atdata.mix(dataset, mix.n_expert, mix.n_amateur, seed=seed)
+    if mix.amateur_share is not None:
+        data = dose.meet_share(data, mix.amateur_share, seed)
+    if data_filter == "unflagged":
+        data = dose.drop_flagged(data)
+    return data
+
+
 def tile_pairs(data, n_rows: int, seed: int):
     """The mix with its training pairs repeated to exactly ``n_rows`` rows.
 
@@ -238,11 +254,89 @@ def train_row(cfg: ExperimentConfig, row: rowtable.Row, data, seeds: list[int], 
     # on other datasets of the same shapes run them again without compiling.
     result = sharding.unpad_rows(
         atfit.fit(tc, data, run_seeds, progress=False, mesh=mesh, step=step), n)
+    kernel = {} if step is None else {"grad_kernel": row_kernel(cfg, row)}
+    return _bc_row(result, {**tc.to_dict(), **kernel})
+
+
+def _bc_row(result, train_config: dict) -> RowResult:
+    """A plain-BC ``TrainResult`` (leading seed axis) as a :class:`RowResult`."""
     val = _val_section(result.metrics.step[0], result.metrics.val_nll, result.best_val_nll,
                        result.best_step)
     dof = None if result.dof is None else (result.dof_step[0], result.dof)
-    kernel = {} if step is None else {"grad_kernel": row_kernel(cfg, row)}
-    return RowResult(result.params, result.best_params, val, {**tc.to_dict(), **kernel}, dof, {})
+    return RowResult(result.params, result.best_params, val, train_config, dof, {})
+
+
+def pad_validation(arrays, n: int):
+    """``arrays`` (``atmom.bc.arrays.TrainArrays``) with ``n`` validation pairs: its own, then
+    copies of them weighted 0 in the validation NLL (``val_weights``), so that datasets whose
+    validation splits differ in length stack into one array of each shape."""
+    v = arrays.val_obs.shape[0]
+    if n < v:
+        raise ValueError(f"cannot pad {v} validation pairs to {n}")
+    idx = np.arange(n) % v  # real pairs, so every padded NLL term is finite
+    # On the host: a device gather would compile once per validation count.
+    return arrays._replace(val_obs=np.asarray(arrays.val_obs)[idx],
+                           val_actions=np.asarray(arrays.val_actions)[idx],
+                           val_weights=(np.arange(n) < v).astype(np.float32))
+
+
+def replicate_keys(seeds: list[int], dataset_seeds: list[int]):
+    """Training keys ``[D, M]``: seed ``i``'s key (``atmom.bc.train.seed_keys``) with dataset
+    replicate ``d``'s generator seed folded in, so that one seed's models on two replicates
+    start and draw their mini-batches apart, while the arms' models of one (replicate, seed)
+    share them (a pair)."""
+    import jax
+    import jax.numpy as jnp
+
+    from atmom.bc.train import seed_keys
+
+    keys = seed_keys(seeds)
+    fold = jax.vmap(lambda d: jax.vmap(lambda k: jax.random.fold_in(k, d))(keys))
+    return fold(jnp.asarray(dataset_seeds, jnp.uint32))
+
+
+_stacked_programs: dict = {}  # (TrainConfig, dims) -> jit(vmap over datasets of vmap over seeds)
+
+
+def stacked_program(tc, dims: tuple[int, int]):
+    """``train(keys [D, M], arrays stacked over D) -> TrainResult [D, M]``, jitted: one program
+    per config and shape serves every replicate and every mix of that shape."""
+    key = (tc, dims)
+    if key not in _stacked_programs:
+        import jax
+
+        from atmom.bc.train import make_train_fn
+
+        per_dataset = jax.vmap(make_train_fn(tc, dims), in_axes=(0, None))
+        _stacked_programs[key] = jax.jit(jax.vmap(per_dataset, in_axes=(0, 0)))
+    return _stacked_programs[key]
+
+
+def train_replicates(cfg: ExperimentConfig, row: rowtable.Row, datas: list, seeds: list[int],
+                     dataset_seeds: list[int], tc=None, *, pad_to: int | None = None,
+                     val_pairs: int = 0) -> list[RowResult]:
+    """``row``'s models of ``seeds`` on each dataset of ``datas`` (replicate ``d`` of generator
+    seed ``dataset_seeds[d]``), all in one program (:func:`stacked_program`): the validation
+    pairs padded to at least ``val_pairs`` (:func:`pad_validation`), keys by
+    :func:`replicate_keys`, ``pad_to`` as in :func:`train_row`. One :class:`RowResult` per
+    dataset, in order."""
+    import jax
+    import jax.numpy as jnp
+
+    from atmom.bc.arrays import dims_of, train_arrays
+
+    tc = train_config(cfg, row) if tc is None else tc
+    n = len(seeds)
+    run_seeds = seeds if pad_to is None or pad_to <= n else padding_seeds(seeds, pad_to)
+    arrays = [train_arrays(d) for d in datas]
+    v = max(val_pairs, *(a.val_obs.shape[0] for a in arrays))
+    stacked = jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(y) for y in x])),
+                           *(pad_validation(a, v) for a in arrays))
+    result = stacked_program(tc, dims_of(arrays[0]))(replicate_keys(run_seeds, dataset_seeds),
+                                                     stacked)
+    jax.block_until_ready(result.params)
+    return [_bc_row(jax.tree.map(lambda x, d=d: x[d, :n], result), tc.to_dict())
+            for d in range(len(datas))]
 
 
 def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh, keep: int, step

@@ -120,6 +120,21 @@ def tiny_results(experiment_cache, tiny_datasets, tmp_path_factory):
     return get
 
 
+@pytest.fixture
+def v2_calibration(tmp_path, monkeypatch):
+    """A v2 calibration file (experiments.config.V2_CALIBRATION) for the tests: 200 training
+    steps and the registry's calibrated env config per task; returns its path."""
+    import json
+
+    from experiments import config
+
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps({t: {"steps": 200, "env_config": config.calibrated_env(t)}
+                                for t in ("qbchain", "dclaw")}, default=list))
+    monkeypatch.setattr(config, "V2_CALIBRATION", str(path))
+    return path
+
+
 # ------------------------------------------------------------------------------ xdist groups
 # The suite runs as `pytest -n 2 --dist loadgroup --no-loadscope-reorder` (README, .ci/run): a
 # worker takes one xdist_group at a time, all its tests together. Each module is one group (as
@@ -128,7 +143,8 @@ def tiny_results(experiment_cache, tiny_datasets, tmp_path_factory):
 # the other notebook executions, one group each (a fresh kernel each, nothing shared). On the
 # workers, the groups are handed out longest first (HEAVY, by measured time on 2 cores; the rest
 # in file order), so the two workers finish close together.
-EXPERIMENT_MODULES = ("test_experiments.py", "test_experiments_study.py", "test_dose.py")
+EXPERIMENT_MODULES = ("test_experiments.py", "test_experiments_study.py", "test_dose.py",
+                      "test_v2_study.py")
 EXPERIMENT_TESTS = ("tests/test_notebooks.py::test_notebook_runs[03_results.ipynb]",)
 SPLIT_TESTS = ("tests/test_notebooks.py::test_notebook_runs",)
 HEAVY = ("experiments", "test_qbchain.py", "test_mjx_impl.py",

@@ -80,19 +80,22 @@ def test_reproduce_bad_flags(capsys, tmp_path):
         assert message in capsys.readouterr().err
 
 
-def test_presets_valid_and_deterministic():
-    from experiments import ALL_NAMES
+def test_presets_valid_and_deterministic(v2_calibration):
+    from experiments import ALL_NAMES, DOSE_NAMES
 
     for name in ALL_NAMES:
         mod = importlib.import_module(f"experiments.{name}")
         assert mod.SPEC is SPECS[name] and mod.NAME == name
         for preset in cfglib.PRESETS:
+            if preset == "v2" and name in DOSE_NAMES:
+                continue  # a BCND row: the v2 design trains plain BC only (test_v2_study)
             cfg = mod.config(preset)
             assert cfg == mod.config(preset)
             assert cfg.training_seeds == list(range(1, cfg.seeds + 1))
             assert cfg.eval_seeds == list(range(1, cfg.runs + 1))
             if preset == "decisive":
                 assert cfg.runs >= 10 and cfg.seeds == cfglib.DECISIVE_PILOT
+            assert cfg.hierarchical == (preset == "v2")
             # Every claim of the spec applies to its own presets.
             assert len(mod.claims(cfg)) == len(SPECS[name].claims)
             for claim in mod.claims(cfg):
@@ -178,10 +181,12 @@ def test_grad_kernel_flag_reaches_every_row_and_its_fingerprint(capsys, tmp_path
         training.train_config(base, r) for r in base.rows]
     monkeypatch.setattr(runner.Context, "budget", 40)
     monkeypatch.setattr(runner.Context, "success_rule", "rule")
+    monkeypatch.setattr(runner.Context, "digest", lambda self, i, data_filter="all": "d")
 
     def identity(c):
         ctx = object.__new__(runner.Context)  # no dataset: identity reads configs only
         ctx.cfg, ctx.train_configs = c, {r.key: training.train_config(c, r) for r in c.rows}
+        ctx.replicate = 0
         return ctx.identity(0, c.rows[0], (1, 3))
 
     assert identity(cfg)["grad_kernel"] == "cpu" and "grad_kernel" not in identity(base)

@@ -31,8 +31,11 @@ def fake_rows(monkeypatch):
     everything around compute_row), and no dataset to load."""
     calls = []
     monkeypatch.setattr(runner.Cache, "dataset",
-                        lambda self, out, gen, progress: (types.SimpleNamespace(episodes=[]),
-                                                          os.path.join(out, "d.hdf5")))
+                        lambda self, out, gen, progress, compact=False: (
+                            types.SimpleNamespace(episodes=[]), os.path.join(out, "d.hdf5")))
+    # A row's identity holds its data's digest: one per mix, as a dataset would give.
+    monkeypatch.setattr(runner.Context, "digest",
+                        lambda self, i, data_filter="all": f"{self.dataset_seed}-{i}-{data_filter}")
 
     def compute(ctx, i, row, seeds):
         calls.append((ctx.cfg.mixes[i].label, row.key, seeds, ctx.cfg.learning_rate))
