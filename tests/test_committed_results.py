@@ -51,3 +51,20 @@ def test_committed_decisive_rows_match_the_preset(name, study_copy, cache):
     for i, mix in enumerate(cfg.mixes):
         for row in cfg.rows:
             assert (i, row.key) in ctx.done, f"{name}: no stored rows for {mix.label}/{row.key}"
+
+
+@pytest.mark.slow
+def test_digest_check_finds_the_rows_trained_on_other_data():
+    # The committed study predates digests: its rows are checked by their pair counts against
+    # the committed dataset files (experiments.digests), which differ for 13 qbchain rows.
+    from experiments import digests
+
+    problems, verdict = digests.check_folder(DECISIVE)
+    assert verdict.endswith("13 of 83 row files differ from the data in "
+                            f"{os.path.join(DECISIVE, 'datasets')} today; 2 of 33 claims compare "
+                            "arms trained on different data, 6 more compare arms that agree with "
+                            "each other but not with the datasets today")
+    assert ("qbchain_amateur_advantage/rows/15E+34A__at_adam_0.999__seeds1-32.json: trained on "
+            "1112 pairs (no digest recorded); datasets/qbchain_seed0_92f2d11788.hdf5 gives "
+            "15E+34A 1134 pairs") in "\n".join(problems)
+    assert not os.path.exists(os.path.join(DECISIVE, "datasets", digests.MANIFEST))
