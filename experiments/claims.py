@@ -6,7 +6,8 @@ experiment, on one metric: ``a > b`` (kind ``"greater"``) or ``|a - b| < margin`
 of ``b`` share their initialisation and data order, and the comparison is paired over seeds
 (:func:`atmom.bc.stats.paired_comparison`). Verdicts are Holm-adjusted across a whole study, one
 family per ``family`` (``"primary"``: the paper's statements on success; ``"secondary"``: the same
-comparisons on other metrics, and controls): :func:`study_verdicts`.
+comparisons on other metrics, and controls; ``"exploratory"``: reported with their unadjusted p,
+no Holm and no verdict): :func:`verdicts`.
 
 Metrics, per model, oriented so that larger is better:
 
@@ -37,7 +38,7 @@ KINDS = ("greater", "equivalent")
 # metric -> sign that makes larger better
 METRICS = {"success": 1.0, "success_last_step": 1.0, "val_nll": -1.0, "action_mse": -1.0,
            "median_k": 1.0}
-FAMILIES = ("primary", "secondary")
+FAMILIES = ("primary", "secondary", "exploratory")
 # Success points within which two arms count as equivalent, and the half-width the decisive
 # preset sizes every primary comparison for.
 MARGIN = 0.05
@@ -269,7 +270,8 @@ def claim_power(judged: dict, family: int, alpha: float = ALPHA) -> dict | None:
             "equivalence": float(p.equivalence)}
 
 
-def verdicts(judged: Sequence[dict], *, alpha: float = ALPHA, scope: str = "study") -> list[dict]:
+def verdicts(judged: Sequence[dict], *, alpha: float = ALPHA, scope: str = "study",
+             family_sizes: dict[str, int] | None = None) -> list[dict]:
     """``judged`` (from :func:`compare`) with Holm-adjusted p-values and verdicts
     (:func:`atmom.bc.stats.verdicts`), each family adjusted across all of ``judged`` together.
 
@@ -277,7 +279,10 @@ def verdicts(judged: Sequence[dict], *, alpha: float = ALPHA, scope: str = "stud
     *contradicted* when below, *equivalent* when the two are shown to be within the margin, else
     *inconclusive*; an ``equivalent`` claim is *reproduced* when equivalence is shown,
     *contradicted* when a difference is. A hierarchical claim also gets its ``power`` at its
-    family's Holm first-step level (:func:`claim_power`).
+    family's Holm first-step level (:func:`claim_power`). An ``exploratory`` claim keeps its
+    unadjusted p (verdict ``"exploratory"``, power at ``alpha``). ``family_sizes`` declares a
+    family's size in advance (a plan's): a study judged before all its claims are in is adjusted
+    as if the missing ones had p = 1, so no verdict is easier than the complete study's.
     """
     from atmom.bc import stats
 
@@ -286,13 +291,23 @@ def verdicts(judged: Sequence[dict], *, alpha: float = ALPHA, scope: str = "stud
         idx = [i for i, j in enumerate(out) if j["family"] == family]
         if not idx:
             continue
+        if family == "exploratory":
+            for i in idx:
+                out[i].update(verdict="exploratory", p_holm=None, holm_scope="none (exploratory)")
+                if "variance_components" in out[i]:
+                    out[i]["power"] = claim_power(out[i], 1, alpha)
+            continue
+        size = max(len(idx), (family_sizes or {}).get(family, 0))
         comps = [stats.Comparison(out[i]["difference"], *out[i]["ci_95"], out[i]["p"],
                                   out[i]["p_equiv"], out[i]["n_models"]) for i in idx]
-        words = stats.verdicts(comps, kinds=[out[i]["kind"] for i in idx], alpha=alpha)
-        p_holm = stats.holm([c.p for c in comps])
-        for i, word, p in zip(idx, words, p_holm, strict=True):
-            out[i].update(verdict=word, p_holm=float(p),
-                          holm_scope=f"{scope}, {family} family of {len(idx)} claims")
+        missing = [stats.Comparison(0.0, 0.0, 0.0, 1.0, 1.0, 0)] * (size - len(idx))
+        kinds = [out[i]["kind"] for i in idx] + ["greater"] * len(missing)
+        words = stats.verdicts(comps + missing, kinds=kinds, alpha=alpha)
+        p_holm = stats.holm([c.p for c in comps + missing])
+        scope_text = f"{scope}, {family} family of {size} claims" + (
+            f" ({size - len(idx)} not yet judged, at p = 1)" if missing else "")
+        for i, word, p in zip(idx, words, p_holm, strict=False):
+            out[i].update(verdict=word, p_holm=float(p), holm_scope=scope_text)
             if "variance_components" in out[i]:
-                out[i]["power"] = claim_power(out[i], len(idx), alpha)
+                out[i]["power"] = claim_power(out[i], size, alpha)
     return out

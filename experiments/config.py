@@ -61,14 +61,15 @@ class V2Sizes(NamedTuple):
 
     dataset_seeds: tuple[int, ...]  # the replicates' generator seeds (0: the earlier studies')
     runs: int  # fresh evaluation starts per model
-    models: int  # per replicate, of the primary rows
-    exploratory_models: int  # per replicate, of the exploratory rows
-    exploratory_rows: tuple[str, ...]
+    models: int  # per replicate, of the primary arms
+    exploratory_models: int  # per replicate, of the exploratory arms (each spec names them)
 
 
-# Provisional until the plan fixes them: 16 replicates (seeds 900+ are the calibration's), 50
-# fresh starts per model, 24 models per primary arm and replicate, 8 for t-Adam.
-V2 = V2Sizes(tuple(range(1, 17)), 50, 24, 8, ("t_adam",))
+# docs/results/v2/PLAN.md: 16 replicates (seeds 900+ are the calibration's), 50 fresh starts per
+# model, 24 models per primary arm and replicate, 8 per exploratory arm; a primary family of 8
+# claims under Holm.
+V2 = V2Sizes(tuple(range(1, 17)), 50, 24, 8)
+V2_PRIMARY_FAMILY = 8
 # Each task's training steps and env config for the v2 preset, written by the calibration:
 # {"<task>": {"steps": int, "env_config": {...}}, ...}.
 V2_CALIBRATION = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
@@ -92,7 +93,8 @@ def v2_calibration(task: str, path: str | None = None) -> tuple[int, dict]:
     if not _positive_int(steps) or not isinstance(env_config, dict):
         raise ValueError(f"{path}: {task!r} needs a positive int steps and an env_config object, "
                          f"got {steps!r}, {env_config!r}")
-    return steps, env_config
+    # JSON has no tuples: ranges come back as the tuples the env configs (and the registry) use.
+    return steps, {k: tuple(v) if isinstance(v, list) else v for k, v in env_config.items()}
 
 
 def calibrated_env(task: str) -> dict:
@@ -215,7 +217,8 @@ class ExperimentConfig:
         model of replicate ``d`` and seed ``i`` on its own starts
         (``atmom.bc.evaluate.fresh_keys(..., dataset=dataset_seeds[d])``).
       row_seeds: ``((row key, models), ...)``: rows that train fewer (or more) models than
-        ``seeds`` (e.g. exploratory arms).
+        ``seeds`` (e.g. exploratory arms); a key ``"<mix label>/<row key>"`` sets one arm's
+        count, which wins over its row's.
       compact_datasets: datasets this run generates leave out the pairs' simulator states, next
         observations and rewards, and are gzip-compressed (``envs.demos.write_dataset``); the
         training pairs are the same. Not part of a row's fingerprint.
@@ -367,9 +370,12 @@ class ExperimentConfig:
         if len(set(keys)) != len(keys) or not all(_positive_int(n) for _, n in pairs):
             raise ValueError(f"row_seeds must give each row once a positive model count, "
                              f"got {pairs!r}")
-        unknown = set(keys) - {*self.optimizers, *self.extra_optimizers}
+        labels = {m.label for m in self.mixes}
+        unknown = {k for k in keys if k.rpartition("/")[2] not in
+                   {*self.optimizers, *self.extra_optimizers} or
+                   ("/" in k and k.rpartition("/")[0] not in labels)}
         if unknown:
-            raise ValueError(f"row_seeds names rows this experiment does not train: "
+            raise ValueError(f"row_seeds names arms this experiment does not train: "
                              f"{', '.join(sorted(unknown))}")
         if self.hierarchical:
             why = ("devices > 1" if self.devices > 1 else
@@ -384,9 +390,12 @@ class ExperimentConfig:
         """Several dataset replicates or fresh starts: claims over datasets, models, starts."""
         return len(self.dataset_seeds) > 1 or self.starts == "fresh"
 
-    def models(self, row_key: str) -> int:
-        """Models per replicate of row ``row_key``: ``row_seeds``' count, else ``seeds``."""
-        return dict(self.row_seeds).get(row_key, self.seeds)
+    def models(self, row_key: str, mix: int | None = None) -> int:
+        """Models per replicate of row ``row_key`` (on mix index ``mix``): ``row_seeds``' count
+        of the arm, else of the row, else ``seeds``."""
+        counts = dict(self.row_seeds)
+        arm = None if mix is None else counts.get(f"{self.mixes[mix].label}/{row_key}")
+        return arm if arm is not None else counts.get(row_key, self.seeds)
 
     def replicate_dataset(self, replicate: int = 0):
         """The generator of dataset replicate ``replicate``: ``dataset`` with its seed."""

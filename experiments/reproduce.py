@@ -24,6 +24,7 @@ from collections.abc import Sequence
 
 from experiments import ALL_NAMES, EXTRA_NAMES, NAMES, V2_NAMES, cli, results, runner
 from experiments import claims as claimlib
+from experiments.config import V2_PRIMARY_FAMILY
 from experiments.specs import SPECS
 
 
@@ -45,12 +46,20 @@ def _num(j: dict, x: float | None, signed: bool = False) -> str:
     return f"{x:{sign}.3g}"
 
 
+def _p_adjusted(j: dict) -> str:
+    """A claim's Holm-adjusted p, or its unadjusted one for an exploratory claim."""
+    return f"{j['p']:.3g} (unadjusted)" if j["p_holm"] is None else f"{j['p_holm']:.3g}"
+
+
 def study_claims(results_by_name: dict[str, dict]) -> list[tuple[str, dict]]:
     """Every experiment's judged claims with verdicts recomputed study-wide (Holm across all
-    claims of each family of all experiments together)."""
+    claims of each family of all experiments together; a v2 study's primary family at the size
+    its plan declares, :data:`experiments.config.V2_PRIMARY_FAMILY`)."""
     named = [(name, j) for name, r in results_by_name.items() for j in r["claims"]
              if "p" in j]  # files of schema 1 hold no p-values: not part of the study
-    judged = claimlib.verdicts([j for _, j in named], scope="study")
+    v2 = any(r["config"].get("preset") == "v2" for r in results_by_name.values())
+    judged = claimlib.verdicts([j for _, j in named], scope="study",
+                               family_sizes={"primary": V2_PRIMARY_FAMILY} if v2 else None)
     return [(name, j) for (name, _), j in zip(named, judged, strict=True)]
 
 
@@ -120,7 +129,7 @@ def _claims_table(results_by_name: dict[str, dict]) -> list[str]:
             f"{j['n_models']} x {runs} | {_num(j, j['value_a'])} | "
             f"{_num(j, j['value_b'] if j['b'] else j['reference'])} | "
             f"{_num(j, j['difference'], True)} ({_num(j, lo, True)}, {_num(j, hi, True)}) | "
-            f"{_num(j, j['half_width'])} | {j['p_holm']:.3g} | **{j['verdict']}** |")
+            f"{_num(j, j['half_width'])} | {_p_adjusted(j)} | **{j['verdict']}** |")
     if old:
         lines += ["", f"Claims of {', '.join(sorted(set(old)))} come from files of results "
                   "schema 1 (no paired test recorded): rerun to judge them."]
@@ -153,7 +162,7 @@ def _replicate_table(results_by_name: dict[str, dict]) -> list[str]:
         p_equiv = "–" if j["p_equiv"] is None else f"{j['p_equiv']:.3g}"
         lines.append(f"| {name} | {j['text']} | {d['datasets']} x {d['models']} x {d['runs']} "
                      f"({d['starts']}) | {_num(j, j['difference'], True)} ({_num(j, lo, True)}, "
-                     f"{_num(j, hi, True)}) | {j['p_holm']:.3g} | {p_equiv} | {pw} | {per} |")
+                     f"{_num(j, hi, True)}) | {_p_adjusted(j)} | {p_equiv} | {pw} | {per} |")
     return lines
 
 
@@ -230,7 +239,7 @@ def plan(configs: Sequence) -> dict:
                 g = cfg.mix_dataset(i, r)
                 datasets[training.dataset_filename(g)] = (g, budget)
             for r in cfg.rows:
-                n = cfg.models(r.key)
+                n = cfg.models(r.key, i)
                 n_run = training.padded_models(n, mode)
                 tc = training.train_config(cfg, r)
                 programs["training"].add((tc, dims, stack, n_run, cfg.fixed_pairs, r.method))

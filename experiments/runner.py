@@ -744,7 +744,7 @@ def run(cfg: ExperimentConfig, claims: Sequence[claimlib.Claim] = (), *, title: 
     """
     total = timer()
     ctx = prepare(cfg, cache, progress=progress, force=force)
-    run_units(ctx, [(i, row, (1, cfg.models(row.key))) for i in range(len(cfg.mixes))
+    run_units(ctx, [(i, row, (1, cfg.models(row.key, i))) for i in range(len(cfg.mixes))
                     for row in cfg.rows])
     return assemble(ctx, claims, title, total())
 

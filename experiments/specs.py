@@ -44,6 +44,9 @@ class ExperimentSpec:
     quick_mixes: tuple[Mix, ...] | None = None
     fields: tuple[tuple[str, object], ...] = ()
     dataset_fields: tuple[tuple[str, object], ...] = ()
+    # The v2 preset's exploratory arms, trained with fewer models: row keys, or
+    # "<mix label>/<row key>" for one arm (experiments.config.ExperimentConfig.row_seeds).
+    exploratory: tuple[str, ...] = ()
 
     def config(self, preset: str = "quick", **overrides) -> ExperimentConfig:
         """The experiment's config under ``preset``, then the caller's ``overrides`` (any field).
@@ -69,8 +72,7 @@ class ExperimentSpec:
             # padding would add no program but cost a third more models: off.
             v2 = {"dataset_seeds": sizes.dataset_seeds, "starts": "fresh",
                   "compact_datasets": True, "pad_models": "off",
-                  "row_seeds": tuple((r, sizes.exploratory_models) for r in self.rows
-                                     if r in sizes.exploratory_rows)}
+                  "row_seeds": tuple((k, sizes.exploratory_models) for k in self.exploratory)}
         seeds, runs, steps = {
             "quick": (quick.seeds, quick.runs, quick.steps),
             "paper": (self.paper_seeds, self.paper_runs, cfglib.PAPER_STEPS),
@@ -301,57 +303,65 @@ SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
 
 
 # ------------------------------------------------------------------------------ the v2 study
-# Its experiments as data (docs/results/v2/PLAN.md fixes them; these are provisional): the mixes
-# of the paper's claims on each task, the paper's four rows (t-Adam exploratory, with
-# experiments.config.V2's fewer models; its claims in the secondary family), every claim estimated
-# across dataset replicates with fresh starts. Run by ``--preset v2`` only; the mix indices below
-# are into each experiment's own mixes.
+# docs/results/v2/PLAN.md: the primary family P1-P8 (Holm over the 8 together, across the three
+# experiments: experiments.config.V2_PRIMARY_FAMILY), the rest exploratory (unadjusted, no
+# verdict). The paper's unqualified "At-Adam" is both of its versions (lines 219-222). Mix
+# indices are into each experiment's own mixes. Run by ``--preset v2`` only.
+
+
+def _v2_offline(*claims: Claim) -> list[Claim]:
+    """The claims' comparisons on the offline metrics, exploratory."""
+    return [dataclasses.replace(c, text=f"{c.text} [{m}]", metric=m, family="exploratory",
+                                central=False) for c in claims for m in ("val_nll", "action_mse")]
 
 
 def _v2_qbchain_claims() -> tuple[Claim, ...]:
-    central = Claim("{mix_a}: {a} > {b}", (0, "at_adam_0.999"), (0, "adam"), paper_lines="309",
-                    central=True)
-    gains = "{a} gains from amateur data: {mix_a} > {mix_b}"
-    return (central,
-            Claim("{mix_a}: {a} > {b}", (0, "at_adam_0.9"), (0, "adam"), paper_lines="309"),
+    # Mixes: 0 = 36E+34A, 1 = 15E+0A, 2 = 15E+34A.
+    better, gains = "{mix_a}: {a} > {b}", "{a} gains from amateur data: {mix_a} > {mix_b}"
+    p1 = Claim(better, (0, "at_adam_0.999"), (0, "adam"), paper_lines="309", central=True)
+    p2 = Claim(better, (0, "at_adam_0.9"), (0, "adam"), paper_lines="309")
+    return (p1, p2,
             Claim(gains, (2, "at_adam_0.999"), (1, "at_adam_0.999"), paper_lines="311",
                   central=True),
-            Claim("{mix_a}: {a} > {b}", (0, "t_adam"), (0, "adam"), paper_lines="309",
-                  family="secondary"),
-            Claim(gains, (2, "t_adam"), (1, "t_adam"), paper_lines="311", family="secondary"),
-            *_secondary(central))
+            Claim(gains, (2, "at_adam_0.9"), (1, "at_adam_0.9"), paper_lines="311"),
+            Claim(better, (0, "t_adam"), (0, "adam"), paper_lines="309", family="exploratory"),
+            Claim(gains, (2, "t_adam"), (1, "t_adam"), paper_lines="311", family="exploratory"),
+            *_v2_offline(p1, p2))
 
 
 def _v2_clean_claims() -> tuple[Claim, ...]:
-    central = Claim("clean data, η=0: {a} > {b}", (0, "at_adam_0.999"), (0, "adam"),
-                    paper_lines="322", central=True)
-    return (central,
-            Claim("clean data, η=0: {a} > {b}", (0, "adam"), (0, "t_adam"), paper_lines="320",
-                  family="secondary"),
-            Claim("clean data, η=0: {a} > {b}", (0, "at_adam_0.999"), (0, "t_adam"),
-                  paper_lines="322", family="secondary"),
-            *_secondary(central))
+    text = "clean data, η=0: {a} > {b}"
+    p5 = Claim(text, (0, "at_adam_0.999"), (0, "adam"), paper_lines="322", central=True)
+    p6 = Claim(text, (0, "at_adam_0.9"), (0, "adam"), paper_lines="322")
+    return (p5, p6,
+            Claim(text, (0, "adam"), (0, "t_adam"), paper_lines="320", family="exploratory"),
+            Claim(text, (0, "at_adam_0.999"), (0, "t_adam"), paper_lines="322",
+                  family="exploratory"),
+            Claim(text, (0, "at_adam_0.9"), (0, "t_adam"), paper_lines="322",
+                  family="exploratory"),
+            *_v2_offline(p5, p6))
 
 
 def _v2_dclaw_claims() -> tuple[Claim, ...]:
-    # Mixes: 0 = 10E+0A, 1 = 10E+7A, 2 = 10E+14A, 3 = 0E+14A.
+    # Mixes: 0 = 10E+0A, 1 = 10E+7A, 2 = 10E+14A, 3 = 0E+7A, 4 = 0E+14A.
     falls = "{a} falls with amateur data: {mix_a} > {mix_b}"
+    only = "amateur data only, {mix_a}: {a} > {b}"
+    above = "{a} on amateur data only does better: {mix_a} > {mix_b}"
     return (
         Claim("{a} holds with half the amateur data: {mix_a} ≈ {mix_b}",
               (1, "at_adam_0.999"), (0, "at_adam_0.999"), kind="equivalent", paper_lines="353",
               central=True),
         Claim("{a} deteriorates with all amateur data: {mix_a} > {mix_b}",
               (0, "at_adam_0.999"), (2, "at_adam_0.999"), paper_lines="353", central=True),
-        Claim(falls, (0, "adam"), (2, "adam"), paper_lines="352"),
-        Claim(falls, (0, "at_adam_0.9"), (2, "at_adam_0.9"), paper_lines="352"),
-        Claim("amateur data only, {mix_a}: {a} > {b}", (3, "at_adam_0.999"), (3, "adam"),
-              paper_lines="364", central=True),
-        Claim("{a} on amateur data only does better: {mix_a} > {mix_b}",
-              (3, "at_adam_0.999"), (2, "at_adam_0.999"), paper_lines="365", central=True),
+        Claim(falls, (0, "adam"), (2, "adam"), paper_lines="352", family="exploratory"),
+        Claim(falls, (0, "at_adam_0.9"), (2, "at_adam_0.9"), paper_lines="352",
+              family="exploratory"),
         Claim("{a} rises with amateur data: {mix_a} > {mix_b}", (2, "t_adam"), (0, "t_adam"),
-              paper_lines="354", family="secondary"),
-        Claim("amateur data only, {mix_a}: {a} > {b}", (3, "at_adam_0.999"), (3, "t_adam"),
-              paper_lines="364", family="secondary"),
+              paper_lines="354", family="exploratory"),
+        *(Claim(only, (m, row), (m, "t_adam"), paper_lines="364", family="exploratory")
+          for m in (3, 4) for row in ("at_adam_0.999", "at_adam_0.9")),
+        *(Claim(above, (4, row), (2, row), paper_lines="365", family="exploratory")
+          for row in ("at_adam_0.999", "at_adam_0.9")),
     )
 
 
@@ -361,16 +371,19 @@ V2_SPECS: dict[str, ExperimentSpec] = {s.name: s for s in (
         "qbchain, v2 study: the mixed set (Fig. sr1) and the amateur advantage's ends (Fig. sr2) "
         "across dataset replicates, fresh starts per model.",
         "qbchain", (Mix(36, 34), Mix(15, 0), Mix(15, 34)), PAPER_FOUR, 10, 10, 0.03,
-        _v2_qbchain_claims()),
+        _v2_qbchain_claims(), exploratory=("t_adam", "15E+0A/adam", "15E+34A/adam")),
     ExperimentSpec(
         "v2_qbchain_clean", "v2: qbchain pick-and-drop, 36 expert demos only (eta = 0)",
         "qbchain, v2 study: clean data, eta = 0 (Fig. sr3), across dataset replicates.",
-        "qbchain", (Mix(36, 0),), PAPER_FOUR, 5, 5, 0.0, _v2_clean_claims()),
+        "qbchain", (Mix(36, 0),), PAPER_FOUR, 5, 5, 0.0, _v2_clean_claims(),
+        exploratory=("t_adam",)),
     ExperimentSpec(
-        "v2_dclaw", "v2: D'Claw turn, 10E+0A, 10E+7A, 10E+14A and 0E+14A",
+        "v2_dclaw", "v2: D'Claw turn, 10E+0A, 10E+7A, 10E+14A, 0E+7A and 0E+14A",
         "D'Claw valve turning, v2 study: the amateur mixes (Fig. dclaw_sr1) and amateur data only "
         "(Fig. dclaw_sr2) across dataset replicates, fresh starts per model.",
-        "dclaw", (Mix(10, 0), Mix(10, 7), Mix(10, 14), Mix(0, 14)), PAPER_FOUR, 5, 10, 0.0,
-        _v2_dclaw_claims()),
+        "dclaw", (Mix(10, 0), Mix(10, 7), Mix(10, 14), Mix(0, 7), Mix(0, 14)), PAPER_FOUR, 5, 10,
+        0.0, _v2_dclaw_claims(),
+        exploratory=("adam", "at_adam_0.9", "t_adam", "0E+7A/at_adam_0.999",
+                     "0E+14A/at_adam_0.999")),
 )}
 SPECS.update(V2_SPECS)

@@ -275,6 +275,29 @@ def test_holm_across_the_study_changes_verdicts():
     assert claimlib.verdicts([one, *secondary])[0]["verdict"] == "reproduced"
 
 
+def test_a_declared_family_size_and_exploratory_claims():
+    """A family judged before all of its declared claims are in is adjusted as if the missing
+    ones had p = 1 (never easier than the whole study); exploratory claims keep their p."""
+    rng = np.random.default_rng(3)
+    d = rng.normal(0.03, 0.1, 60)
+    d += 0.03 - d.mean()
+    conds = _conditions({"1E+0A/adam": [0.5] * 60, "1E+0A/t_adam": (0.5 + d).tolist()})
+    one = claimlib.compare(Claim("small", (0, "t_adam"), (0, "adam")), MIXES, conds)
+    (alone,) = claimlib.verdicts([one])
+    (declared,) = claimlib.verdicts([one], family_sizes={"primary": 4})
+    assert alone["verdict"] == "reproduced" and declared["verdict"] == "inconclusive"
+    assert declared["p_holm"] == pytest.approx(min(1.0, 4 * one["p"]))
+    assert "family of 4 claims (3 not yet judged, at p = 1)" in declared["holm_scope"]
+    # Declaring fewer than there are changes nothing.
+    assert claimlib.verdicts([one], family_sizes={"primary": 0})[0] == alone
+    (explore,) = claimlib.verdicts([dict(one, family="exploratory")],
+                                   family_sizes={"primary": 4})
+    assert explore["verdict"] == "exploratory" and explore["p_holm"] is None
+    assert explore["p"] == one["p"]
+    with pytest.raises(ValueError, match="family must be one of"):
+        Claim("x", (0, "adam"), (0, "t_adam"), family="tertiary")
+
+
 def test_claim_validation_and_spec_claims():
     with pytest.raises(ValueError, match="kind"):
         Claim("x", (0, "adam"), (0, "t_adam"), kind="less")

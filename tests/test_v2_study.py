@@ -37,13 +37,18 @@ def test_replicates_starts_and_row_models_in_the_config(tmp_path):
     assert cfg.dataset.seed == 3 and cfg.hierarchical
     assert cfg.mix_dataset(0, 1) == dataclasses.replace(cfg.dataset, seed=5)
     assert (cfg.models("adam"), cfg.models("t_adam")) == (2, 1)
+    # One arm's own count wins over its row's (an exploratory arm).
+    label = cfg.mixes[0].label
+    arm = _tiny(tmp_path, row_seeds=(("t_adam", 1), (f"{label}/t_adam", 3)))
+    assert (arm.models("t_adam"), arm.models("t_adam", 0), arm.models("adam", 0)) == (1, 3, 2)
     assert cfg.to_dict()["dataset_seeds"] == [3, 5]
     assert _tiny(tmp_path, starts="fresh").hierarchical
     for bad, message in [
         (dict(dataset_seeds=(1, 1)), "dataset_seeds must be distinct"),
         (dict(dataset_seeds=()), "dataset_seeds must be distinct"),
         (dict(starts="own"), "starts must be one of shared, fresh"),
-        (dict(row_seeds=(("adaterm", 2),)), "row_seeds names rows this experiment does not"),
+        (dict(row_seeds=(("adaterm", 2),)), "row_seeds names arms this experiment does not"),
+        (dict(row_seeds=(("9E+9A/adam", 2),)), "row_seeds names arms this experiment does not"),
         (dict(row_seeds=(("adam", 0),)), "row_seeds must give each row once"),
         (dict(dataset_seeds=(0, 1), methods=("bc", "bcnd")), "not with a BCND row"),
         (dict(starts="fresh", grad_kernel="cpu"), "not with grad_kernel='cpu'"),
@@ -82,7 +87,7 @@ def test_v2_preset_and_its_dry_run(v2_calibration, tmp_path, capsys):
     for cfg in configs:
         assert cfg.dataset_seeds == sizes.dataset_seeds and cfg.starts == "fresh"
         assert (cfg.seeds, cfg.runs, cfg.steps) == (sizes.models, sizes.runs, 200)
-        assert cfg.models("t_adam") == sizes.exploratory_models and cfg.compact_datasets
+        assert cfg.models("t_adam", 0) == sizes.exploratory_models and cfg.compact_datasets
         assert json.dumps(cfg.dataset.env_config) == json.dumps(cfglib.calibrated_env(cfg.task))
         # Every claim names its paper lines and applies to its experiment.
         spec = SPECS[cfg.name]
@@ -90,23 +95,28 @@ def test_v2_preset_and_its_dry_run(v2_calibration, tmp_path, capsys):
         assert all(c.paper_lines for c in spec.claims)
     plan = reproduce.plan(configs)
     d = len(sizes.dataset_seeds)
-    models = 3 * sizes.models + sizes.exploratory_models  # per mix and replicate, unpadded
+    p, e8 = sizes.models, sizes.exploratory_models
+    # The plan's arms, per replicate (docs/results/v2/PLAN.md): primary at 24 models, exploratory
+    # at 8: qbchain 36E+34A Adam and both At-Adams, 15E mixes both At-Adams (t-Adam and, on the
+    # 15E mixes, Adam exploratory); D'Claw At-Adam 0.999 on the 10E mixes.
+    models = {"v2_qbchain": [3 * p + e8, 2 * p + 2 * e8, 2 * p + 2 * e8],
+              "v2_qbchain_clean": [3 * p + e8],
+              "v2_dclaw": [p + 3 * e8] * 3 + [4 * e8] * 2}
     by_name = {e["name"]: e for e in plan["experiments"]}
-    mixes = {"v2_qbchain": 3, "v2_qbchain_clean": 1, "v2_dclaw": 4}
-    for name, m in mixes.items():
+    for name, per_mix in models.items():
         e = by_name[name]
-        assert e["training_calls"] == m * 4  # mixes x rows, every replicate in the one call
-        assert e["model_steps"] == e["kept_model_steps"] == m * d * models * 200
+        assert e["training_calls"] == len(per_mix) * 4  # every replicate in the one call
+        assert e["model_steps"] == e["kept_model_steps"] == d * sum(per_mix) * 200
         budget = 40 if name.startswith("v2_qbchain") else 200
-        assert e["env_steps"] == m * d * models * sizes.runs * budget
-    # One training program per row config (qbchain at two etas, D'Claw), one evaluation program
-    # per task and model count (primary, exploratory), one demo rollout per task; 16 dataset
-    # files per task.
-    assert plan["programs"] == {"training": 12, "evaluation": 4, "demo rollouts": 2}
+        assert e["env_steps"] == d * sum(per_mix) * sizes.runs * budget
+    # One training program per row config and model count (qbchain at two etas, D'Claw), one
+    # evaluation program per task and model count, one demo rollout per task; 16 dataset files
+    # per task.
+    assert plan["programs"] == {"training": 14, "evaluation": 4, "demo rollouts": 2}
     assert plan["datasets"] == 2 * d
     assert reproduce.main(["--preset", "v2", "--dry-run", "--out", str(tmp_path / "o")]) == 0
     out = capsys.readouterr().out
-    assert "compiled programs: 18 (12 training, 4 evaluation, 2 demo rollouts)" in out
+    assert "compiled programs: 20 (14 training, 4 evaluation, 2 demo rollouts)" in out
     assert not (tmp_path / "o").exists()
 
 
