@@ -23,9 +23,13 @@ intact step; ``fallback=True`` restores that one instead.
 
 from __future__ import annotations
 
+import errno
+import glob
 import hashlib
 import json
+import logging
 import os
+import shutil
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -33,6 +37,7 @@ import jax
 import numpy as np
 
 from atmom._extras import needs_extra
+from atmom._io import atomic_write_bytes
 
 with needs_extra("bc", __name__):
     import orbax.checkpoint as ocp
@@ -44,6 +49,8 @@ _READABLE = (1, 2, 3)
 MANIFEST = "files.sha256.json"
 # Older steps are only a fallback: keep the latest two.
 _MAX_TO_KEEP = 2
+# Bytes a step needs beyond its arrays' (orbax's metadata, the manifest), checked before saving.
+_HEADROOM = 1 << 20
 
 
 class CheckpointError(ValueError):
@@ -190,12 +197,8 @@ def _write_manifest(step_dir: str) -> None:
     for rel in _step_files(step_dir):
         full = os.path.join(step_dir, rel)
         files[rel] = [os.path.getsize(full), _file_digest(full)]
-    tmp = os.path.join(step_dir, f".tmp-{os.getpid()}-{MANIFEST}")
-    with open(tmp, "w") as f:
-        json.dump({"files": files}, f, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, os.path.join(step_dir, MANIFEST))
+    atomic_write_bytes(os.path.join(step_dir, MANIFEST),
+                       json.dumps({"files": files}, sort_keys=True).encode())
 
 
 def _manifest_problem(step_dir: str) -> str | None:
@@ -247,12 +250,30 @@ def _save(mngr, directory: str, step: int, tree, meta: Mapping[str, Any]) -> Non
         "array_paths": _leaf_paths(host),
         "array_specs": [[_dtype_name(x), list(x.shape)] for x in leaves],
     }
-    mngr.save(
-        step,
-        args=ocp.args.Composite(arrays=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)),
-        force=True,
-    )
-    mngr.wait_until_finished()
+    # Orbax on a full disk fails in many threads, each printing a traceback (some after save
+    # returns: "Event loop is closed"), and leaves its temporary step folder: so the space is
+    # checked first, and a failure still removes that folder and raises one error.
+    need = sum(x.nbytes for x in leaves) + _HEADROOM
+    if shutil.disk_usage(directory).free < need:
+        raise OSError(errno.ENOSPC, f"No space left on device (a checkpoint step needs about "
+                      f"{need} bytes)", directory)
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.CRITICAL)
+    try:
+        mngr.save(step, args=ocp.args.Composite(arrays=ocp.args.StandardSave(host),
+                                                meta=ocp.args.JsonSave(meta)), force=True)
+        mngr.wait_until_finished()
+    except Exception as e:  # noqa: BLE001 - orbax wraps OS errors in ValueError and others
+        for tmp in glob.glob(os.path.join(glob.escape(directory), f"{step}.orbax-checkpoint-tmp*")):
+            shutil.rmtree(tmp, ignore_errors=True)
+        if "No space left on device" in str(e) or isinstance(e, OSError) and e.errno in (
+                errno.ENOSPC, errno.EDQUOT):
+            raise OSError(errno.ENOSPC, "No space left on device", directory) from None
+        raise CheckpointError(f"cannot write checkpoint {directory} step {step}: "
+                              f"{_first_line(e)}") from None
+    finally:
+        absl.setLevel(level)
     # Every process of a multi-process run calls save (orbax's save is collective) and all see
     # the same files: one manifest, from the primary process, as orbax writes its metadata.
     if jax.process_index() == 0:

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from atmom._extras import needs_extra
-from atmom._io import atomic_path
+from atmom._io import atomic_write_bytes
 from atmom.bc.data.episodes import (
     MASK_KEYS,
     Dataset,
@@ -100,46 +100,49 @@ def write(
     masks.update(_robomimic_masks(masks))
     bounds = np.cumsum([0] + [w for _, w in keys])
 
-    # Never leave a half-written file behind, whatever interrupts the write (atmom._io).
-    with atomic_path(path, suffix=".hdf5") as tmp:
-        with h5py.File(tmp, "w", libver=_LIBVER) as f:
-            f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
-            f.attrs["task"] = task
-            f.attrs["metadata"] = meta_json
-            # Root attributes escape HDF5's own checksums; guard the metadata ourselves.
-            f.attrs["metadata_sha256"] = hashlib.sha256(meta_json.encode()).hexdigest()
-            data = f.create_group("data")
-            data.attrs["total"] = np.int64(sum(e.num_samples for e in episodes))
-            data.attrs["num_episodes"] = np.int64(len(episodes))
-            data.attrs["env_args"] = env_json
-            data.attrs["obs_keys"] = json.dumps([k for k, _ in keys])
-            for i, e in enumerate(episodes):
-                # A SIGTERM whose exception Python dropped (see atmom.cli) still stops the write.
-                check_terminated()
-                g = data.create_group(_demo_name(i))
-                for group, x in (("obs", e.obs), ("next_obs", e.next_obs)):
-                    if x is None:
-                        continue
-                    og = g.create_group(group)
-                    for j, (k, _) in enumerate(keys):
-                        og.create_dataset(k, data=x[:, bounds[j] : bounds[j + 1]], **_DSET)
-                g.create_dataset("actions", data=e.actions, **_DSET)
-                if e.rewards is not None:
-                    g.create_dataset("rewards", data=e.rewards, **_DSET)
-                dones = np.zeros(e.num_samples, np.int64)
-                dones[-1] = 1
-                g.create_dataset("dones", data=dones, **_DSET)
-                g.create_dataset("deviation", data=e.deviation, **_DSET)
-                if e.states is not None:
-                    g.create_dataset("states", data=e.states, **_DSET)
-                g.attrs["num_samples"] = np.int64(e.num_samples)
-                g.attrs["success"] = np.bool_(e.success)
-                g.attrs["operator"] = e.operator
-            mask = f.create_group("mask")
-            for key in (*MASK_KEYS, *ROBOMIMIC_MASK_KEYS):
-                names = np.array([_demo_name(i).encode() for i in masks[key]], dtype="S16")
-                mask.create_dataset(key, data=names, **_DSET)
-        check_terminated()
+    # Built in memory (the same bytes as on disk), then written atomically (atmom._io): HDF5
+    # writing to a full disk leaves its file behind and can crash the process.
+    with h5py.File(os.fspath(path), "w", libver=_LIBVER, driver="core", backing_store=False) as f:
+        f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
+        f.attrs["task"] = task
+        f.attrs["metadata"] = meta_json
+        # Root attributes escape HDF5's own checksums; guard the metadata ourselves.
+        f.attrs["metadata_sha256"] = hashlib.sha256(meta_json.encode()).hexdigest()
+        data = f.create_group("data")
+        data.attrs["total"] = np.int64(sum(e.num_samples for e in episodes))
+        data.attrs["num_episodes"] = np.int64(len(episodes))
+        data.attrs["env_args"] = env_json
+        data.attrs["obs_keys"] = json.dumps([k for k, _ in keys])
+        for i, e in enumerate(episodes):
+            # A SIGTERM whose exception Python dropped (see atmom.cli) still stops the write.
+            check_terminated()
+            g = data.create_group(_demo_name(i))
+            for group, x in (("obs", e.obs), ("next_obs", e.next_obs)):
+                if x is None:
+                    continue
+                og = g.create_group(group)
+                for j, (k, _) in enumerate(keys):
+                    og.create_dataset(k, data=x[:, bounds[j] : bounds[j + 1]], **_DSET)
+            g.create_dataset("actions", data=e.actions, **_DSET)
+            if e.rewards is not None:
+                g.create_dataset("rewards", data=e.rewards, **_DSET)
+            dones = np.zeros(e.num_samples, np.int64)
+            dones[-1] = 1
+            g.create_dataset("dones", data=dones, **_DSET)
+            g.create_dataset("deviation", data=e.deviation, **_DSET)
+            if e.states is not None:
+                g.create_dataset("states", data=e.states, **_DSET)
+            g.attrs["num_samples"] = np.int64(e.num_samples)
+            g.attrs["success"] = np.bool_(e.success)
+            g.attrs["operator"] = e.operator
+        mask = f.create_group("mask")
+        for key in (*MASK_KEYS, *ROBOMIMIC_MASK_KEYS):
+            names = np.array([_demo_name(i).encode() for i in masks[key]], dtype="S16")
+            mask.create_dataset(key, data=names, **_DSET)
+        f.flush()
+        image = f.id.get_file_image()
+    check_terminated()
+    atomic_write_bytes(path, image)
 
 
 def _get(node, key: str, path: str):
