@@ -1,5 +1,6 @@
 """atmom: robust behavioral cloning with the At-momentum optimizer."""
 
+from atmom import _startup  # noqa: F401  (first: Ctrl-C while a command line starts)
 from atmom.optim.adaterm import ScaleByAdaTermState, adaterm, adaterm_state, scale_by_adaterm
 from atmom.optim.family import (
     AtMomentumState,

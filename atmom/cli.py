@@ -1,22 +1,29 @@
-"""What the project's command lines share: output paths checked before any work, and a one-line
-exit on Ctrl-C or SIGTERM.
+"""What the project's command lines share: output paths checked before any work, one writer per
+output, log lines on stderr, and a one-line exit on Ctrl-C, SIGTERM or a full disk.
 
 Every file the project writes lands by a rename from a temporary file that is removed when the
-write is interrupted (``atmom.bc.data.write``, ``atmom._io.atomic_write_bytes``). SIGTERM's
-default action kills the process without unwinding, which would leave that temporary file behind;
-:func:`guarded` turns it into an exception, so the cleanup runs, and then reports the interruption
-in one line instead of a traceback.
+write is interrupted (``atmom._io``). SIGTERM's default action kills the process without
+unwinding, which would leave that temporary file behind; :func:`guarded` turns it into an
+exception, so the cleanup runs, and then reports the interruption in one line instead of a
+traceback. Before ``guarded`` runs (the imports), ``atmom._startup`` exits at once in one line.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
+import fcntl
+import json
+import logging
 import os
 import signal
+import socket
 import sys
 import tempfile
 import threading
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
 
 # Shell convention: 128 + the signal's number.
 EXIT_SIGINT = 128 + signal.SIGINT
@@ -48,10 +55,38 @@ def check_terminated() -> None:
         raise Terminated()
 
 
+class OutputLocked(OSError):
+    """Another process holds the lock of an output (:func:`lock_output`)."""
+
+
+# The packages' loggers, one each; the command lines show their records on stderr.
+LOGGERS = ("atmom", "envs", "experiments")
+logger = logging.getLogger("atmom")
+
+
+class _LineHandler(logging.Handler):
+    """A record as one line on the current stderr (through tqdm when loaded: a bar stays whole)."""
+
+    def emit(self, record):
+        tqdm = sys.modules.get("tqdm")
+        (tqdm.tqdm.write if tqdm else print)(self.format(record), file=sys.stderr)
+
+
+_handler = _LineHandler()
+
+
+def quiet(on: bool = True) -> None:
+    """``--quiet``: under :func:`guarded`, only warnings and errors reach stderr."""
+    _handler.setLevel(logging.WARNING if on else logging.INFO)
+
+
 def guarded(prog: str, fn: Callable[[], int]) -> int:
-    """Run ``fn()`` with SIGTERM raising :class:`Terminated` and Ctrl-C ``KeyboardInterrupt``,
-    both recorded as pending (a dropped one is acted on at the next :func:`check_terminated`); an
-    interruption prints one line on stderr and returns 130 (Ctrl-C) or 143 (SIGTERM)."""
+    """Run ``fn()`` as the command line ``prog``: the packages' log records (:data:`LOGGERS`)
+    on stderr, info and up (:func:`quiet`: warnings and up); SIGTERM raising :class:`Terminated`
+    and Ctrl-C ``KeyboardInterrupt``, both recorded as pending (a dropped one is acted on at the
+    next :func:`check_terminated`). An interruption prints one line and returns 130 (Ctrl-C) or
+    143 (SIGTERM); an ``OSError`` naming a file (a full disk, :class:`OutputLocked`) one line,
+    and returns 1."""
     main_thread = threading.current_thread() is threading.main_thread()
     previous = ({sig: signal.signal(sig, _raise_for_signal)
                  for sig in (signal.SIGTERM, signal.SIGINT)} if main_thread else {})
@@ -63,6 +98,12 @@ def guarded(prog: str, fn: Callable[[], int]) -> int:
             previous_hook(unraisable)
 
     sys.unraisablehook = quiet_terminated
+    loggers = [logging.getLogger(name) for name in LOGGERS]
+    levels = [lg.level for lg in loggers]
+    quiet(False)
+    for lg in loggers:
+        lg.addHandler(_handler)
+        lg.setLevel(logging.INFO)
     _pending.clear()
     interrupted = False
     try:
@@ -74,16 +115,78 @@ def guarded(prog: str, fn: Callable[[], int]) -> int:
         interrupted = True
     except Terminated:
         pass
+    except OSError as err:  # a full disk, a locked output, a folder gone: one line on the path
+        full = err.errno in (errno.ENOSPC, errno.EDQUOT)
+        if err.filename is None and not full:
+            raise
+        print(f"{prog}: no space left on the device of {err.filename or 'an output'}; nothing "
+              "was half written, earlier files are intact" if full else
+              f"{prog}: {err.strerror or err}: {err.filename}", file=sys.stderr)
+        return 1
     finally:
         sys.unraisablehook = previous_hook
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.removeHandler(_handler)
+            lg.setLevel(level)
     _pending.clear()
     if interrupted:
         print(f"{prog}: interrupted (Ctrl-C); no partial file was left", file=sys.stderr)
         return EXIT_SIGINT
     print(f"{prog}: terminated (SIGTERM); no partial file was left", file=sys.stderr)
     return EXIT_SIGTERM
+
+
+@contextlib.contextmanager
+def lock_output(out: str) -> Iterator[None]:
+    """Hold the advisory lock of the output ``out`` (a folder: ``<out>/.lock``; a file:
+    ``.<name>.lock`` beside it) for the block, so that two processes never write one output;
+    :class:`OutputLocked` names the holder (pid, host, start, command).
+
+    ``fcntl.flock``: the kernel releases the lock when its holder ends, however it ends, so a
+    lock file left by a killed process is stale and simply taken over (with a log line).
+    """
+    out = os.path.abspath(out)
+    path = (os.path.join(out, ".lock") if os.path.isdir(out) else
+            os.path.join(os.path.dirname(out), f".{os.path.basename(out)}.lock"))
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(fd)
+            os.close(fd)
+            raise OutputLocked(errno.EBUSY, f"in use by another process (pid {holder.get('pid')} "
+                               f"on {holder.get('host')} since {holder.get('since')}: "
+                               f"{str(holder.get('command'))[:160]}); wait for it or choose "
+                               "another output", out) from None
+        # Its last holder may have removed the file between our open and flock: lock the new one.
+        with contextlib.suppress(FileNotFoundError):
+            if os.path.samestat(os.fstat(fd), os.stat(path)):
+                break
+        os.close(fd)
+    stale = _holder(fd)
+    if stale:
+        logger.info(f"{path}: taking over the lock left by pid {stale.get('pid')} "
+                    f"({stale.get('command')}), which is no longer running")
+    me = {"pid": os.getpid(), "host": socket.gethostname(),
+          "since": time.strftime("%Y-%m-%d %H:%M:%S"), "command": " ".join(sys.orig_argv)}
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, json.dumps(me).encode(), 0)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)  # still holding the lock: a process waiting on this file retries
+        os.close(fd)
+
+
+def _holder(fd: int) -> dict:
+    with contextlib.suppress(ValueError):
+        holder = json.loads(os.pread(fd, 4096, 0) or b"{}")
+        return holder if isinstance(holder, dict) else {}
+    return {}
 
 
 def check_writable_folder(folder: str, what: str) -> None:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import os
 import sys
 import time
@@ -38,7 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from atmom.bc import data as atdata
-from atmom.cli import check_seed, check_terminated, check_writable_folder, guarded
+from atmom.cli import check_seed, check_terminated, check_writable_folder, guarded, lock_output
+from atmom.cli import quiet as quiet_logs
 
 from . import make
 from .operators.amateur import Amateur, AmateurConfig
@@ -48,6 +50,7 @@ KINDS = ("expert", "amateur")
 # What the generator records. 1: demos cut at the first success (files without the key);
 # 2: each task's demo_hold_steps recorded after it (D'Claw 20).
 DEMO_VERSION = 2
+logger = logging.getLogger("envs")
 
 
 # robomimic's ``env_args["type"]`` of the files: MJX/Brax envs, none of robomimic's own env types,
@@ -291,7 +294,7 @@ def generate(
     n_amateur: int | None = None,
     seed: int = 0,
     *,
-    progress: bool = False,
+    progress: bool | None = False,
     **kwargs,
 ) -> tuple[list[atdata.Episode], Summary]:
     """Generate expert then amateur episodes; see :class:`GeneratorConfig` for ``kwargs``.
@@ -323,21 +326,25 @@ class Generator:
         self.rollout = make_rollout(self.env, self.amateur, self.budget)
 
     def generate(
-        self, config: GeneratorConfig, *, progress: bool = False
+        self, config: GeneratorConfig, *, progress: bool | None = False
     ) -> tuple[list[atdata.Episode], Summary]:
-        """Episodes per ``config`` (whose task and env config must be this generator's)."""
+        """Episodes per ``config`` (whose task and env config must be this generator's), with a
+        progress bar if ``progress`` (``None``: on a terminal only)."""
         if config.task != self.task or dict(config.env_config) != self.env_config:
             raise ValueError(
                 f"config is for {config.task} {config.env_config}, this generator for "
                 f"{self.task} {self.env_config}"
             )
         t0 = time.perf_counter()
+        logger.info(f"{config.task}: generating {config.n_expert} expert and {config.n_amateur} "
+                    f"amateur episodes (seed {config.seed})")
         bar = None
-        if progress:
+        if progress is not False:
             from tqdm import tqdm
 
             total = config.n_expert + config.n_amateur
-            bar = tqdm(total=total, desc=config.task, unit="ep", file=sys.stderr)
+            bar = tqdm(total=total, desc=config.task, unit="ep", file=sys.stderr,
+                       disable=None if progress is None else False)
         try:
             episodes, attempts = _collect(self.rollout, config, bar)
         finally:
@@ -371,7 +378,7 @@ def _summarize(config: GeneratorConfig, episodes, attempts, seconds: float) -> S
 
 
 def generate_from_config(
-    config: GeneratorConfig, *, progress: bool = False
+    config: GeneratorConfig, *, progress: bool | None = False
 ) -> tuple[list[atdata.Episode], Summary]:
     """Episodes per ``config`` with a fresh :class:`Generator` (compiles the rollout)."""
     t0 = time.perf_counter()
@@ -411,7 +418,8 @@ def metadata(config: GeneratorConfig, summary: Summary, env=None) -> dict[str, A
 
 
 def write_dataset(
-    path, config: GeneratorConfig, *, progress: bool = False, generator: Generator | None = None
+    path, config: GeneratorConfig, *, progress: bool | None = False,
+    generator: Generator | None = None,
 ) -> Summary:
     """Generate per ``config`` (with ``generator``, if given) and write ``path`` atomically."""
     t0 = time.perf_counter()
@@ -445,7 +453,8 @@ def check_current(ds: atdata.Dataset, path="dataset") -> atdata.Dataset:
 
 
 def load_or_generate(
-    path, config: GeneratorConfig, *, progress: bool = False, generator: Generator | None = None
+    path, config: GeneratorConfig, *, progress: bool | None = False,
+    generator: Generator | None = None,
 ) -> atdata.Dataset:
     """The dataset at ``path`` if this generator version made it from ``config``; else generate
     it there first (an old or unreadable file is replaced, with a one-line note on stderr).
@@ -456,10 +465,10 @@ def load_or_generate(
         try:
             ds = atdata.read(path, task=config.task)
         except atdata.DatasetError as err:
-            print(f"envs.demos: regenerating an unreadable file: {err}", file=sys.stderr)
+            logger.warning(f"envs.demos: regenerating an unreadable file: {err}")
             ds = None
         if ds is not None and _stale(ds) is not None:
-            print(f"envs.demos: regenerating {path}: {_stale(ds)}", file=sys.stderr)
+            logger.warning(f"envs.demos: regenerating {path}: {_stale(ds)}")
             ds = None
         if ds is not None and ds.metadata.get("generator") == json.loads(
             json.dumps(config.to_dict())
@@ -491,6 +500,7 @@ def _parser() -> argparse.ArgumentParser:
         "--keep-failed", action="store_true", help="keep unsuccessful episodes too (default: drop)"
     )
     p.add_argument("--force", action="store_true", help="replace --out if it exists")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or info lines")
     return p
 
 
@@ -527,14 +537,12 @@ def _main(argv) -> int:
         )
     except ValueError as err:
         parser.error(str(err))
+    quiet_logs(args.quiet)
     try:
-        summary = write_dataset(out, config, progress=True)
+        with lock_output(out):  # a full disk ends in one line (guarded)
+            summary = write_dataset(out, config, progress=False if args.quiet else None)
     except GenerationError as err:
         print(f"error: {err}", file=sys.stderr)
-        return 1
-    except OSError as err:
-        # The folder was writable when checked; it may have filled up or changed since.
-        print(f"error: cannot write {args.out}: {err.strerror or err}", file=sys.stderr)
         return 1
     print(summary.line())
     return 0

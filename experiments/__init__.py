@@ -10,6 +10,11 @@ Modules: ``rows`` (the row table), ``config``, ``specs``, ``claims``, ``training
 ``dose`` (the dose-response experiments' mixes and data cuts).
 """
 
+import sys
+
+if sys.argv[:1] == ["-m"]:  # python -m experiments.<name>: see atmom._startup
+    import atmom._startup  # noqa: F401
+
 # The paper's six figures, in the order reproduce runs them.
 NAMES = (
     "qbchain_mix",

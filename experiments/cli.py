@@ -87,7 +87,7 @@ def build_parser(prog: str, description: str, *, study: bool = False) -> argpars
     else:
         p.add_argument("--video", type=int, default=None, metavar="MODEL_INDEX",
                        help="render this model's first evaluation run of every condition")
-    p.add_argument("--quiet", action="store_true", help="no progress lines or bars")
+    p.add_argument("--quiet", action="store_true", help="no progress lines or bars (warnings only)")
     return p
 
 
@@ -258,23 +258,25 @@ def enable_compilation_cache(folder: str) -> None:
 
 def experiment_main(spec, argv: Sequence[str] | None = None) -> int:
     """The CLI of one experiment (``python -m experiments.<name>``)."""
-    from atmom.cli import guarded
+    from atmom.cli import guarded, lock_output, quiet
 
     prog = f"experiments.{spec.name}"
     parser = build_parser(f"python -m {prog}", spec.description)
 
     def go() -> int:
         args = parse_args(parser, argv)
+        quiet(args.quiet)
         require_extra(parser, prog)  # before the output folder exists
         cfg = configs_from_args(parser, args, [("", spec.config)])[0]
-        enable_compilation_cache(os.path.join(cfg.out, ".cache", "jax"))
-        if cfg.preset == "decisive":
-            from experiments import study
+        with lock_output(cfg.out):
+            enable_compilation_cache(os.path.join(cfg.out, ".cache", "jax"))
+            if cfg.preset == "decisive":
+                from experiments import study
 
-            study.run_study([(spec, cfg)], progress=not args.quiet, force=args.force,
-                            max_models=args.max_models, pilot=args.pilot_models)
-        else:
-            spec.run(cfg, progress=not args.quiet, force=args.force)
+                study.run_study([(spec, cfg)], progress=not args.quiet, force=args.force,
+                                max_models=args.max_models, pilot=args.pilot_models)
+            else:
+                spec.run(cfg, progress=not args.quiet, force=args.force)
         return 0
 
     return guarded(prog, go)
@@ -304,22 +306,24 @@ def tool_main(prog: str, parser: argparse.ArgumentParser, args: argparse.Namespa
               go: Callable[[], int]) -> int:
     """Run a study tool's ``go`` after the checks every tool shares (a positive finite learning
     rate, the result folder usable, the ``[experiments]`` extra installed), with the compilation
-    cache under ``--out`` and ``atmom.cli.guarded``'s one-line errors; ``args.data_dir``
-    defaults to ``OUT/datasets``."""
-    from atmom.cli import guarded
-
-    if not 0 < args.learning_rate < float("inf"):
-        parser.error(f"--learning-rate must be a positive finite number, got {args.learning_rate}")
-    try:
-        results.check_out_dir(args.out)
-    except ValueError as err:
-        parser.error(str(err))
-    require_extra(parser, prog)
-    if args.data_dir is None:
-        args.data_dir = os.path.join(args.out, "datasets")
+    cache under ``--out``, its lock (``atmom.cli.lock_output``) and ``atmom.cli.guarded``'s
+    one-line errors; ``args.data_dir`` defaults to ``OUT/datasets``."""
+    from atmom.cli import guarded, lock_output, quiet
 
     def run() -> int:
-        enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
-        return go()
+        quiet(args.quiet)
+        if not 0 < args.learning_rate < float("inf"):
+            parser.error(f"--learning-rate must be a positive finite number, got "
+                         f"{args.learning_rate}")
+        require_extra(parser, prog)  # before the output folder exists
+        try:
+            results.check_out_dir(args.out)
+        except ValueError as err:
+            parser.error(str(err))
+        if args.data_dir is None:
+            args.data_dir = os.path.join(args.out, "datasets")
+        with lock_output(args.out):
+            enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
+            return go()
 
     return guarded(prog, run)

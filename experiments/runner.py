@@ -22,6 +22,7 @@ A figure of the paper is ``(dataset mixes x rows x seeds) -> train -> evaluate``
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 import time
@@ -47,7 +48,7 @@ CI_CLAIMS = ("BCa bootstrap of the mean difference, paired over training seeds (
 
 def log(enabled: bool, msg: str) -> None:
     if enabled:
-        print(msg, file=sys.stderr, flush=True)
+        logging.getLogger("experiments").info(msg)
 
 
 def timer() -> Callable[[], float]:
@@ -98,8 +99,10 @@ class Cache:
                 if gkey not in self.generators:
                     self.generators[gkey] = demos.Generator(generator.task, generator.env_config)
                 gen = self.generators[gkey]
-            self.datasets[key] = (demos.load_or_generate(path, generator, progress=progress,
-                                                         generator=gen), path)
+            # A bar only on a terminal (progress=None), as the rows' below.
+            self.datasets[key] = (demos.load_or_generate(path, generator, generator=gen,
+                                                         progress=None if progress else False),
+                                  path)
         return self.datasets[key]
 
     def evaluator(self, env, policy, budget: int, record_qpos: bool = False, mesh=None):
@@ -358,7 +361,8 @@ def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, 
         return
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(todo), desc=name, unit="row", disable=not ctx.progress, file=sys.stderr)
+    bar = tqdm(total=len(todo), desc=name, unit="row", disable=None if ctx.progress else True,
+               file=sys.stderr)
     try:
         for i, row, seeds, identity in todo:
             key = condition_key(ctx.cfg.mixes[i].label, row.key)
@@ -370,11 +374,11 @@ def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, 
             if ctx.progress:
                 s = merge_chunks([entry])
                 bad = s["nonfinite_runs"]
-                bar.write(f"[{name}] {key:28s} seeds {seeds[0]}-{seeds[1]} "
+                log(True, f"[{name}] {key:28s} seeds {seeds[0]}-{seeds[1]} "
                           f"{fmt_rate(s['success'])}  train {entry['timings']['train_s']:.1f}s "
                           f"eval {entry['timings']['eval_s']:.1f}s"
                           + (f"  ({bad} runs with non-finite physics, counted as failures)"
-                             if bad else ""), file=sys.stderr)
+                             if bad else ""))
     finally:
         bar.close()
 

@@ -134,7 +134,7 @@ def _synthetic_dclaw_file(path, generator: dict, version: int | None):
     atdata.write(path, episodes, meta, n_valid_expert=1)
 
 
-def test_old_cut_at_success_files_are_refused_or_regenerated(tmp_path, monkeypatch, capsys):
+def test_old_cut_at_success_files_are_refused_or_regenerated(tmp_path, monkeypatch, caplog):
     config = demos.GeneratorConfig("dclaw", n_expert=2, n_amateur=1, n_valid=1)
     path = tmp_path / "old.hdf5"
     # A version-1 file (no demo_version) of the same settings, as the old generator wrote them.
@@ -151,7 +151,7 @@ def test_old_cut_at_success_files_are_refused_or_regenerated(tmp_path, monkeypat
     monkeypatch.setattr(demos, "write_dataset", regenerate)
     ds = demos.load_or_generate(path, config)
     assert written == [config] and ds.metadata["demo_version"] == demos.DEMO_VERSION
-    err = capsys.readouterr().err.strip().splitlines()
+    err = caplog.messages  # a warning of the "envs" logger
     assert len(err) == 1 and "regenerating" in err[0] and "version 1" in err[0]
     assert demos.check_current(ds) is ds
     # A current file of the same config is served as it is.

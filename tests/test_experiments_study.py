@@ -46,7 +46,7 @@ def _units(cfg):
     return [(0, r, (1, cfg.seeds)) for r in cfg.rows]
 
 
-def test_rerun_skips_complete_rows(tmp_path, fake_rows, capsys):
+def test_rerun_skips_complete_rows(tmp_path, fake_rows, caplog):
     cfg = _tiny(tmp_path)
     ctx = runner.prepare(cfg, progress=False)
     runner.run_units(ctx, _units(cfg))
@@ -55,11 +55,12 @@ def test_rerun_skips_complete_rows(tmp_path, fake_rows, capsys):
     assert files == ["2E+0A__adam__seeds1-2.json", "2E+0A__t_adam__seeds1-2.json"]
     # Same config: nothing computed, the stored entries come back, one line says so.
     again = runner.prepare(cfg, progress=True)
-    capsys.readouterr()
-    runner.run_units(again, _units(cfg))
+    caplog.clear()
+    with caplog.at_level("INFO", logger="experiments"):
+        runner.run_units(again, _units(cfg))
     assert len(fake_rows) == 2
     assert again.done[(0, "t_adam")][(1, 2)] == {"key": "2E+0A/t_adam", "call": 2}
-    err = capsys.readouterr().err.strip().splitlines()
+    err = caplog.messages
     assert len(err) == 1 and "2 of 2 rows already complete" in err[0] and "--force" in err[0]
 
 
@@ -95,7 +96,7 @@ def test_unreadable_row_file_is_recomputed(tmp_path, fake_rows):
     assert [c[1] for c in fake_rows] == ["adam", "t_adam", "adam"]
 
 
-def test_a_larger_pilot_trains_only_the_missing_seeds(tmp_path, fake_rows, capsys):
+def test_a_larger_pilot_trains_only_the_missing_seeds(tmp_path, fake_rows, caplog):
     # An earlier run's chunks (seeds 1-2) are kept when a later run asks for 4 models per arm.
     cfg = _tiny(tmp_path)
     arms = [(0, "adam"), (0, "t_adam")]
@@ -108,10 +109,10 @@ def test_a_larger_pilot_trains_only_the_missing_seeds(tmp_path, fake_rows, capsy
     # Run again: every chunk loads, nothing trains, and one line says so.
     n = len(fake_rows)
     resumed = runner.prepare(cfg, progress=True)
-    capsys.readouterr()
-    study._extend(resumed, arms, 4, "resumed")
+    with caplog.at_level("INFO", logger="experiments"):
+        study._extend(resumed, arms, 4, "resumed")
     assert fake_rows[n:] == []
-    assert "[resumed] 4 of 4 rows already complete" in capsys.readouterr().err
+    assert "[resumed] 4 of 4 rows already complete" in caplog.text
     # A stored chunk beyond the seeds asked for is not used (it cannot be cut): seed 1 trains.
     n = len(fake_rows)
     study._extend(runner.prepare(cfg, progress=False), [(0, "adam")], 1, "smaller")

@@ -230,6 +230,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--author")
     p.add_argument("--author-email")
     p.add_argument("--code-permalink")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return p
 
 
@@ -253,7 +254,8 @@ def _main(argv) -> int:
     except (ValueError, OSError, ModuleNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    print(f"{args.minari}: {dataset.total_episodes} episodes, {dataset.total_steps} steps")
+    if not args.quiet:
+        print(f"{args.minari}: {dataset.total_episodes} episodes, {dataset.total_steps} steps")
     return 0
 
 

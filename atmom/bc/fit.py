@@ -33,6 +33,7 @@ from atmom.bc.train import (
     _program,
     seed_keys,
 )
+from atmom.cli import check_terminated
 from atmom.optim import tmomentum
 
 # Fields of TrainConfig that change how fit splits the work but not its numbers: a run resumed with
@@ -132,7 +133,7 @@ def fit(
     data,
     seeds: Sequence[int],
     *,
-    progress: bool = True,
+    progress: bool | None = None,
     checkpoint_dir: str | None = None,
     resume: bool = False,
     max_chunks: int | None = None,
@@ -142,7 +143,8 @@ def fit(
 ) -> TrainResult | None:
     """Train one model per seed, vmapped, in chunks of ``config.chunk_size`` steps.
 
-    Between chunks a tqdm bar shows the seeds' mean training loss and validation NLL, and, with
+    Between chunks a tqdm bar shows the seeds' mean training loss and validation NLL (``progress``
+    ``None``: on a terminal only; ``True``: always; ``False``: never), and, with
     ``checkpoint_dir``, an orbax checkpoint of all seeds is written (atomically). ``resume=True``
     continues from the latest checkpoint there (it must exist and match config, data and seeds);
     the result is bit-identical to an uninterrupted run. ``max_chunks`` stops after that many
@@ -338,7 +340,7 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
         state = pieces.init(place.rows(keys))
 
     bar = None
-    if progress:
+    if progress is not False:
         from tqdm.auto import tqdm
 
         bar = tqdm(
@@ -346,10 +348,12 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
             initial=done_blocks * config.eval_every,
             unit="step",
             desc=f"{_name(config)} x{n_seeds}",
+            disable=None if progress is None else False,
         )
     chunks_run = 0
     try:
         while done_blocks < total_blocks:
+            check_terminated()  # a Ctrl-C Python dropped in the last chunk (see atmom.cli)
             if max_chunks is not None and chunks_run >= max_chunks:
                 return None
             n = min(blocks_per_chunk, total_blocks - done_blocks)
