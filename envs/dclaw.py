@@ -34,7 +34,7 @@ import numpy as np
 from brax.envs.base import State
 from mujoco import mjx
 
-from envs.mjx_env import MjxTaskEnv, check_impl, check_number, nonfinite
+from envs.mjx_env import MjxTaskEnv, check_impl, check_number, check_positive_int, nonfinite
 
 XML_PATH = Path(__file__).with_name("dclaw.xml")
 
@@ -79,9 +79,7 @@ class DClawConfig:
 
     def __post_init__(self):
         for name in ("episode_length", "n_substeps"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-                raise ValueError(f"{name} must be a positive int, got {v!r}")
+            check_positive_int(name, getattr(self, name))
         if not isinstance(self.randomize, bool):
             raise ValueError(f"randomize must be a bool, got {self.randomize!r}")
         for name in ("target", "success_tol", "finger_noise", "valve_noise", "damping_noise"):

@@ -37,8 +37,8 @@ def check_impl(impl, naconmax, njmax) -> None:
     if impl not in IMPLS:
         raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
     for name, v in (("naconmax", naconmax), ("njmax", njmax)):
-        if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v <= 0):
-            raise ValueError(f"{name} must be a positive int or None, got {v!r}")
+        if v is not None:
+            check_positive_int(name, v)
     if impl == "jax" and (naconmax is not None or njmax is not None):
         raise ValueError("naconmax and njmax size MuJoCo Warp's buffers; they need impl='warp'")
     if impl == "warp" and naconmax is None:
@@ -221,7 +221,14 @@ def check_number(name: str, value, lo: float, hi: float) -> float:
     return float(value)
 
 
+# The largest count a config may hold: the step counter, the physics loop's bound and MuJoCo
+# Warp's buffer sizes are int32 on the device.
+MAX_COUNT = 2**31 - 1
+
+
 def check_positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    """``value`` as an int in ``[1, MAX_COUNT]`` (bools refused), else a one-line ``ValueError``
+    naming the field."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= MAX_COUNT:
+        raise ValueError(f"{name} must be a positive int <= 2**31 - 1 (int32), got {value!r}")
     return value

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from atmom.bc.data.episodes import check_values
 from atmom.bc.policy import normalization_stats
 
 
@@ -36,7 +37,7 @@ class TrainArrays(NamedTuple):
 
 def check_data(data) -> tuple[int, int]:
     """Validate a dataset (any object with ``obs``, ``actions``, ``val_obs``, ``val_actions``);
-    returns ``(obs_dim, action_dim)``."""
+    returns ``(obs_dim, action_dim)``; a one-line ``ValueError`` names the first problem."""
     arrays = {}
     for name in ("obs", "actions", "val_obs", "val_actions"):
         if not hasattr(data, name):
@@ -44,12 +45,8 @@ def check_data(data) -> tuple[int, int]:
         x = np.asarray(getattr(data, name))
         if x.ndim != 2:
             raise ValueError(f"data.{name} must be 2-D (N, dim), got shape {x.shape}")
-        if x.shape[0] == 0:
-            raise ValueError(f"data.{name} is empty")
-        if not np.issubdtype(x.dtype, np.number) or np.issubdtype(x.dtype, np.complexfloating):
-            raise ValueError(f"data.{name} must be real numbers, got dtype {x.dtype}")
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"data.{name} has NaN or infinite values")
+        # Real, finite, not empty, within MAX_ABS_VALUE (1e20 actions squared overflow float32).
+        check_values(f"data.{name}", x)
         arrays[name] = x
     for a, b, axis, what in (("obs", "actions", 0, "length"), ("val_obs", "val_actions", 0,
                              "length"), ("obs", "val_obs", 1, "dimension"),

@@ -32,15 +32,21 @@ class DatasetError(ValueError):
     """A dataset file or its contents are invalid (corrupt, wrong schema, wrong task, ...)."""
 
 
-def _check_values(name: str, x: np.ndarray) -> None:
+def check_values(what: str, x) -> None:
+    """One-line :class:`DatasetError` unless ``x`` holds real numbers, at least one per row, all
+    finite and within :data:`MAX_ABS_VALUE` (checked before any float32 cast, which would turn
+    1e39 into inf or drop an imaginary part); ``what`` names ``x`` in the message."""
+    x = np.asarray(x)
+    if x.dtype == bool or not np.issubdtype(x.dtype, np.number) or np.iscomplexobj(x):
+        raise DatasetError(f"{what} must be real numbers, got {x.dtype}")
+    if x.size == 0:
+        raise DatasetError(f"{what} is empty (shape {x.shape})")
     if not np.all(np.isfinite(x)):
-        raise DatasetError(f"episode has non-finite {name}")
+        raise DatasetError(f"{what} has non-finite (NaN or infinite) values")
     big = float(np.max(np.abs(x)))
     if big > MAX_ABS_VALUE:
-        raise DatasetError(
-            f"episode {name} reach magnitude {big:.3g}, beyond {MAX_ABS_VALUE:.3g} "
-            "(float32 squares overflow)"
-        )
+        raise DatasetError(f"{what} reach magnitude {big:.3g}, beyond {MAX_ABS_VALUE:.3g} "
+                           "(float32 squares overflow)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +68,8 @@ class Episode:
     next_obs: np.ndarray | None = None
 
     def __post_init__(self):
+        for name in ("obs", "actions"):
+            check_values(f"episode {name}", getattr(self, name))
         obs = np.asarray(self.obs, np.float32)
         actions = np.asarray(self.actions, np.float32)
         deviation = np.asarray(self.deviation, bool)
@@ -78,8 +86,6 @@ class Episode:
                 f"episode arrays disagree on length: obs {t}, actions {actions.shape[0]}, "
                 f"deviation {deviation.shape[0]}"
             )
-        for name, x in (("obs", obs), ("actions", actions)):
-            _check_values(name, x)
         if self.operator not in OPERATORS:
             raise DatasetError(f"operator must be one of {OPERATORS}, got {self.operator!r}")
         object.__setattr__(self, "obs", obs)
@@ -90,11 +96,11 @@ class Episode:
             x = getattr(self, name)
             if x is None:
                 continue
+            if want:  # states are for analysis only: their values are not checked
+                check_values(f"episode {name}", x)
             x = np.asarray(x, np.float32)
             if (x.shape != want) if want else (x.ndim != 2 or x.shape[0] != t):
                 raise DatasetError(f"{name} must have shape {want or f'({t}, dq)'}, got {x.shape}")
-            if want:  # states are for analysis only: their values are not checked
-                _check_values(name, x)
             object.__setattr__(self, name, x)
 
     @property
