@@ -191,19 +191,29 @@ def _summary_only(parser, args) -> None:
 
 
 def _main(argv: Sequence[str] | None) -> int:
+    from atmom.cli import lock_output, quiet
+
     parser = cli.build_parser("python -m experiments.reproduce", __doc__, study=True)
     args = cli.parse_args(parser, argv)
+    quiet(args.quiet)
     default = NAMES + EXTRA_NAMES if args.preset == "decisive" else NAMES
     names = tuple(args.only) if args.only else default
     unknown = [n for n in names if n not in ALL_NAMES]
     if unknown:
         parser.error(f"unknown experiment(s) {', '.join(unknown)}; known: {', '.join(ALL_NAMES)}")
     t0 = time.perf_counter()
+    configs = []
     if args.summary_only:
         _summary_only(parser, args)
     else:
         cli.require_extra(parser, "experiments.reproduce")  # before the output folder exists
         configs = cli.configs_from_args(parser, args, [(n, SPECS[n].config) for n in names])
+    with lock_output(args.out):  # one writer per --out, the summary's too
+        return _run(parser, args, names, configs, t0)
+
+
+def _run(parser, args, names, configs, t0: float) -> int:
+    if configs:
         cli.enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
         cache = runner.Cache()
         if args.preset == "decisive":
@@ -216,7 +226,11 @@ def _main(argv: Sequence[str] | None) -> int:
             for cfg in configs:
                 SPECS[cfg.name].run(cfg, progress=not args.quiet, cache=cache, force=args.force)
     wall = None if args.summary_only else time.perf_counter() - t0
-    found = results.load_results(args.out, names)
+    try:
+        found = results.load_results(args.out, names)
+    except results.StoredFileError as err:
+        print(f"experiments.reproduce: {err}", file=sys.stderr)
+        return 1
     if not found:
         parser.error(f"no results in {args.out!r} to summarise")
     path = os.path.join(args.out, "summary.md")

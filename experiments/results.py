@@ -7,7 +7,9 @@ Layout under ``<out>``:
   soon as the row is done, so an interrupted run loses at most the row it was on;
 * ``<name>.json`` and ``figures/<name>.png``: assembled from the row files once every row is there.
 
-Every file lands by an atomic rename (:mod:`atmom._io`). Importing this module does not import JAX.
+Every file lands by an atomic rename (:mod:`atmom._io`). Row files and result files carry the
+SHA-256 of everything else in them (``"sha256"``), checked on read with their schema version and
+shape: a damaged or edited row is computed again, a damaged result refused, in one line each.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import glob
 import hashlib
 import importlib.metadata
 import json
+import logging
 import os
 import platform
 import re
@@ -26,9 +29,21 @@ import sys
 import numpy as np
 
 from atmom._io import atomic_write_bytes
+from atmom.cli import check_terminated
 
 SCHEMA_VERSION = 2
-ROW_SCHEMA_VERSION = 1
+# Result files this code summarises (1: no paired tests recorded).
+READABLE_SCHEMA_VERSIONS = (1, 2)
+# 2: with the file's sha256 (1: without; docs/results/migrate_rows.py converts such files).
+ROW_SCHEMA_VERSION = 2
+# A result file's sections that a summary reads, with their types.
+RESULT_SECTIONS = {"name": str, "config": dict, "environment": dict, "evaluation": dict,
+                   "conditions": list, "claims": list, "timings": dict}
+logger = logging.getLogger("experiments")
+
+
+class StoredFileError(ValueError):
+    """A row or result file is unreadable, of another schema, or not what was written."""
 
 
 def _json_default(x):
@@ -43,13 +58,53 @@ def to_json(payload: dict) -> bytes:
     return json.dumps(payload, indent=1, default=_json_default, allow_nan=False).encode()
 
 
+def checksum(payload: dict) -> str:
+    """SHA-256 of ``payload`` as its JSON file holds it (every number, string and key; its own
+    ``"sha256"`` left out), whatever fields it has."""
+    plain = {k: v for k, v in json.loads(to_json(payload)).items() if k != "sha256"}
+    return hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()
+
+
+def sealed(payload: dict) -> bytes:
+    """``payload`` as JSON, with its :func:`checksum` as ``"sha256"``."""
+    return to_json({**payload, "sha256": checksum(payload)})
+
+
+def read_sealed(path: str, version_key: str, versions, sections: dict) -> dict:
+    """The JSON object at ``path`` if it is one, of a schema in ``versions`` (under
+    ``version_key``), with ``sections`` of their types and an intact ``"sha256"``; else a
+    one-line :class:`StoredFileError`."""
+    try:
+        with open(path) as f:
+            stored = json.load(f)
+    except (OSError, ValueError) as err:
+        raise StoredFileError(f"{path}: unreadable ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0][:120]})") from None
+    if not isinstance(stored, dict):
+        raise StoredFileError(f"{path}: holds a JSON {type(stored).__name__}, not an object")
+    if stored.get(version_key) not in versions:
+        raise StoredFileError(f"{path}: {version_key} {stored.get(version_key)!r}, this code "
+                              f"reads {', '.join(map(str, versions))}")
+    for key, kind in sections.items():
+        if not isinstance(stored.get(key), kind):
+            raise StoredFileError(f"{path}: {key!r} is missing or not a JSON {kind.__name__}")
+    if "sha256" not in stored:
+        raise StoredFileError(f"{path}: no sha256 (written before files carried one; "
+                              "docs/results/migrate_rows.py adds it)")
+    if stored["sha256"] != checksum(stored):
+        raise StoredFileError(f"{path}: its content does not match its sha256 (damaged or "
+                              "edited)")
+    return stored
+
+
 def write_result(out: str, name: str, payload: dict, figure_png: bytes) -> tuple[str, str]:
-    """Write ``<out>/figures/<name>.png`` and ``<out>/<name>.json``.
+    """Write ``<out>/figures/<name>.png`` and ``<out>/<name>.json`` (with its sha256).
 
     Both are rendered in memory before anything touches the disk and each lands by a rename, so an
     interruption leaves the previous result (or none), never a partial file.
     """
-    data = to_json(payload)
+    check_terminated()  # a Ctrl-C that Python dropped while the rows ran: no result after it
+    data = sealed(payload)
     png_path = os.path.join(out, "figures", f"{name}.png")
     json_path = os.path.join(out, f"{name}.json")
     atomic_write_bytes(png_path, figure_png)
@@ -81,22 +136,25 @@ def stored_seed_ranges(out: str, name: str, mix_label: str, row: str) -> list[tu
 
 def load_row(path: str, identity: dict) -> dict | None:
     """The row entry stored at ``path`` if it was computed under ``identity``, else ``None``
-    (missing, unreadable, or computed under another config)."""
+    (missing, computed under another config, or damaged: then with a one-line warning)."""
+    if not os.path.exists(path):
+        return None
     try:
-        with open(path) as f:
-            stored = json.load(f)
-    except (OSError, ValueError):
+        stored = read_sealed(path, "row_schema_version", (ROW_SCHEMA_VERSION,),
+                             {"fingerprint": str, "identity": dict, "entry": dict})
+    except StoredFileError as err:
+        logger.warning(f"{err}: computing the row again")
         return None
-    if (stored.get("row_schema_version") != ROW_SCHEMA_VERSION
-            or stored.get("fingerprint") != fingerprint(identity)):
-        return None
-    return stored["entry"]
+    return stored["entry"] if stored["fingerprint"] == fingerprint(identity) else None
 
 
 def write_row(path: str, identity: dict, entry: dict) -> None:
-    atomic_write_bytes(path, to_json({"row_schema_version": ROW_SCHEMA_VERSION,
-                                      "fingerprint": fingerprint(identity),
-                                      "identity": identity, "entry": entry}))
+    """Store one row; then stop if a Ctrl-C or SIGTERM arrived while it trained and Python
+    dropped it (``atmom.cli.check_terminated``): the row is kept, no further row starts."""
+    atomic_write_bytes(path, sealed({"row_schema_version": ROW_SCHEMA_VERSION,
+                                     "fingerprint": fingerprint(identity),
+                                     "identity": identity, "entry": entry}))
+    check_terminated()
 
 
 @functools.cache
@@ -187,11 +245,14 @@ def check_out_dir(out: str) -> None:
 
 
 def load_results(out: str, names) -> dict[str, dict]:
-    """The experiment JSON files of ``names`` found in ``out``, keyed by name."""
+    """The experiment JSON files of ``names`` found in ``out``, keyed by name, each checked
+    (:func:`read_sealed`: a one-line :class:`StoredFileError`)."""
     results = {}
     for name in names:
         path = os.path.join(out, f"{name}.json")
         if os.path.exists(path):
-            with open(path) as f:
-                results[name] = json.load(f)
+            results[name] = read_sealed(path, "schema_version", READABLE_SCHEMA_VERSIONS,
+                                        RESULT_SECTIONS)
+            if results[name]["name"] != name:
+                raise StoredFileError(f"{path}: holds the results of {results[name]['name']!r}")
     return results

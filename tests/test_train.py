@@ -455,10 +455,10 @@ def test_per_example_step_hands_each_samples_gradient():
 
 
 def test_descriptions_keep_their_fields():
-    # The fields of every description stored before per_example_grads existed, and no more: the
-    # stored rows' and checkpoints' fingerprints still match.
+    # The fields of every stored description (the committed rows' identities, migrated by
+    # docs/results/migrate_rows.py when fused_step went), and no more: their fingerprints match.
     assert sorted(TrainConfig().to_dict()) == [
-        "batch_size", "chunk_size", "eval_every", "fused_step", "hidden_sizes", "learning_rate",
+        "batch_size", "chunk_size", "eval_every", "hidden_sizes", "learning_rate",
         "log_dof_every", "log_std_max", "log_std_min", "num_steps", "obs_noise", "optimizer",
         "optimizer_kwargs", "val_batch_size"]
     assert TrainConfig(per_example_grads=True).to_dict()["per_example_grads"] is True

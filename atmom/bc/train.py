@@ -177,9 +177,6 @@ class TrainConfig:
             # Left out at its default, so that runs described before the field existed keep
             # their descriptions and fingerprints (atmom.bc.fit, the experiments' stored rows).
             del out["per_example_grads"]
-        # A retired field (a Pallas GPU step, removed), False in every description written
-        # while it existed: kept so that those runs' fingerprints still match.
-        out["fused_step"] = False
         if not isinstance(self.optimizer, str):
             out["optimizer"] = f"custom:{type(self.optimizer).__name__}"
         return out
