@@ -56,6 +56,8 @@ def test_result_files_and_schema(results_fx, out_dir, name):
     path = os.path.join(out_dir, f"{name}.json")
     with open(path) as f:
         r = json.load(f)
+    # The file is the payload, sealed with the SHA-256 of its content.
+    assert r.pop("sha256") == results.checksum(r)
     assert r == json.loads(json.dumps(results_fx[name]))
     assert r["schema_version"] == results.SCHEMA_VERSION and r["name"] == name
     for key in ("config", "environment", "dataset", "evaluation", "conditions", "claims",
@@ -215,7 +217,7 @@ def test_failed_write_keeps_previous_result(tmp_path, monkeypatch):
         results.write_result(out, "x", {"a": 2}, PNG_SIGNATURE + b"new")
     monkeypatch.setattr(os, "replace", real_replace)
     with open(os.path.join(out, "x.json")) as f:
-        assert json.load(f) == {"a": 1}
+        assert json.load(f) == {"a": 1, "sha256": results.checksum({"a": 1})}
     assert not [f for _, _, fs in os.walk(out) for f in fs if f.startswith(".tmp")]
     with pytest.raises(ValueError):
         results.write_result(out, "y", {"a": float("nan")}, b"")
@@ -255,6 +257,7 @@ def test_extra_rows_in_json(extra_rows):
     assert cfg.methods == ("bc", "bcnd") and cfg.bcnd_rounds == 2
     with open(os.path.join(out, "qbchain_clean.json")) as f:
         r = json.load(f)
+    assert r.pop("sha256") == results.checksum(r)
     assert r == json.loads(json.dumps(payload))
     rows = {c["key"]: c for c in r["conditions"]}
     assert list(rows) == ["2E+0A/adam", "2E+0A/at_adam_0.999", "2E+0A/adaterm", "2E+0A/bcnd"]
