@@ -11,9 +11,39 @@ as it was.
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
+import shutil
 import tempfile
+import threading
+import uuid
 from collections.abc import Iterator
+
+# Paths (glob patterns) being written by this process: atmom.cli removes them when it must exit
+# without waiting for their writers (a Ctrl-C during a long compiled call).
+_writing: set[str] = set()
+_writing_lock = threading.Lock()
+
+
+@contextlib.contextmanager
+def writing(pattern: str) -> Iterator[None]:
+    """Mark the paths matching ``pattern`` (a glob) as being written, for the block."""
+    with _writing_lock:
+        _writing.add(pattern)
+    try:
+        yield
+    finally:
+        with _writing_lock:
+            _writing.discard(pattern)
+
+
+def abandon_writes() -> None:
+    """Remove every path being written, for an exit that cannot wait for its writers; no writer
+    starts or finishes after it (the process is to end next)."""
+    _writing_lock.acquire()
+    for path in (p for pattern in _writing for p in glob.glob(pattern)):
+        with contextlib.suppress(OSError):
+            shutil.rmtree(path) if os.path.isdir(path) else os.unlink(path)
 
 
 def fsync_path(path: str) -> None:
@@ -32,20 +62,22 @@ def atomic_path(path: str | os.PathLike, *, suffix: str = "", mode: int = 0o644)
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=folder)
-    os.close(fd)
-    try:
-        yield tmp
-        # mkstemp creates the file 0600; a result file is meant to be read by others too.
-        os.chmod(tmp, mode)
-        fsync_path(tmp)
-        os.replace(tmp, path)
-    except BaseException as err:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(err, OSError) and err.errno and err.filename in (None, tmp):  # full disk
-            raise OSError(err.errno, err.strerror, path) from None  # naming the target
-        raise
+    prefix = f".tmp-{uuid.uuid4().hex[:8]}-"
+    with writing(os.path.join(glob.escape(folder), glob.escape(prefix) + "*")):
+        fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=folder)
+        os.close(fd)
+        try:
+            yield tmp
+            # mkstemp creates the file 0600; a result file is meant to be read by others too.
+            os.chmod(tmp, mode)
+            fsync_path(tmp)
+            os.replace(tmp, path)
+        except BaseException as err:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            if isinstance(err, OSError) and err.errno and err.filename in (None, tmp):  # full
+                raise OSError(err.errno, err.strerror, path) from None  # disk: name the target
+            raise
     fsync_path(folder)
 
 

@@ -5,15 +5,18 @@ Every file the project writes lands by a rename from a temporary file that is re
 write is interrupted (``atmom._io``). SIGTERM's default action kills the process without
 unwinding, which would leave that temporary file behind; :func:`guarded` turns it into an
 exception, so the cleanup runs, and then reports the interruption in one line instead of a
-traceback. Before ``guarded`` runs (the imports), ``atmom._startup`` exits at once in one line.
+traceback, within about a second even in a compiled call (the command runs in a worker thread).
+Before ``guarded`` runs (the imports), ``atmom._startup`` exits at once in one line.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import errno
 import fcntl
+import glob
 import json
 import logging
 import os
@@ -24,6 +27,9 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
+
+from atmom import _startup
+from atmom._io import abandon_writes, writing
 
 # Shell convention: 128 + the signal's number.
 EXIT_SIGINT = 128 + signal.SIGINT
@@ -85,8 +91,8 @@ def guarded(prog: str, fn: Callable[[], int]) -> int:
     on stderr, info and up (:func:`quiet`: warnings and up); SIGTERM raising :class:`Terminated`
     and Ctrl-C ``KeyboardInterrupt``, both recorded as pending (a dropped one is acted on at the
     next :func:`check_terminated`). An interruption prints one line and returns 130 (Ctrl-C) or
-    143 (SIGTERM); an ``OSError`` naming a file (a full disk, :class:`OutputLocked`) one line,
-    and returns 1."""
+    143 (SIGTERM), or exits with it when the process is this command (``atmom._startup``); an
+    ``OSError`` naming a file (a full disk, :class:`OutputLocked`) prints one line, returns 1."""
     main_thread = threading.current_thread() is threading.main_thread()
     previous = ({sig: signal.signal(sig, _raise_for_signal)
                  for sig in (signal.SIGTERM, signal.SIGINT)} if main_thread else {})
@@ -99,15 +105,16 @@ def guarded(prog: str, fn: Callable[[], int]) -> int:
 
     sys.unraisablehook = quiet_terminated
     loggers = [logging.getLogger(name) for name in LOGGERS]
-    levels = [lg.level for lg in loggers]
+    saved = [(lg.level, lg.propagate) for lg in loggers]
     quiet(False)
-    for lg in loggers:
+    for lg in loggers:  # not to the root logger too, which a library may have given a handler
         lg.addHandler(_handler)
         lg.setLevel(logging.INFO)
+        lg.propagate = False
     _pending.clear()
     interrupted = False
     try:
-        rc = fn()
+        rc = _in_worker(prog, fn) if main_thread else fn()
         if not _pending:
             return rc
         interrupted = signal.SIGINT in _pending
@@ -127,15 +134,72 @@ def guarded(prog: str, fn: Callable[[], int]) -> int:
         sys.unraisablehook = previous_hook
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        for lg, level in zip(loggers, levels, strict=True):
+        for lg, (level, propagate) in zip(loggers, saved, strict=True):
             lg.removeHandler(_handler)
             lg.setLevel(level)
+            lg.propagate = propagate
     _pending.clear()
-    if interrupted:
-        print(f"{prog}: interrupted (Ctrl-C); no partial file was left", file=sys.stderr)
-        return EXIT_SIGINT
-    print(f"{prog}: terminated (SIGTERM); no partial file was left", file=sys.stderr)
-    return EXIT_SIGTERM
+    code = _report(prog, interrupted)
+    if _startup.PROG == prog:  # the process is this command: no waiting for Python's teardown
+        sys.stdout.flush()  # (seconds with JAX loaded); everything was cleaned up above
+        os._exit(code)
+    return code
+
+
+def _report(prog: str, interrupted: bool) -> int:
+    print(f"{prog}: {'interrupted (Ctrl-C)' if interrupted else 'terminated (SIGTERM)'}; no "
+          "partial file was left", file=sys.stderr, flush=True)
+    return EXIT_SIGINT if interrupted else EXIT_SIGTERM
+
+
+# How long a Ctrl-C or SIGTERM waits for the command to stop at its next line of Python before
+# the process exits at once: it may be in a compiled call of minutes, which nothing interrupts.
+GRACE_S = 1.0
+
+
+def _in_worker(prog: str, fn: Callable[[], int]) -> int:
+    """``fn()`` in a worker thread while the main thread waits, so that a signal is acted on at
+    once (Python runs its handlers in the main thread, between lines of Python). The worker gets
+    the signal's exception and ``GRACE_S`` to unwind (its cleanup runs); still busy then, or at a
+    second signal, the files being written are removed (``atmom._io``) and the process exits."""
+    out, done = {}, threading.Event()
+
+    def work():
+        try:
+            out["rc"] = fn()
+        except BaseException as err:  # noqa: BLE001 - raised again in the main thread
+            out["err"] = err
+        finally:
+            done.set()
+
+    # The worker (and the threads it starts) with the signals blocked: the kernel hands them to
+    # the main thread, also while start() waits for the worker.
+    signals = {signal.SIGINT, signal.SIGTERM}
+    worker = threading.Thread(target=work, name=prog, daemon=True)
+    try:
+        signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+        try:
+            worker.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, signals)
+        # Not Thread.join: a signal interrupting it marks a running thread as stopped (3.11).
+        while not done.wait(0.1):
+            pass
+    except (KeyboardInterrupt, Terminated) as err:
+        if worker.ident is None:  # nothing started
+            raise
+        ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(worker.ident),
+                                                   ctypes.py_object(type(err)))
+        with contextlib.suppress(KeyboardInterrupt, Terminated):
+            done.wait(GRACE_S)
+        if not done.is_set():
+            abandon_writes()
+            sys.stdout.flush()
+            os._exit(_report(prog, isinstance(err, KeyboardInterrupt)))
+        raise
+    if "err" in out:
+        raise out["err"]
+    return out["rc"]
 
 
 @contextlib.contextmanager
@@ -175,7 +239,8 @@ def lock_output(out: str) -> Iterator[None]:
     os.ftruncate(fd, 0)
     os.pwrite(fd, json.dumps(me).encode(), 0)
     try:
-        yield
+        with writing(glob.escape(path)):  # an exit that cannot wait removes it too
+            yield
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(path)  # still holding the lock: a process waiting on this file retries

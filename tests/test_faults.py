@@ -401,6 +401,71 @@ def test_summary_only_does_not_create_out(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------------- signals
 
+@pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted (Ctrl-C)"),
+                                             (signal.SIGTERM, 143, "terminated (SIGTERM)")])
+def test_a_signal_dropped_inside_a_gc_callback_still_stops_the_run(capsys, sig, code, word):
+    # Python drops an exception raised while it runs a weakref or GC callback ("Exception
+    # ignored in ..."): a Ctrl-C that landed there (seen in CI, inside JAX's GC callback) let
+    # envs.demos finish and write its file. The signal stays pending, and the next safe point
+    # acts on it. Here the signal's exception is raised inside a weakref finalizer, as when Python
+    # delivers it there.
+    import weakref
+
+    from atmom.cli import _raise_for_signal, check_terminated, guarded
+
+    class Owner:
+        pass
+
+    steps = []
+
+    def work():
+        owner = Owner()
+        weakref.finalize(owner, _raise_for_signal, sig, None)
+        del owner  # the exception is raised inside the finalizer, and dropped
+        steps.append("after the drop")
+        check_terminated()
+        steps.append("past the safe point")
+        return 0
+
+    assert guarded("prog", work) == code
+    assert steps == ["after the drop"]
+    assert word in _one_line(capsys.readouterr().err)
+
+
+BUSY_WRITER = """
+import sys, time
+from atmom._io import atomic_path
+from atmom.cli import guarded, lock_output
+
+def work():
+    with lock_output(sys.argv[1]), atomic_path(sys.argv[1] + "/out.bin") as tmp:
+        open(tmp, "wb").write(b"partial")
+        print("writing", flush=True)
+        time.sleep(600)  # a call Python cannot interrupt, as an XLA compile or a training chunk
+    return 0
+
+sys.exit(guarded("prog", work))
+"""
+
+
+def test_ctrl_c_during_a_long_compiled_call_exits_within_a_second_or_two(tmp_path):
+    # A Ctrl-C used to wait for the compiled call that was running (a training chunk of minutes).
+    # The command runs in a worker thread: the main thread acts on the signal at once, and after
+    # atmom.cli.GRACE_S exits, with the files being written (and the lock) removed.
+    from atmom.cli import GRACE_S
+
+    proc = subprocess.Popen([sys.executable, "-c", BUSY_WRITER, str(tmp_path)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "writing"
+    assert sorted(p.name for p in tmp_path.iterdir())[0] == ".lock"
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and time.monotonic() - t0 < GRACE_S + 1.5
+    assert "interrupted (Ctrl-C); no partial file was left" in _one_line(err)
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("moment", ["building", "writing"])
 def test_sigterm_during_a_dataset_write_leaves_no_temp_file(tmp_path, monkeypatch, capsys, moment):
     # The file is built in memory, then written atomically: a SIGTERM while HDF5 builds it, or
@@ -418,6 +483,7 @@ def test_sigterm_during_a_dataset_write_leaves_no_temp_file(tmp_path, monkeypatc
             calls.append(1)
             if len(calls) == n:
                 os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.5)  # the signal lands here, within atmom.cli.GRACE_S
             return real(*args, **kwargs)
         return wrapper
 
@@ -666,6 +732,7 @@ def test_a_lock_left_by_a_killed_process_is_stale(tmp_path, caplog):
     assert proc.stdout.readline().strip() == "locked"
     proc.kill()
     proc.wait(timeout=60)
+    proc.stdout.close()
     assert (tmp_path / ".lock").exists()
     with caplog.at_level("INFO", logger="atmom"), lock_output(str(tmp_path)):
         pass
@@ -868,7 +935,7 @@ def _row_file(tmp_path, fake_study):
     (lambda d: {k: v for k, v in d.items() if k != "sha256"}, "no sha256"),
     (None, "unreadable (JSONDecodeError"),
 ])
-def test_a_damaged_row_is_refused_in_one_line_and_computed_again(tmp_path, fake_study, caplog,
+def test_a_damaged_row_is_refused_in_one_line_and_computed_again(tmp_path, fake_study, capsys,
                                                                  damage, message):
     # An edited row's numbers were used as they were (the fingerprint covers the row's identity,
     # not its numbers); a JSON list or a row without entry ended in a traceback.
@@ -882,9 +949,10 @@ def test_a_damaged_row_is_refused_in_one_line_and_computed_again(tmp_path, fake_
         path.write_text(path.read_text()[:100])
     else:
         path.write_text(json.dumps(damage(json.loads(path.read_text()))))
-    with caplog.at_level("WARNING", logger="experiments"):
-        assert qbchain_clean.main([*EXPERIMENT, "--out", str(out)]) == 0
-    assert message in _one_line(caplog.text) and "computing the row again" in caplog.text
+    capsys.readouterr()
+    assert qbchain_clean.main([*EXPERIMENT, "--out", str(out)]) == 0
+    line = _one_line(capsys.readouterr().err)  # a warning: shown under --quiet too
+    assert message in line and str(path) in line and "computing the row again" in line
     assert fake_study.calls[3:] == ["adam"]  # only the damaged row, and it is intact again
     assert json.loads(path.read_text())["entry"]["numbers"][0] == 0
 

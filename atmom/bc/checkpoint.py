@@ -37,7 +37,7 @@ import jax
 import numpy as np
 
 from atmom._extras import needs_extra
-from atmom._io import atomic_write_bytes
+from atmom._io import atomic_write_bytes, writing
 
 with needs_extra("bc", __name__):
     import orbax.checkpoint as ocp
@@ -260,13 +260,15 @@ def _save(mngr, directory: str, step: int, tree, meta: Mapping[str, Any]) -> Non
     absl = logging.getLogger("absl")
     level = absl.level
     absl.setLevel(logging.CRITICAL)
+    tmp = os.path.join(glob.escape(directory), f"{step}.orbax-checkpoint-tmp*")
     try:
-        mngr.save(step, args=ocp.args.Composite(arrays=ocp.args.StandardSave(host),
-                                                meta=ocp.args.JsonSave(meta)), force=True)
-        mngr.wait_until_finished()
+        with writing(tmp):
+            mngr.save(step, args=ocp.args.Composite(arrays=ocp.args.StandardSave(host),
+                                                    meta=ocp.args.JsonSave(meta)), force=True)
+            mngr.wait_until_finished()
     except Exception as e:  # noqa: BLE001 - orbax wraps OS errors in ValueError and others
-        for tmp in glob.glob(os.path.join(glob.escape(directory), f"{step}.orbax-checkpoint-tmp*")):
-            shutil.rmtree(tmp, ignore_errors=True)
+        for path in glob.glob(tmp):
+            shutil.rmtree(path, ignore_errors=True)
         if "No space left on device" in str(e) or isinstance(e, OSError) and e.errno in (
                 errno.ENOSPC, errno.EDQUOT):
             raise OSError(errno.ENOSPC, "No space left on device", directory) from None
