@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import warnings
 from collections.abc import Callable, Sequence
 
 from experiments import config as cfglib
@@ -251,6 +252,9 @@ def enable_compilation_cache(folder: str) -> None:
     if jax.config.jax_compilation_cache_dir:
         return
     os.makedirs(folder, exist_ok=True)
+    # An entry that cannot be written (a full disk: the run then stops at its next row, in one
+    # line) costs only a later compile, not two lines of warning per program.
+    warnings.filterwarnings("ignore", message="Error writing persistent compilation cache entry")
     jax.config.update("jax_compilation_cache_dir", folder)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
