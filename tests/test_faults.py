@@ -1,6 +1,8 @@
-"""Fault injection: damaged checkpoints, unwritable and existing outputs, out-of-range seeds, bad
-dataset content, bad env configs, signals on the CLIs. Each fault must end in one clear line (or a
-failure the caller can see), with nothing lost: earlier files intact, no temporary file left.
+"""Fault injection: damaged checkpoints, unwritable, existing and shared outputs, out-of-range
+seeds, bad dataset content and arrays, bad env configs, signals on the CLIs (imports and compiled
+calls included), a full disk, damaged stored rows and results. Each fault must end in one clear
+line (or a failure the caller can see), with nothing lost: earlier files intact, no temporary file
+left.
 docs/reliability.md lists these faults with what the project does about each."""
 
 from __future__ import annotations

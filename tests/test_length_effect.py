@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import length_effect as le
+from experiments import results
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ROWS = os.path.join(ROOT, "docs", "results", "decisive", "qbchain_mix", "rows")
@@ -29,6 +30,7 @@ def _copy(folder, steps=None, flip=None):
         for seed in (flip or {}).get(e["optimizer"], ()):
             i = e["seeds"].index(seed)
             e["success_per_run"][i] = [True] * len(e["success_per_run"][i])
+        stored["sha256"] = results.checksum(stored)  # sealed again: a row as a run writes it
         with open(os.path.join(rows, name), "w") as f:
             json.dump(stored, f)
     return str(folder)
