@@ -305,8 +305,11 @@ def _summary_only(parser, args) -> None:
 
 
 def _main(argv: Sequence[str] | None) -> int:
+    from atmom.cli import lock_output, quiet
+
     parser = cli.build_parser("python -m experiments.reproduce", __doc__, study=True)
     args = cli.parse_args(parser, argv)
+    quiet(args.quiet)
     default = {"decisive": NAMES + EXTRA_NAMES, "v2": V2_NAMES}.get(args.preset, NAMES)
     names = tuple(args.only) if args.only else default
     known = ALL_NAMES + V2_NAMES
@@ -320,11 +323,18 @@ def _main(argv: Sequence[str] | None) -> int:
         print(dry_run(cli.configs_from_args(parser, args, [(n, SPECS[n].config) for n in names],
                                             check_out=False)))
         return 0
+    configs = []
     if args.summary_only:
         _summary_only(parser, args)
     else:
         cli.require_extra(parser, "experiments.reproduce")  # before the output folder exists
         configs = cli.configs_from_args(parser, args, [(n, SPECS[n].config) for n in names])
+    with lock_output(args.out):  # one writer per --out, the summary's too
+        return _run(parser, args, names, configs, t0)
+
+
+def _run(parser, args, names, configs, t0: float) -> int:
+    if configs:
         cli.enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
         cache = runner.Cache()
         if args.preset == "decisive":
@@ -337,7 +347,11 @@ def _main(argv: Sequence[str] | None) -> int:
             for cfg in configs:
                 SPECS[cfg.name].run(cfg, progress=not args.quiet, cache=cache, force=args.force)
     wall = None if args.summary_only else time.perf_counter() - t0
-    found = results.load_results(args.out, names)
+    try:
+        found = results.load_results(args.out, names)
+    except results.StoredFileError as err:
+        print(f"experiments.reproduce: {err}", file=sys.stderr)
+        return 1
     if not found:
         parser.error(f"no results in {args.out!r} to summarise")
     path = os.path.join(args.out, "summary.md")

@@ -22,6 +22,7 @@ A figure of the paper is ``(dataset mixes x rows x seeds) -> train -> evaluate``
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 import time
@@ -53,7 +54,7 @@ CI_CLAIMS_HIERARCHICAL = (
 
 def log(enabled: bool, msg: str) -> None:
     if enabled:
-        print(msg, file=sys.stderr, flush=True)
+        logging.getLogger("experiments").info(msg)
 
 
 def timer() -> Callable[[], float]:
@@ -106,8 +107,10 @@ class Cache:
                 if gkey not in self.generators:
                     self.generators[gkey] = demos.Generator(generator.task, generator.env_config)
                 gen = self.generators[gkey]
+            # A bar only on a terminal (progress=None), as the rows' below.
             self.datasets[key] = (digests.load_dataset(path, generator, lambda: (
-                demos.load_or_generate(path, generator, progress=progress, generator=gen,
+                demos.load_or_generate(path, generator, generator=gen,
+                                       progress=None if progress else False,
                                        compact=compact))), path)
         return self.datasets[key]
 
@@ -481,7 +484,7 @@ def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, 
     from tqdm.auto import tqdm
 
     bar = tqdm(total=sum(len(t[3]) for t in todo), desc=name, unit="row",
-               disable=not ctx.progress, file=sys.stderr)
+               disable=None if ctx.progress else True, file=sys.stderr)
     try:
         for i, row, seeds, missing in todo:
             key = condition_key(ctx.cfg.mixes[i].label, row.key)
@@ -497,11 +500,11 @@ def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, 
                 s = merge_chunks(entries)
                 bad = s["nonfinite_runs"]
                 where = "" if len(ctx.replicas) == 1 else f" x {len(missing)} datasets"
-                bar.write(f"[{name}] {key:28s} seeds {seeds[0]}-{seeds[1]}{where} "
+                log(True, f"[{name}] {key:28s} seeds {seeds[0]}-{seeds[1]}{where} "
                           f"{fmt_rate(s['success'])}  train {s['timings']['train_s']:.1f}s "
                           f"eval {s['timings']['eval_s']:.1f}s"
                           + (f"  ({bad} runs with non-finite physics, counted as failures)"
-                             if bad else ""), file=sys.stderr)
+                             if bad else ""))
     finally:
         bar.close()
 
