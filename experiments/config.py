@@ -111,19 +111,24 @@ def calibrated_env(task: str) -> dict:
 class Mix:
     """A training set: the first ``n_expert`` training-expert and ``n_amateur`` amateur episodes.
 
-    Two optional fields make a dose-response mix (``experiments.dose``):
+    Two optional fields make a dose-response mix (``experiments.dose``), a third sparse glitches
+    (``experiments.regime``):
 
     * ``amateur_share``: the amateur share of the training pairs, in (0, 1). ``n_amateur`` is then
       the pool the amateur pairs come from: whole amateur episodes in index order, the last one
       cut to the exact pair count (:func:`experiments.dose.meet_share`).
     * ``skill``: the amateur severity of this mix's dataset (``envs.demos.GeneratorConfig.skill``,
       0 = the expert, 1 = very poor); ``None`` takes the experiment's dataset as it is.
+    * ``glitch``: the share ``f`` of the training pairs, in (0, 1), whose action is replaced by a
+      draw uniform over the dataset's action box (``atmom.bc.data.glitch``, flagged in
+      ``deviation``), after the amateur share's cut; ``None``: no glitches.
     """
 
     n_expert: int
     n_amateur: int
     amateur_share: float | None = None
     skill: float | None = None
+    glitch: float | None = None
 
     def __post_init__(self):
         for name in ("n_expert", "n_amateur"):
@@ -143,14 +148,21 @@ class Mix:
         if skill is not None and (isinstance(skill, bool) or not isinstance(skill, int | float)
                                   or not 0 <= skill <= 1):
             raise ValueError(f"Mix.skill must be a number in [0, 1], got {skill!r}")
+        glitch = self.glitch
+        if glitch is not None and (isinstance(glitch, bool) or not isinstance(glitch, int | float)
+                                   or not 0 < glitch < 1):
+            raise ValueError(f"Mix.glitch must be a number in (0, 1) (None: no glitches), "
+                             f"got {glitch!r}")
 
     @property
     def label(self) -> str:
-        """``15E+34A``; a dose mix ``15E+25%A``, with its own skill ``15E+25%A@skill0.5``."""
+        """``15E+34A``; a dose mix ``15E+25%A``, with its own skill ``15E+25%A@skill0.5``; with
+        glitches ``15E+0A+2%G``."""
         amateur = (f"{self.n_amateur}A" if self.amateur_share is None
                    else f"{100 * self.amateur_share:g}%A")
         skill = "" if self.skill is None else f"@skill{self.skill:g}"
-        return f"{self.n_expert}E+{amateur}{skill}"
+        glitch = "" if self.glitch is None else f"+{100 * self.glitch:g}%G"
+        return f"{self.n_expert}E+{amateur}{skill}{glitch}"
 
 
 def _positive_int(v) -> bool:
@@ -432,7 +444,8 @@ class ExperimentConfig:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["mixes"] = [{"n_expert": m.n_expert, "n_amateur": m.n_amateur, "label": m.label,
                        **({} if m.amateur_share is None else {"amateur_share": m.amateur_share}),
-                       **({} if m.skill is None else {"skill": m.skill})}
+                       **({} if m.skill is None else {"skill": m.skill}),
+                       **({} if m.glitch is None else {"glitch": m.glitch})}
                       for m in self.mixes]
         for name in ("optimizers", "extra_optimizers", "methods"):
             d[name] = list(d[name])

@@ -133,7 +133,7 @@ def _today(out: str, identity: dict, entry: dict, cache: dict):
     generator = GeneratorConfig(**identity["dataset"])
     name = training.dataset_filename(generator)
     mix = Mix(entry["n_expert"], entry["n_amateur"], entry.get("amateur_share"),
-              entry.get("skill"))
+              entry.get("skill"), entry.get("glitch"))
     key = (name, mix, identity["row"].get("data", "all"))
     if key not in cache:
         path = os.path.join(out, "datasets", name)

@@ -432,6 +432,8 @@ def _entry(ctx: Context, i: int, row: rowtable.Row, seed_list: list[int], result
         entry["amateur_share"] = mix.amateur_share
     if mix.skill is not None:
         entry["skill"] = mix.skill
+    if mix.glitch is not None:
+        entry["glitch"] = mix.glitch
     if row.data != "all":
         entry["data"] = row.data
         entry["n_pairs_dropped"] = ctx.mix(i)[1] - n_pairs
@@ -639,7 +641,7 @@ def figure(cfg: ExperimentConfig, title: str, conds: dict[str, dict]) -> bytes:
         return figures.line_figure(f"{title}\nmedian over {models} seeds of each leaf's k "
                                    f"({dof[0]})", dof[1]["step"], series, "dof factor k",
                                    logy=True)
-    if any(m.amateur_share is not None for m in cfg.mixes):
+    if any(m.amateur_share is not None and m.skill is not None for m in cfg.mixes):
         from experiments import dose
 
         skills = sorted({m.skill for m in cfg.mixes if m.skill is not None})

@@ -79,14 +79,23 @@ def row_step(cfg: ExperimentConfig, row: rowtable.Row, tc, dims: tuple[int, int]
 def row_mix(dataset, mix, seed: int, data_filter: str = "all"):
     """The training mix (``atmom.bc.data.TrainingMix``, untiled) of ``mix`` on ``dataset`` as a
     row of ``data_filter`` (``experiments.rows.DATA``) sees it, mixed with ``seed``: a dose mix
-    cut to its amateur share first (``experiments.dose``), the oracle's ``"unflagged"`` then
-    without the deviation-flagged pairs."""
+    cut to its amateur share first (``experiments.dose``), then a glitch mix's glitches drawn
+    with ``seed`` in the dataset's action box (``atmom.bc.data.glitch``: a lower rate's pairs
+    among a higher one's), the oracle's ``"unflagged"`` then without the deviation-flagged
+    pairs."""
     from atmom.bc import data as atdata
     from experiments import dose
 
     data = atdata.mix(dataset, mix.n_expert, mix.n_amateur, seed=seed)
     if mix.amateur_share is not None:
         data = dose.meet_share(data, mix.amateur_share, seed)
+    if mix.glitch is not None:
+        meta = dataset.metadata
+        if "action_low" not in meta or "action_high" not in meta:
+            raise ValueError(f"mix {mix.label} needs the dataset's action bounds (metadata "
+                             "action_low / action_high), which it does not carry")
+        data = atdata.glitch(data, mix.glitch, meta["action_low"], meta["action_high"],
+                             seed=seed)
     if data_filter == "unflagged":
         data = dose.drop_flagged(data)
     return data
