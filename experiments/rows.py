@@ -70,11 +70,16 @@ PAPER_ROWS = _rows(
 # removed (data filtering; the flags are the demo generator's ground truth).
 ORACLE = Row("oracle", "adam", {}, "Oracle (Adam, flagged pairs dropped)", data="unflagged")
 # Rows beyond the paper's: AdaTerm with its authors' defaults (atmom.optim.adaterm); the oracle;
-# the t-momentum family's At- variants with the paper's At-Adam setting lambda = 0.999, each
-# beside the plain optax optimizer it robustifies.
+# the per-example transforms (atmom.optim.per_example: a Student-t weight per example of the
+# batch, trained with per-example gradients) at the settings of t-Adam (k = 1) and At-Adam
+# lambda = 0.999; the t-momentum family's At- variants with the paper's At-Adam setting
+# lambda = 0.999, each beside the plain optax optimizer it robustifies.
 EXTRA_ROWS = _rows(
     Row("adaterm", "adaterm", {}, "AdaTerm"),
     ORACLE,
+    Row("pe_t_adam", "per_example_t_adam", {"k_dof": 1.0}, "per-example t-Adam (k=1)"),
+    Row("pe_at_adam_0.999", "per_example_at_adam", {"dof_decay": 0.999},
+        "per-example At-Adam λ=0.999"),
     Row("radam", "radam", {}, "RAdam"),
     Row("at_radam_0.999", "at_radam", {"dof_decay": 0.999}, "At-RAdam λ=0.999"),
     Row("adabelief", "adabelief", {}, "AdaBelief"),
@@ -139,10 +144,13 @@ def label(key: str) -> str:
 
 def train_config(row: Row, *, learning_rate: float = DEFAULT_LEARNING_RATE, **fields):
     """The ``atmom.bc.train.TrainConfig`` of ``row`` with the given shared training ``fields``
-    (and ``learning_rate``, unless the row is one of a learning-rate sweep)."""
+    (and ``learning_rate``, unless the row is one of a learning-rate sweep); a row whose
+    optimizer takes per-example gradients (``atmom.optim.optimizers.PER_EXAMPLE``) gets them."""
     from atmom.bc.train import TrainConfig
+    from atmom.optim.optimizers import PER_EXAMPLE
 
     if row.learning_rate is not None:
         learning_rate = row.learning_rate
     return TrainConfig(optimizer=row.optimizer, optimizer_kwargs=dict(row.kwargs),
-                       learning_rate=learning_rate, **fields)
+                       learning_rate=learning_rate,
+                       per_example_grads=row.optimizer in PER_EXAMPLE, **fields)
