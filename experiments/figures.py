@@ -5,6 +5,8 @@ from __future__ import annotations
 import io
 from collections.abc import Sequence
 
+import numpy as np
+
 
 def _new_figure(figsize: tuple[float, float]):
     """A figure drawn without pyplot, so that an experiment never switches the backend of the
@@ -56,8 +58,6 @@ def line_figure(title: str, steps: Sequence[float], series: dict[str, Sequence[f
 def _robust_limits(values: Sequence[float]) -> tuple[float, float] | None:
     """Axis limits that show the bulk of ``values`` (median ± 6 IQR, padded), so that one row far
     off (e.g. a diverged NLL) does not flatten all the others; None if nothing is far off."""
-    import numpy as np
-
     x = np.asarray(values, float)
     x = x[np.isfinite(x)]
     if x.size < 4:
@@ -121,4 +121,84 @@ def dose_figure(title: str, panels: dict, labels: dict[str, str]) -> bytes:
     axes[1, 0].set_ylabel("best validation NLL")
     fig.suptitle(title, fontsize=9)
     fig.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.99, 0.9))
+    return _figure_bytes(fig)
+
+
+# The regime map's colour scale: a share of the oracle gap clipped to [-1, 1] (0 = Adam, 1 = the
+# oracle; below 0 the row is worse than Adam), the printed numbers unclipped.
+REGIME_SHARE_RANGE = (-1.0, 1.0)
+
+
+def _share_cell(ax, x: int, y: int, share: dict | None, same_as: str | None) -> None:
+    """One cell of a regime heat map: its printed share and interval, "no gap" hatched, or the
+    row that a row not trained at this batch size equals."""
+    from matplotlib.patches import Rectangle
+
+    def num(v):
+        return f"{v:.2f}" if abs(v) < 10 else f"{v:.0f}"
+
+    if share is None or share.get("no_gap"):
+        face, hatch = ("white", None) if share is None else ("0.85", "///")
+        ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, facecolor=face, hatch=hatch,
+                               edgecolor="0.6", lw=0.0))
+        text = (f"= {same_as}" if same_as else "not run") if share is None else "no gap"
+        ax.text(x, y, text, ha="center", va="center", fontsize=6, color="0.35")
+        return
+    ci = share.get("ci_95")
+    ax.text(x, y, num(share["point"]) + ("" if ci is None else f"\n[{num(ci[0])}, {num(ci[1])}]"),
+            ha="center", va="center", fontsize=6.5,
+            color="white" if abs(np.clip(share["point"], *REGIME_SHARE_RANGE)) > 0.6 else "black")
+
+
+def regime_figure(title: str, panels: Sequence[dict], labels: dict[str, str],
+                  gap_unit: str = "points") -> bytes:
+    """The regime map: one heat map per batch size (panels left to right), rows x training sets,
+    coloured by the share of the oracle gap each row closes (:data:`REGIME_SHARE_RANGE`).
+
+    ``panels`` are :func:`experiments.regime.figure_panels`'s (``batch_size``, ``steps``,
+    ``mixes``, ``gap[mix] = (point, low, high) | None``, ``shares[row][mix]`` a share dict of
+    ``experiments.regime.gap_share`` or None, ``same[row]``: the row key a row not trained in
+    this panel equals there); ``labels`` name the rows (in order); ``gap_unit`` "points" shows
+    the success gap in points under each training set.
+    """
+    from matplotlib.figure import Figure
+
+    rows = list(labels)
+    n = max(1, len(panels))
+    width = max(len(p["mixes"]) for p in panels) if panels else 1
+    fig = Figure(figsize=(1.0 * width * n + 3.0, 0.5 * len(rows) + 2.4))
+    axes = fig.subplots(1, n, squeeze=False, sharey=True)[0]
+    scale = 100.0 if gap_unit == "points" else 1.0
+    image = None
+    for ax, p in zip(axes, panels, strict=False):
+        mixes = p["mixes"]
+        grid = np.full((len(rows), len(mixes)), np.nan)
+        for y, r in enumerate(rows):
+            for x, m in enumerate(mixes):
+                s = p["shares"].get(r, {}).get(m)
+                if s is not None and not s.get("no_gap") and s.get("point") is not None:
+                    grid[y, x] = np.clip(s["point"], *REGIME_SHARE_RANGE)
+        image = ax.imshow(grid, cmap="RdBu", vmin=REGIME_SHARE_RANGE[0],
+                          vmax=REGIME_SHARE_RANGE[1], aspect="auto")
+        for y, r in enumerate(rows):
+            for x, m in enumerate(mixes):
+                same = p.get("same", {}).get(r)
+                _share_cell(ax, x, y, p["shares"].get(r, {}).get(m),
+                            None if same is None else labels.get(same, same))
+        ticks = []
+        for m in mixes:
+            g = p["gap"].get(m)
+            lo, pt, hi = (None, None, None) if g is None else (scale * g[1], scale * g[0],
+                                                              scale * g[2])
+            ticks.append(m if g is None else f"{m}\ngap {pt:+.3g}\n({lo:+.3g}, {hi:+.3g})")
+        ax.set_xticks(range(len(mixes)), ticks, fontsize=6, rotation=0)
+        ax.set_title(f"B = {p['batch_size']} ({p['steps']} steps)", fontsize=9)
+        ax.set_xlim(-0.5, len(mixes) - 0.5)
+        ax.set_ylim(len(rows) - 0.5, -0.5)
+    axes[0].set_yticks(range(len(rows)), [labels[r] for r in rows], fontsize=7)
+    if image is not None:
+        bar = fig.colorbar(image, ax=list(axes), fraction=0.025, pad=0.01)
+        bar.set_label("share of the oracle gap closed (colour clipped)", fontsize=7)
+        bar.ax.tick_params(labelsize=6)
+    fig.suptitle(title, fontsize=8)
     return _figure_bytes(fig)
