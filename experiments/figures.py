@@ -141,7 +141,7 @@ def _share_cell(ax, x: int, y: int, share: dict | None, same_as: str | None) -> 
         face, hatch = ("white", None) if share is None else ("0.85", "///")
         ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, facecolor=face, hatch=hatch,
                                edgecolor="0.6", lw=0.0))
-        text = (f"= {same_as}" if same_as else "not run") if share is None else "no gap"
+        text = (f"same as\n{same_as}" if same_as else "not run") if share is None else "no gap"
         ax.text(x, y, text, ha="center", va="center", fontsize=6, color="0.35")
         return
     ci = share.get("ci_95")
