@@ -142,9 +142,10 @@ def stored_seed_ranges(out: str, name: str, mix_label: str, row: str, *,
     return sorted(found)
 
 
-def load_row(path: str, identity: dict) -> dict | None:
-    """The row entry stored at ``path`` if it was computed under ``identity``, else ``None``
-    (missing, computed under another config, or damaged: then with a one-line warning)."""
+def load_row(path: str, identity: dict, *alternatives: dict) -> dict | None:
+    """The row entry stored at ``path`` if it was computed under ``identity`` (or one of
+    ``alternatives``), else ``None`` (missing, computed under another config, or damaged: then
+    with one one-line warning)."""
     if not os.path.exists(path):
         return None
     try:
@@ -153,7 +154,8 @@ def load_row(path: str, identity: dict) -> dict | None:
     except StoredFileError as err:
         logger.warning(f"{err}: computing the row again")
         return None
-    return stored["entry"] if stored["fingerprint"] == fingerprint(identity) else None
+    prints = {fingerprint(i) for i in (identity, *alternatives)}
+    return stored["entry"] if stored["fingerprint"] in prints else None
 
 
 def write_row(path: str, identity: dict, entry: dict) -> None:

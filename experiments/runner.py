@@ -285,9 +285,8 @@ class Context:
         digest differs from today's) is refused with a one-line ``ValueError``; a row stored
         before digests (none recorded) is taken by the rest of its identity."""
         path, identity = self.row_file(i, row, seeds), self.identity(i, row, seeds)
-        entry = results.load_row(path, identity)
-        if entry is None:
-            entry = results.load_row(path, {k: v for k, v in identity.items() if k != "digest"})
+        entry = results.load_row(path, identity,
+                                 {k: v for k, v in identity.items() if k != "digest"})
         if entry is None:
             _refuse_other_data(path, identity)
         if entry is not None:

@@ -659,7 +659,9 @@ def test_obs_keys_name_the_envs_observation(task):
     d = env._make_data()
     d = d.replace(**{k: jnp.asarray(rng.uniform(-1, 1, getattr(d, k).shape), jnp.float32)
                      for k in ("qpos", "qvel", "actuator_force")})
-    obs = np.asarray(env._obs(d))
+    # D'Claw's target is drawn per episode (its target_range): pass one off the nominal target.
+    target = None if task == "qbchain_pick_drop" else jnp.float32(env.config.target + 0.3)
+    obs = np.asarray(env._obs(d) if target is None else env._obs(d, target))
     bounds = np.cumsum([0] + [w for _, w in obs_keys])
     part = {k: obs[bounds[j]:bounds[j + 1]] for j, (k, _) in enumerate(obs_keys)}
     n = env.action_size
@@ -668,8 +670,8 @@ def test_obs_keys_name_the_envs_observation(task):
     if task == "qbchain_pick_drop":
         np.testing.assert_array_equal(part["actuator_force"], np.asarray(d.actuator_force[:4]))
         return
-    metrics = env._metrics(d)
-    theta, target = float(metrics["valve_angle"]), float(env.config.target)
+    metrics = env._metrics(d, target)
+    theta, target = float(metrics["valve_angle"]), float(target)
     np.testing.assert_allclose(part["valve_target"], [target, np.cos(target), np.sin(target)],
                                rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(part["valve_angle"], [theta, np.cos(theta), np.sin(theta)],

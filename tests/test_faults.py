@@ -772,8 +772,9 @@ def fake_study(monkeypatch):
     from experiments import results, runner
 
     calls = []
-    monkeypatch.setattr(runner.Cache, "dataset", lambda self, out, gen, progress: (
+    monkeypatch.setattr(runner.Cache, "dataset", lambda self, out, gen, progress, compact=False: (
         types.SimpleNamespace(episodes=[]), os.path.join(out, "datasets", "d.hdf5")))
+    monkeypatch.setattr(runner.Context, "digest", lambda self, i, data="all": "0" * 16)
     monkeypatch.setattr(runner.Context, "budget", 40)
     monkeypatch.setattr(runner.Context, "success_rule", "ever")
 
