@@ -1,14 +1,12 @@
 r"""The t-momentum core: a Student-t weighted first moment with an optional online dof estimate.
 
-This module holds the one piece of mathematics that every t-momentum optimizer shares. It knows
-nothing of Adam: :mod:`atmom.optim.optimizers` combines it with a second moment to build t-Adam and
-At-Adam, and a t-AdaBelief or t-Yogi would reuse it unchanged.
-
-Per parameter tensor (leaf) of size :math:`d` the t-momentum keeps a scalar weight sum :math:`W`
-and, for the adaptive variant, two scalar statistics :math:`\bar z, \tilde z` of the log
-Mahalanobis distance. One step, given the gradient :math:`g`, the previous first moment :math:`m`
-and a previous variance estimate :math:`\sigma^2` (Adam's :math:`v`, not bias corrected), is, as in
-Ilboudo et al. (2021), Eqs. (tadam_m)-(tadam_mahalan_dist) and (tadam_modW):
+It knows nothing of Adam: :mod:`atmom.optim.optimizers` and :mod:`atmom.optim.family` combine it
+with each base method's second moment. Per parameter tensor (leaf) of size :math:`d` it keeps a
+scalar weight sum :math:`W` and, for the adaptive variant, two scalar statistics
+:math:`\bar z, \tilde z` of the log Mahalanobis distance. One step, given the gradient :math:`g`,
+the previous first moment :math:`m` and a previous variance estimate :math:`\sigma^2` (Adam's
+:math:`v`, not bias corrected), is, as in Ilboudo et al. (2021), Eqs. (tadam_m)-(tadam_mahalan_dist)
+and (tadam_modW):
 
 .. math::
 
@@ -17,12 +15,10 @@ Ilboudo et al. (2021), Eqs. (tadam_m)-(tadam_mahalan_dist) and (tadam_modW):
     m &\leftarrow \frac{W}{W + w} m + \frac{w}{W + w} g \\
     W &\leftarrow \beta_1 (W + w), \qquad W_0 = \frac{\beta_1}{1 - \beta_1}
 
-For :math:`\nu \to \infty` the weight is :math:`w = 1`, :math:`W` stays at its initial value and
-:math:`W/(W+w) = \beta_1`: the update is exactly Adam's first moment.
+For :math:`\nu \to \infty`, :math:`w = 1` and :math:`W/(W+w) = \beta_1`: Adam's first moment.
 
-The adaptive variant (At-momentum) re-estimates :math:`k` every step with Aeschliman's estimator of
-the Student-t degrees of freedom applied to :math:`z = \log(D + \epsilon)`, with the exponential
-moving mean and variance of Eqs. (ema_z_var)-(ema_z_mean) of the 2021 paper:
+The adaptive variant (At-momentum) re-estimates :math:`k` every step with Aeschliman's estimator
+on :math:`z = \log(D + \epsilon)`, Eqs. (ema_z_var)-(ema_z_mean) of the 2021 paper:
 
 .. math::
 
@@ -32,39 +28,24 @@ moving mean and variance of Eqs. (ema_z_var)-(ema_z_mean) of the 2021 paper:
     b &= \max\left(\epsilon, \tilde z - \psi_1(d / 2)\right) \\
     k &= \frac{1 + \sqrt{1 + 4 b}}{b}
 
-The order is that of Algorithm 1 (its lines 2-11): compute :math:`D`, update :math:`\tilde z` then
-:math:`\bar z`, compute :math:`k`, and weight *this* step's gradient with the *new*
-:math:`\nu = k d`. The paper leaves the initial statistics open; as the authors' code does,
-:math:`\bar z_0 = 0` and :math:`\tilde z_0 = 2(k_0 + 2)/k_0^2 + \psi_1(d/2)`, which makes the
-estimate before any data exactly :math:`k_0`. With :math:`\bar z_0 = 0` far below the typical
-:math:`z`, :math:`(z - \bar z)^2` is large until :math:`\bar z` has caught up (about
-:math:`1/(1-\lambda)` steps), so :math:`k` starts low (near 0.5 for the first few thousand steps
-at :math:`\lambda = 0.999`, see ``docs/optimizers.md``).
+in the order of Algorithm 1 (lines 2-11): :math:`D`, :math:`\tilde z` then :math:`\bar z`,
+:math:`k`, then *this* step's gradient weighted with the *new* :math:`\nu = k d`. As the authors'
+code does, :math:`\bar z_0 = 0` and :math:`\tilde z_0 = 2(k_0 + 2)/k_0^2 + \psi_1(d/2)`, so the
+estimate before any data is exactly :math:`k_0` (the transient that follows:
+``docs/optimizers.md``).
 
-Two recursions for :math:`W` exist (``weight_rule``):
+``weight_rule`` picks the :math:`W` recursion: ``"iros2021"`` (default), :math:`W \leftarrow
+\beta_1 (W + w)`, Eq. (tadam_modW) and line 11 of Algorithm 1, which the 2021 paper adopts from
+Kobayashi et al. (2021, t-soft update), as the authors' PyTorch ``tmomentum`` 1.0.1 does; or
+``"tnnls2020"``, :math:`W \leftarrow (2\beta_1 - 1)/\beta_1 \, W + w`, the original rule of the
+TNNLS 2020 paper (Eq. (tadam_W) of the 2021 paper; needs :math:`\beta_1 > 1/2`). Both keep
+:math:`W = \beta_1/(1-\beta_1)` when :math:`w \equiv 1` and differ after an outlier.
 
-- ``"iros2021"`` (default): :math:`W \leftarrow \beta_1 (W + w)`, Eq. (tadam_modW) and line 11 of
-  Algorithm 1 of the 2021 paper, which adopts it from Kobayashi et al. (2021, t-soft update) in
-  place of the original rule; the authors' PyTorch package ``tmomentum`` 1.0.1 implements it.
-- ``"tnnls2020"``: :math:`W \leftarrow (2\beta_1 - 1)/\beta_1 \, W + w`, the original t-momentum
-  rule of the TNNLS 2020 paper (Eq. (tadam_W) of the 2021 paper). It needs :math:`\beta_1 > 1/2`.
-
-Both keep :math:`W = \beta_1/(1-\beta_1)` when :math:`w \equiv 1`, and differ after an outlier.
-
-Every per-leaf statistic lives in a float32 vector with one entry per leaf (in
-``jax.tree.leaves`` order) rather than in a params-shaped tree of scalars: the vector is one small
-array to update instead of one op per leaf, and tools that map over params-shaped parts of an
-optimizer state (``optax.tree.map_params``, sharding specs) correctly leave it alone.
-
-How :math:`D` is summed depends on the number of leaves (``reduction`` of :func:`t_momentum`):
-one reduction per leaf for few leaves, a fused reduction over groups of leaves from
-:data:`FUSED_MIN_LEAVES` on, where a kernel per leaf would be launch-bound on a GPU.
-
-Overflow policy: for finite inputs every statistic stays finite. :math:`D` saturates at the largest
-float32 (a gradient of 1e30 squares to infinity), so :math:`w` underflows towards 0 instead of
-becoming NaN, :math:`W` is kept above the smallest normal float32, and :math:`z` is then at most
-about 88.7. Non-finite inputs are *not* masked: a NaN gradient propagates into the state, exactly
-as it does in ``optax.adam`` (wrap the optimizer in ``optax.apply_if_finite`` to skip such steps).
+Per-leaf statistics are float32 vectors with one entry per leaf (``jax.tree.leaves`` order): one
+small array to update, which ``optax.tree.map_params`` and sharding specs leave alone. For finite
+inputs every statistic stays finite (:math:`D` saturates at the largest float32, :math:`W` is
+floored at the smallest normal one); a NaN gradient propagates into the state, as in
+``optax.adam`` (wrap the optimizer in ``optax.apply_if_finite`` to skip such steps).
 
 References:
     Ilboudo, Kobayashi, Sugimoto, "Robust stochastic gradient descent with Student-t distribution
@@ -87,28 +68,23 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.special
 
-# Which equations this module implements, recorded with checkpoints and results: "iros2021-alg1"
-# is Algorithm 1 of the IROS 2021 paper (atmom >= 0.2.0); atmom 0.1.0 computed another z_var
-# update and defaulted to the TNNLS 2020 weight rule.
+# Which equations this module implements (Algorithm 1 of the IROS 2021 paper), recorded with
+# checkpoints and results.
 MATHS = "iros2021-alg1"
 
 WeightRule = Literal["iros2021", "tnnls2020"]
 WEIGHT_RULES = ("iros2021", "tnnls2020")
-# Names of earlier releases, refused with a pointer to the new ones: "paper" was the TNNLS 2020
-# rule, which the 2021 paper replaces, and "tmomentum" the rule that is now the default.
+# Names of earlier releases, refused with a pointer to the new ones.
 _RENAMED_RULES = {"paper": "tnnls2020", "tmomentum": "iros2021"}
 Reduction = Literal["auto", "per_leaf", "fused"]
 REDUCTIONS = ("auto", "per_leaf", "fused")
 
-# From this many leaves on, "auto" computes D with one fused reduction (fused_mahalanobis_sq).
-# Below it the per-leaf sums stay, so small models such as the 22-leaf policy MLP keep their
-# results bit for bit (the fused sums are ordered differently).
+# From this many leaves on, "auto" computes D with one fused reduction; below it small models
+# (the 22-leaf policy MLP) keep their per-leaf sums bit for bit.
 FUSED_MIN_LEAVES = 64
-# Row width of the fused reduction: long enough for an efficient row reduction, short enough
-# that padding every leaf to a multiple of it costs little (at most chunk - 1 zeros per leaf).
+# Row width of the fused reduction (padding costs at most chunk - 1 zeros per leaf).
 FUSED_CHUNK = 1024
-# Leaves per concatenation in the fused reduction (3 inputs each): GPU fusions take at most
-# about a hundred operands, beyond which the terms are written out before the reduction.
+# Leaves per concatenation (3 inputs each): GPU fusions take about a hundred operands at most.
 FUSED_GROUP = 16
 # Width of the later levels that add up each leaf's row sums (a handful of tiny gathers).
 _SEGMENT_WIDTH = 32
@@ -136,14 +112,8 @@ class TMomentumStats(NamedTuple):
 
 
 class TMomentumOutput(NamedTuple):
-    """Result of one t-momentum step over all leaves.
-
-    Attributes:
-        mu: the new first moments, one array per leaf (dtype of the old ones).
-        stats: the new :class:`TMomentumStats`.
-        mahalanobis: :math:`D` per leaf (float32 vector), for diagnostics.
-        weight: the Student-t weight :math:`w` per leaf (float32 vector).
-    """
+    """One t-momentum step: the new first moments (one array per leaf, in the old ones' dtype),
+    the new :class:`TMomentumStats`, and :math:`D` and :math:`w` per leaf (float32 vectors)."""
 
     mu: list[jax.Array]
     stats: TMomentumStats
@@ -174,14 +144,9 @@ def init_stats(
     *,
     adaptive: bool,
 ) -> TMomentumStats:
-    """Initial statistics for leaves of the given sizes.
-
-    Args:
-        sizes: :math:`d` per leaf (see :func:`leaf_sizes`).
-        b1: :math:`\\beta_1`; :math:`W_0 = \\beta_1/(1-\\beta_1)`.
-        k: the fixed dof factor (``adaptive=False``) or the initial one :math:`k_0`.
-        adaptive: whether :math:`\\bar z, \\tilde z` are initialised for Aeschliman's estimator.
-    """
+    """Initial statistics for leaves of ``sizes`` (:func:`leaf_sizes`): :math:`W_0 =
+    \\beta_1/(1-\\beta_1)`, ``k`` the fixed dof factor or (``adaptive``) the initial one
+    :math:`k_0`, with :math:`\\bar z, \\tilde z` initialised for Aeschliman's estimator."""
     n = len(sizes)
     # Divide before casting so a Python b1 = 0.9 gives W0 = 9 exactly, as in float64.
     weight_sum = jnp.full((n,), b1 / (1 - b1), _F32)
@@ -253,26 +218,15 @@ def fused_mahalanobis_sq(
     chunk: int = FUSED_CHUNK,
     group: int = FUSED_GROUP,
 ) -> jax.Array:
-    """:math:`D` of every leaf (float32 vector) from a few reductions over all leaves at once.
+    """:math:`D` of every leaf (float32 vector) from about ``n / group`` reductions instead of
+    the ``n`` of :func:`mahalanobis_sq` (launch-bound on a GPU at hundreds of leaves).
 
-    Each leaf's terms (:func:`mahalanobis_terms`) are flattened, zero-padded to a multiple of
-    ``chunk`` and concatenated, ``group`` leaves at a time, into ``[rows, chunk]`` arrays whose
-    rows are summed (one reduction per group); the row sums of each leaf are then added up with
-    static gathers (two or three tiny levels). So about ``n / group`` reductions replace the
-    ``n`` of :func:`mahalanobis_sq` per leaf, which are launch-bound on a GPU at hundreds of
-    leaves. Groups rather than one concatenation of everything keep each fusion's operand count
-    small. Static indices rather than ``jax.ops.segment_sum`` keep the result deterministic on
-    GPUs, where a scatter-add uses atomics. Saturation and NaN propagation are those of
-    :func:`mahalanobis_sq`; the sums are ordered differently, so the values agree to float32
-    rounding, not bit for bit.
-
-    Written for one example: under ``jax.vmap`` the flattening stays within each example.
-
-    Args:
-        grads, mu, sigma2: the leaves :math:`g, m, \\sigma^2` (any float dtypes, same shapes).
-        eps: :math:`\\epsilon`.
-        chunk: row width of the first reduction (padding costs at most ``chunk - 1`` per leaf).
-        group: leaves per concatenation.
+    Each leaf's terms (:func:`mahalanobis_terms`) are zero-padded to a multiple of ``chunk`` and
+    concatenated, ``group`` leaves at a time, into ``[rows, chunk]`` arrays whose rows are summed;
+    each leaf's row sums are then added up with static gathers, deterministic on GPUs (unlike a
+    scatter-add's atomics). Saturation and NaN propagation are those of :func:`mahalanobis_sq`,
+    the values the same to float32 rounding. Under ``jax.vmap`` the flattening stays within
+    each example.
     """
     if chunk < 1 or group < 1:
         raise ValueError(f"chunk and group must be >= 1, got chunk={chunk}, group={group}")
@@ -344,11 +298,8 @@ def aeschliman_step(
         \bar z \leftarrow \lambda \bar z + (1-\lambda) z, \quad
         b = \max(\epsilon, \tilde z - \psi_1(d/2)), \quad k = (1 + \sqrt{1 + 4b}) / b
 
-    ``trigamma`` is :math:`\psi_1(d/2)` (:func:`trigamma_half`). Every argument may be a scalar
-    (one leaf, as the fused training step calls it) or a vector (all leaves).
-
-    Returns:
-        ``(z_mean, z_var, k)`` after this step; ``z_var`` uses the previous ``z_mean``.
+    ``trigamma`` is :math:`\psi_1(d/2)` (:func:`trigamma_half`); every argument may be a scalar
+    (one leaf) or a vector (all leaves). Returns the new ``(z_mean, z_var, k)``.
     """
     decay = jnp.asarray(decay, _F32)
     eps = jnp.asarray(eps, _F32)
@@ -359,22 +310,6 @@ def aeschliman_step(
     b = jnp.maximum(eps, new_var - jnp.asarray(trigamma, _F32))
     k = (1.0 + jnp.sqrt(1.0 + 4.0 * b)) / b
     return new_mean, new_var, k
-
-
-def aeschliman_dof(
-    z_mean: jax.Array,
-    z_var: jax.Array,
-    mahalanobis: jax.Array,
-    sizes: np.ndarray,
-    decay: jax.typing.ArrayLike,
-    eps: jax.typing.ArrayLike,
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """:func:`aeschliman_step` for leaves of the given sizes (:math:`\\psi_1(d/2)` from ``sizes``).
-
-    Returns:
-        ``(z_mean, z_var, k)`` after this step.
-    """
-    return aeschliman_step(z_mean, z_var, mahalanobis, trigamma_half(sizes), decay, eps)
 
 
 def student_t_weight(
@@ -451,18 +386,13 @@ def t_momentum(
             step's update, not bias corrected).
         stats: the previous :class:`TMomentumStats`, one entry per leaf.
         b1: :math:`\beta_1`.
-        eps: :math:`\epsilon` in :math:`D`, in :math:`\log(D+\epsilon)` and as the floor of
-            :math:`b`.
+        eps: :math:`\epsilon` in :math:`D`, in :math:`\log(D+\epsilon)` and the floor of :math:`b`.
         dof_decay: :math:`\lambda` of Aeschliman's estimator; ``None`` keeps ``stats.k`` fixed
-            (t-momentum), a value re-estimates it (At-momentum). This is the only static switch.
-        weight_rule: ``"iros2021"`` (default, Algorithm 1) or ``"tnnls2020"``, the :math:`W`
-            recursion (module docstring).
-        reduction: how the per-leaf :math:`D` are summed. ``"per_leaf"``: one reduction per leaf
-            (:func:`mahalanobis_sq`). ``"fused"``: one reduction over all leaves at once
-            (:func:`fused_mahalanobis_sq`); on a GPU one kernel per leaf is launch-bound when
-            there are hundreds of leaves. ``"auto"`` (default): fused from
-            :data:`FUSED_MIN_LEAVES` leaves on, per leaf below, so small models keep
-            bit-identical results. The two agree to float32 rounding.
+            (t-momentum), a value re-estimates it (At-momentum). The only static switch.
+        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"`` (module docstring).
+        reduction: how the per-leaf :math:`D` are summed: ``"per_leaf"`` (:func:`mahalanobis_sq`),
+            ``"fused"`` (:func:`fused_mahalanobis_sq`) or ``"auto"`` (default: fused from
+            :data:`FUSED_MIN_LEAVES` leaves on); the two agree to float32 rounding.
 
     Returns:
         A :class:`TMomentumOutput`.
@@ -474,13 +404,13 @@ def t_momentum(
     if len(grads) == 0:
         empty = jnp.zeros((0,), _F32)
         return TMomentumOutput(mu=[], stats=stats, mahalanobis=empty, weight=empty)
-    # D as one vector, so the scalar bookkeeping below is a handful of small vector ops whatever
-    # the number of leaves.
+    # D as one vector: the bookkeeping below is a few small vector ops whatever the leaf count.
     dist = leaf_mahalanobis_sq(grads, mu, sigma2, eps, reduction)
     if dof_decay is None:
         z_mean, z_var, k = stats.z_mean, stats.z_var, stats.k
     else:
-        z_mean, z_var, k = aeschliman_dof(stats.z_mean, stats.z_var, dist, sizes, dof_decay, eps)
+        z_mean, z_var, k = aeschliman_step(stats.z_mean, stats.z_var, dist, trigamma_half(sizes),
+                                           dof_decay, eps)
     w = student_t_weight(dist, k, sizes)
     beta, one_minus, weight_sum = momentum_coefficients(stats.weight_sum, w, k, b1, weight_rule)
     new_mu = [
