@@ -1,15 +1,6 @@
-"""Internal pieces shared by the optimizer modules (:mod:`atmom.optim.optimizers`,
-:mod:`atmom.optim.family`, :mod:`atmom.optim.adaterm`); not public API, names may change.
-
-- hyperparameter checks that work on Python numbers and pass traced values through
-  (``_check``, ``_check_common``, ``_check_eps_dtype``, ``_dof_args``);
-- ``_live_leaves``, ``_take``, ``_put``: the leaves an optimizer updates (float and non-empty) and
-  the others, which pass through;
-- ``_Rule``: what a base method (Adam, SGD, AdaBelief, Yogi, RAdam) adds around the first moment;
-- ``_t_momentum_transform``: any ``_Rule`` with its first moment replaced by t-momentum
-  (:mod:`atmom.optim.tmomentum`), fixed or adaptive dof, as one optax transformation;
-- ``_with_lr``: the optax alias shape, ``chain(scale_by_x(...), scale_by_learning_rate(lr))``.
-"""
+"""Internal pieces shared by the optimizer modules (not public API): hyperparameter checks that
+pass traced values through, the leaves an optimizer updates, and ``_t_momentum_transform``, any
+base method's ``_Rule`` with its first moment replaced by the t-momentum."""
 
 from __future__ import annotations
 
@@ -53,12 +44,8 @@ def _check_common(b1: Any, b2: Any, eps: Any, weight_rule: str) -> None:
 
 
 def _check_eps_dtype(name: str, value: Any, tree: Any) -> None:
-    """Refuse a positive ``value`` that the dtype of a float leaf of ``tree`` flushes to zero.
-
-    Such a term (Adam's eps in ``sqrt(v_hat) + eps``, say) is added in the params' dtype, so with
-    float16 params the default 1e-8 is 0 and a zero gradient gives 0 / 0 = NaN; ``optax.adam``
-    refuses the same setup. Traced values (e.g. under ``inject_hyperparams``) are not checked.
-    """
+    """Refuse a positive ``value`` that the dtype of a float leaf of ``tree`` flushes to zero
+    (float16's 1e-8 in ``sqrt(v_hat) + eps`` is 0: 0 / 0 = NaN), as ``optax.adam`` does."""
     v = _concrete(value)
     if v is None or v <= 0.0:
         return
@@ -86,15 +73,8 @@ def _dof_args(k_dof: Any, k_init: Any, dof_decay: Any, adaptive: bool) -> tuple[
 
 
 def _live_leaves(leaves: Sequence[Any]) -> tuple[int, ...] | None:
-    """Indices of the leaves an optimizer updates, or None when it is every leaf.
-
-    Integer and boolean leaves (a step counter or a mask kept among the params) and empty ones
-    pass through: a zero update, their moments and per-leaf statistics as they were. So an int
-    leaf never changes the float leaves' steps, and an empty one (d = 0, where the per-leaf
-    statistics would be 0 / 0) keeps them finite. ``optax.adam`` updates an int leaf as if it
-    were float and apply_updates truncates the result back into it (its state changes dtype
-    under ``lax.scan``); a zero update is the well-defined form of leaving it alone.
-    """
+    """Indices of the leaves an optimizer updates, or None when it is every leaf: integer,
+    boolean and empty leaves pass through (a zero update, their statistics as they were)."""
     live = tuple(i for i, x in enumerate(leaves)
                  if jnp.issubdtype(jnp.result_type(x), jnp.inexact) and np.size(x) > 0)
     return None if len(live) == len(leaves) else live
@@ -122,7 +102,7 @@ def _put(old: Any, live: tuple[int, ...] | None, new: Any) -> Any:
 
 
 class _Rule(NamedTuple):
-    """What distinguishes one optimizer with a t-momentum first moment (this module, family.py).
+    """What distinguishes one optimizer with a t-momentum first moment.
 
     init_nu: params -> the initial variance tree.
     finish: (grads, new_mu, old_mu, old_nu, count) -> (updates, new_nu, count + 1): the
