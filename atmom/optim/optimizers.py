@@ -1,9 +1,7 @@
 r"""t-Adam and At-Adam as optax gradient transformations.
 
-``scale_by_t_adam`` and ``scale_by_at_adam`` are Adam with its first moment replaced by the
-t-momentum of :mod:`atmom.optim.tmomentum` (fixed or online-estimated degrees of freedom).
-Everything
-else is ``optax.scale_by_adam``:
+Adam with its first moment replaced by the t-momentum of :mod:`atmom.optim.tmomentum` (fixed
+or online-estimated degrees of freedom); everything else is ``optax.scale_by_adam``:
 
 .. math::
 
@@ -13,15 +11,10 @@ else is ``optax.scale_by_adam``:
     \hat m_t &= m_t / (1 - \beta_1^t), \qquad \hat v_t = v_t / (1 - \beta_2^t) \\
     u_t &= \hat m_t / (\sqrt{\hat v_t} + \epsilon)
 
-With ``k_dof=inf`` the result is bit-identical to ``optax.scale_by_adam`` (same operations in the
-same order), except that :math:`v` saturates at the largest value of its dtype where Adam's would
-overflow to infinity.
-
-All numeric hyperparameters are traced (no Python branches on their values), so
-``optax.inject_hyperparams`` works on every alias. ``weight_rule`` (a string) is static.
-
-NaN policy: a non-finite gradient propagates into the state (as in ``optax.adam``); wrap the
-optimizer in ``optax.apply_if_finite(tx, max_consecutive_errors)`` to skip such steps.
+With ``k_dof=inf`` the result is bit-identical to ``optax.scale_by_adam``, except that :math:`v`
+saturates at the largest value of its dtype where Adam's would overflow. All numeric
+hyperparameters are traced, so ``optax.inject_hyperparams`` works on every alias; ``weight_rule``
+is static. A non-finite gradient propagates into the state, as in ``optax.adam``.
 
 References:
     Ilboudo, Kobayashi, Sugimoto, "Robust stochastic gradient descent with Student-t distribution
@@ -153,13 +146,10 @@ def scale_by_t_adam(
         eps: added to :math:`\sqrt{\hat v}` in the update and to :math:`v` in :math:`D`.
         k_dof: dof factor :math:`k > 0`; ``float('inf')`` gives ``optax.scale_by_adam`` exactly.
         mu_dtype: dtype of the first moment (``None``: that of the params), as in optax.
-        weight_rule: ``"iros2021"`` (default: :math:`W \leftarrow \beta_1 (W + w)`, as in
-            Algorithm 1 of the 2021 paper and the authors' PyTorch ``TAdam``) or
-            ``"tnnls2020"`` (the original rule), see :mod:`atmom.optim.tmomentum`.
-        reduction: how the per-leaf :math:`D` are summed: ``"auto"`` (default; one reduction
-            per leaf below 64 leaves, one fused reduction from 64 on), ``"per_leaf"`` or
-            ``"fused"`` (:func:`atmom.optim.tmomentum.t_momentum`); the same arithmetic, to float32
-            rounding, at different speeds.
+        weight_rule: ``"iros2021"`` (default: :math:`W \leftarrow \beta_1 (W + w)`, Algorithm 1,
+            the authors' ``TAdam``) or ``"tnnls2020"``, see :mod:`atmom.optim.tmomentum`.
+        reduction: how the per-leaf :math:`D` are summed (``"auto"``, ``"per_leaf"``, ``"fused"``:
+            :func:`atmom.optim.tmomentum.t_momentum`), the same to float32 rounding.
 
     Returns:
         An ``optax.GradientTransformation`` with state :class:`ScaleByTAdamState`.
@@ -184,23 +174,17 @@ def scale_by_at_adam(
 ) -> optax.GradientTransformation:
     r"""Rescale updates by At-Adam: t-Adam whose dof factor is estimated online per leaf.
 
-    Each step first updates Aeschliman's statistics :math:`\tilde z, \bar z` with
-    :math:`z = \log(D + \epsilon)`, then computes :math:`k`, then weights this step's gradient with
-    the new :math:`\nu = k d` (Algorithm 1 of Ilboudo et al. 2021; equations in
-    :mod:`atmom.optim.tmomentum`). Unlike the authors' later adaptive code, :math:`W, \bar z,
-    \tilde z`
-    persist in the state from step to step.
+    Each step updates Aeschliman's statistics :math:`\tilde z, \bar z` with
+    :math:`z = \log(D + \epsilon)`, computes :math:`k`, then weights this step's gradient with the
+    new :math:`\nu = k d` (Algorithm 1 of Ilboudo et al. 2021; :mod:`atmom.optim.tmomentum`).
+    :math:`W, \bar z, \tilde z` persist in the state from step to step.
 
     Args:
-        b1: decay of the first moment, in (0, 1).
-        b2: decay of the second moment, in [0, 1).
+        b1, b2, mu_dtype, weight_rule, reduction: as in :func:`scale_by_t_adam`.
         eps: added to :math:`\sqrt{\hat v}`, to :math:`v` in :math:`D`, inside the log, and the
             floor of :math:`b` in the estimator.
         k_init: initial dof factor :math:`k_0 > 0` (finite).
         dof_decay: :math:`\lambda \in (0, 1)`, decay of the estimator's running moments.
-        mu_dtype: dtype of the first moment (``None``: that of the params), as in optax.
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``, see :mod:`atmom.optim.tmomentum`.
-        reduction: how the per-leaf :math:`D` are summed (see :func:`scale_by_t_adam`).
 
     Returns:
         An ``optax.GradientTransformation`` with state :class:`ScaleByAtAdamState`.
@@ -296,28 +280,23 @@ def at_adamw(
     *,
     weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformationExtraArgs:
-    """At-Adam with decoupled weight decay, with ``optax.adamw``'s semantics (see
-    :func:`t_adamw`)."""
+    """At-Adam with decoupled weight decay, as :func:`t_adamw`."""
     return _with_lr(scale_by_at_adam(b1, b2, eps, k_init, dof_decay, mu_dtype,
                                      weight_rule=weight_rule), learning_rate, (weight_decay, mask))
 
 
 def _is_t_state(x: Any) -> bool:
-    # Other modules' states (atmom.optim.family, atmom.optim.adaterm) opt in with a class attribute
-    # ``per_leaf_dof = True`` and a float32 vector field ``k``, one entry per params leaf.
+    # Other modules' states opt in with a class attribute ``per_leaf_dof = True`` and a float32
+    # vector field ``k``, one entry per params leaf.
     return isinstance(x, _T_STATES) or (
         isinstance(x, tuple) and getattr(type(x), "per_leaf_dof", False) is True
     )
 
 
 def _t_states_with_path(state: optax.OptState) -> list[tuple[tuple, Any]]:
-    """``(path, t-momentum state)`` pairs inside ``state``, in tree order.
-
-    ``optax.tree_utils`` searches a state by the name of a field or of a named tuple, through any
-    wrapper (chain, inject_hyperparams, MultiSteps, apply_if_finite, vmapped states). Every
-    t-momentum state is a named tuple with a field ``k``: the search for ``k`` gives their paths in
-    tree order, the search for those tuples' class names gives the states themselves, and
-    :func:`_is_t_state` keeps the true ones (another optimizer's field ``k`` is not a dof)."""
+    """``(path, t-momentum state)`` pairs inside ``state``, in tree order, through any wrapper:
+    the paths of the named-tuple fields ``k`` (``optax.tree_utils``), then the tuples of those
+    class names that :func:`_is_t_state` accepts (another optimizer's ``k`` is not a dof)."""
     tu = optax.tree_utils
     found_k = tu.tree_get_all_with_path(
         state, "k", filtering=lambda path, _: isinstance(path[-1], tu.NamedTupleKey))
@@ -330,18 +309,15 @@ def _t_states_with_path(state: optax.OptState) -> list[tuple[tuple, Any]]:
 
 
 def t_momentum_states(state: optax.OptState) -> list[Any]:
-    """All t-momentum states (t-Adam, At-Adam and those of ``atmom.optim.family`` /
-    ``atmom.optim.adaterm``)
-    found inside an optimizer state, in tree order."""
+    """All t-momentum states (also those of ``atmom.optim.family``, ``per_example``, ``adaterm``)
+    inside an optimizer state, in tree order."""
     return [node for _, node in _t_states_with_path(state)]
 
 
 def dof_factors(state: optax.OptState, like: Any | None = None) -> Any | None:
-    """The per-leaf dof factors :math:`k` of the t-momentum state inside ``state``.
-
-    Searches the whole state, so chains, ``optax.inject_hyperparams``, ``optax.MultiSteps``,
-    ``optax.apply_if_finite`` and the like are all fine. For t-Adam the values are the fixed
-    ``k_dof``; for At-Adam the current estimates.
+    """The per-leaf dof factors :math:`k` of the t-momentum state anywhere inside ``state``
+    (chains, ``optax.inject_hyperparams``, ``MultiSteps``, ...): t-Adam's fixed ``k_dof``, At-Adam's
+    current estimates.
 
     Args:
         state: any optimizer state.
@@ -377,7 +353,6 @@ def dof_factors(state: optax.OptState, like: Any | None = None) -> Any | None:
     return jax.tree.unflatten(treedef, [k[..., i] for i in range(n)])
 
 
-
 def student_t_weights(
     grads: Any,
     state: optax.OptState,
@@ -388,20 +363,17 @@ def student_t_weights(
 ) -> jax.Array:
     r"""The Student-t weights :math:`w` per leaf that a t-Adam or At-Adam step gave ``grads``.
 
-    A pure recompute, for diagnostics: the state keeps :math:`W, \bar z, \tilde z, k` but not
-    the step's :math:`w`. From the state before the step (its :math:`m_{t-1}` and, as
-    :math:`\sigma^2_{t-1}`, Adam's not bias-corrected :math:`v_{t-1}`) and ``grads``,
+    A pure recompute, for diagnostics (the state does not keep :math:`w`), from the state before
+    the step (:math:`m_{t-1}` and Adam's not bias-corrected :math:`v_{t-1}`) and ``grads``,
 
     .. math::
 
         D = \sum_j \frac{(g_j - m_{t-1,j})^2}{v_{t-1,j} + \epsilon}, \qquad
         w = \frac{\nu_t + d}{\nu_t + D}, \quad \nu_t = k_t d
 
-    (lines 2 and 8 of Algorithm 1 of Ilboudo et al. 2021) with :math:`k_t` read from the state
-    after the step (At-Adam's new estimate; t-Adam's fixed ``k_dof``). It calls the functions the
-    update calls (:mod:`atmom.optim.tmomentum`), so with the optimizer's ``eps`` and
-    ``reduction`` the values are the update's own. Works under ``jit``, ``vmap`` and ``scan``;
-    the states may sit inside any wrapper :func:`dof_factors` sees through.
+    (lines 2 and 8 of Algorithm 1) with :math:`k_t` from the state after the step. It calls the
+    update's own functions, so with the optimizer's ``eps`` and ``reduction`` the values are the
+    update's; the states may sit inside any wrapper :func:`dof_factors` sees through.
 
     Args:
         grads: the gradients the t-momentum transformation received this step (params-shaped).
@@ -412,11 +384,10 @@ def student_t_weights(
 
     Returns:
         A float32 vector, one :math:`w` per leaf in ``jax.tree.leaves`` order (1 where
-        :math:`k = \infty`, and for the integer and empty leaves, which the step passes through).
+        :math:`k = \infty`, and for the integer and empty leaves).
 
     Raises:
-        ValueError: unless both states hold exactly one t-Adam / At-Adam state (the t-momentum
-            family and AdaTerm measure :math:`D` against other moments).
+        ValueError: unless both states hold exactly one t-Adam / At-Adam state.
     """
     found = []
     for name, s in (("state", state), ("new_state", new_state)):
@@ -436,35 +407,21 @@ def student_t_weights(
     w = tmomentum.student_t_weight(dist, _take(new.k, live), tmomentum.leaf_sizes(g_leaves))
     return _put(jnp.ones_like(new.k), live, w)
 
-# Every optimizer a config or a command line may name: name -> (module, factory). Each factory
-# takes ``learning_rate`` first. Resolved lazily so that naming one imports only its module.
-OPTIMIZER_REGISTRY: MappingProxyType[str, tuple[str, str]] = MappingProxyType(
-    {
-        "adam": ("optax", "adam"),
-        "sgd": ("optax", "sgd"),
-        "adabelief": ("optax", "adabelief"),
-        "yogi": ("optax", "yogi"),
-        "radam": ("optax", "radam"),
-        "t_adam": ("atmom.optim.optimizers", "t_adam"),
-        "at_adam": ("atmom.optim.optimizers", "at_adam"),
-        "t_adamw": ("atmom.optim.optimizers", "t_adamw"),
-        "at_adamw": ("atmom.optim.optimizers", "at_adamw"),
-        "t_sgd": ("atmom.optim.family", "t_sgd"),
-        "at_sgd": ("atmom.optim.family", "at_sgd"),
-        "t_adabelief": ("atmom.optim.family", "t_adabelief"),
-        "at_adabelief": ("atmom.optim.family", "at_adabelief"),
-        "t_yogi": ("atmom.optim.family", "t_yogi"),
-        "at_yogi": ("atmom.optim.family", "at_yogi"),
-        "t_radam": ("atmom.optim.family", "t_radam"),
-        "at_radam": ("atmom.optim.family", "at_radam"),
-        "adaterm": ("atmom.optim.adaterm", "adaterm"),
-        # Need per-example gradients (a leading batch axis); a batch gradient fails at update.
-        "per_example_t_adam": ("atmom.optim.per_example", "per_example_t_adam"),
-        "per_example_at_adam": ("atmom.optim.per_example", "per_example_at_adam"),
-    }
-)
-# The registry's optimizers that take per-example gradients (and only those).
+
+# The registry's optimizers that take per-example gradients (a batch gradient fails at update).
 PER_EXAMPLE = frozenset({"per_example_t_adam", "per_example_at_adam"})
+# Every optimizer a config or a command line may name: name -> (module, factory), each factory
+# taking ``learning_rate`` first; resolved lazily, so that naming one imports only its module.
+OPTIMIZER_REGISTRY: MappingProxyType[str, tuple[str, str]] = MappingProxyType({
+    name: (module, name) for module, names in (
+        ("optax", ("adam", "sgd", "adabelief", "yogi", "radam")),
+        ("atmom.optim.optimizers", ("t_adam", "at_adam", "t_adamw", "at_adamw")),
+        ("atmom.optim.family", ("t_sgd", "at_sgd", "t_adabelief", "at_adabelief", "t_yogi",
+                                "at_yogi", "t_radam", "at_radam")),
+        ("atmom.optim.adaterm", ("adaterm",)),
+        ("atmom.optim.per_example", ("per_example_t_adam", "per_example_at_adam")),
+    ) for name in names
+})
 
 
 def optimizer_by_name(name: str) -> Callable[..., optax.GradientTransformation]:
