@@ -14,9 +14,7 @@ variance estimate *before* this step,
 
 and :math:`W` as in :mod:`atmom.optim.tmomentum`. With ``k_dof=inf`` the weight is 1, the mixing
 coefficients are exactly :math:`\beta_1, 1-\beta_1` and every optimizer here is bit-identical to
-its optax counterpart (tested with ``assert_array_equal``; Yogi's from optax 0.2.9 on, which starts
-its first moment at 0 as the t-momentum does, where 0.2.5-0.2.8 start it at
-``initial_accumulator_value``).
+its optax counterpart (Yogi's from optax 0.2.9 on, which starts its first moment at 0).
 
 The second moments and updates (optax 0.2 definitions):
 
@@ -42,11 +40,8 @@ The second moments and updates (optax 0.2 definitions):
   :math:`r_t = \sqrt{(\rho_t-4)(\rho_t-2)\rho_\infty / ((\rho_\infty-4)(\rho_\infty-2)\rho_t)}`.
 
 :math:`\epsilon` (the optimizer's own ``eps``) also regularises :math:`D` and the dof estimator,
-as in t-Adam. Numerics follow :mod:`atmom.optim.optimizers`: finite gradients of any magnitude keep
-the
-state finite (second moments saturate at the largest value of their dtype), non-finite ones
-propagate (wrap in ``optax.apply_if_finite`` to skip them). All numeric hyperparameters are
-traced, so ``optax.inject_hyperparams`` works. Nesterov momentum is not offered.
+as in t-Adam. Numerics, traced hyperparameters and the keyword-only ``weight_rule`` are those of
+:mod:`atmom.optim.optimizers`. Nesterov momentum is not offered.
 
 References:
     Ilboudo, Kobayashi, Sugimoto, IEEE TNNLS 2020 (t-momentum); IROS 2021 (At-momentum).
@@ -110,18 +105,21 @@ class AtMomentumState(NamedTuple):
     per_leaf_dof = True
 
 
-def _transform(rule: _Rule, b1, eps, k0, dof_decay, mu_dtype,
-               weight_rule: WeightRule) -> optax.GradientTransformation:
-    return _t_momentum_transform(rule, b1, eps, k0, dof_decay, mu_dtype, weight_rule,
+def _transform(rule: _Rule, b1, b2, eps, k_dof, k_init, dof_decay, weight_rule: WeightRule,
+               adaptive: bool, mu_dtype=None, eps_root=None) -> optax.GradientTransformation:
+    """``rule`` as a t-momentum transformation (fixed dof ``k_dof``, or ``adaptive``), after the
+    hyperparameters' checks."""
+    _check_common(b1, b2, eps, weight_rule)
+    if eps_root is not None:
+        _check("eps_root", eps_root, lambda v: v >= 0.0 and math.isfinite(v), "finite and >= 0")
+    k0, decay = _dof_args(k_dof, k_init, dof_decay, adaptive)
+    return _t_momentum_transform(rule, b1, eps, k0, decay, mu_dtype, weight_rule,
                                  (TMomentumState, AtMomentumState))
 
 
 def _bias_corrected(mu, nu, b1, b2, count_inc):
     return (optax.tree.bias_correction(mu, b1, count_inc),
             optax.tree.bias_correction(nu, b2, count_inc))
-
-
-# ------------------------------------------------------------------------------ the four rules
 
 
 def _sgd_rule(momentum, b2) -> _Rule:
@@ -147,6 +145,9 @@ def _adabelief_rule(b1, b2, eps, eps_root) -> _Rule:
 
 
 def _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value) -> _Rule:
+    _check("initial_accumulator_value", initial_accumulator_value,
+           lambda v: v > 0.0 and math.isfinite(v), "finite and > 0")
+
     def finish(g, mu, old_mu, v, count):
         del old_mu
         v = jax.tree.map(lambda x, v: v - (1 - b2) * jnp.sign(v - x * x) * (x * x), g, v)
@@ -178,20 +179,6 @@ def _radam_rule(b1, b2, eps, eps_root, threshold) -> _Rule:
     return _Rule(optax.tree.zeros_like, finish, eps_terms=(("eps", eps), ("eps_root", eps_root)))
 
 
-# ------------------------------------------------------------------------- public transforms
-
-
-def _check_eps_root(eps_root):
-    _check("eps_root", eps_root, lambda v: v >= 0.0 and math.isfinite(v), "finite and >= 0")
-
-
-def _sgd(momentum, b2, eps, k_dof, k_init, dof_decay, accumulator_dtype, weight_rule, adaptive):
-    _check_common(momentum, b2, eps, weight_rule)
-    k0, decay = _dof_args(k_dof, k_init, dof_decay, adaptive)
-    return _transform(_sgd_rule(momentum, b2), momentum, eps, k0, decay, accumulator_dtype,
-                      weight_rule)
-
-
 def scale_by_t_sgd(
     momentum: float | jax.Array = 0.9,
     b2: float | jax.Array = 0.999,
@@ -203,21 +190,21 @@ def scale_by_t_sgd(
 ) -> optax.GradientTransformation:
     r"""The momentum trace of SGD with a Student-t weighted average (fixed dof factor).
 
-    :math:`T \leftarrow eta T + rac{1-eta}{1-\mu} g` with the t-momentum coefficient
-    :math:`eta` (module docstring); ``k_dof=inf`` gives ``optax.trace(momentum)`` exactly.
+    :math:`T \leftarrow \beta T + \frac{1-\beta}{1-\mu} g` with the t-momentum coefficient
+    :math:`\beta` (module docstring); ``k_dof=inf`` gives ``optax.trace(momentum)`` exactly.
 
     Args:
-        momentum: :math:`\mu` of ``optax.trace``, the t-momentum's :math:`eta_1`, in (0, 1).
+        momentum: :math:`\mu` of ``optax.trace``, the t-momentum's :math:`\beta_1`, in (0, 1).
         b2: decay of the EMA of squared deviations :math:`(g - m)^2` that :math:`D` uses.
         eps: added to that variance in :math:`D`.
         k_dof: dof factor :math:`k > 0` (inf allowed).
         accumulator_dtype: dtype of the trace, as in ``optax.trace``.
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"`` (see :mod:`atmom.optim.tmomentum`).
 
     Returns:
         An ``optax.GradientTransformation`` with state :class:`TMomentumState`.
     """
-    return _sgd(momentum, b2, eps, k_dof, None, None, accumulator_dtype, weight_rule, False)
+    return _transform(_sgd_rule(momentum, b2), momentum, b2, eps, k_dof, None, None, weight_rule,
+                      False, accumulator_dtype)
 
 
 def scale_by_at_sgd(
@@ -232,15 +219,8 @@ def scale_by_at_sgd(
 ) -> optax.GradientTransformation:
     """:func:`scale_by_t_sgd` with the dof factor estimated online (``k_init``, ``dof_decay`` as
     in :func:`atmom.scale_by_at_adam`); state :class:`AtMomentumState`."""
-    return _sgd(momentum, b2, eps, None, k_init, dof_decay, accumulator_dtype, weight_rule, True)
-
-
-def _adabelief(b1, b2, eps, eps_root, k_dof, k_init, dof_decay, weight_rule, adaptive):
-    _check_common(b1, b2, eps, weight_rule)
-    _check_eps_root(eps_root)
-    k0, decay = _dof_args(k_dof, k_init, dof_decay, adaptive)
-    return _transform(_adabelief_rule(b1, b2, eps, eps_root), b1, eps, k0, decay, None,
-                      weight_rule)
+    return _transform(_sgd_rule(momentum, b2), momentum, b2, eps, None, k_init, dof_decay,
+                      weight_rule, True, accumulator_dtype)
 
 
 def scale_by_t_adabelief(
@@ -260,9 +240,9 @@ def scale_by_t_adabelief(
     Args:
         b1, b2, eps, eps_root: as in ``optax.scale_by_belief``.
         k_dof: dof factor :math:`k > 0` (inf allowed).
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``.
     """
-    return _adabelief(b1, b2, eps, eps_root, k_dof, None, None, weight_rule, False)
+    return _transform(_adabelief_rule(b1, b2, eps, eps_root), b1, b2, eps, k_dof, None, None,
+                      weight_rule, False, eps_root=eps_root)
 
 
 def scale_by_at_adabelief(
@@ -276,17 +256,8 @@ def scale_by_at_adabelief(
     weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     """:func:`scale_by_t_adabelief` with the dof factor estimated online."""
-    return _adabelief(b1, b2, eps, eps_root, None, k_init, dof_decay, weight_rule, True)
-
-
-def _yogi(b1, b2, eps, eps_root, init_acc, k_dof, k_init, dof_decay, weight_rule, adaptive):
-    _check_common(b1, b2, eps, weight_rule)
-    _check_eps_root(eps_root)
-    _check("initial_accumulator_value", init_acc, lambda v: v > 0.0 and math.isfinite(v),
-           "finite and > 0")
-    k0, decay = _dof_args(k_dof, k_init, dof_decay, adaptive)
-    return _transform(_yogi_rule(b1, b2, eps, eps_root, init_acc), b1, eps, k0, decay, None,
-                      weight_rule)
+    return _transform(_adabelief_rule(b1, b2, eps, eps_root), b1, b2, eps, None, k_init,
+                      dof_decay, weight_rule, True, eps_root=eps_root)
 
 
 def scale_by_t_yogi(
@@ -307,10 +278,9 @@ def scale_by_t_yogi(
     Args:
         b1, b2, eps, eps_root, initial_accumulator_value: as in ``optax.scale_by_yogi``.
         k_dof: dof factor :math:`k > 0` (inf allowed).
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``.
     """
-    return _yogi(b1, b2, eps, eps_root, initial_accumulator_value, k_dof, None, None,
-                 weight_rule, False)
+    rule = _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value)
+    return _transform(rule, b1, b2, eps, k_dof, None, None, weight_rule, False, eps_root=eps_root)
 
 
 def scale_by_at_yogi(
@@ -325,16 +295,9 @@ def scale_by_at_yogi(
     weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     """:func:`scale_by_t_yogi` with the dof factor estimated online."""
-    return _yogi(b1, b2, eps, eps_root, initial_accumulator_value, None, k_init, dof_decay,
-                 weight_rule, True)
-
-
-def _radam(b1, b2, eps, eps_root, threshold, k_dof, k_init, dof_decay, weight_rule, adaptive):
-    _check_common(b1, b2, eps, weight_rule)
-    _check_eps_root(eps_root)
-    k0, decay = _dof_args(k_dof, k_init, dof_decay, adaptive)
-    return _transform(_radam_rule(b1, b2, eps, eps_root, threshold), b1, eps, k0, decay, None,
-                      weight_rule)
+    rule = _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value)
+    return _transform(rule, b1, b2, eps, None, k_init, dof_decay, weight_rule, True,
+                      eps_root=eps_root)
 
 
 def scale_by_t_radam(
@@ -355,9 +318,9 @@ def scale_by_t_radam(
     Args:
         b1, b2, eps, eps_root, threshold: as in ``optax.scale_by_radam``.
         k_dof: dof factor :math:`k > 0` (inf allowed).
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``.
     """
-    return _radam(b1, b2, eps, eps_root, threshold, k_dof, None, None, weight_rule, False)
+    return _transform(_radam_rule(b1, b2, eps, eps_root, threshold), b1, b2, eps, k_dof, None,
+                      None, weight_rule, False, eps_root=eps_root)
 
 
 def scale_by_at_radam(
@@ -372,10 +335,8 @@ def scale_by_at_radam(
     weight_rule: WeightRule = "iros2021",
 ) -> optax.GradientTransformation:
     """:func:`scale_by_t_radam` with the dof factor estimated online."""
-    return _radam(b1, b2, eps, eps_root, threshold, None, k_init, dof_decay, weight_rule, True)
-
-
-# ------------------------------------------------------------------------------------ aliases
+    return _transform(_radam_rule(b1, b2, eps, eps_root, threshold), b1, b2, eps, None, k_init,
+                      dof_decay, weight_rule, True, eps_root=eps_root)
 
 
 def t_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
