@@ -30,22 +30,12 @@ examples :math:`g_1 \dots g_B`, the previous first moment :math:`m`, Adam's seco
         u = \frac{m / (1-\beta_1^t)}{\sqrt{v / (1-\beta_2^t)} + \epsilon}
 
 Line numbers are those of Algorithm 1 of Ilboudo et al. (2021), equations those of its Section
-III. Each example is an observation of weight :math:`1/B` in the t-EMA's weighted mean, so that
-:math:`\nu \to \infty` is Adam's EMA of the batch mean (what fixes :math:`W`'s decay, Eq.
-tadam_modW) and :math:`B = 1` is Algorithm 1. :math:`\tilde z, \bar z` pool the batch as one group
-of weight :math:`1 - \lambda` (the pooled variance of Chan, Golub & LeVeque 1983): :math:`\lambda`
-keeps its time constant in steps, and :math:`V_B` brings the spread of :math:`\log D` across
-examples. :math:`s`, not Adam's :math:`v`, is the metric of :math:`D` since examples spread about
-:math:`B` times more than their mean; :math:`v` is Adam's on :math:`\bar g`, so the step size is
-Adam's. At :math:`B = 1` this is At-Adam (t-Adam for a fixed :math:`k`) to float rounding; with
-``k_dof=inf``, Adam on the batch mean. The reasons at length: ``docs/optimizers.md``.
-
-Guards: an all-tiny batch (:math:`\sum_b w_b` below the smallest normal float32) is averaged
-uniformly; leaves of size 0 or of a non-float dtype (an int parameter's gradient may be float0)
-keep their statistics and get a zero update in the params' dtype; :math:`D_b, v, s` saturate and
-:math:`W` is floored as in :mod:`atmom.optim.tmomentum`. A gradient without the batch axis (from
-a batch-gradient caller) fails at the first update with a one-line ``ValueError``: every leaf
-must be shaped ``(B, *params_leaf.shape)``. Put the transform first in a chain.
+III; :math:`\tilde z, \bar z` pool the batch as one group of weight :math:`1 - \lambda` (the pooled
+variance of Chan, Golub & LeVeque 1983). At :math:`B = 1` this is At-Adam (t-Adam for a fixed
+:math:`k`) to float rounding; with ``k_dof=inf``, Adam on the batch mean (the choices and guards:
+``docs/optimizers.md``). A gradient without the batch axis fails at the first update with a
+one-line ``ValueError``: every leaf must be shaped ``(B, *params_leaf.shape)``. Put the transform
+first in a chain.
 
 References:
     Ilboudo, Kobayashi, Sugimoto, IROS 2021 (At-momentum, Algorithm 1); Ilboudo et al., IEEE
