@@ -51,18 +51,13 @@ AdaTerm becomes an AdaBelief-like Adam (``k_dof=inf`` gives that limit exactly: 
 :math:`\nu` is directly comparable to t-Adam's dof *factor* :math:`k = \nu_{t}/d`: the state
 stores it in the field ``k`` and :func:`atmom.dof_factors` reports it.
 
-Source of the equations: the paper's text was not available when this module was written; the
-equations above were transcribed from the authors' public PyTorch reference implementation of
-AdaTerm (its defaults are used here too: ``b1=0.9, b2=0.9, eps=1e-5, k_dof=1, dof_decay=0.9``).
-Its ``amsgrad`` and ``uncentered`` options are not offered. This module is an independent JAX
-implementation, tested against a float64 NumPy transcription of the equations above.
-
-Numerics: finite gradients of any magnitude keep the state finite (squared deviations, :math:`\bar
-D` and the variances saturate at the largest float32); non-finite gradients propagate, as in
-``optax.adam`` (wrap the optimizer in ``optax.apply_if_finite``). The per-leaf scalars
-(:math:`\nu`, :math:`c_1, c_2`) are float32 vectors with one entry per leaf, as in
-:mod:`atmom.optim.tmomentum`; elementwise statistics are computed in float32 and stored in the
-parameters' dtype.
+The equations are transcribed from the authors' public PyTorch reference implementation of
+AdaTerm, with its defaults (``b1=0.9, b2=0.9, eps=1e-5, k_dof=1, dof_decay=0.9``) and without its
+``amsgrad`` and ``uncentered`` options; the tests check them against a float64 NumPy
+transcription. Finite gradients keep the state finite (squared deviations, :math:`\bar D` and the
+variances saturate at the largest float32); non-finite ones propagate, as in ``optax.adam``. The
+per-leaf scalars (:math:`\nu, c_1, c_2`) are float32 vectors, one entry per leaf; elementwise
+statistics are computed in float32 and stored in the parameters' dtype.
 
 References:
     Ilboudo, Kobayashi, Sugimoto, "AdaTerm: Adaptive T-distribution estimated robust moments
@@ -90,6 +85,7 @@ from atmom.optim._common import (
     _live_leaves,
     _put,
     _take,
+    _with_lr,
 )
 
 _F32 = jnp.float32
@@ -157,6 +153,19 @@ def _dof_step(nu, dbar, k_min, eps, dof_decay):
     return jnp.where(inf_dof, nu, new)
 
 
+def _check_args(b1, b2, eps, k_dof, dof_decay, dof_init, adaptive_bias_correction) -> None:
+    _check("b1", b1, lambda v: 0.0 <= v < 1.0, "in [0, 1)")
+    _check("b2", b2, lambda v: 0.0 <= v < 1.0, "in [0, 1)")
+    _check("eps", eps, lambda v: v > 0.0 and math.isfinite(v), "finite and > 0")
+    _check("k_dof", k_dof, lambda v: v > 0.0, "> 0 (inf allowed)")
+    _check("dof_decay", dof_decay, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+    _check("dof_init", dof_init, lambda v: 0.0 <= v < math.inf, "finite and >= 0")
+    if not isinstance(adaptive_bias_correction, bool):
+        raise ValueError(
+            f"adaptive_bias_correction must be a bool, got {adaptive_bias_correction!r}"
+        )
+
+
 def scale_by_adaterm(
     b1: float | jax.Array = 0.9,
     b2: float | jax.Array = 0.9,
@@ -184,16 +193,7 @@ def scale_by_adaterm(
     Returns:
         An ``optax.GradientTransformation`` with state :class:`ScaleByAdaTermState`.
     """
-    _check("b1", b1, lambda v: 0.0 <= v < 1.0, "in [0, 1)")
-    _check("b2", b2, lambda v: 0.0 <= v < 1.0, "in [0, 1)")
-    _check("eps", eps, lambda v: v > 0.0 and math.isfinite(v), "finite and > 0")
-    _check("k_dof", k_dof, lambda v: v > 0.0, "> 0 (inf allowed)")
-    _check("dof_decay", dof_decay, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
-    _check("dof_init", dof_init, lambda v: 0.0 <= v < math.inf, "finite and >= 0")
-    if not isinstance(adaptive_bias_correction, bool):
-        raise ValueError(
-            f"adaptive_bias_correction must be a bool, got {adaptive_bias_correction!r}"
-        )
+    _check_args(b1, b2, eps, k_dof, dof_decay, dof_init, adaptive_bias_correction)
 
     def init_fn(params):
         # eps^2 is the floor s, stored in the params' dtype: 0 in float16 for the default eps.
@@ -205,41 +205,28 @@ def scale_by_adaterm(
         floor = jax.tree.map(lambda p: jnp.full(p.shape, eps2, p.dtype), params)
         k0 = jnp.maximum(jnp.asarray(k_dof, _F32) + jnp.asarray(eps, _F32),
                          jnp.asarray(dof_init, _F32))
-        return ScaleByAdaTermState(
-            count=jnp.zeros([], jnp.int32),
-            mu=optax.tree.zeros_like(params),
-            nu=optax.tree.zeros_like(params),
-            floor=floor,
-            k=jnp.full((n,), k0, _F32),
-            bias1=jnp.zeros((n,), _F32),
-            bias2=jnp.zeros((n,), _F32),
-        )
+        zeros = jnp.zeros((n,), _F32)
+        return ScaleByAdaTermState(jnp.zeros([], jnp.int32), optax.tree.zeros_like(params),
+                                   optax.tree.zeros_like(params), floor, jnp.full((n,), k0, _F32),
+                                   bias1=zeros, bias2=zeros)
 
     def update_fn(updates, state, params=None):
         del params
         g_all, treedef = jax.tree.flatten(updates)
-        m_all = treedef.flatten_up_to(state.mu)
-        v_all = treedef.flatten_up_to(state.nu)
-        s_all = treedef.flatten_up_to(state.floor)
+        m_all, v_all, s_all = (treedef.flatten_up_to(x) for x in (state.mu, state.nu, state.floor))
         b1_, b2_ = jnp.asarray(b1, _F32), jnp.asarray(b2, _F32)
         eps_ = jnp.asarray(eps, _F32)
         eps2 = eps_ * eps_
         count = optax.safe_increment(state.count)
         # Integer and empty leaves pass through (atmom.optim._common._live_leaves).
         live = _live_leaves(g_all)
-        g_leaves, m_leaves, v_leaves, s_leaves = (_take(x, live)
-                                                  for x in (g_all, m_all, v_all, s_all))
-        if not g_leaves:
+        leaves = [_take(x, live) for x in (g_all, m_all, v_all, s_all)]
+        if not leaves[0]:
             return jax.tree.map(jnp.zeros_like, updates), state._replace(count=count)
         k_old, bias1_old, bias2_old = (_take(x, live) for x in (state.k, state.bias1, state.bias2))
-        steps = [
-            _leaf_step(g, m, v, s, k_old[i], b1_, b2_, eps_, eps2)
-            for i, (g, m, v, s) in enumerate(zip(g_leaves, m_leaves, v_leaves, s_leaves,
-                                                 strict=True))
-        ]
-        dbar = jnp.stack([x[3] for x in steps])
-        tau1 = jnp.stack([x[4] for x in steps])
-        tau2 = jnp.stack([x[5] for x in steps])
+        steps = [_leaf_step(g, m, v, s, k_old[i], b1_, b2_, eps_, eps2)
+                 for i, (g, m, v, s) in enumerate(zip(*leaves, strict=True))]
+        dbar, tau1, tau2 = (jnp.stack([x[j] for x in steps]) for j in (3, 4, 5))
         k = _dof_step(k_old, dbar, jnp.asarray(k_dof, _F32), eps_,
                       jnp.asarray(dof_decay, _F32))
         bias1 = (1 - tau1) * bias1_old + tau1
@@ -250,15 +237,11 @@ def scale_by_adaterm(
             t = count.astype(_F32)
             c1 = jnp.broadcast_to(1 - b1_**t, bias1.shape)
             c2 = jnp.broadcast_to(1 - b2_**t, bias2.shape)
-        out, mus, vs, ss = [], [], [], []
-        for i, (g, m, v, s, step) in enumerate(zip(g_leaves, m_leaves, v_leaves, s_leaves, steps,
-                                                   strict=True)):
-            new_m, new_v, new_s = step[:3]
-            u = (new_m / c1[i]) / jnp.sqrt((new_v + new_s) / c2[i])
-            out.append(u.astype(g.dtype))
-            mus.append(new_m.astype(m.dtype))
-            vs.append(new_v.astype(v.dtype))
-            ss.append(new_s.astype(s.dtype))
+        # (update, m, v, s) per leaf, each in the dtype of its leaf (g, m, v, s).
+        new = [((m / c1[i]) / jnp.sqrt((v + s) / c2[i]), m, v, s)
+               for i, (m, v, s, *_) in enumerate(steps)]
+        out, mus, vs, ss = ([x[j].astype(ref.dtype) for x, ref in zip(new, leaves[j], strict=True)]
+                            for j in range(4))
         if live is not None:
             out = _put([jnp.zeros_like(x) for x in g_all], live, out)
             mus, vs, ss = _put(m_all, live, mus), _put(v_all, live, vs), _put(s_all, live, ss)
@@ -293,11 +276,9 @@ def adaterm(
         >>> updates, state = tx.update({"w": jnp.ones(3)}, state)
         >>> params = optax.apply_updates(params, updates)
     """
-    return optax.chain(
-        scale_by_adaterm(b1, b2, eps, k_dof, dof_decay, dof_init,
-                         adaptive_bias_correction=adaptive_bias_correction),
-        optax.scale_by_learning_rate(learning_rate),
-    )
+    return _with_lr(scale_by_adaterm(b1, b2, eps, k_dof, dof_decay, dof_init,
+                                     adaptive_bias_correction=adaptive_bias_correction),
+                    learning_rate)
 
 
 def adaterm_state(state: optax.OptState) -> ScaleByAdaTermState | None:
