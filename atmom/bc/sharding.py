@@ -1,21 +1,14 @@
 """Many seeds (and models) over many devices, with JAX's own sharding.
 
-Every batched program of atmom -- ``jax.vmap(train)`` over seed keys, ``evaluate`` over stacked
-models -- is a map over a leading axis with no communication between its rows. Putting that axis on
-a :class:`jax.sharding.Mesh` (``NamedSharding(mesh, P(axis))``) and everything else replicated
-(``NamedSharding(mesh, P())``) lets XLA's partitioner give each device its own block of rows:
-
-    rows 0 .. n-1  ->  pad to n' = ceil(n / D) * D  ->  device d holds rows [d n'/D, (d+1) n'/D)
-
-for ``D = mesh.size`` devices. Padding repeats the last row (a valid seed key, model or training
-state, so the padded rows compute finite, ordinary values); their results are dropped again, so any
-row count works on any device count and the kept rows are those of the unpadded run. The dataset,
-the normalisation statistics and the evaluation start keys are replicated on every device.
-
-A mesh may span several hosts: call ``jax.distributed.initialize()`` first, then ``seed_mesh()``
-covers ``jax.devices()`` (all processes' devices). Host arrays are placed with
-``jax.make_array_from_callback`` (each process supplies only its own devices' rows of the same
-global array) and read back with :func:`to_host`, which gathers across processes when needed.
+Every batched program of atmom (``jax.vmap(train)`` over seed keys, ``evaluate`` over stacked
+models) maps over a leading axis whose rows never talk to each other. That axis goes on a
+:class:`jax.sharding.Mesh` (``NamedSharding(mesh, P(axis))``), everything else is replicated, and
+XLA's partitioner gives each device its own block of rows. ``n`` rows are padded to a multiple of
+the device count by repeating the last row (a valid key, model or state), whose results are
+dropped again, so any row count works on any device count. Across hosts
+(``jax.distributed.initialize()`` first), host arrays are placed with
+``jax.make_array_from_callback`` and gathered back with :func:`to_host`. How to use it, and what
+is sharded: ``docs/scaling.md``.
 """
 
 from __future__ import annotations
@@ -26,6 +19,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
@@ -167,8 +161,6 @@ def to_host(tree):
     """Numpy copies of every leaf, gathered from all processes where an array spans several."""
     leaves = jax.tree.leaves(tree)
     if any(_is_global(x) for x in leaves):
-        from jax.experimental import multihost_utils
-
         return multihost_utils.process_allgather(tree, tiled=True)
     return jax.device_get(tree)
 
@@ -214,19 +206,6 @@ def sharded_vmap(fn: Callable[..., Any], mesh: Mesh) -> Callable[..., Any]:
     return run
 
 
-__all__ = [
-    "leading_size",
-    "num_shards",
-    "pad_rows",
-    "padded_size",
-    "put",
-    "replicate",
-    "replicated",
-    "row_sharding",
-    "seed_mesh",
-    "shard_evaluate",
-    "shard_rows",
-    "sharded_vmap",
-    "to_host",
-    "unpad_rows",
-]
+__all__ = ["leading_size", "num_shards", "pad_rows", "padded_size", "put", "replicate",
+           "replicated", "row_sharding", "seed_mesh", "shard_evaluate", "shard_rows",
+           "sharded_vmap", "to_host", "unpad_rows"]
