@@ -1,27 +1,14 @@
-"""Export a demonstration dataset to another tool's format: a Minari dataset (Farama's offline-RL
-datasets, ``minari`` 0.5).
+"""Export a demonstration dataset as a Minari dataset (Farama's offline-RL datasets, ``minari``
+0.5): ``python -m atmom.bc.export demos/TASK.hdf5 --minari atmom/TASK/demos-v0`` or
+:func:`to_minari`, under Minari's datasets folder (``MINARI_DATASETS_PATH``, else
+``~/.minari/datasets``; ``--root`` picks another).
 
-``python -m atmom.bc.export demos/TASK.hdf5 --minari atmom/TASK/demos-v0`` writes the dataset
-under Minari's datasets folder (``MINARI_DATASETS_PATH``, else ``~/.minari/datasets``; ``--root``
-picks another), where ``minari.load_dataset("atmom/TASK/demos-v0")`` reads it. In Python::
-
-    from atmom.bc import export
-    export.to_minari("demos/TASK.hdf5", "atmom/TASK/demos-v0")
-
-Each episode becomes one Minari episode, in file order: ``observations`` (T + 1, ds), the
-observation before every step and after the last (``next_obs``), ``actions`` (T, da),
-``rewards``, ``terminations`` (True at the last step of a successful demo), ``truncations`` (True
-at the last step of an unsuccessful one, which ran out its step budget) and ``infos`` with
-``deviation`` and ``amateur`` (T + 1,) flags (entry ``t + 1`` belongs to step ``t``, entry 0 to
-the reset, as Gymnasium returns them). Minari needs the observation after the last step and the
-rewards; a file without them is refused unless ``drop_last_step`` (each episode loses its last
-action, whose next observation is unknown) and ``fill_rewards`` (a constant reward) say how to do
-without.
-
-The spaces are ``Box`` es with the dataset's task facts (:func:`atmom.bc.data.task_facts`): the
-action bounds (the env's: its actuators' control ranges), else the range of the recorded actions;
-the observation bounds where the task knows them, else unbounded components. The description says
-which. No Gymnasium env is registered (the envs are Brax/MJX ones).
+One Minari episode per episode, in file order: ``observations`` (T + 1, ds) with the one after
+the last step from ``next_obs``, ``actions``, ``rewards``, ``terminations`` / ``truncations`` at
+the last step of a successful / unsuccessful demo, and ``infos`` with ``deviation`` and
+``amateur`` (T + 1,) flags (entry 0 belongs to the reset). The spaces are ``Box`` es with the
+dataset's task facts, else the recorded actions' range and unbounded observations
+(``docs/demos.md``, "Minari").
 """
 
 from __future__ import annotations
