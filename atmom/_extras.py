@@ -9,8 +9,7 @@ imports it inside :func:`needs_extra`::
         import flax.linen as nn
 
 so that, without the extra, the import fails with one line naming it instead of a bare
-``No module named 'flax'``. The console scripts start here too (:func:`export_command`), so that
-a missing extra stops them in one line before anything is imported.
+``No module named 'flax'``; console scripts (:func:`export_command`) stop so before any import.
 """
 
 from __future__ import annotations
@@ -23,28 +22,18 @@ from collections.abc import Iterator
 
 # Top-level import name -> the extra that installs it (and the distribution's name, for messages).
 PROVIDED_BY: dict[str, tuple[str, str]] = {
-    "flax": ("bc", "flax"),
-    "orbax": ("bc", "orbax-checkpoint"),
-    "h5py": ("bc", "h5py"),
-    "tqdm": ("bc", "tqdm"),
-    "mujoco": ("envs", "mujoco"),
-    "brax": ("envs", "brax"),
-    "matplotlib": ("experiments", "matplotlib"),
-    "PIL": ("experiments", "Pillow"),
-    "imageio": ("experiments", "imageio"),
-    "imageio_ffmpeg": ("experiments", "imageio-ffmpeg"),
-    "warp": ("warp", "warp-lang"),
-    "minari": ("minari", "minari"),
+    "flax": ("bc", "flax"), "orbax": ("bc", "orbax-checkpoint"), "h5py": ("bc", "h5py"),
+    "tqdm": ("bc", "tqdm"), "mujoco": ("envs", "mujoco"), "brax": ("envs", "brax"),
+    "matplotlib": ("experiments", "matplotlib"), "PIL": ("experiments", "Pillow"),
+    "imageio": ("experiments", "imageio"), "imageio_ffmpeg": ("experiments", "imageio-ffmpeg"),
+    "warp": ("warp", "warp-lang"), "minari": ("minari", "minari"),
     "gymnasium": ("minari", "gymnasium"),
 }
 
 # Each extra and the extras it includes (pyproject.toml's `atmom[...]` self-references).
 INCLUDES: dict[str, tuple[str, ...]] = {
-    "bc": ("bc",),
-    "envs": ("bc", "envs"),
-    "experiments": ("bc", "envs", "experiments"),
-    "warp": ("bc", "envs", "warp"),
-    "minari": ("bc", "minari"),
+    "bc": ("bc",), "envs": ("bc", "envs"), "experiments": ("bc", "envs", "experiments"),
+    "warp": ("bc", "envs", "warp"), "minari": ("bc", "minari"),
 }
 EXTRAS = tuple(INCLUDES)
 
@@ -62,13 +51,9 @@ class MissingExtraError(ModuleNotFoundError):
 
 @contextlib.contextmanager
 def needs_extra(extra: str, what: str | None = None) -> Iterator[None]:
-    """Turn a missing package of the extras (see :data:`PROVIDED_BY`) into a one-line error.
-
-    ``extra`` is the extra the importing module belongs to, named in the message (it installs
-    everything the module needs, also what its own imports need); ``what`` names the importing
-    module (default: the extra). A package that is installed but fails to import for another
-    reason raises its own error unchanged.
-    """
+    """Turn a missing package of the extras (:data:`PROVIDED_BY`) into a one-line error naming
+    ``extra``, the extra of the importing module ``what`` (default: the extra). An installed
+    package that fails to import for another reason raises its own error unchanged."""
     hint = install_hint(extra)
     try:
         yield
@@ -84,10 +69,8 @@ def needs_extra(extra: str, what: str | None = None) -> Iterator[None]:
 
 
 def missing(extra: str) -> list[str]:
-    """The distributions of ``extra`` (and the extras it includes) that cannot be imported.
-
-    Only looks the packages up; nothing is imported.
-    """
+    """The distributions of ``extra`` (and the extras it includes) that are not installed (looked
+    up, not imported)."""
     install_hint(extra)  # checks the name
     out = []
     for top, (provider, dist) in PROVIDED_BY.items():
@@ -103,12 +86,9 @@ def missing(extra: str) -> list[str]:
 
 
 def require(extra: str, what: str | None = None, *, not_needed: tuple[str, ...] = ()) -> None:
-    """Raise :class:`MissingExtraError` in one line if a package of ``extra`` is not installed.
-
-    For the entry points of long runs, so that they stop before the work and not after it.
-    ``not_needed`` names distributions of the extra that the caller never imports (e.g. the
-    experiments do not use envs.render's MP4 writer): their absence is no error.
-    """
+    """Raise :class:`MissingExtraError` in one line if a package of ``extra`` is not installed,
+    so that a long run stops before its work; ``not_needed`` names distributions of the extra
+    that the caller never imports (their absence is no error)."""
     absent = [d for d in missing(extra) if d not in not_needed]
     if absent:
         who = what or f"atmom[{extra}]"
