@@ -1,11 +1,7 @@
 """Atomic, durable file writes: a file either keeps its old content or has the new one, never a
-part, and once a write returns it survives a power loss.
-
-The data lands in a temporary file beside the target (same folder, so the same filesystem), which
-is flushed to the disk (``fsync``), renamed over the target with ``os.replace``, and the folder is
-flushed too, so that the rename itself is on the disk. Any exception on the way (a full disk,
-Ctrl-C and SIGTERM under ``atmom.cli.guarded``) removes the temporary file and leaves the target
-as it was.
+part, and once a write returns it survives a power loss. The data land in a temporary file beside
+the target, flushed (``fsync``) and renamed over it, then the folder is flushed; any exception on
+the way removes the temporary file and leaves the target as it was.
 """
 
 from __future__ import annotations

@@ -1,9 +1,7 @@
-"""Ctrl-C or SIGTERM while ``python -m`` starts one of the project's command lines (its imports):
-one line and exit 130 or 143 at once, not a traceback from inside an import, nor a
-KeyboardInterrupt that Python drops in a GC callback (after which the command went on). Nothing is
-written yet then; ``atmom.cli.guarded`` takes over once the command runs. Only while Python
-locates a ``-m`` module of ``atmom``, ``envs`` or ``experiments`` (``sys.argv[0]`` is ``"-m"``
-then): importing atmom in any other program changes no signal handling.
+"""Ctrl-C or SIGTERM while ``python -m`` imports one of the project's command lines: one line
+and exit 130 or 143 at once (nothing is written yet; ``atmom.cli.guarded`` takes over once the
+command runs). Only while Python locates a ``-m`` module of ``atmom``, ``envs`` or
+``experiments``: importing atmom in any other program changes no signal handling.
 """
 
 import os

@@ -1,12 +1,6 @@
 """What the project's command lines share: output paths checked before any work, one writer per
-output, log lines on stderr, and a one-line exit on Ctrl-C, SIGTERM or a full disk.
-
-Every file the project writes lands by a rename from a temporary file that is removed when the
-write is interrupted (``atmom._io``). SIGTERM's default action kills the process without
-unwinding, which would leave that temporary file behind; :func:`guarded` turns it into an
-exception, so the cleanup runs, and then reports the interruption in one line instead of a
-traceback, within about a second even in a compiled call (the command runs in a worker thread).
-Before ``guarded`` runs (the imports), ``atmom._startup`` exits at once in one line.
+output, log lines on stderr, and a one-line exit on Ctrl-C, SIGTERM or a full disk, with no
+temporary file left behind (how: ``docs/reliability.md``).
 """
 
 from __future__ import annotations
@@ -37,13 +31,11 @@ EXIT_SIGTERM = 128 + signal.SIGTERM
 
 
 class Terminated(BaseException):
-    """SIGTERM arrived; a BaseException (as KeyboardInterrupt is), so that no ``except Exception``
-    swallows it."""
+    """SIGTERM arrived (a BaseException, so that no ``except Exception`` swallows it)."""
 
 
-# Signals received and not yet acted on. Python drops an exception raised while it runs a weakref
-# or GC callback ("Exception ignored in ..."), so a raise from the handler alone can be lost; long
-# writes also call check_terminated() at safe points.
+# Signals received and not yet acted on: Python drops an exception raised in a weakref or GC
+# callback, so long writes also call check_terminated() at safe points.
 _pending: list[int] = []
 
 
@@ -88,11 +80,10 @@ def quiet(on: bool = True) -> None:
 
 def guarded(prog: str, fn: Callable[[], int]) -> int:
     """Run ``fn()`` as the command line ``prog``: the packages' log records (:data:`LOGGERS`)
-    on stderr, info and up (:func:`quiet`: warnings and up); SIGTERM raising :class:`Terminated`
-    and Ctrl-C ``KeyboardInterrupt``, both recorded as pending (a dropped one is acted on at the
-    next :func:`check_terminated`). An interruption prints one line and returns 130 (Ctrl-C) or
-    143 (SIGTERM), or exits with it when the process is this command (``atmom._startup``); an
-    ``OSError`` naming a file (a full disk, :class:`OutputLocked`) prints one line, returns 1."""
+    on stderr (:func:`quiet`: warnings and up); SIGTERM raising :class:`Terminated`, Ctrl-C
+    ``KeyboardInterrupt``. An interruption prints one line and returns (or, when the process is
+    this command, exits with) 130 or 143; an ``OSError`` naming a file (a full disk,
+    :class:`OutputLocked`) prints one line and returns 1."""
     main_thread = threading.current_thread() is threading.main_thread()
     previous = ({sig: signal.signal(sig, _raise_for_signal)
                  for sig in (signal.SIGTERM, signal.SIGINT)} if main_thread else {})
@@ -159,8 +150,7 @@ GRACE_S = 1.0
 
 def _in_worker(prog: str, fn: Callable[[], int]) -> int:
     """``fn()`` in a worker thread while the main thread waits, so that a signal is acted on at
-    once (Python runs its handlers in the main thread, between lines of Python). The worker gets
-    the signal's exception and ``GRACE_S`` to unwind (its cleanup runs); still busy then, or at a
+    once: the worker gets its exception and ``GRACE_S`` to unwind; still busy then, or at a
     second signal, the files being written are removed (``atmom._io``) and the process exits."""
     out, done = {}, threading.Event()
 
@@ -206,11 +196,8 @@ def _in_worker(prog: str, fn: Callable[[], int]) -> int:
 def lock_output(out: str) -> Iterator[None]:
     """Hold the advisory lock of the output ``out`` (a folder: ``<out>/.lock``; a file:
     ``.<name>.lock`` beside it) for the block, so that two processes never write one output;
-    :class:`OutputLocked` names the holder (pid, host, start, command).
-
-    ``fcntl.flock``: the kernel releases the lock when its holder ends, however it ends, so a
-    lock file left by a killed process is stale and simply taken over (with a log line).
-    """
+    :class:`OutputLocked` names the holder. ``fcntl.flock`` ends with its holder, so a lock file
+    left by a killed process is taken over (with a log line)."""
     out = os.path.abspath(out)
     path = (os.path.join(out, ".lock") if os.path.isdir(out) else
             os.path.join(os.path.dirname(out), f".{os.path.basename(out)}.lock"))
@@ -255,11 +242,8 @@ def _holder(fd: int) -> dict:
 
 
 def check_writable_folder(folder: str, what: str) -> None:
-    """Raise a one-line ``ValueError`` unless a file can be created in ``folder``.
-
-    Creates and removes a probe file: permission bits do not tell (root writes anywhere, a
-    read-only mount refuses everyone).
-    """
+    """Raise a one-line ``ValueError`` unless a file can be created in ``folder`` (a probe file:
+    permission bits do not tell for root or a read-only mount)."""
     if not os.path.isdir(folder):
         raise ValueError(f"{what} {folder} is not a directory")
     try:
