@@ -120,7 +120,6 @@ class _Rule(NamedTuple):
 
 
 def _saturate(tree: Any) -> Any:
-    # Squares of |g| > ~1.8e19 overflow in float32; a saturated variance keeps the state finite.
     return jax.tree.map(lambda v: jnp.minimum(v, jnp.finfo(v.dtype).max), tree)
 
 
@@ -146,17 +145,9 @@ def _first_moment(g_leaves, mu_leaves, nu_leaves, stats, *, b1, eps, dof_decay, 
     return new, step.stats
 
 
-def _t_momentum_transform(
-    rule: _Rule,
-    b1: Any,
-    eps: Any,
-    k0: Any,
-    dof_decay: Any | None,
-    mu_dtype: Any,
-    weight_rule: WeightRule,
-    states: tuple[type, type],
-    reduction: tmomentum.Reduction = "auto",
-) -> optax.GradientTransformation:
+def _t_momentum_transform(rule: _Rule, b1: Any, eps: Any, k0: Any, dof_decay: Any | None,
+                          mu_dtype: Any, weight_rule: WeightRule, states: tuple[type, type],
+                          reduction: tmomentum.Reduction = "auto") -> optax.GradientTransformation:
     """Any optimizer ``rule`` with its first moment replaced by the t-momentum.
 
     ``dof_decay=None`` gives the fixed-dof version with state ``states[0]`` (fields count, mu, nu,
@@ -216,11 +207,8 @@ def _t_momentum_transform(
     return optax.GradientTransformation(init_fn, update_fn)
 
 
-def _with_lr(
-    tx: optax.GradientTransformation,
-    learning_rate: ScalarOrSchedule,
-    decay: tuple[Any, Any] | None = None,
-) -> optax.GradientTransformationExtraArgs:
+def _with_lr(tx: optax.GradientTransformation, learning_rate: ScalarOrSchedule,
+             decay: tuple[Any, Any] | None = None) -> optax.GradientTransformationExtraArgs:
     """``chain(tx, scale_by_learning_rate(lr))``; with ``decay=(weight_decay, mask)`` the
     decoupled weight decay goes between them, where ``optax.adamw`` puts it."""
     middle = () if decay is None else (optax.add_decayed_weights(*decay),)

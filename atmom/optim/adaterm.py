@@ -166,16 +166,10 @@ def _check_args(b1, b2, eps, k_dof, dof_decay, dof_init, adaptive_bias_correctio
         )
 
 
-def scale_by_adaterm(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.9,
-    eps: float | jax.Array = 1e-5,
-    k_dof: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.9,
-    dof_init: float | jax.Array = 0.0,
-    *,
-    adaptive_bias_correction: bool = False,
-) -> optax.GradientTransformation:
+def scale_by_adaterm(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.9,
+                     eps: float | jax.Array = 1e-5, k_dof: float | jax.Array = 1.0,
+                     dof_decay: float | jax.Array = 0.9, dof_init: float | jax.Array = 0.0, *,
+                     adaptive_bias_correction: bool = False) -> optax.GradientTransformation:
     r"""Rescale updates by AdaTerm (equations in the module docstring).
 
     Args:
@@ -255,17 +249,11 @@ def scale_by_adaterm(
     return optax.GradientTransformation(init_fn, update_fn)
 
 
-def adaterm(
-    learning_rate: ScalarOrSchedule,
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.9,
-    eps: float | jax.Array = 1e-5,
-    k_dof: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.9,
-    dof_init: float | jax.Array = 0.0,
-    *,
-    adaptive_bias_correction: bool = False,
-) -> optax.GradientTransformationExtraArgs:
+def adaterm(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
+            b2: float | jax.Array = 0.9, eps: float | jax.Array = 1e-5,
+            k_dof: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.9,
+            dof_init: float | jax.Array = 0.0, *,
+            adaptive_bias_correction: bool = False) -> optax.GradientTransformationExtraArgs:
     """AdaTerm: ``chain(scale_by_adaterm(...), scale_by_learning_rate(learning_rate))``.
 
     Examples:

@@ -179,15 +179,10 @@ def _radam_rule(b1, b2, eps, eps_root, threshold) -> _Rule:
     return _Rule(optax.tree.zeros_like, finish, eps_terms=(("eps", eps), ("eps_root", eps_root)))
 
 
-def scale_by_t_sgd(
-    momentum: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    k_dof: float | jax.Array = 1.0,
-    accumulator_dtype: Any | None = None,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_t_sgd(momentum: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
+                   eps: float | jax.Array = 1e-8, k_dof: float | jax.Array = 1.0,
+                   accumulator_dtype: Any | None = None, *,
+                   weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     r"""The momentum trace of SGD with a Student-t weighted average (fixed dof factor).
 
     :math:`T \leftarrow \beta T + \frac{1-\beta}{1-\mu} g` with the t-momentum coefficient
@@ -207,31 +202,20 @@ def scale_by_t_sgd(
                       False, accumulator_dtype)
 
 
-def scale_by_at_sgd(
-    momentum: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    accumulator_dtype: Any | None = None,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_at_sgd(momentum: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
+                    eps: float | jax.Array = 1e-8, k_init: float | jax.Array = 1.0,
+                    dof_decay: float | jax.Array = 0.999, accumulator_dtype: Any | None = None, *,
+                    weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_sgd` with the dof factor estimated online (``k_init``, ``dof_decay`` as
     in :func:`atmom.scale_by_at_adam`); state :class:`AtMomentumState`."""
     return _transform(_sgd_rule(momentum, b2), momentum, b2, eps, None, k_init, dof_decay,
                       weight_rule, True, accumulator_dtype)
 
 
-def scale_by_t_adabelief(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-16,
-    eps_root: float | jax.Array = 1e-16,
-    k_dof: float | jax.Array = 1.0,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_t_adabelief(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
+                         eps: float | jax.Array = 1e-16, eps_root: float | jax.Array = 1e-16,
+                         k_dof: float | jax.Array = 1.0, *,
+                         weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     r"""AdaBelief with a Student-t weighted first moment of fixed dof.
 
     :math:`D` uses AdaBelief's previous :math:`s` (the EMA of :math:`(g - m)^2`); defaults are
@@ -245,31 +229,20 @@ def scale_by_t_adabelief(
                       weight_rule, False, eps_root=eps_root)
 
 
-def scale_by_at_adabelief(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-16,
-    eps_root: float | jax.Array = 1e-16,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_at_adabelief(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
+                          eps: float | jax.Array = 1e-16, eps_root: float | jax.Array = 1e-16,
+                          k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999, *,
+                          weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_adabelief` with the dof factor estimated online."""
     return _transform(_adabelief_rule(b1, b2, eps, eps_root), b1, b2, eps, None, k_init,
                       dof_decay, weight_rule, True, eps_root=eps_root)
 
 
-def scale_by_t_yogi(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-3,
-    eps_root: float | jax.Array = 0.0,
-    initial_accumulator_value: float | jax.Array = 1e-6,
-    k_dof: float | jax.Array = 1.0,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_t_yogi(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
+                    eps: float | jax.Array = 1e-3, eps_root: float | jax.Array = 0.0,
+                    initial_accumulator_value: float | jax.Array = 1e-6,
+                    k_dof: float | jax.Array = 1.0, *,
+                    weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     r"""Yogi with a Student-t weighted first moment of fixed dof.
 
     :math:`D` uses Yogi's previous :math:`v`; defaults are ``optax.scale_by_yogi``'s, and
@@ -283,33 +256,21 @@ def scale_by_t_yogi(
     return _transform(rule, b1, b2, eps, k_dof, None, None, weight_rule, False, eps_root=eps_root)
 
 
-def scale_by_at_yogi(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-3,
-    eps_root: float | jax.Array = 0.0,
-    initial_accumulator_value: float | jax.Array = 1e-6,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_at_yogi(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
+                     eps: float | jax.Array = 1e-3, eps_root: float | jax.Array = 0.0,
+                     initial_accumulator_value: float | jax.Array = 1e-6,
+                     k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999, *,
+                     weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_yogi` with the dof factor estimated online."""
     rule = _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value)
     return _transform(rule, b1, b2, eps, None, k_init, dof_decay, weight_rule, True,
                       eps_root=eps_root)
 
 
-def scale_by_t_radam(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    eps_root: float | jax.Array = 0.0,
-    threshold: float | jax.Array = 5.0,
-    k_dof: float | jax.Array = 1.0,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_t_radam(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
+                     eps: float | jax.Array = 1e-8, eps_root: float | jax.Array = 0.0,
+                     threshold: float | jax.Array = 5.0, k_dof: float | jax.Array = 1.0, *,
+                     weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     r"""RAdam with a Student-t weighted first moment of fixed dof.
 
     :math:`D` uses Adam's previous :math:`v`; defaults are ``optax.scale_by_radam``'s, and
@@ -323,17 +284,11 @@ def scale_by_t_radam(
                       None, weight_rule, False, eps_root=eps_root)
 
 
-def scale_by_at_radam(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    eps_root: float | jax.Array = 0.0,
-    threshold: float | jax.Array = 5.0,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_at_radam(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
+                      eps: float | jax.Array = 1e-8, eps_root: float | jax.Array = 0.0,
+                      threshold: float | jax.Array = 5.0, k_init: float | jax.Array = 1.0,
+                      dof_decay: float | jax.Array = 0.999, *,
+                      weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_radam` with the dof factor estimated online."""
     return _transform(_radam_rule(b1, b2, eps, eps_root, threshold), b1, b2, eps, None, k_init,
                       dof_decay, weight_rule, True, eps_root=eps_root)

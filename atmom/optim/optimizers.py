@@ -124,16 +124,10 @@ def _scale_by_t_adam_family(b1, b2, eps, k_dof, k_init, dof_decay, mu_dtype, wei
                                  weight_rule, _T_STATES, reduction)
 
 
-def scale_by_t_adam(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    k_dof: float | jax.Array = 1.0,
-    mu_dtype: Any | None = None,
-    *,
-    weight_rule: WeightRule = "iros2021",
-    reduction: tmomentum.Reduction = "auto",
-) -> optax.GradientTransformation:
+def scale_by_t_adam(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
+                    eps: float | jax.Array = 1e-8, k_dof: float | jax.Array = 1.0,
+                    mu_dtype: Any | None = None, *, weight_rule: WeightRule = "iros2021",
+                    reduction: tmomentum.Reduction = "auto") -> optax.GradientTransformation:
     r"""Rescale updates by t-Adam: Adam with a Student-t weighted first moment of fixed dof.
 
     Per leaf of size :math:`d` the dof is :math:`\nu = k_{dof} d`; :math:`D` uses the previous
@@ -161,17 +155,11 @@ def scale_by_t_adam(
                                    reduction)
 
 
-def scale_by_at_adam(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    mu_dtype: Any | None = None,
-    *,
-    weight_rule: WeightRule = "iros2021",
-    reduction: tmomentum.Reduction = "auto",
-) -> optax.GradientTransformation:
+def scale_by_at_adam(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
+                     eps: float | jax.Array = 1e-8, k_init: float | jax.Array = 1.0,
+                     dof_decay: float | jax.Array = 0.999, mu_dtype: Any | None = None, *,
+                     weight_rule: WeightRule = "iros2021",
+                     reduction: tmomentum.Reduction = "auto") -> optax.GradientTransformation:
     r"""Rescale updates by At-Adam: t-Adam whose dof factor is estimated online per leaf.
 
     Each step updates Aeschliman's statistics :math:`\tilde z, \bar z` with
@@ -197,16 +185,10 @@ def scale_by_at_adam(
                                    True, reduction)
 
 
-def t_adam(
-    learning_rate: ScalarOrSchedule,
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    k_dof: float | jax.Array = 1.0,
-    mu_dtype: Any | None = None,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformationExtraArgs:
+def t_adam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
+           b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
+           k_dof: float | jax.Array = 1.0, mu_dtype: Any | None = None, *,
+           weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-Adam: ``chain(scale_by_t_adam(...), scale_by_learning_rate(learning_rate))``.
 
     Args:
@@ -225,17 +207,11 @@ def t_adam(
                     learning_rate)
 
 
-def at_adam(
-    learning_rate: ScalarOrSchedule,
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    mu_dtype: Any | None = None,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformationExtraArgs:
+def at_adam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
+            b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
+            k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999,
+            mu_dtype: Any | None = None, *,
+            weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-Adam: ``chain(scale_by_at_adam(...), scale_by_learning_rate(learning_rate))``.
 
     Args:
@@ -246,18 +222,12 @@ def at_adam(
                                      weight_rule=weight_rule), learning_rate)
 
 
-def t_adamw(
-    learning_rate: ScalarOrSchedule,
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    k_dof: float | jax.Array = 1.0,
-    mu_dtype: Any | None = None,
-    weight_decay: float | jax.Array = 1e-4,
-    mask: Any | Callable[[optax.Params], Any] | None = None,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformationExtraArgs:
+def t_adamw(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
+            b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
+            k_dof: float | jax.Array = 1.0, mu_dtype: Any | None = None,
+            weight_decay: float | jax.Array = 1e-4,
+            mask: Any | Callable[[optax.Params], Any] | None = None, *,
+            weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-Adam with decoupled weight decay, with ``optax.adamw``'s semantics.
 
     The update is ``-lr * (t_adam_direction + weight_decay * params)``; ``mask`` (a tree of bools
@@ -267,19 +237,12 @@ def t_adamw(
                     learning_rate, (weight_decay, mask))
 
 
-def at_adamw(
-    learning_rate: ScalarOrSchedule,
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    mu_dtype: Any | None = None,
-    weight_decay: float | jax.Array = 1e-4,
-    mask: Any | Callable[[optax.Params], Any] | None = None,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformationExtraArgs:
+def at_adamw(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
+             b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
+             k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999,
+             mu_dtype: Any | None = None, weight_decay: float | jax.Array = 1e-4,
+             mask: Any | Callable[[optax.Params], Any] | None = None, *,
+             weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-Adam with decoupled weight decay, as :func:`t_adamw`."""
     return _with_lr(scale_by_at_adam(b1, b2, eps, k_init, dof_decay, mu_dtype,
                                      weight_rule=weight_rule), learning_rate, (weight_decay, mask))

@@ -89,7 +89,6 @@ def _is_float(x: Any) -> bool:
 
 
 def _sizes(mu_leaves) -> np.ndarray:
-    # d of each leaf, at least 1 so that the statistics of an empty leaf stay finite.
     return np.maximum(tmomentum.leaf_sizes(mu_leaves), 1.0)
 
 
@@ -193,9 +192,8 @@ def _scale_by_per_example(b1, b2, eps, k0, dof_decay, mu_dtype) -> optax.Gradien
     return optax.GradientTransformation(init_fn, update_fn)
 
 
-def scale_by_per_example_t_adam(b1: Any = 0.9, b2: Any = 0.999, eps: Any = 1e-8,
-                                k_dof: Any = 1.0, mu_dtype: Any | None = None
-                                ) -> optax.GradientTransformation:
+def scale_by_per_example_t_adam(b1: Any = 0.9, b2: Any = 0.999, eps: Any = 1e-8, k_dof: Any = 1.0,
+                                mu_dtype: Any | None = None) -> optax.GradientTransformation:
     """Per-example t-Adam (module docstring) with the fixed dof factor ``k_dof`` (``inf``: Adam
     on the batch mean). Arguments as :func:`atmom.scale_by_t_adam`; state
     :class:`ScaleByPerExampleTAdamState`."""

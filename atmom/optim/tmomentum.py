@@ -137,13 +137,8 @@ def initial_z_var(k_init: jax.typing.ArrayLike, sizes: np.ndarray) -> jax.Array:
     return (2.0 * (k0 + 2.0) / (k0 * k0) + jnp.asarray(trigamma_half(sizes), _F32)).astype(_F32)
 
 
-def init_stats(
-    sizes: np.ndarray,
-    b1: jax.typing.ArrayLike,
-    k: jax.typing.ArrayLike,
-    *,
-    adaptive: bool,
-) -> TMomentumStats:
+def init_stats(sizes: np.ndarray, b1: jax.typing.ArrayLike, k: jax.typing.ArrayLike, *,
+               adaptive: bool) -> TMomentumStats:
     """Initial statistics for leaves of ``sizes`` (:func:`leaf_sizes`): :math:`W_0 =
     \\beta_1/(1-\\beta_1)`, ``k`` the fixed dof factor or (``adaptive``) the initial one
     :math:`k_0`, with :math:`\\bar z, \\tilde z` initialised for Aeschliman's estimator."""
@@ -163,25 +158,22 @@ def saturate(x: jax.Array) -> jax.Array:
     return jnp.minimum(x, _F32_MAX)
 
 
-def mahalanobis_terms(
-    g: jax.Array, m: jax.Array, sigma2: jax.Array, eps: jax.typing.ArrayLike
-) -> jax.Array:
+def mahalanobis_terms(g: jax.Array, m: jax.Array, sigma2: jax.Array,
+                      eps: jax.typing.ArrayLike) -> jax.Array:
     """The elementwise terms :math:`(g_j - m_j)^2 / (\\sigma^2_j + \\epsilon)` of :math:`D`, in
     float32 whatever the leaves' dtype."""
     diff = g.astype(_F32) - m.astype(_F32)
     return diff * diff / (sigma2.astype(_F32) + jnp.asarray(eps, _F32))
 
 
-def mahalanobis_sq(
-    g: jax.Array, m: jax.Array, sigma2: jax.Array, eps: jax.typing.ArrayLike
-) -> jax.Array:
+def mahalanobis_sq(g: jax.Array, m: jax.Array, sigma2: jax.Array,
+                   eps: jax.typing.ArrayLike) -> jax.Array:
     """:math:`D = \\sum_j (g_j - m_j)^2 / (\\sigma^2_j + \\epsilon)` in float32, saturating at the
     largest float32 instead of overflowing to infinity (NaN inputs still give NaN)."""
     return saturate(jnp.sum(mahalanobis_terms(g, m, sigma2, eps)))
 
 
 def _rows_per_leaf(sizes: np.ndarray, chunk: int) -> np.ndarray:
-    # At least one (zero) row per leaf, so that an empty leaf still owns a D (of 0).
     return np.maximum(1, -(-sizes.astype(np.int64) // chunk))
 
 
@@ -209,15 +201,9 @@ def _segment_plan(counts: np.ndarray, width_cap: int) -> list[np.ndarray]:
     return plan
 
 
-def fused_mahalanobis_sq(
-    grads: Sequence[jax.Array],
-    mu: Sequence[jax.Array],
-    sigma2: Sequence[jax.Array],
-    eps: jax.typing.ArrayLike,
-    *,
-    chunk: int = FUSED_CHUNK,
-    group: int = FUSED_GROUP,
-) -> jax.Array:
+def fused_mahalanobis_sq(grads: Sequence[jax.Array], mu: Sequence[jax.Array],
+                         sigma2: Sequence[jax.Array], eps: jax.typing.ArrayLike, *,
+                         chunk: int = FUSED_CHUNK, group: int = FUSED_GROUP) -> jax.Array:
     """:math:`D` of every leaf (float32 vector) from about ``n / group`` reductions instead of
     the ``n`` of :func:`mahalanobis_sq` (launch-bound on a GPU at hundreds of leaves).
 
@@ -249,13 +235,9 @@ def fused_mahalanobis_sq(
     return saturate(sums)
 
 
-def leaf_mahalanobis_sq(
-    grads: Sequence[jax.Array],
-    mu: Sequence[jax.Array],
-    sigma2: Sequence[jax.Array],
-    eps: jax.typing.ArrayLike,
-    reduction: Reduction = "auto",
-) -> jax.Array:
+def leaf_mahalanobis_sq(grads: Sequence[jax.Array], mu: Sequence[jax.Array],
+                        sigma2: Sequence[jax.Array], eps: jax.typing.ArrayLike,
+                        reduction: Reduction = "auto") -> jax.Array:
     """:math:`D` per leaf as a float32 vector, by the ``reduction`` of :func:`t_momentum`."""
     if reduction not in REDUCTIONS:
         raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
@@ -280,14 +262,9 @@ def check_weight_rule(weight_rule: str) -> None:
         raise ValueError(f"weight_rule must be one of {WEIGHT_RULES}, got {weight_rule!r}")
 
 
-def aeschliman_step(
-    z_mean: jax.Array,
-    z_var: jax.Array,
-    mahalanobis: jax.Array,
-    trigamma: jax.typing.ArrayLike,
-    decay: jax.typing.ArrayLike,
-    eps: jax.typing.ArrayLike,
-) -> tuple[jax.Array, jax.Array, jax.Array]:
+def aeschliman_step(z_mean: jax.Array, z_var: jax.Array, mahalanobis: jax.Array,
+                    trigamma: jax.typing.ArrayLike, decay: jax.typing.ArrayLike,
+                    eps: jax.typing.ArrayLike) -> tuple[jax.Array, jax.Array, jax.Array]:
     r"""One step of Aeschliman's dof estimator on :math:`z = \log(D + \epsilon)`, elementwise.
 
     Lines 3-7 of Algorithm 1 (Ilboudo et al., 2021) with :math:`\nu = k d`:
@@ -312,9 +289,7 @@ def aeschliman_step(
     return new_mean, new_var, k
 
 
-def student_t_weight(
-    mahalanobis: jax.Array, k: jax.Array, sizes: np.ndarray | float
-) -> jax.Array:
+def student_t_weight(mahalanobis: jax.Array, k: jax.Array, sizes: np.ndarray | float) -> jax.Array:
     """:math:`w = (\\nu + d)/(\\nu + D)` with :math:`\\nu = k d`; exactly 1 when :math:`\\nu` is
     infinite (``k = inf``, or so large that it overflows). ``sizes`` is :math:`d`, per leaf or a
     scalar."""
@@ -355,9 +330,8 @@ def momentum_coefficients(
     return beta, one_minus, new_weight_sum
 
 
-def mix_moment(
-    g: jax.Array, m: jax.Array, beta: jax.typing.ArrayLike, one_minus: jax.typing.ArrayLike
-) -> jax.Array:
+def mix_moment(g: jax.Array, m: jax.Array, beta: jax.typing.ArrayLike,
+               one_minus: jax.typing.ArrayLike) -> jax.Array:
     """The new first moment ``one_minus * g + beta * m`` (lines 9-10 of Algorithm 1) from the
     coefficients of :func:`momentum_coefficients`, elementwise, each product in the dtype of its
     leaf."""
@@ -365,18 +339,10 @@ def mix_moment(
             + jnp.asarray(beta).astype(m.dtype) * m)
 
 
-def t_momentum(
-    grads: Sequence[jax.Array],
-    mu: Sequence[jax.Array],
-    sigma2: Sequence[jax.Array],
-    stats: TMomentumStats,
-    *,
-    b1: jax.typing.ArrayLike,
-    eps: jax.typing.ArrayLike,
-    dof_decay: jax.typing.ArrayLike | None = None,
-    weight_rule: WeightRule = "iros2021",
-    reduction: Reduction = "auto",
-) -> TMomentumOutput:
+def t_momentum(grads: Sequence[jax.Array], mu: Sequence[jax.Array], sigma2: Sequence[jax.Array],
+               stats: TMomentumStats, *, b1: jax.typing.ArrayLike, eps: jax.typing.ArrayLike,
+               dof_decay: jax.typing.ArrayLike | None = None, weight_rule: WeightRule = "iros2021",
+               reduction: Reduction = "auto") -> TMomentumOutput:
     r"""One t-momentum step for a list of leaves (the shared core of all t-momentum optimizers).
 
     Args:
