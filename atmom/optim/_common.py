@@ -120,6 +120,7 @@ class _Rule(NamedTuple):
 
 
 def _saturate(tree: Any) -> Any:
+    # Squares of |g| > ~1.8e19 overflow in float32; a saturated variance keeps the state finite.
     return jax.tree.map(lambda v: jnp.minimum(v, jnp.finfo(v.dtype).max), tree)
 
 

@@ -89,6 +89,7 @@ def _is_float(x: Any) -> bool:
 
 
 def _sizes(mu_leaves) -> np.ndarray:
+    # d of each leaf, at least 1 so that the statistics of an empty leaf stay finite.
     return np.maximum(tmomentum.leaf_sizes(mu_leaves), 1.0)
 
 

@@ -174,6 +174,7 @@ def mahalanobis_sq(g: jax.Array, m: jax.Array, sigma2: jax.Array,
 
 
 def _rows_per_leaf(sizes: np.ndarray, chunk: int) -> np.ndarray:
+    # At least one (zero) row per leaf, so that an empty leaf still owns a D (of 0).
     return np.maximum(1, -(-sizes.astype(np.int64) // chunk))
 
 
