@@ -296,15 +296,9 @@ class _Damage(Exception):
     """Internal: one step failed to verify (message without the step's name)."""
 
 
-def restore(
-    directory: str | os.PathLike,
-    like,
-    *,
-    expect: Mapping[str, Any] | None = None,
-    step: int | None = None,
-    check: Callable[[Mapping[str, Any]], str | None] | None = None,
-    fallback: bool = False,
-) -> tuple[Any, dict[str, Any]]:
+def restore(directory: str | os.PathLike, like, *, expect: Mapping[str, Any] | None = None,
+            step: int | None = None, check: Callable[[Mapping[str, Any]], str | None] | None = None,
+            fallback: bool = False) -> tuple[Any, dict[str, Any]]:
     """Read checkpoint ``step`` (default: latest) into the structure of ``like``.
 
     Returns ``(tree, meta)`` with numpy leaves (``meta["step"]`` is the step read). ``like`` may

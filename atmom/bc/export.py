@@ -46,9 +46,8 @@ def _datasets_root(root: str | os.PathLike | None) -> Iterator[None]:
             os.environ["MINARI_DATASETS_PATH"] = previous
 
 
-def _episode_arrays(
-    e: atdata.Episode, drop_last_step: bool, fill_rewards: float | None
-) -> dict[str, Any] | None:
+def _episode_arrays(e: atdata.Episode, drop_last_step: bool,
+                    fill_rewards: float | None) -> dict[str, Any] | None:
     """One episode as Minari's buffers, or None when dropping its last step leaves nothing."""
     obs, actions, deviation, rewards = e.obs, e.actions, e.deviation, e.rewards
     if e.next_obs is not None:
@@ -109,18 +108,11 @@ def _description(ds: atdata.Dataset, facts, split: str | None, dropped: bool, fi
     return " ".join(lines)
 
 
-def to_minari(
-    source: str | os.PathLike | atdata.Dataset,
-    dataset_id: str,
-    *,
-    root: str | os.PathLike | None = None,
-    split: str | None = None,
-    drop_last_step: bool = False,
-    fill_rewards: float | None = None,
-    author: str | None = None,
-    author_email: str | None = None,
-    code_permalink: str | None = None,
-):
+def to_minari(source: str | os.PathLike | atdata.Dataset, dataset_id: str, *,
+              root: str | os.PathLike | None = None, split: str | None = None,
+              drop_last_step: bool = False, fill_rewards: float | None = None,
+              author: str | None = None, author_email: str | None = None,
+              code_permalink: str | None = None):
     """Write ``source`` (a dataset file or a :class:`~atmom.bc.data.Dataset`) as the Minari
     dataset ``dataset_id`` and return it (a ``minari.MinariDataset``).
 

@@ -128,19 +128,10 @@ def check_checkpoint_dir(checkpoint_dir, *, create: bool = True) -> None:
         raise ValueError(f"checkpoint_dir {path} is not writable")
 
 
-def fit(
-    config: TrainConfig,
-    data,
-    seeds: Sequence[int],
-    *,
-    progress: bool | None = None,
-    checkpoint_dir: str | None = None,
-    resume: bool = False,
-    max_chunks: int | None = None,
-    mesh: jax.sharding.Mesh | None = None,
-    fallback: bool = False,
-    step: StepFn | None = None,
-) -> TrainResult | None:
+def fit(config: TrainConfig, data, seeds: Sequence[int], *, progress: bool | None = None,
+        checkpoint_dir: str | None = None, resume: bool = False, max_chunks: int | None = None,
+        mesh: jax.sharding.Mesh | None = None, fallback: bool = False,
+        step: StepFn | None = None) -> TrainResult | None:
     """Train one model per seed, vmapped, in chunks of ``config.chunk_size`` steps.
 
     Between chunks a tqdm bar shows the seeds' mean training loss and validation NLL (``progress``

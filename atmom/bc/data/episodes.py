@@ -242,16 +242,9 @@ def task_facts(episodes: Sequence[Episode], task: str, metadata: Mapping[str, An
     return facts
 
 
-def from_arrays(
-    obs,
-    actions,
-    episode_lengths: Sequence[int],
-    *,
-    n_valid_expert: int = 0,
-    amateur: Sequence[bool] | None = None,
-    task: str = "custom",
-    metadata: Mapping[str, Any] | None = None,
-) -> Dataset:
+def from_arrays(obs, actions, episode_lengths: Sequence[int], *, n_valid_expert: int = 0,
+                amateur: Sequence[bool] | None = None, task: str = "custom",
+                metadata: Mapping[str, Any] | None = None) -> Dataset:
     """A :class:`Dataset` from flat arrays: ``obs (N, ds)``, ``actions (N, da)``, cut into
     consecutive episodes of ``episode_lengths`` steps (adding up to ``N``).
 

@@ -67,15 +67,9 @@ def _env_args_json(env_args: Mapping[str, Any]) -> str:
         raise DatasetError(f"env_args is not JSON-serialisable: {err}") from None
 
 
-def write(
-    path: str | os.PathLike,
-    episodes: Sequence[Episode],
-    metadata: Mapping[str, Any],
-    *,
-    n_valid_expert: int = 0,
-    env_args: Mapping[str, Any] | None = None,
-    compress: bool = False,
-) -> None:
+def write(path: str | os.PathLike, episodes: Sequence[Episode], metadata: Mapping[str, Any], *,
+          n_valid_expert: int = 0, env_args: Mapping[str, Any] | None = None,
+          compress: bool = False) -> None:
     """Write ``episodes`` to ``path`` atomically (temporary file in the same folder, then rename).
 
     Args:

@@ -44,13 +44,8 @@ def _demo_names(data, path: str) -> list[str]:
     return names
 
 
-def read_robomimic(
-    path: str | os.PathLike,
-    *,
-    obs_keys: Sequence[str] | None = None,
-    valid_mask: str | None = "valid",
-    amateur_mask: str | None = None,
-) -> Dataset:
+def read_robomimic(path: str | os.PathLike, *, obs_keys: Sequence[str] | None = None,
+                   valid_mask: str | None = "valid", amateur_mask: str | None = None) -> Dataset:
     """Read any HDF5 file in robomimic's layout (``data/demo_<n>/obs/<key>``, ``actions``,
     ``mask/<split>``), e.g. one that another tool wrote, as a :class:`Dataset`.
 

@@ -129,14 +129,8 @@ def _flatten(episodes: Sequence[Episode], dims: tuple[int, int]) -> tuple[np.nda
     )
 
 
-def mix(
-    dataset: Dataset,
-    n_expert: int,
-    n_amateur: int,
-    *,
-    seed: int = 0,
-    n_valid: int | None = None,
-) -> TrainingMix:
+def mix(dataset: Dataset, n_expert: int, n_amateur: int, *, seed: int = 0,
+        n_valid: int | None = None) -> TrainingMix:
     """Build the training mix: the first ``n_expert`` train-expert and first ``n_amateur`` amateur
     episodes, flattened to (s, a) pairs, plus the first ``n_valid`` (default: all) validation
     episodes.
