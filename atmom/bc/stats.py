@@ -1,74 +1,53 @@
 """Paired comparisons of trained models, a study-wide multiple-comparison correction, and sizing.
 
-Every row of an experiment trains the same seeds ``1..M`` (same initialisation, same minibatch
-stream, same evaluation starts), so two rows are compared through the per-seed differences
-``d_i = a_i - b_i`` of a per-model metric (a success rate over the model's runs, a validation NLL,
-...). For ``M`` seeds:
+Every row of an experiment trains the same seeds ``1..M`` (same initialisation, minibatch stream
+and evaluation starts), so two rows are compared through the per-seed differences
+``d_i = a_i - b_i`` of a per-model metric (:func:`paired_comparison`):
 
-* the interval of the mean difference is the BCa bootstrap of the ``d_i``
-  (:func:`atmom.bc.evaluate.bootstrap_difference` with ``paired=True``);
-* the test of "no difference" is the paired t-test, ``t = mean(d) / (sd(d) / sqrt(M))`` with
-  ``M - 1`` degrees of freedom (``scipy.stats.ttest_1samp``); with hundreds of models the mean of
-  bounded differences is close to normal, and the test only ranks the claims for Holm below;
-* the test of equivalence within ``±margin`` is the two one-sided tests (TOST; D. J. Schuirmann,
-  "A comparison of the two one-sided tests procedure ...", J. Pharmacokinet. Biopharm. 15(6),
-  1987): ``p_equiv = max(p(mean > -margin), p(mean < +margin))``.
+* the interval: the BCa bootstrap of the ``d_i`` (:func:`atmom.bc.evaluate.bootstrap_difference`);
+* no difference: the paired t-test, ``t = mean(d) / (sd(d) / sqrt(M))`` on ``M - 1`` df;
+* equivalence within ``±margin``: the two one-sided tests (TOST; D. J. Schuirmann, "A comparison
+  of the two one-sided tests procedure ...", J. Pharmacokinet. Biopharm. 15(6), 1987),
+  ``p_equiv = max(p(mean > -margin), p(mean < +margin))``.
 
-A study judges many claims at once, so the p-values of all its claims are adjusted together with
-Holm's step-down procedure (S. Holm, "A simple sequentially rejective multiple test procedure",
-Scand. J. Statist. 6(2), 1979), which keeps the family-wise error rate at ``alpha`` without
-assuming the claims independent: sort the ``m`` p-values ``p_(1) <= ... <= p_(m)`` and take
-``p~_(j) = max_{i <= j} min(1, (m - i + 1) p_(i))``.
+The p-values of all a study's claims are adjusted together with Holm's step-down procedure (S.
+Holm, "A simple sequentially rejective multiple test procedure", Scand. J. Statist. 6(2), 1979),
+which keeps the family-wise error rate at ``alpha`` without assuming the claims independent:
+``p~_(j) = max_{i <= j} min(1, (m - i + 1) p_(i))`` over the sorted ``p_(1) <= ... <= p_(m)``.
+Sizing (:func:`models_needed`): a 95 % interval of half-width ``h`` on a mean difference whose
+per-seed differences have SD ``s`` needs ``M = ceil((z s / h)^2)`` seeds, ``z = Phi^-1(0.975)``.
 
-Sizing: to reach a 95 % interval of half-width ``h`` on a mean difference whose per-seed
-differences have standard deviation ``s`` (from a pilot), ``M = ceil((z s / h)^2)`` seeds, with
-``z = Phi^-1(0.975)`` (:func:`models_needed`).
+Replicates (:func:`pool_runs`): ``R`` runs' estimates ``y_r`` with standard errors ``s_r``, as the
+mean, SD and t interval on ``R - 1`` df of the ``y_r`` (each run one draw), and as the
+random-effects estimate of DerSimonian and Laird ("Meta-analysis in clinical trials", Control.
+Clin. Trials 7(3), 1986): ``w_r = 1 / s_r^2``, Cochran's ``Q = sum w_r (y_r - y_w)^2`` about the
+weighted mean ``y_w``, ``tau^2 = max(0, (Q - (R - 1)) / (sum w_r - sum w_r^2 / sum w_r))``,
+weights ``1 / (s_r^2 + tau^2)``, a normal interval; ``Q`` against chi-square on ``R - 1`` df, and
+``I^2 = max(0, (Q - (R - 1)) / Q)`` (Higgins and Thompson, "Quantifying heterogeneity in a
+meta-analysis", Stat. Med. 21(11), 2002).
 
-Several runs of one claim (replicates: the same experiment run again, where float rounding makes
-every model a fresh draw) each give an estimate ``y_r`` with standard error ``s_r`` (the paired
-t-test's ``sd(d) / sqrt(M)``). :func:`pool_runs` summarises ``R`` of them two ways:
-
-* each run one draw: the mean of the ``y_r``, their SD, and the t interval with ``R - 1``
-  degrees of freedom; it makes no use of the ``s_r`` and so holds whatever varies between runs;
-* the random-effects pooled estimate of DerSimonian and Laird ("Meta-analysis in clinical
-  trials", Control. Clin. Trials 7(3), 1986): with ``w_r = 1 / s_r^2``, Cochran's
-  ``Q = sum w_r (y_r - y_w)^2`` about the weighted mean ``y_w``, the between-run variance
-  ``tau^2 = max(0, (Q - (R - 1)) / (sum w_r - sum w_r^2 / sum w_r))``, weights
-  ``1 / (s_r^2 + tau^2)`` and a normal interval. ``Q`` against chi-square with ``R - 1`` degrees
-  of freedom tests whether the runs differ more than their own errors allow, and
-  ``I^2 = max(0, (Q - (R - 1)) / Q)`` (Higgins and Thompson, "Quantifying heterogeneity in a
-  meta-analysis", Stat. Med. 21(11), 2002) is the share of their spread that does.
-
-Datasets, models and starts (:func:`hierarchical_comparison`). Arms a and b are compared on 0/1
-outcomes ``y[d, i, r]``: dataset replicate ``d`` of ``D``, training seed ``i`` of ``M`` (one model
-per arm: a pair), start ``r`` of ``R``, through ``z = y_a - y_b = delta + u_d + v_di + w_s + e``
-with variances (:class:`Components`) ``tau^2``, ``sigma_m^2``, ``sigma_s^2`` (the start's effect
-on the difference; a pair's arms meet the same starts) and ``sigma_e^2`` (the rest, mostly
-Bernoulli noise ``p_a (1 - p_a) + p_b (1 - p_b)``). Starts are ``"nested"`` (fresh per pair:
+Datasets, models and starts (:func:`hierarchical_comparison`): 0/1 outcomes ``y[d, i, r]`` of
+dataset replicate ``d`` of ``D``, training seed ``i`` of ``M`` (one model per arm: a pair), start
+``r`` of ``R``, through ``z = y_a - y_b = delta + u_d + v_di + w_s + e`` with variances
+(:class:`Components`) ``tau^2``, ``sigma_m^2``, ``sigma_s^2`` (the start's effect on the
+difference) and ``sigma_e^2`` (mostly Bernoulli noise). Starts are ``"nested"`` (fresh per pair:
 :func:`atmom.bc.evaluate.fresh_keys`) or ``"crossed"`` (every model of a dataset on the same
-``R``). The estimate is the mean of the dataset means; its variance is a method-of-moments
-estimate, and the interval, the two-sided test and TOST are t ones on its degrees of freedom:
+``R``). The estimate is the mean of the dataset means; interval, test and TOST are t ones on:
 
 * ``D >= 2``: ``s^2 / D`` of the dataset means on ``D - 1`` df, unbiased whatever the design
-  within datasets (each with its own starts). A multi-stage bootstrap (datasets, then models,
-  then starts) adds the within-dataset variance a second time (A. C. Davison and D. V. Hinkley,
-  "Bootstrap methods and their application", 1997, sec. 3.8), and one of 5 datasets is narrow.
-* ``D = 1``, nested: ``s^2 / M`` of the pair means on ``M - 1`` df (the paired t-test).
-* ``D = 1``, crossed: from the two-way mean squares ``MS_m``, ``MS_s``, ``MS_e`` (models,
-  starts, residual), ``sigma_m^2 = (MS_m - MS_e) / R`` and ``sigma_s^2 = (MS_s - MS_e) / M``
-  truncated at 0 (which only raises it), ``Var = sigma_m^2 / M + sigma_s^2 / R + MS_e / (M R)``
-  on Satterthwaite's df: unbiased before truncation, and ``MS_m / (M R)``, the models-only
-  variance, when the starts add nothing. The two-way (pigeonhole) bootstrap of A. B. Owen (Ann.
-  Appl. Stat. 1(2), 2007) has expectation about ``sigma_m^2 / M + sigma_s^2 / R + 3 sigma_e^2 /
-  (M R)``, the residual counted thrice (P. McCullagh, "Resampling and exchangeable arrays",
-  Bernoulli 6(2), 2000): overstated where these moments are not.
+  within datasets (a multi-stage bootstrap adds the within-dataset variance twice: A. C. Davison
+  and D. V. Hinkley, "Bootstrap methods and their application", 1997, sec. 3.8);
+* ``D = 1``, nested: ``s^2 / M`` of the pair means on ``M - 1`` df (the paired t-test);
+* ``D = 1``, crossed: from the two-way mean squares ``MS_m``, ``MS_s``, ``MS_e``,
+  ``sigma_m^2 = (MS_m - MS_e) / R`` and ``sigma_s^2 = (MS_s - MS_e) / M`` truncated at 0,
+  ``Var = sigma_m^2 / M + sigma_s^2 / R + MS_e / (M R)`` on Satterthwaite's df (the two-way
+  bootstrap of A. B. Owen, Ann. Appl. Stat. 1(2), 2007, counts the residual thrice: P.
+  McCullagh, "Resampling and exchangeable arrays", Bernoulli 6(2), 2000).
 
 Power (:func:`power`): the estimate normal with variance ``(tau^2 + sigma_m^2 / M + sigma_s^2 /
-R' + sigma_e^2 / (M R)) / D`` (``R' = R`` crossed, ``M R`` nested; no ``tau^2`` for ``D = 1``,
-whose claim is about its dataset), its variance estimate that times ``chi^2_df / df`` (for crossed
-starts Satterthwaite's df of the expected mean squares), the rejection probability integrated
-over it. The level is Holm's first step, ``alpha / k`` in a family of ``k``: a lower bound on
-each claim's power under Holm, whose later steps test at ``alpha / (k - j + 1)``.
+R' + sigma_e^2 / (M R)) / D`` (``R' = R`` crossed, ``M R`` nested; no ``tau^2`` for ``D = 1``),
+its variance estimate that times ``chi^2_df / df``, the rejection probability integrated over it,
+at Holm's first-step level ``alpha / k``: a lower bound on each claim's power under Holm.
 """
 
 from __future__ import annotations
@@ -78,6 +57,10 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
+import scipy.special
+import scipy.stats
+
+from atmom.bc.evaluate import bootstrap_difference
 
 # What a claim can assert about two rows a and b: "greater" (a > b) or "equivalent" (|a - b| <
 # margin). Verdicts, study-wide: reproduced, contradicted, equivalent, inconclusive.
@@ -138,15 +121,13 @@ def _pairs(a, b) -> tuple[np.ndarray, np.ndarray]:
 def _t_pvalue(d: np.ndarray, mu: float, alternative: str) -> float:
     """p-value of the one-sample t-test of ``mean(d)`` against ``mu``; constant ``d`` (the t
     statistic is infinite or undefined) is decided exactly."""
-    from scipy import stats
-
     if d.size < 2 or np.ptp(d) == 0:
         diff = float(d.mean()) - mu
         if alternative == "two-sided":
             return 1.0 if diff == 0 else 0.0
         holds = diff > 0 if alternative == "greater" else diff < 0
         return 0.0 if holds else 1.0
-    return float(stats.ttest_1samp(d, mu, alternative=alternative).pvalue)
+    return float(scipy.stats.ttest_1samp(d, mu, alternative=alternative).pvalue)
 
 
 def _check_margin(margin) -> None:
@@ -158,8 +139,6 @@ def paired_comparison(a, b, *, margin: float | None = None, confidence: float = 
                       seed: int = 0, n_boot: int = 10_000) -> Comparison:
     """Compare per-seed values ``a[i]`` and ``b[i]`` (same training seed ``i``): mean of ``a - b``,
     its BCa interval, the paired t-test and, with ``margin``, the TOST equivalence test."""
-    from atmom.bc.evaluate import bootstrap_difference
-
     a, b = _pairs(a, b)
     _check_margin(margin)
     point, low, high = bootstrap_difference(a, b, confidence, n_boot=n_boot, seed=seed,
@@ -232,15 +211,13 @@ def models_needed(sd_of_differences: float, *, half_width: float = 0.05,
                   confidence: float = 0.95, minimum: int = 10) -> int:
     """Seeds for a ``confidence`` interval of half-width ``half_width`` on a mean difference whose
     per-seed differences have standard deviation ``sd_of_differences`` (normal approximation)."""
-    from scipy import stats
-
     if not (math.isfinite(sd_of_differences) and sd_of_differences >= 0):
         raise ValueError(f"sd_of_differences must be finite and >= 0, got {sd_of_differences}")
     if not half_width > 0:
         raise ValueError(f"half_width must be > 0, got {half_width}")
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-    z = stats.norm.ppf((1 + confidence) / 2)
+    z = scipy.stats.norm.ppf((1 + confidence) / 2)
     return max(int(minimum), math.ceil((z * sd_of_differences / half_width) ** 2))
 
 
@@ -265,8 +242,6 @@ def pool_runs(points: Sequence[float], ses: Sequence[float], *,
               confidence: float = 0.95) -> RunPool:
     """Estimates ``points`` of one difference from several runs, with standard errors ``ses``,
     pooled (module docstring: the t interval over runs and the DerSimonian-Laird estimate)."""
-    from scipy import stats
-
     y = np.asarray(points, dtype=np.float64)
     s = np.asarray(ses, dtype=np.float64)
     if y.ndim != 1 or y.shape != s.shape:
@@ -279,17 +254,17 @@ def pool_runs(points: Sequence[float], ses: Sequence[float], *,
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     r = y.size
     mean, sd = float(y.mean()), float(y.std(ddof=1))
-    t = stats.t.ppf((1 + confidence) / 2, r - 1) * sd / math.sqrt(r)
+    t = scipy.stats.t.ppf((1 + confidence) / 2, r - 1) * sd / math.sqrt(r)
     w = 1 / s**2
     q = float(np.sum(w * (y - np.sum(w * y) / np.sum(w)) ** 2))
     tau2 = max(0.0, (q - (r - 1)) / (np.sum(w) - np.sum(w**2) / np.sum(w)))
     w_re = 1 / (s**2 + tau2)
     pooled = float(np.sum(w_re * y) / np.sum(w_re))
-    z = stats.norm.ppf((1 + confidence) / 2) / math.sqrt(np.sum(w_re))
+    z = scipy.stats.norm.ppf((1 + confidence) / 2) / math.sqrt(np.sum(w_re))
     return RunPool(runs=r, mean=mean, sd=sd, t_low=mean - t, t_high=mean + t, pooled=pooled,
                    pooled_low=pooled - z, pooled_high=pooled + z, tau=math.sqrt(tau2),
                    i2=max(0.0, (q - (r - 1)) / q) if q > 0 else 0.0, q=q,
-                   p_heterogeneity=float(stats.chi2.sf(q, r - 1)))
+                   p_heterogeneity=float(scipy.stats.chi2.sf(q, r - 1)))
 
 
 STARTS = ("nested", "crossed")
@@ -358,8 +333,6 @@ def _within(z: np.ndarray, starts: str) -> tuple[float, float, float]:
 
 def _t_comparison(point, var, df, margin, confidence, n, per_dataset=()) -> Comparison:
     """t interval, two-sided t test and TOST of an estimate; a zero variance decides exactly."""
-    from scipy.special import stdtr, stdtrit  # the t distribution's CDF and its inverse
-
     se, p_equiv = math.sqrt(var), None
     if se == 0:
         low = high = point
@@ -367,11 +340,12 @@ def _t_comparison(point, var, df, margin, confidence, n, per_dataset=()) -> Comp
         if margin is not None:
             p_equiv = float(abs(point) >= margin)
     else:
-        h = float(stdtrit(df, (1 + confidence) / 2)) * se
-        low, high, p = point - h, point + h, float(2 * stdtr(df, -abs(point) / se))
+        # stdtr and stdtrit: the t distribution's CDF and its inverse.
+        h = float(scipy.special.stdtrit(df, (1 + confidence) / 2)) * se
+        low, high, p = point - h, point + h, float(2 * scipy.special.stdtr(df, -abs(point) / se))
         if margin is not None:
-            lo_p, hi_p = stdtr(df, -(point + margin) / se), stdtr(df, (point - margin) / se)
-            p_equiv = float(max(lo_p, hi_p))
+            p_equiv = float(max(scipy.special.stdtr(df, -(point + margin) / se),
+                                scipy.special.stdtr(df, (point - margin) / se)))
     return Comparison(point, low, high, p, p_equiv, int(n), se, float(df), tuple(per_dataset))
 
 
@@ -433,8 +407,6 @@ def power(components: Components, *, datasets: int, models: int, runs: int,
           family: int = 1, alpha: float = 0.05) -> Power:
     """Power of a claim of ``datasets`` x ``models`` (per arm and dataset) x ``runs`` at Holm's
     first-step level ``alpha / family`` (module docstring)."""
-    from scipy import stats
-
     for name, v, low in (("datasets", datasets, 1), ("models", models, 2), ("runs", runs, 1),
                          ("family", family, 1)):
         if not isinstance(v, int | np.integer) or isinstance(v, bool) or v < low:
@@ -456,14 +428,14 @@ def power(components: Components, *, datasets: int, models: int, runs: int,
     if not var > 0:
         raise ValueError(f"components {tuple(c)} give the estimate no variance")
     se, level = math.sqrt(var), alpha / family
-    s_hat = se * np.sqrt(stats.chi2.ppf(_CHI2_GRID, df) / df)
+    s_hat = se * np.sqrt(scipy.stats.chi2.ppf(_CHI2_GRID, df) / df)
     diff = eq = math.nan
     if effect is not None:
-        crit = stats.t.ppf(1 - level / 2, df) * s_hat
-        diff = float(np.mean(stats.norm.sf((crit - abs(effect)) / se)))
+        crit = scipy.stats.t.ppf(1 - level / 2, df) * s_hat
+        diff = float(np.mean(scipy.stats.norm.sf((crit - abs(effect)) / se)))
     if margin is not None:
-        reach = margin - stats.t.ppf(1 - level, df) * s_hat  # TOST: |estimate| < reach
-        eq = float(np.mean(np.clip(2 * stats.norm.cdf(reach / se) - 1, 0, None)))
+        reach = margin - scipy.stats.t.ppf(1 - level, df) * s_hat  # TOST: |estimate| < reach
+        eq = float(np.mean(np.clip(2 * scipy.stats.norm.cdf(reach / se) - 1, 0, None)))
     return Power(diff, eq, se, df)
 
 
