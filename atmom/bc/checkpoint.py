@@ -1,24 +1,14 @@
 """Checkpoints of training runs with orbax: a pytree of arrays plus JSON metadata per step.
 
 Layout: ``<directory>/<step>/{arrays,meta}``, managed by one ``orbax.checkpoint.CheckpointManager``
-per folder: :class:`Checkpointer` keeps it open for a run's lifetime (``fit`` makes one, saves
-every chunk through it and closes it at the end, also on an exception or Ctrl-C); the module
-functions :func:`save`, :func:`restore`, :func:`latest_step` and :func:`all_steps` open one for a
-single call. Orbax writes each step into a temporary directory and renames it when complete, so a
-crash mid-write never leaves a step that looks finished. The tree is stored as it is
-(``ocp.args.StandardSave``, arrays named by their path in the tree) and restored with
-``ocp.args.StandardRestore`` into the structure of a caller-given ``like`` tree (arrays or
-shape-dtype structs), after the leaf count, paths, shapes and dtypes recorded in the step's
-metadata are checked against it; ``expect`` entries are compared with the stored metadata. Any
-mismatch, a missing step or an unreadable checkpoint raises one clear error.
-
-Orbax does not notice a changed byte: a flipped bit in an array file restores as a wrong value. So
-each step's metadata holds the SHA-256 of every array (checked after reading them), and once the
-step is committed a manifest of its files' sizes and digests is written beside it
-(``<step>/files.sha256.json``), checked before orbax reads anything: a truncated, missing or changed
-file is named in one line instead of failing inside orbax's concurrent reads (whose aborted reads
-print a traceback each on stderr). A damaged step raises :class:`CheckpointError` naming the newest
-intact step; ``fallback=True`` restores that one instead.
+per folder: :class:`Checkpointer` keeps it open for a run (``fit``), the module functions open
+one for a single call. Orbax writes each step into a temporary directory and renames it when
+complete. The tree is stored as it is (arrays named by their path) and restored into the
+structure of a caller-given ``like`` tree after the paths, shapes and dtypes recorded in the
+step's metadata are checked against it. Orbax does not notice a changed byte, so each step holds
+the SHA-256 of every array and, beside it, a manifest of its files' sizes and digests
+(``files.sha256.json``), checked before orbax reads anything: a damaged step raises
+:class:`DamagedCheckpointError` naming the newest intact step, which ``fallback=True`` restores.
 """
 
 from __future__ import annotations
@@ -42,8 +32,8 @@ from atmom._io import atomic_write_bytes, writing
 with needs_extra("bc", __name__):
     import orbax.checkpoint as ocp
 
-# 3: the tree as it is (arrays named by their paths), with each array's path, dtype and shape in
-# the metadata. 2: a flat tree (leaf_00000 ...) with per-array SHA-256. 1: no digests. All read.
+# 3: the tree as it is, each array's path, dtype and shape in the metadata. 2: a flat tree
+# (leaf_00000 ...) with per-array SHA-256. 1: no digests. All read.
 FORMAT_VERSION = 3
 _READABLE = (1, 2, 3)
 MANIFEST = "files.sha256.json"
@@ -58,10 +48,8 @@ class CheckpointError(ValueError):
 
 
 class DamagedCheckpointError(CheckpointError):
-    """A checkpoint step's files or arrays are not what was written (truncated, changed, missing).
-
-    ``intact_step`` is the newest older step that verifies, or None.
-    """
+    """A checkpoint step's files or arrays are not what was written (truncated, changed, missing);
+    ``intact_step`` is the newest older step that verifies, or None."""
 
     def __init__(self, message: str, step: int, intact_step: int | None = None):
         super().__init__(message)
@@ -82,13 +70,8 @@ def _manager(directory: str | os.PathLike, *, create: bool) -> ocp.CheckpointMan
 
 class Checkpointer:
     """The checkpoints of one folder through one orbax ``CheckpointManager``, open until
-    :meth:`close` (or the end of a ``with`` block): a run saves every chunk through the same
-    manager instead of setting one up per save.
-
-    ``create=False`` opens an existing folder only (:class:`CheckpointError` if it is missing).
-    Steps moved in or out of the folder by anything else than this object are seen after
-    :meth:`reload`.
-    """
+    :meth:`close` (or the end of a ``with`` block). ``create=False`` opens an existing folder only
+    (:class:`CheckpointError` if it is missing)."""
 
     def __init__(self, directory: str | os.PathLike, *, create: bool = True):
         self.directory = os.path.abspath(os.fspath(directory))
@@ -131,15 +114,9 @@ class Checkpointer:
         (JSON-able) as step ``step``; returns once it is on disk with its manifest."""
         _save(self.manager, self.directory, step, tree, meta)
 
-    def restore(
-        self,
-        like,
-        *,
-        expect: Mapping[str, Any] | None = None,
-        step: int | None = None,
-        check: Callable[[Mapping[str, Any]], str | None] | None = None,
-        fallback: bool = False,
-    ) -> tuple[Any, dict[str, Any]]:
+    def restore(self, like, *, expect: Mapping[str, Any] | None = None, step: int | None = None,
+                check: Callable[[Mapping[str, Any]], str | None] | None = None,
+                fallback: bool = False) -> tuple[Any, dict[str, Any]]:
         """As the module function :func:`restore`, through this object's manager."""
         return _restore(self.manager, self.directory, like, expect, step, check, fallback)
 
@@ -203,8 +180,7 @@ def _write_manifest(step_dir: str) -> None:
 
 def _manifest_problem(step_dir: str) -> str | None:
     """What differs between a step's files and its manifest; None when they agree or when the step
-    has no manifest (a run killed between orbax's commit and the manifest; the array digests
-    still guard it)."""
+    has no manifest (killed before writing it: the array digests still guard it)."""
     path = os.path.join(step_dir, MANIFEST)
     if not os.path.exists(path):
         return None
@@ -222,7 +198,6 @@ def _manifest_problem(step_dir: str) -> str | None:
         if _file_digest(full) != digest:
             return f"file {rel} differs from what was written (SHA-256 mismatch)"
     return None
-
 
 
 def _leaf_paths(tree) -> list[str]:
@@ -250,9 +225,8 @@ def _save(mngr, directory: str, step: int, tree, meta: Mapping[str, Any]) -> Non
         "array_paths": _leaf_paths(host),
         "array_specs": [[_dtype_name(x), list(x.shape)] for x in leaves],
     }
-    # Orbax on a full disk fails in many threads, each printing a traceback (some after save
-    # returns: "Event loop is closed"), and leaves its temporary step folder: so the space is
-    # checked first, and a failure still removes that folder and raises one error.
+    # Orbax on a full disk fails in many threads, each printing a traceback, and leaves its
+    # temporary step folder: so the space is checked first, and a failure removes that folder.
     need = sum(x.nbytes for x in leaves) + _HEADROOM
     if shutil.disk_usage(directory).free < need:
         raise OSError(errno.ENOSPC, f"No space left on device (a checkpoint step needs about "
@@ -276,8 +250,8 @@ def _save(mngr, directory: str, step: int, tree, meta: Mapping[str, Any]) -> Non
                               f"{_first_line(e)}") from None
     finally:
         absl.setLevel(level)
-    # Every process of a multi-process run calls save (orbax's save is collective) and all see
-    # the same files: one manifest, from the primary process, as orbax writes its metadata.
+    # Every process of a multi-process run calls save (it is collective): one manifest, from the
+    # primary process, as orbax writes its metadata.
     if jax.process_index() == 0:
         _write_manifest(os.path.join(directory, str(step)))
 
@@ -299,13 +273,12 @@ class _Damage(Exception):
 def restore(directory: str | os.PathLike, like, *, expect: Mapping[str, Any] | None = None,
             step: int | None = None, check: Callable[[Mapping[str, Any]], str | None] | None = None,
             fallback: bool = False) -> tuple[Any, dict[str, Any]]:
-    """Read checkpoint ``step`` (default: latest) into the structure of ``like``.
+    """Read checkpoint ``step`` (default: latest) into the structure of ``like`` (arrays or
+    shape-dtype structs): ``(tree, meta)`` with numpy leaves, ``meta["step"]`` the step read.
 
-    Returns ``(tree, meta)`` with numpy leaves (``meta["step"]`` is the step read). ``like`` may
-    hold arrays or shape-dtype structs. ``check(meta)`` may return why the checkpoint does not
-    belong to the caller's run (raised as a :class:`CheckpointError`). A damaged step raises
-    :class:`DamagedCheckpointError` naming the newest intact older step; with ``fallback=True``
-    that step is restored instead (still raising when there is none).
+    ``expect`` entries must equal the stored metadata's, and ``check(meta)`` may return why the
+    checkpoint is not the caller's run (each a :class:`CheckpointError`). A damaged step raises
+    :class:`DamagedCheckpointError`; ``fallback=True`` restores the newest intact older one.
     """
     with Checkpointer(directory, create=False) as c:
         return c.restore(like, expect=expect, step=step, check=check, fallback=fallback)
@@ -330,10 +303,8 @@ def _restore(mngr, path: str, like, expect, step, check, fallback) -> tuple[Any,
                 return result
             intact = older
             break
-        if intact is None:
-            hint = "no older step is intact"
-        else:
-            hint = f"newest intact step: {intact} (fallback=True resumes from it)"
+        hint = ("no older step is intact" if intact is None else
+                f"newest intact step: {intact} (fallback=True resumes from it)")
         raise DamagedCheckpointError(
             f"checkpoint {path} step {step} is damaged: {damage}; {hint}", step, intact
         ) from None
@@ -400,10 +371,8 @@ def _check_array(where: str, i: int, dtype, shape, ref) -> None:
     # By name: bfloat16 and the other ml_dtypes have no distinct numpy type string.
     stored, ours = str(np.dtype(dtype)) if not isinstance(dtype, str) else dtype, _dtype_name(ref)
     if tuple(shape) != tuple(ref.shape) or stored != ours:
-        raise CheckpointError(
-            f"{where}: array {i} is {stored}{list(shape)}, this run "
-            f"expects {ours}{list(ref.shape)}"
-        )
+        raise CheckpointError(f"{where}: array {i} is {stored}{list(shape)}, this run "
+                              f"expects {ours}{list(ref.shape)}")
 
 
 def _dtype_name(x) -> str:
