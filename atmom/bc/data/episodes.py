@@ -165,11 +165,9 @@ def _check_shapes(episodes: Sequence[Episode], prefix: str = "") -> tuple[int, i
     for field in ("rewards", "next_obs"):
         have = [getattr(e, field) is not None for e in episodes]
         if any(have) and not all(have):
-            raise DatasetError(
-                f"{prefix}episode {have.index(not have[0])} "
-                f"{'lacks' if have[0] else 'has'} {field}, episode 0 "
-                f"{'has' if have[0] else 'lacks'} it (all episodes or none)"
-            )
+            raise DatasetError(f"{prefix}episode {have.index(not have[0])} "
+                               f"{'lacks' if have[0] else 'has'} {field}, episode 0 "
+                               f"{'has' if have[0] else 'lacks'} it (all episodes or none)")
     return ds, da
 
 
@@ -269,16 +267,9 @@ def from_arrays(obs, actions, episode_lengths: Sequence[int], *, n_valid_expert:
     if len(flags) != len(lengths):
         raise DatasetError(f"amateur has {len(flags)} flags for {len(lengths)} episodes")
     starts = np.cumsum([0, *lengths])
-    episodes = tuple(
-        Episode(
-            obs=obs[a:b],
-            actions=actions[a:b],
-            deviation=np.zeros(b - a, bool),
-            success=True,
-            operator="amateur" if flag else "expert",
-        )
-        for a, b, flag in zip(starts[:-1], starts[1:], flags, strict=True)
-    )
+    episodes = tuple(Episode(obs=obs[a:b], actions=actions[a:b], deviation=np.zeros(b - a, bool),
+                             success=True, operator="amateur" if flag else "expert")
+                     for a, b, flag in zip(starts[:-1], starts[1:], flags, strict=True))
     task = task_name(task)
     registered = TASK_FACTS.get(task, {})
     meta = {"task": task, **{k: v for k, v in registered.items() if k in FACT_KEYS},

@@ -221,6 +221,19 @@ def _check_raw(arrays: Mapping[str, np.ndarray], success, operator) -> None:
         raise DatasetError(f"attribute operator must be a string, got {operator!r}")
 
 
+def _episode(g, arrays: dict, success, operator, num_samples: int | None, path: str) -> Episode:
+    """The :class:`Episode` of the demo group ``g`` from its ``arrays`` (errors name the demo),
+    checked against its recorded ``num_samples`` (None: none recorded)."""
+    try:
+        _check_raw(arrays, success, operator)
+        e = Episode(success=bool(success), operator=operator, **arrays)
+    except DatasetError as err:
+        raise DatasetError(f"{path}: {g.name}: {err}") from None
+    if num_samples is not None and num_samples != e.num_samples:
+        raise DatasetError(f"{path}: {g.name} num_samples disagrees with its arrays")
+    return e
+
+
 def _concat_obs(g, group: str, keys: Sequence[str], path: str) -> np.ndarray:
     """The observation vector of ``g/<group>/<key>...`` in ``keys`` order, each key (T,) or
     (T, w); the arrays' dtype is kept so that a non-float key is caught by ``_check_raw``."""
@@ -265,10 +278,8 @@ def _read_obs_keys(data, path: str) -> list[str]:
 def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
     version = _attr(f, "schema_version", path)
     if int(version) not in READABLE_VERSIONS:
-        raise DatasetError(
-            f"{path}: schema version {int(version)} not supported (this reader: "
-            f"{', '.join(map(str, READABLE_VERSIONS))}); {_REGENERATE}"
-        )
+        raise DatasetError(f"{path}: schema version {int(version)} not supported (this reader: "
+                           f"{', '.join(map(str, READABLE_VERSIONS))}); {_REGENERATE}")
     version = int(version)
     file_task = str(_attr(f, "task", path))
     if task is not None and task_name(task) != task_name(file_task):
@@ -316,24 +327,8 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
                 raise DatasetError(f"{path}: {g.name}/dones must be 0 except 1 at the last step")
         if "states" in g:
             arrays["states"] = g["states"][()]
-        success, operator = _attr(g, "success", path), _attr(g, "operator", path)
-        try:
-            _check_raw(arrays, success, operator)
-            e = Episode(
-                obs=arrays["obs"],
-                actions=arrays["actions"],
-                deviation=arrays["deviation"],
-                success=bool(success),
-                operator=operator,
-                states=arrays.get("states"),
-                rewards=arrays.get("rewards"),
-                next_obs=arrays.get("next_obs"),
-            )
-        except DatasetError as err:
-            raise DatasetError(f"{path}: {g.name}: {err}") from None
-        if int(_attr(g, "num_samples", path)) != e.num_samples:
-            raise DatasetError(f"{path}: {g.name} num_samples disagrees with its arrays")
-        episodes.append(e)
+        episodes.append(_episode(g, arrays, _attr(g, "success", path), _attr(g, "operator", path),
+                                 int(_attr(g, "num_samples", path)), path))
     if obs_keys is not None and n:
         obs_keys = _key_widths(data[_demo_name(0)]["obs"], obs_keys)
     task_facts(episodes, file_task, metadata, path, obs_keys)

@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 
 from atmom._extras import needs_extra
-from atmom.bc.data.episodes import Dataset, DatasetError, Episode, _check_shapes
+from atmom.bc.data.episodes import Dataset, DatasetError, _check_shapes
 from atmom.bc.data.hdf5 import (
     _attr,
-    _check_raw,
     _concat_obs,
+    _episode,
     _get,
     _guarded,
     _key_widths,
@@ -101,23 +101,8 @@ def _read_robomimic_open(f, path, obs_keys, valid_mask, amateur_mask) -> Dataset
         if "states" in g and g["states"].ndim == 2:
             arrays["states"] = g["states"][()]
         success = _attr(g, "success", path) if "success" in g.attrs else True
-        try:
-            _check_raw(arrays, success, "expert")
-            e = Episode(
-                obs=arrays["obs"],
-                actions=arrays["actions"],
-                deviation=arrays["deviation"],
-                success=bool(success),
-                operator="expert",
-                states=arrays.get("states"),
-                rewards=arrays.get("rewards"),
-                next_obs=arrays.get("next_obs"),
-            )
-        except DatasetError as err:
-            raise DatasetError(f"{path}: {g.name}: {err}") from None
-        if "num_samples" in g.attrs and int(_attr(g, "num_samples", path)) != e.num_samples:
-            raise DatasetError(f"{path}: {g.name} num_samples disagrees with its arrays")
-        episodes.append(e)
+        recorded = int(_attr(g, "num_samples", path)) if "num_samples" in g.attrs else None
+        episodes.append(_episode(g, arrays, success, "expert", recorded, path))
     index = {name: i for i, name in enumerate(names)}
     mask_group = f["mask"] if "mask" in f else {}
     amateur: tuple[int, ...] = ()
