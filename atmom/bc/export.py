@@ -219,17 +219,10 @@ def _main(argv) -> int:
         with warnings.catch_warnings():
             # Minari warns about every optional metadata field left out; the CLI has flags.
             warnings.simplefilter("ignore", UserWarning)
-            dataset = to_minari(
-                args.file,
-                args.minari,
-                root=args.root,
-                split=args.split,
-                drop_last_step=args.drop_last_step,
-                fill_rewards=args.fill_rewards,
-                author=args.author,
-                author_email=args.author_email,
-                code_permalink=args.code_permalink,
-            )
+            dataset = to_minari(args.file, args.minari, root=args.root, split=args.split,
+                                drop_last_step=args.drop_last_step, fill_rewards=args.fill_rewards,
+                                author=args.author, author_email=args.author_email,
+                                code_permalink=args.code_permalink)
     except (ValueError, OSError, ModuleNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -196,13 +196,9 @@ def _resume(checkpointer, resume: bool, config: TrainConfig, state_shape, histor
     if existing is None:
         raise FileNotFoundError(f"resume=True but {checkpointer.directory} holds no checkpoint")
     # The abstract state (shapes and dtypes from eval_shape) is orbax's restore target.
-    restored, stored = checkpointer.restore(
-        {"state": state_shape, "history": history},
-        expect={"seeds": seeds},
-        check=check,
-        step=existing,
-        fallback=fallback,
-    )
+    restored, stored = checkpointer.restore({"state": state_shape, "history": history},
+                                            expect={"seeds": seeds}, check=check, step=existing,
+                                            fallback=fallback)
     if stored["step"] != existing:
         # Resumed from an older intact step: the damaged newer ones move aside, so the run can
         # write their step numbers again.
@@ -334,13 +330,8 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
     if progress is not False:
         from tqdm.auto import tqdm
 
-        bar = tqdm(
-            total=config.num_steps,
-            initial=done_blocks * config.eval_every,
-            unit="step",
-            desc=f"{_name(config)} x{n_seeds}",
-            disable=None if progress is None else False,
-        )
+        bar = tqdm(total=config.num_steps, initial=done_blocks * config.eval_every, unit="step",
+                   desc=f"{_name(config)} x{n_seeds}", disable=None if progress is None else False)
     chunks_run = 0
     try:
         while done_blocks < total_blocks:
@@ -366,10 +357,8 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
                 checkpointer.save(step, place.unpad(tree), meta)
             if bar is not None:
                 bar.update(n * config.eval_every)
-                bar.set_postfix(
-                    loss=f"{np.nanmean(out.train_loss[:, -1]):.3f}",
-                    val_nll=f"{np.nanmean(out.val_nll[:, -1]):.3f}",
-                )
+                bar.set_postfix(loss=f"{np.nanmean(out.train_loss[:, -1]):.3f}",
+                                val_nll=f"{np.nanmean(out.val_nll[:, -1]):.3f}")
     finally:
         if bar is not None:
             bar.close()

@@ -302,10 +302,8 @@ def dof_factors(state: optax.OptState, like: Any | None = None) -> Any | None:
         return None
     if len(found) > 1:
         where = ", ".join(jax.tree_util.keystr(path) or "state" for path, _ in found)
-        raise ValueError(
-            f"state holds {len(found)} t-momentum states ({where}); use "
-            "atmom.t_momentum_states(state)"
-        )
+        raise ValueError(f"state holds {len(found)} t-momentum states ({where}); use "
+                         "atmom.t_momentum_states(state)")
     k = found[0][1].k
     if like is None:
         return k

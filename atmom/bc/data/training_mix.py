@@ -78,17 +78,11 @@ def select_pairs(data: TrainingMix, keep) -> TrainingMix:
     if not keep.any():
         raise ValueError("select_pairs would keep no training pair")
     is_amateur, episode_index = data.is_amateur[keep], data.episode_index[keep]
-    return dataclasses.replace(
-        data,
-        obs=data.obs[keep],
-        actions=data.actions[keep],
-        is_amateur=is_amateur,
-        deviation=data.deviation[keep],
-        episode_index=episode_index,
-        alpha=float(is_amateur.mean()),
-        n_expert=int(np.unique(episode_index[~is_amateur]).size),
-        n_amateur=int(np.unique(episode_index[is_amateur]).size),
-    )
+    return dataclasses.replace(data, obs=data.obs[keep], actions=data.actions[keep],
+                               is_amateur=is_amateur, deviation=data.deviation[keep],
+                               episode_index=episode_index, alpha=float(is_amateur.mean()),
+                               n_expert=int(np.unique(episode_index[~is_amateur]).size),
+                               n_amateur=int(np.unique(episode_index[is_amateur]).size))
 
 
 def glitch(data: TrainingMix, rate: float, low, high, *, seed: int = 0) -> TrainingMix:
@@ -145,11 +139,9 @@ def mix(dataset: Dataset, n_expert: int, n_amateur: int, *, seed: int = 0,
     train_expert, amateur = dataset.split("train_expert"), dataset.split("amateur")
     valid = dataset.split("valid_expert")
     n_valid = len(valid) if n_valid is None else n_valid
-    for name, want, have in (
-        ("n_expert", n_expert, len(train_expert)),
-        ("n_amateur", n_amateur, len(amateur)),
-        ("n_valid", n_valid, len(valid)),
-    ):
+    for name, want, have in (("n_expert", n_expert, len(train_expert)),
+                             ("n_amateur", n_amateur, len(amateur)),
+                             ("n_valid", n_valid, len(valid))):
         if not isinstance(want, int | np.integer) or not 0 <= want <= have:
             raise ValueError(f"{name}={want!r} must be an integer in [0, {have}] for this dataset")
     if n_expert + n_amateur == 0:
@@ -165,17 +157,8 @@ def mix(dataset: Dataset, n_expert: int, n_amateur: int, *, seed: int = 0,
     )
     perm = np.random.default_rng(seed).permutation(obs.shape[0])
     val_obs, val_actions = _flatten(valid[:n_valid], dims)
-    return TrainingMix(
-        task=dataset.task,
-        obs=obs[perm],
-        actions=actions[perm],
-        val_obs=val_obs,
-        val_actions=val_actions,
-        is_amateur=is_amateur[perm],
-        deviation=deviation[perm],
-        episode_index=episode_index[perm],
-        alpha=float(is_amateur.mean()),
-        n_expert=n_expert,
-        n_amateur=n_amateur,
-        n_valid=n_valid,
-    )
+    return TrainingMix(task=dataset.task, obs=obs[perm], actions=actions[perm], val_obs=val_obs,
+                       val_actions=val_actions, is_amateur=is_amateur[perm],
+                       deviation=deviation[perm], episode_index=episode_index[perm],
+                       alpha=float(is_amateur.mean()), n_expert=n_expert, n_amateur=n_amateur,
+                       n_valid=n_valid)
