@@ -1,12 +1,7 @@
 """Resumable training: ``fit(config, data, seeds)`` runs :func:`atmom.bc.train.make_train`'s
 computation in chunks (one jitted, vmapped call per chunk), so a long run shows progress, writes
-orbax checkpoints between chunks and can resume.
-
-A resumed run gives bit-identical results to an uninterrupted one: the chunk function is the same
-program and all randomness of step ``t`` is ``fold_in(data_key, t)``, so nothing depends on where
-a run was cut. A checkpoint is only resumed by the same run: :func:`fingerprint` hashes the
-optimizers' maths, the config (less the fields that only split the work), the data and the
-optimizer-state layout.
+orbax checkpoints between chunks and can resume, bit for bit (all randomness of step ``t`` is
+``fold_in(data_key, t)``), but only as the same run (:func:`fingerprint`).
 """
 
 from __future__ import annotations
@@ -22,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from atmom._extras import needs_extra
+from atmom.bc import sharding
 from atmom.bc.arrays import check_data, data_fingerprint, dims_of, train_arrays
 from atmom.bc.step import StepFn
 from atmom.bc.train import (
@@ -36,17 +33,19 @@ from atmom.bc.train import (
 from atmom.cli import check_terminated
 from atmom.optim import tmomentum
 
-# Fields of TrainConfig that change how fit splits the work but not its numbers: a run resumed with
-# another chunk_size gives the same result, so they are not part of a run's identity.
+with needs_extra("bc", __name__):
+    from tqdm.auto import tqdm
+
+# Fields of TrainConfig that change how fit splits the work but not its numbers.
 _NOT_IDENTITY = ("chunk_size",)
 
 
 def run_description(config: TrainConfig, data, *, dims: tuple[int, int] | None = None,
                     step: StepFn | None = None) -> dict[str, Any]:
-    """What identifies a run: the optimizers' maths (:data:`atmom.optim.tmomentum.MATHS`), the
-    config (less :data:`_NOT_IDENTITY`), the data's SHA-256, the optimizer-state layout's and a
-    plug-in ``step``'s name. Stored in checkpoints, so a mismatch can name what changed. ``dims``
-    is ``check_data(data)``'s result when the caller already checked the data."""
+    """What identifies a run (stored in checkpoints, so a mismatch can name what changed): the
+    optimizers' maths (:data:`atmom.optim.tmomentum.MATHS`), the config (less ``chunk_size``), the
+    data's SHA-256, the optimizer-state layout's and a plug-in ``step``'s name. ``dims``:
+    ``check_data(data)``'s result when the caller already checked the data."""
     described = config.to_dict()
     for name in _NOT_IDENTITY:
         del described[name]
@@ -54,9 +53,7 @@ def run_description(config: TrainConfig, data, *, dims: tuple[int, int] | None =
     plug_in = {} if step is None else {
         "step": f"{getattr(step, '__module__', '')}.{getattr(step, '__qualname__', type(step))}"}
     return {**plug_in,
-        # Which equations the named optimizers follow: a checkpoint written under other maths
-        # (atmom 0.1.0's t-momentum) must not resume under these.
-        "optimizer_maths": tmomentum.MATHS,
+        "optimizer_maths": tmomentum.MATHS,  # a run never resumes under other equations
         "config": json.loads(json.dumps(described, sort_keys=True, default=str)),
         "data": data_fingerprint(data),
         "state_layout": hashlib.sha256(
@@ -132,26 +129,20 @@ def fit(config: TrainConfig, data, seeds: Sequence[int], *, progress: bool | Non
         checkpoint_dir: str | None = None, resume: bool = False, max_chunks: int | None = None,
         mesh: jax.sharding.Mesh | None = None, fallback: bool = False,
         step: StepFn | None = None) -> TrainResult | None:
-    """Train one model per seed, vmapped, in chunks of ``config.chunk_size`` steps.
+    """Train one model per seed, vmapped, in chunks of ``config.chunk_size`` steps; the result
+    equals ``jax.vmap(make_train(config, data))(seed_keys(seeds))`` to float rounding.
 
     Between chunks a tqdm bar shows the seeds' mean training loss and validation NLL (``progress``
-    ``None``: on a terminal only; ``True``: always; ``False``: never), and, with
-    ``checkpoint_dir``, an orbax checkpoint of all seeds is written (atomically). ``resume=True``
-    continues from the latest checkpoint there (it must exist and match config, data and seeds);
-    the result is bit-identical to an uninterrupted run. ``max_chunks`` stops after that many
-    chunks in this call (e.g. to split a run over jobs) and then returns None if the run is not
-    finished. The result equals ``jax.vmap(make_train(config, data))(seed_keys(seeds))``.
-
-    ``mesh`` (e.g. ``atmom.bc.sharding.seed_mesh()``) splits the seed axis over its devices, the
-    data replicated on each; the seed count is padded to a multiple of the device count by
-    repeating the last seed, and the copies are dropped from the result and from checkpoints.
-    Without a mesh everything runs on the default device. Results agree to float rounding whatever
-    the device count, and a checkpoint written under one mesh (or none) resumes under any other.
-
-    ``step`` replaces the built-in optimizer step (as in ``atmom.bc.train.make_train``), on one
-    device only: a plug-in's custom call has no rule to split it over a mesh.
+    ``None``: on a terminal only), and with ``checkpoint_dir`` a checkpoint of all seeds is
+    written. ``resume=True`` continues from the latest one there (of the same config, data and
+    seeds; ``fallback``: from the newest intact one), bit-identical to an uninterrupted run.
+    ``max_chunks`` stops after that many chunks and returns None while the run is unfinished.
+    ``mesh`` (``atmom.bc.sharding.seed_mesh()``) splits the seed axis over its devices; a
+    checkpoint written under one mesh (or none) resumes under any other. ``step`` replaces the
+    built-in optimizer step (as in ``atmom.bc.train.make_train``), on one device only.
     """
-    from atmom.bc import checkpoint as ckpt  # orbax is slow to import; only fit needs it
+    # Imported here: orbax costs 0.55 s to import (on a 2-core CPU), and only fit needs it.
+    from atmom.bc import checkpoint as ckpt
 
     seeds = _check_seeds(seeds)
     if max_chunks is not None and (not _is_int(max_chunks) or max_chunks < 1):
@@ -165,13 +156,10 @@ def fit(config: TrainConfig, data, seeds: Sequence[int], *, progress: bool | Non
                          "over a mesh): run one fit per device, or leave step unset")
     checkpointer = None
     if checkpoint_dir is not None:
-        # A resumed run's folder must exist already.
         check_checkpoint_dir(checkpoint_dir, create=not resume)
         if resume and not os.path.isdir(checkpoint_dir):
             raise FileNotFoundError(f"resume=True but {checkpoint_dir} holds no checkpoint")
-        # One orbax manager for the whole run: every chunk's save (and the resume's restore) goes
-        # through it, and it is closed however the run ends (finished, max_chunks, an exception,
-        # Ctrl-C), so no writer thread or open handle outlives the call.
+        # One orbax manager for the whole run, closed however the run ends.
         checkpointer = ckpt.Checkpointer(checkpoint_dir, create=True)
     try:
         return _fit(config, data, seeds, progress, checkpointer, resume, max_chunks, mesh,
@@ -184,7 +172,7 @@ def fit(config: TrainConfig, data, seeds: Sequence[int], *, progress: bool | Non
 def _resume(checkpointer, resume: bool, config: TrainConfig, state_shape, history, seeds,
             check: Callable, fallback: bool):
     """``(state, history, done blocks)`` of the checkpoint to resume from, or None for a fresh
-    run; refuses a directory that holds another run's checkpoints without ``resume``."""
+    run (refused where the directory holds checkpoints)."""
     existing = checkpointer.latest_step()
     if not resume:
         if existing is not None:
@@ -195,13 +183,11 @@ def _resume(checkpointer, resume: bool, config: TrainConfig, state_shape, histor
         return None
     if existing is None:
         raise FileNotFoundError(f"resume=True but {checkpointer.directory} holds no checkpoint")
-    # The abstract state (shapes and dtypes from eval_shape) is orbax's restore target.
     restored, stored = checkpointer.restore({"state": state_shape, "history": history},
                                             expect={"seeds": seeds}, check=check, step=existing,
                                             fallback=fallback)
     if stored["step"] != existing:
-        # Resumed from an older intact step: the damaged newer ones move aside, so the run can
-        # write their step numbers again.
+        # Resumed from an older intact step: the damaged newer ones move aside.
         for newer in checkpointer.all_steps():
             if newer > stored["step"]:
                 checkpointer.quarantine(newer)
@@ -214,13 +200,8 @@ def _resume(checkpointer, resume: bool, config: TrainConfig, state_shape, histor
     return restored["state"], history, existing // config.eval_every
 
 
-# ------------------------------------------------------------------- compiled programs, reused
-# A study calls fit once per row, and many rows share a config and the data's dimensions (the
-# same optimizer on another mix, more seeds of one arm). Tracing the training loop costs seconds
-# per call (far more on a CPU than running a short row), and XLA's persistent cache saves only
-# the compilation after it, so fit keeps the jitted pieces of its most recent configs. The pieces
-# take the data as arguments, so a later call with other arrays runs the same programs (jax
-# retraces them only for new shapes); results are those of fresh pieces, bit for bit.
+# The jitted pieces of fit's most recent configs, reused by later calls with data of the same
+# shapes (tracing the loop costs seconds per call; XLA's cache saves only the compilation).
 _PIECES_KEPT = 16
 _pieces_cache: OrderedDict[Any, _Pieces] = OrderedDict()
 
@@ -232,7 +213,7 @@ def clear_program_cache() -> None:
 
 class _Pieces:
     """The jitted pieces of one config's run under one placement: init, the chunk function (per
-    chunk length) and finish, with the abstract shapes fit derives from them."""
+    chunk length), finish, and the abstract shapes fit derives from them."""
 
     def __init__(self, prog, place: _Placement):
         self.prog = prog
@@ -268,8 +249,7 @@ class _Pieces:
 
 
 def _pieces(config: TrainConfig, dims: tuple[int, int], place: _Placement, step) -> _Pieces:
-    """The pieces of ``config``'s run on data of ``dims``, from the cache if a recent fit built
-    them for data of these dimensions."""
+    """The pieces of ``config``'s run on data of ``dims``, from the cache where possible."""
     key = (config, dims, place.mesh, step)
     try:
         hash(key)
@@ -328,8 +308,6 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
 
     bar = None
     if progress is not False:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=config.num_steps, initial=done_blocks * config.eval_every, unit="step",
                    desc=f"{_name(config)} x{n_seeds}", disable=None if progress is None else False)
     chunks_run = 0
@@ -367,41 +345,37 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
 
 
 class _Placement:
-    """Where ``fit`` keeps its per-seed rows and its shared arrays: the default device without a
-    mesh; with one, rows padded to a multiple of its device count and split over it, shared arrays
-    replicated."""
+    """Where ``fit`` keeps its per-seed rows and shared arrays: the default device, or rows padded
+    and split over a mesh and shared arrays replicated on it."""
 
     def __init__(self, mesh, n_seeds: int):
         self.mesh, self.n_seeds = mesh, n_seeds
         if mesh is None:
             self.n_rows = n_seeds
             return
-        from atmom.bc import sharding  # late: only sharded runs need it
-
         if not isinstance(mesh, jax.sharding.Mesh):
             raise ValueError(f"mesh must be a jax.sharding.Mesh or None, got {type(mesh).__name__}")
-        self._shd = sharding
         self.n_rows = sharding.padded_size(n_seeds, mesh)
         self.row_sharding = sharding.row_sharding(mesh)
         self.shared_sharding = sharding.replicated(mesh)
 
     def pad(self, tree):
-        return tree if self.mesh is None else self._shd.pad_rows(tree, self.n_rows)
+        return tree if self.mesh is None else sharding.pad_rows(tree, self.n_rows)
 
     def unpad(self, tree):
-        return tree if self.mesh is None else self._shd.unpad_rows(tree, self.n_seeds)
+        return tree if self.mesh is None else sharding.unpad_rows(tree, self.n_seeds)
 
     def rows(self, tree):
         """Per-seed rows (host or device) as device arrays, padded and split over the mesh."""
         if self.mesh is None:
             return jax.tree.map(jnp.asarray, tree)
-        return self._shd.put(self.pad(jax.device_get(tree)), self.row_sharding)
+        return sharding.put(self.pad(jax.device_get(tree)), self.row_sharding)
 
     def shared(self, tree):
-        return tree if self.mesh is None else self._shd.replicate(tree, self.mesh)
+        return tree if self.mesh is None else sharding.replicate(tree, self.mesh)
 
     def to_host(self, tree):
-        return jax.device_get(tree) if self.mesh is None else self._shd.to_host(tree)
+        return jax.device_get(tree) if self.mesh is None else sharding.to_host(tree)
 
     def jit(self, fn: Callable, n_row_args: int, *, shared: int = 0, **kwargs) -> Callable:
         """``jax.jit(fn)``; with a mesh, its first ``n_row_args`` arguments and all outputs split
