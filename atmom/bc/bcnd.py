@@ -1,9 +1,7 @@
 r"""BCND-style iterative reweighting: a label-free robust-BC baseline that is not an optimizer.
 
-Behavioral cloning from noisy demonstrations (Sasaki & Yamashina, ICLR 2021) trusts a sample in
-proportion to how likely the previously learned policy finds it: noisy actions are rare under a
-policy fitted mostly to the consistent (expert) majority, so they lose weight round by round.
-Round :math:`r = 0, \dots, R-1` trains a fresh policy :math:`\pi_r` on the weighted NLL
+Behavioral cloning from noisy demonstrations (Sasaki & Yamashina, ICLR 2021): round
+:math:`r = 0, \dots, R-1` trains a fresh policy :math:`\pi_r` on the weighted NLL
 
 .. math::
 
@@ -12,23 +10,10 @@ Round :math:`r = 0, \dots, R-1` trains a fresh policy :math:`\pi_r` on the weigh
     \omega^{(0)} \equiv 1, \qquad
     \omega^{(r+1)}_i = N \frac{\pi_r(a_i \mid s_i)}{\sum_j \pi_r(a_j \mid s_j)}
 
-so the weights have mean 1 over the :math:`N` training samples (computed from log-likelihoods with
-a log-sum-exp, since Gaussian densities span many orders of magnitude). Mini-batches, state-noise
-augmentation :math:`\tilde s = s + \eta \epsilon` and the optimizer (plain Adam by default) are
-those of :mod:`atmom.bc.train`; every round picks its best parameters by validation NLL like
-``atmom.bc.train`` does, and the round's best policy defines the next weights (on the clean
-observations, no noise).
-
-Differences from the paper, on purpose: one policy per round and seed instead of an ensemble of
-:math:`K` policies averaged into the weights (the seeds here are independent repetitions), and a
-fixed number of rounds.
-
-``make_train(config, data) -> train(key)`` is pure and vmaps over seeds like
-:func:`atmom.bc.train.make_train` (``make_train_fn(config, dims) -> train(key, arrays)`` with the
-data as an argument); ``fit_bcnd(config, data, seeds)`` runs it jitted and vmapped, one compiled
-program for every dataset of a shape. Each round is :mod:`atmom.bc.train`'s own loop with
-per-sample weights on its NLL (``Policy.nll(..., weights)``), so BCND and plain BC share every
-step but the weights.
+(weights of mean 1, from log-likelihoods with a log-sum-exp; :math:`\pi_r` is the round's best
+policy by validation NLL, on the clean observations). Each round is :mod:`atmom.bc.train`'s own
+loop with per-sample weights on its NLL. On purpose one policy per round and seed instead of the
+paper's ensemble of :math:`K`, and a fixed number of rounds (``docs/beyond.md``, "BCND").
 
 Reference:
     Sasaki, Yamashina, "Behavioral cloning from noisy demonstrations", ICLR 2021.

@@ -1,22 +1,15 @@
 """The imitator: a Gaussian MLP policy, its negative log-likelihood loss, and ``act``.
 
-The network follows the paper's BC setup (Ilboudo, Kobayashi, Sugimoto, "Adaptive t-momentum-based
-optimization for unknown ratio of outliers in amateur data in imitation learning"): five hidden
-Linear layers of 100 units, each followed by LayerNorm and ReLU, and a linear head giving the mean
-``mu(s)`` and the diagonal log standard deviation ``log sigma(s)`` of a Gaussian over actions,
-
-    pi(a | s) = N(a; mu(s), diag(sigma(s)^2)),
-
-    log sigma = l_min + (l_max - l_min) * (tanh(z) + 1) / 2,
-
-so the log-std stays inside ``[l_min, l_max]`` with a smooth gradient everywhere. The loss is the
-mean negative log-likelihood of the demonstrated actions,
+The paper's BC network (Ilboudo, Kobayashi, Sugimoto, IROS 2021): five hidden Linear layers of
+100 units, each followed by LayerNorm and ReLU, and a linear head giving the mean ``mu(s)`` and
+the diagonal log standard deviation of ``pi(a | s) = N(a; mu(s), diag(sigma(s)^2))``, with
+``log sigma = l_min + (l_max - l_min) * (tanh(z) + 1) / 2`` inside ``[l_min, l_max]``. The loss:
 
     NLL = 1/B sum_b sum_j [ (a_bj - mu_bj)^2 / (2 sigma_bj^2) + log sigma_bj + log(2 pi) / 2 ].
 
-Observations are standardised with training-set statistics that travel with the parameters:
-``params = {"net": <flax params>, "obs_mean": (ds,), "obs_std": (ds,)}``. Only ``params["net"]``
-is ever given to an optimizer (see ``atmom.bc.train``), so the statistics are never updated.
+Observations are standardised with training-set statistics that travel with the parameters,
+``params = {"net": <flax params>, "obs_mean": (ds,), "obs_std": (ds,)}``; only ``params["net"]``
+is given to an optimizer.
 """
 
 from __future__ import annotations
