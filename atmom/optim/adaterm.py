@@ -43,13 +43,10 @@ or, with ``adaptive_bias_correction=True``, :math:`c_i \leftarrow (1 - \tau_i) c
 (:math:`c_i = 0` initially), which counts the weights actually applied. Initial values:
 :math:`m = v = 0`, :math:`s = \epsilon^2`, :math:`\nu = \max(\underline k + \epsilon, \nu_0)`.
 
-A gradient far from the current location (large :math:`\bar D`) gets :math:`\tau \to 0` and
-leaves every statistic almost untouched, while :math:`w_\nu` grows and the dof is pulled down
-quickly; a run of well-behaved gradients raises :math:`\nu` slowly, and as :math:`\nu \to \infty`
-AdaTerm becomes an AdaBelief-like Adam (``k_dof=inf`` gives that limit exactly: :math:`\tau = 1`,
-:math:`\Delta = \epsilon^2`, so :math:`s \equiv \epsilon^2`). Because :math:`\bar D` is a mean,
-:math:`\nu` is directly comparable to t-Adam's dof *factor* :math:`k = \nu_{t}/d`: the state
-stores it in the field ``k`` and :func:`atmom.dof_factors` reports it.
+``k_dof=inf`` gives the limit :math:`\nu \to \infty` exactly, an AdaBelief-like Adam
+(:math:`\tau = 1`, :math:`s \equiv \epsilon^2`). As :math:`\bar D` is a mean, :math:`\nu` compares
+with t-Adam's dof *factor* :math:`k`: the state stores it in the field ``k``, which
+:func:`atmom.dof_factors` reports.
 
 The equations are transcribed from the authors' public PyTorch reference implementation of
 AdaTerm, with its defaults (``b1=0.9, b2=0.9, eps=1e-5, k_dof=1, dof_decay=0.9``) and without its
@@ -95,18 +92,9 @@ _NEG_LOG_TINY = -math.log(_F32_TINY)
 
 
 class ScaleByAdaTermState(NamedTuple):
-    """State of :func:`scale_by_adaterm`.
-
-    Attributes:
-        count: steps taken (int32).
-        mu: the robust location :math:`m` (params-shaped).
-        nu: the robust variance :math:`v` of :math:`g - m` (params-shaped).
-        floor: :math:`s`, the adaptive lower part of the scale (params-shaped; starts at
-            :math:`\\epsilon^2`).
-        k: the dof :math:`\\nu` per leaf (float32 vector, ``jax.tree.leaves`` order).
-        bias1, bias2: the adaptive bias corrections :math:`c_1, c_2` per leaf (float32 vectors;
-            only read with ``adaptive_bias_correction=True``).
-    """
+    """State of :func:`scale_by_adaterm`: ``count``; params-shaped ``mu`` (:math:`m`), ``nu``
+    (:math:`v`) and ``floor`` (:math:`s`); float32 per-leaf vectors ``k`` (:math:`\\nu`) and
+    ``bias1, bias2`` (:math:`c_1, c_2`, read with ``adaptive_bias_correction=True`` only)."""
 
     count: jax.Array
     mu: optax.Updates

@@ -280,18 +280,9 @@ def t_momentum_states(state: optax.OptState) -> list[Any]:
 def dof_factors(state: optax.OptState, like: Any | None = None) -> Any | None:
     """The per-leaf dof factors :math:`k` of the t-momentum state anywhere inside ``state``
     (chains, ``optax.inject_hyperparams``, ``MultiSteps``, ...): t-Adam's fixed ``k_dof``, At-Adam's
-    current estimates.
-
-    Args:
-        state: any optimizer state.
-        like: optionally a tree with the structure of the params (the params themselves, or the
-            gradients); the result is then a tree of that structure with one float32 value per
-            leaf (with a leading batch shape if the state was vmapped).
-
-    Returns:
-        The float32 vector of ``k`` (one entry per params leaf, in ``jax.tree.leaves`` order, with
-        any leading vmap axes), or its tree form when ``like`` is given; ``None`` if the state
-        holds no t-momentum state.
+    current estimates, as a float32 vector (one entry per params leaf in ``jax.tree.leaves``
+    order, after any leading vmap axes) or, given ``like`` (a tree shaped like the params), as a
+    tree of that structure; ``None`` if the state holds no t-momentum state.
 
     Raises:
         ValueError: if the state holds several t-momentum states (use :func:`t_momentum_states`),
@@ -314,14 +305,9 @@ def dof_factors(state: optax.OptState, like: Any | None = None) -> Any | None:
     return jax.tree.unflatten(treedef, [k[..., i] for i in range(n)])
 
 
-def student_t_weights(
-    grads: Any,
-    state: optax.OptState,
-    new_state: optax.OptState,
-    *,
-    eps: float | jax.Array = 1e-8,
-    reduction: tmomentum.Reduction = "auto",
-) -> jax.Array:
+def student_t_weights(grads: Any, state: optax.OptState, new_state: optax.OptState, *,
+                      eps: float | jax.Array = 1e-8,
+                      reduction: tmomentum.Reduction = "auto") -> jax.Array:
     r"""The Student-t weights :math:`w` per leaf that a t-Adam or At-Adam step gave ``grads``.
 
     A pure recompute, for diagnostics (the state does not keep :math:`w`), from the state before
@@ -336,16 +322,9 @@ def student_t_weights(
     update's own functions, so with the optimizer's ``eps`` and ``reduction`` the values are the
     update's; the states may sit inside any wrapper :func:`dof_factors` sees through.
 
-    Args:
-        grads: the gradients the t-momentum transformation received this step (params-shaped).
-        state: the optimizer state before the step.
-        new_state: the optimizer state after it.
-        eps: the optimizer's ``eps`` (the :math:`\epsilon` of :math:`D`).
-        reduction: the optimizer's ``reduction`` (``"auto"`` for the aliases).
-
-    Returns:
-        A float32 vector, one :math:`w` per leaf in ``jax.tree.leaves`` order (1 where
-        :math:`k = \infty`, and for the integer and empty leaves).
+    ``grads`` are what the transformation received this step, ``state`` and ``new_state`` the
+    optimizer states before and after it. Returns a float32 vector, one :math:`w` per leaf in
+    ``jax.tree.leaves`` order (1 where :math:`k = \infty`, and for integer and empty leaves).
 
     Raises:
         ValueError: unless both states hold exactly one t-Adam / At-Adam state.
