@@ -1,5 +1,5 @@
 """The dataset file: :func:`write` and :func:`read` of atmom's HDF5 file in robomimic's layout
-(the layout, its versions and checksums are described in :mod:`atmom.bc.data`)."""
+(the layout, its versions and checksums: ``docs/demos.md``, "File format")."""
 
 from __future__ import annotations
 
@@ -37,8 +37,7 @@ _LIBVER = ("v110", "v110")
 # Fletcher-32 checksums on every array, so a damaged file fails to read instead of loading noise
 # (the v110 format already checksums its metadata); no timestamps, so bytes are reproducible.
 _DSET = {"track_times": False, "fletcher32": True}
-# write(..., compress=True): gzip (deflate, deterministic) after the byte shuffle, for files a
-# study commits.
+# write(..., compress=True): gzip (deterministic) after the byte shuffle, for committed files.
 _GZIP = {"compression": "gzip", "compression_opts": 9, "shuffle": True}
 # How to make a file of the current version from an old one.
 _REGENERATE = "regenerate it with `python -m envs.demos --task TASK --out PATH`"
@@ -50,10 +49,8 @@ def _demo_name(i: int) -> str:
 
 def _robomimic_masks(masks: Mapping[str, tuple[int, ...]]) -> dict[str, tuple[int, ...]]:
     """robomimic's ``train`` (every demo a model may train on) and ``valid`` splits."""
-    return {
-        "train": tuple(sorted(masks["train_expert"] + masks["amateur"])),
-        "valid": tuple(masks["valid_expert"]),
-    }
+    return {"train": tuple(sorted(masks["train_expert"] + masks["amateur"])),
+            "valid": tuple(masks["valid_expert"])}
 
 
 def _env_args_json(env_args: Mapping[str, Any]) -> str:
