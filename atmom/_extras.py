@@ -92,10 +92,9 @@ def require(extra: str, what: str | None = None, *, not_needed: tuple[str, ...] 
     absent = [d for d in missing(extra) if d not in not_needed]
     if absent:
         who = what or f"atmom[{extra}]"
-        raise MissingExtraError(
-            f"{who} needs {', '.join(absent)}, which {'is' if len(absent) == 1 else 'are'} "
-            f"not installed: {install_hint(extra)}"
-        )
+        raise MissingExtraError(f"{who} needs {', '.join(absent)}, which "
+                                f"{'is' if len(absent) == 1 else 'are'} not installed: "
+                                f"{install_hint(extra)}")
 
 
 def _command(prog: str, module: str, extra: str, not_needed: tuple[str, ...] = ()) -> int:

@@ -321,29 +321,25 @@ def _restore_step(mngr, path: str, step: int, like, expect, check) -> tuple[Any,
         raise _Damage(f"its metadata is unreadable ({_first_line(e)})") from None
     version = meta.get("format_version")
     if version not in _READABLE:
-        raise CheckpointError(
-            f"checkpoint {path} step {step} has format {version!r}, expected one of {_READABLE}"
-        )
+        raise CheckpointError(f"checkpoint {path} step {step} has format {version!r}, expected one "
+                              f"of {_READABLE}")
     for key, value in (expect or {}).items():
         if meta.get(key) != value:
-            raise CheckpointError(
-                f"checkpoint {path} step {step} belongs to another run: its {key} is "
-                f"{_short(meta.get(key))}, this run's is {_short(value)}"
-            )
+            raise CheckpointError(f"checkpoint {path} step {step} belongs to another run: its "
+                                  f"{key} is {_short(meta.get(key))}, this run's is "
+                                  f"{_short(value)}")
     if check is not None:
         problem = check(meta)
         if problem:
-            raise CheckpointError(
-                f"checkpoint {path} step {step} belongs to another run: {problem}"
-            )
+            raise CheckpointError(f"checkpoint {path} step {step} belongs to another run: "
+                                  f"{problem}")
     leaves, treedef = jax.tree.flatten(like)
     digests = meta.get("array_sha256")
     if version >= 2 and not isinstance(digests, list):
         raise _Damage("its metadata lacks the arrays' digests")
     if digests is not None and len(digests) != len(leaves):
-        raise CheckpointError(
-            f"checkpoint {path} step {step} has {len(digests)} arrays, this run has {len(leaves)}"
-        )
+        raise CheckpointError(f"checkpoint {path} step {step} has {len(digests)} arrays, this run "
+                              f"has {len(leaves)}")
     where = f"checkpoint {path} step {step}"
     if version >= 3:
         _check_specs(where, meta, like, leaves)
@@ -389,9 +385,8 @@ def _check_specs(where: str, meta: Mapping[str, Any], like, leaves) -> None:
     ours = _leaf_paths(like)
     for i, (stored, mine) in enumerate(zip(paths, ours, strict=True)):
         if stored != mine:
-            raise CheckpointError(
-                f"{where}: array {i} is {_short(stored)} there, {_short(mine)} in this run's tree"
-            )
+            raise CheckpointError(f"{where}: array {i} is {_short(stored)} there, {_short(mine)} "
+                                  "in this run's tree")
 
 
 def _read_flat(mngr, where: str, step: int, leaves) -> list[np.ndarray]:

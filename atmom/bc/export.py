@@ -141,15 +141,13 @@ def to_minari(source: str | os.PathLike | atdata.Dataset, dataset_id: str, *,
     missing_obs = any(e.next_obs is None for e in episodes)
     missing_rewards = any(e.rewards is None for e in episodes)
     if missing_obs and not drop_last_step:
-        raise atdata.DatasetError(
-            "episodes have no next_obs, and Minari needs the observation after the last step: "
-            "export a file written with next_obs, or pass drop_last_step=True (--drop-last-step)"
-        )
+        raise atdata.DatasetError("episodes have no next_obs, and Minari needs the observation "
+                                  "after the last step: export a file written with next_obs, or "
+                                  "pass drop_last_step=True (--drop-last-step)")
     if missing_rewards and fill_rewards is None:
-        raise atdata.DatasetError(
-            "episodes have no rewards, which Minari needs: export a file written with rewards, "
-            "or pass fill_rewards=<constant> (--fill-rewards)"
-        )
+        raise atdata.DatasetError("episodes have no rewards, which Minari needs: export a file "
+                                  "written with rewards, or pass fill_rewards=<constant> "
+                                  "(--fill-rewards)")
     buffers = []
     for e in episodes:
         arrays = _episode_arrays(e, drop_last_step, fill_rewards)

@@ -176,10 +176,9 @@ def _resume(checkpointer, resume: bool, config: TrainConfig, state_shape, histor
     existing = checkpointer.latest_step()
     if not resume:
         if existing is not None:
-            raise ValueError(
-                f"{checkpointer.directory} already holds checkpoints (latest step {existing}); "
-                "pass resume=True to continue that run or choose an empty directory"
-            )
+            raise ValueError(f"{checkpointer.directory} already holds checkpoints (latest step "
+                             f"{existing}); pass resume=True to continue that run or choose an "
+                             "empty directory")
         return None
     if existing is None:
         raise FileNotFoundError(f"resume=True but {checkpointer.directory} holds no checkpoint")
@@ -193,9 +192,8 @@ def _resume(checkpointer, resume: bool, config: TrainConfig, state_shape, histor
                 checkpointer.quarantine(newer)
         existing = stored["step"]
     if existing % config.eval_every:
-        raise ValueError(
-            f"checkpoint step {existing} is not a multiple of eval_every ({config.eval_every})"
-        )
+        raise ValueError(f"checkpoint step {existing} is not a multiple of eval_every "
+                         f"({config.eval_every})")
     history = jax.tree.map(np.array, restored["history"])
     return restored["state"], history, existing // config.eval_every
 

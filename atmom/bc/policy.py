@@ -81,17 +81,15 @@ class Policy:
 
     def __post_init__(self):
         if self.obs_dim < 1 or self.action_dim < 1:
-            raise ValueError(
-                f"obs_dim and action_dim must be >= 1, got {self.obs_dim} and {self.action_dim}"
-            )
+            raise ValueError(f"obs_dim and action_dim must be >= 1, got {self.obs_dim} and "
+                             f"{self.action_dim}")
         object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
         sizes = self.hidden_sizes
         if not sizes or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in sizes):
             raise ValueError(f"hidden_sizes must be non-empty positive ints, got {sizes}")
         if not self.log_std_min < self.log_std_max:
-            raise ValueError(
-                f"need log_std_min < log_std_max, got {self.log_std_min} >= {self.log_std_max}"
-            )
+            raise ValueError(f"need log_std_min < log_std_max, got {self.log_std_min} >= "
+                             f"{self.log_std_max}")
 
     @property
     def module(self) -> GaussianMLP:
@@ -106,9 +104,8 @@ class Policy:
         mean = jnp.zeros(self.obs_dim) if obs_mean is None else jnp.asarray(obs_mean)
         std = jnp.ones(self.obs_dim) if obs_std is None else jnp.asarray(obs_std)
         if mean.shape != (self.obs_dim,) or std.shape != (self.obs_dim,):
-            raise ValueError(
-                f"obs_mean/obs_std must have shape ({self.obs_dim},), got {mean.shape}, {std.shape}"
-            )
+            raise ValueError(f"obs_mean/obs_std must have shape ({self.obs_dim},), got "
+                             f"{mean.shape}, {std.shape}")
         return {"net": self.init_net(key), "obs_mean": mean, "obs_std": std}
 
     def normalize(self, params: dict, obs: jax.Array) -> jax.Array:
@@ -138,9 +135,8 @@ class Policy:
 
     def _check_obs(self, obs) -> None:
         if obs.ndim < 1 or obs.shape[-1] != self.obs_dim:
-            raise ValueError(
-                f"observations must end in dimension {self.obs_dim}, got shape {obs.shape}"
-            )
+            raise ValueError(f"observations must end in dimension {self.obs_dim}, got shape "
+                             f"{obs.shape}")
 
 
 def gaussian_nll(mean: jax.Array, log_std: jax.Array, actions: jax.Array) -> jax.Array:

@@ -78,10 +78,8 @@ def leading_size(tree) -> int:
     if None in sizes or len(sizes) != 1:
         shown = sorted(s for s in sizes if s is not None)
         scalar = " and scalar leaves" if None in sizes else ""
-        raise ValueError(
-            f"expected a stacked pytree (one leading axis shared by every leaf), got leading "
-            f"sizes {shown}{scalar}"
-        )
+        raise ValueError("expected a stacked pytree (one leading axis shared by every leaf), got "
+                         f"leading sizes {shown}{scalar}")
     return int(sizes.pop())
 
 

@@ -130,6 +130,11 @@ def _t_pvalue(d: np.ndarray, mu: float, alternative: str) -> float:
     return float(scipy.stats.ttest_1samp(d, mu, alternative=alternative).pvalue)
 
 
+def _check_fraction(name: str, value) -> None:
+    if not 0 < value < 1:
+        raise ValueError(f"{name} must be in (0, 1), got {value}")
+
+
 def _check_margin(margin) -> None:
     if margin is not None and not (isinstance(margin, int | float) and 0 < margin < math.inf):
         raise ValueError(f"margin must be a positive finite number or None, got {margin!r}")
@@ -180,8 +185,7 @@ def verdicts(comparisons: Sequence[Comparison], *, kinds: Sequence[str] | None =
     comparison of fewer than ``min_models`` seeds is *inconclusive* whatever its tests say (it
     still takes its place in the Holm families).
     """
-    if not 0 < alpha < 1:
-        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    _check_fraction("alpha", alpha)
     kinds = ["greater"] * len(comparisons) if kinds is None else list(kinds)
     if len(kinds) != len(comparisons):
         raise ValueError(f"{len(kinds)} kinds for {len(comparisons)} comparisons")
@@ -215,8 +219,7 @@ def models_needed(sd_of_differences: float, *, half_width: float = 0.05,
         raise ValueError(f"sd_of_differences must be finite and >= 0, got {sd_of_differences}")
     if not half_width > 0:
         raise ValueError(f"half_width must be > 0, got {half_width}")
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    _check_fraction("confidence", confidence)
     z = scipy.stats.norm.ppf((1 + confidence) / 2)
     return max(int(minimum), math.ceil((z * sd_of_differences / half_width) ** 2))
 
@@ -250,8 +253,7 @@ def pool_runs(points: Sequence[float], ses: Sequence[float], *,
         raise ValueError(f"pooling needs at least 2 runs, got {y.size}")
     if not (np.isfinite(y).all() and np.isfinite(s).all() and (s > 0).all()):
         raise ValueError("points must be finite and ses finite and > 0")
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    _check_fraction("confidence", confidence)
     r = y.size
     mean, sd = float(y.mean()), float(y.std(ddof=1))
     t = scipy.stats.t.ppf((1 + confidence) / 2, r - 1) * sd / math.sqrt(r)
@@ -355,8 +357,7 @@ def hierarchical_comparison(a, b, *, starts: str = "nested", margin: float | Non
     ``a[d][i, r]`` is dataset ``d``'s model of seed ``i`` on start ``r`` (``[D, M, R]``, ``[M, R]``
     for one dataset, or one ``[M, R]`` per dataset). ``per_dataset``: each dataset's own."""
     _check_margin(margin)
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    _check_fraction("confidence", confidence)
     zs = _differences(a, b, starts)
     per = [_t_comparison(*_within(z, starts), margin, confidence, len(z)) for z in zs]
     if len(per) == 1:
@@ -443,8 +444,7 @@ def models_for_power(components: Components, *, datasets: int, runs: int, target
                      max_models: int = 100_000, **kwargs) -> int:
     """Fewest models per arm and dataset at which every power :func:`power` is asked for
     (``effect``, ``margin``; other ``kwargs`` as there) reaches ``target``."""
-    if not 0 < target < 1:
-        raise ValueError(f"target must be in (0, 1), got {target}")
+    _check_fraction("target", target)
 
     def enough(m: int) -> bool:
         p = power(components, datasets=datasets, models=m, runs=runs, **kwargs)

@@ -55,11 +55,9 @@ def _check_eps_dtype(name: str, value: Any, tree: Any) -> None:
             continue
         tiny = float(jnp.finfo(dtype).tiny)
         if v < tiny:
-            raise ValueError(
-                f"{name}={v:g} is below the smallest normal {dtype} number ({tiny:g}) and would "
-                f"be flushed to zero in the {dtype} optimizer state: use {name} >= {tiny:g} or "
-                "float32 params"
-            )
+            raise ValueError(f"{name}={v:g} is below the smallest normal {dtype} number ({tiny:g}) "
+                             f"and would be flushed to zero in the {dtype} optimizer state: use "
+                             f"{name} >= {tiny:g} or float32 params")
 
 
 def _dof_args(k_dof: Any, k_init: Any, dof_decay: Any, adaptive: bool) -> tuple[Any, Any]:

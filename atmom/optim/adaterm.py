@@ -149,9 +149,8 @@ def _check_args(b1, b2, eps, k_dof, dof_decay, dof_init, adaptive_bias_correctio
     _check("dof_decay", dof_decay, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
     _check("dof_init", dof_init, lambda v: 0.0 <= v < math.inf, "finite and >= 0")
     if not isinstance(adaptive_bias_correction, bool):
-        raise ValueError(
-            f"adaptive_bias_correction must be a bool, got {adaptive_bias_correction!r}"
-        )
+        raise ValueError("adaptive_bias_correction must be a bool, got "
+                         f"{adaptive_bias_correction!r}")
 
 
 def scale_by_adaterm(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.9,

@@ -333,10 +333,8 @@ def student_t_weights(grads: Any, state: optax.OptState, new_state: optax.OptSta
     for name, s in (("state", state), ("new_state", new_state)):
         states = t_momentum_states(s)
         if len(states) != 1 or not isinstance(states[0], _T_STATES):
-            raise ValueError(
-                f"student_t_weights needs one t-Adam or At-Adam state in {name}, found "
-                f"{[type(x).__name__ for x in states] or 'none'}"
-            )
+            raise ValueError(f"student_t_weights needs one t-Adam or At-Adam state in {name}, "
+                             f"found {[type(x).__name__ for x in states] or 'none'}")
         found.append(states[0])
     old, new = found
     g_leaves, treedef = jax.tree.flatten(grads)

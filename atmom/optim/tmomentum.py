@@ -255,10 +255,9 @@ def leaf_mahalanobis_sq(grads: Sequence[jax.Array], mu: Sequence[jax.Array],
 def check_weight_rule(weight_rule: str) -> None:
     """Raise a one-line ``ValueError`` unless ``weight_rule`` is one of :data:`WEIGHT_RULES`."""
     if weight_rule in _RENAMED_RULES:
-        raise ValueError(
-            f"weight_rule={weight_rule!r} was renamed: use {_RENAMED_RULES[weight_rule]!r} "
-            f"(one of {WEIGHT_RULES}; see atmom.optim.tmomentum)"
-        )
+        raise ValueError(f"weight_rule={weight_rule!r} was renamed: use "
+                         f"{_RENAMED_RULES[weight_rule]!r} (one of {WEIGHT_RULES}; see "
+                         "atmom.optim.tmomentum)")
     if weight_rule not in WEIGHT_RULES:
         raise ValueError(f"weight_rule must be one of {WEIGHT_RULES}, got {weight_rule!r}")
 

@@ -74,18 +74,14 @@ class Episode:
         actions = np.asarray(self.actions, np.float32)
         deviation = np.asarray(self.deviation, bool)
         if obs.ndim != 2 or actions.ndim != 2 or deviation.ndim != 1:
-            raise DatasetError(
-                f"episode arrays need shapes (T, ds), (T, da), (T,); got obs {obs.shape}, "
-                f"actions {actions.shape}, deviation {deviation.shape}"
-            )
+            raise DatasetError("episode arrays need shapes (T, ds), (T, da), (T,); got obs "
+                               f"{obs.shape}, actions {actions.shape}, deviation {deviation.shape}")
         t = obs.shape[0]
         if t == 0:
             raise DatasetError("episode has no steps")
         if actions.shape[0] != t or deviation.shape[0] != t:
-            raise DatasetError(
-                f"episode arrays disagree on length: obs {t}, actions {actions.shape[0]}, "
-                f"deviation {deviation.shape[0]}"
-            )
+            raise DatasetError(f"episode arrays disagree on length: obs {t}, actions "
+                               f"{actions.shape[0]}, deviation {deviation.shape[0]}")
         if self.operator not in OPERATORS:
             raise DatasetError(f"operator must be one of {OPERATORS}, got {self.operator!r}")
         object.__setattr__(self, "obs", obs)
@@ -131,9 +127,8 @@ def make_masks(episodes: Sequence[Episode], n_valid_expert: int) -> dict[str, tu
     expert = tuple(i for i, e in enumerate(episodes) if e.operator == "expert")
     amateur = tuple(i for i, e in enumerate(episodes) if e.operator == "amateur")
     if not 0 <= n_valid_expert <= len(expert):
-        raise DatasetError(
-            f"n_valid_expert={n_valid_expert} must be in [0, {len(expert)}] (expert episodes)"
-        )
+        raise DatasetError(f"n_valid_expert={n_valid_expert} must be in [0, {len(expert)}] (expert "
+                           "episodes)")
     n_train = len(expert) - n_valid_expert
     return {
         "expert": expert,
@@ -156,10 +151,8 @@ def _check_shapes(episodes: Sequence[Episode], prefix: str = "") -> tuple[int, i
     ds, da = episodes[0].obs.shape[1], episodes[0].actions.shape[1]
     for i, e in enumerate(episodes):
         if e.obs.shape[1] != ds or e.actions.shape[1] != da:
-            raise DatasetError(
-                f"{prefix}episode {i} has obs/action dims {e.obs.shape[1]}/{e.actions.shape[1]}, "
-                f"episode 0 has {ds}/{da}"
-            )
+            raise DatasetError(f"{prefix}episode {i} has obs/action dims "
+                               f"{e.obs.shape[1]}/{e.actions.shape[1]}, episode 0 has {ds}/{da}")
     # A file either has a field for every episode or for none, so that a loader asking for it
     # (robomimic's next_obs, Minari's rewards) works on every demo.
     for field in ("rewards", "next_obs"):
@@ -254,15 +247,11 @@ def from_arrays(obs, actions, episode_lengths: Sequence[int], *, n_valid_expert:
     obs, actions = np.asarray(obs), np.asarray(actions)
     lengths = [int(n) for n in episode_lengths]
     if obs.ndim != 2 or actions.ndim != 2 or obs.shape[0] != actions.shape[0]:
-        raise DatasetError(
-            f"obs and actions must be (N, ds) and (N, da) with the same N, got {obs.shape} "
-            f"and {actions.shape}"
-        )
+        raise DatasetError("obs and actions must be (N, ds) and (N, da) with the same N, got "
+                           f"{obs.shape} and {actions.shape}")
     if any(n < 1 for n in lengths) or sum(lengths) != obs.shape[0]:
-        raise DatasetError(
-            f"episode_lengths must be positive and add up to {obs.shape[0]} (the number of "
-            f"steps), got {sum(lengths)} in {len(lengths)} episodes"
-        )
+        raise DatasetError(f"episode_lengths must be positive and add up to {obs.shape[0]} (the "
+                           f"number of steps), got {sum(lengths)} in {len(lengths)} episodes")
     flags = [False] * len(lengths) if amateur is None else [bool(a) for a in amateur]
     if len(flags) != len(lengths):
         raise DatasetError(f"amateur has {len(flags)} flags for {len(lengths)} episodes")

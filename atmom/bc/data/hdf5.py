@@ -162,9 +162,8 @@ def _open(path: str | os.PathLike):
     try:
         return path, h5py.File(path, "r")
     except OSError as err:
-        raise DatasetError(
-            f"{path}: not a readable HDF5 file (truncated or corrupt?): {err}"
-        ) from None
+        raise DatasetError(f"{path}: not a readable HDF5 file (truncated or corrupt?): "
+                           f"{err}") from None
 
 
 def _guarded(path: str, f, fn):
@@ -209,9 +208,8 @@ def _check_raw(arrays: Mapping[str, np.ndarray], success, operator) -> None:
         if name in arrays and not np.issubdtype(np.asarray(arrays[name]).dtype, np.floating):
             raise DatasetError(f"{name} must be floating point, got dtype {arrays[name].dtype}")
     if not _is_flag(arrays["deviation"]):
-        raise DatasetError(
-            f"deviation must be booleans, got dtype {np.asarray(arrays['deviation']).dtype}"
-        )
+        raise DatasetError("deviation must be booleans, got dtype "
+                           f"{np.asarray(arrays['deviation']).dtype}")
     if np.ndim(success) != 0 or not _is_flag(success):
         raise DatasetError(f"attribute success must be a boolean, got {success!r}")
     if not isinstance(operator, str):
@@ -243,10 +241,8 @@ def _concat_obs(g, group: str, keys: Sequence[str], path: str) -> np.ndarray:
         if x.ndim == 1:
             x = x[:, None]
         if x.ndim != 2:
-            raise DatasetError(
-                f"{path}: {og.name}/{k} has shape {x.shape}; only (T,) or (T, w) keys are read "
-                "(choose low-dimensional obs keys)"
-            )
+            raise DatasetError(f"{path}: {og.name}/{k} has shape {x.shape}; only (T,) or (T, w) "
+                               "keys are read (choose low-dimensional obs keys)")
         if parts and x.shape[0] != parts[0].shape[0]:
             raise DatasetError(f"{path}: {og.name}/{k} has {x.shape[0]} steps, not {len(parts[0])}")
         parts.append(x)

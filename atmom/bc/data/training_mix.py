@@ -41,9 +41,8 @@ class TrainingMix:
         if self.obs.ndim != 2 or self.actions.ndim != 2 or bad:
             raise ValueError(f"TrainingMix arrays disagree with obs {self.obs.shape}: {bad}")
         if self.val_obs.shape[0] != self.val_actions.shape[0]:
-            raise ValueError(
-                f"val_obs has {self.val_obs.shape[0]} rows, val_actions {self.val_actions.shape[0]}"
-            )
+            raise ValueError(f"val_obs has {self.val_obs.shape[0]} rows, val_actions "
+                             f"{self.val_actions.shape[0]}")
         if not 0.0 <= self.alpha <= 1.0:
             raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
 
@@ -133,9 +132,8 @@ def mix(dataset: Dataset, n_expert: int, n_amateur: int, *, seed: int = 0,
     episodes chosen do not depend on it.
     """
     if not isinstance(dataset, Dataset):
-        raise TypeError(
-            f"mix needs a Dataset (from atmom.bc.data.read), got {type(dataset).__name__}"
-        )
+        raise TypeError("mix needs a Dataset (from atmom.bc.data.read), got "
+                        f"{type(dataset).__name__}")
     train_expert, amateur = dataset.split("train_expert"), dataset.split("amateur")
     valid = dataset.split("valid_expert")
     n_valid = len(valid) if n_valid is None else n_valid
