@@ -16,6 +16,8 @@ import optax
 from atmom.optim import tmomentum
 from atmom.optim.tmomentum import WeightRule
 
+# A hyperparameter: a Python number, or an array (traced, e.g. under optax.inject_hyperparams).
+Numeric = float | jax.Array
 ScalarOrSchedule = float | jax.Array | optax.Schedule
 
 

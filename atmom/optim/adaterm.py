@@ -75,6 +75,7 @@ import numpy as np
 import optax
 
 from atmom.optim._common import (
+    Numeric,
     ScalarOrSchedule,
     _check,
     _check_eps_dtype,
@@ -153,9 +154,9 @@ def _check_args(b1, b2, eps, k_dof, dof_decay, dof_init, adaptive_bias_correctio
                          f"{adaptive_bias_correction!r}")
 
 
-def scale_by_adaterm(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.9,
-                     eps: float | jax.Array = 1e-5, k_dof: float | jax.Array = 1.0,
-                     dof_decay: float | jax.Array = 0.9, dof_init: float | jax.Array = 0.0, *,
+def scale_by_adaterm(b1: Numeric = 0.9, b2: Numeric = 0.9,
+                     eps: Numeric = 1e-5, k_dof: Numeric = 1.0,
+                     dof_decay: Numeric = 0.9, dof_init: Numeric = 0.0, *,
                      adaptive_bias_correction: bool = False) -> optax.GradientTransformation:
     r"""Rescale updates by AdaTerm (equations in the module docstring).
 
@@ -236,10 +237,9 @@ def scale_by_adaterm(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.9,
     return optax.GradientTransformation(init_fn, update_fn)
 
 
-def adaterm(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-            b2: float | jax.Array = 0.9, eps: float | jax.Array = 1e-5,
-            k_dof: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.9,
-            dof_init: float | jax.Array = 0.0, *,
+def adaterm(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.9,
+            eps: Numeric = 1e-5, k_dof: Numeric = 1.0, dof_decay: Numeric = 0.9,
+            dof_init: Numeric = 0.0, *,
             adaptive_bias_correction: bool = False) -> optax.GradientTransformationExtraArgs:
     """AdaTerm: ``chain(scale_by_adaterm(...), scale_by_learning_rate(learning_rate))``.
 

@@ -61,6 +61,7 @@ import jax.numpy as jnp
 import optax
 
 from atmom.optim._common import (
+    Numeric,
     ScalarOrSchedule,
     _check,
     _check_common,
@@ -73,11 +74,9 @@ from atmom.optim.tmomentum import WeightRule
 
 
 class TMomentumState(NamedTuple):
-    """State of the fixed-dof transformations here (``scale_by_t_sgd`` ... ``scale_by_t_radam``).
-
-    ``mu`` is the first moment (for SGD: the trace, optax's ``TraceState.trace``), ``nu`` the
-    optimizer's variance estimate; ``weight_sum`` and ``k`` are float32 vectors with one entry per
-    parameter leaf, as in :class:`atmom.ScaleByTAdamState`.
+    """State of the fixed-dof transformations here: ``mu`` the first moment (for SGD the trace,
+    optax's ``TraceState.trace``), ``nu`` the optimizer's variance estimate, ``weight_sum`` and
+    ``k`` float32 vectors with one entry per parameter leaf, as in :class:`atmom.ScaleByTAdamState`.
     """
 
     count: jax.Array
@@ -179,9 +178,8 @@ def _radam_rule(b1, b2, eps, eps_root, threshold) -> _Rule:
     return _Rule(optax.tree.zeros_like, finish, eps_terms=(("eps", eps), ("eps_root", eps_root)))
 
 
-def scale_by_t_sgd(momentum: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
-                   eps: float | jax.Array = 1e-8, k_dof: float | jax.Array = 1.0,
-                   accumulator_dtype: Any | None = None, *,
+def scale_by_t_sgd(momentum: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-8,
+                   k_dof: Numeric = 1.0, accumulator_dtype: Any | None = None, *,
                    weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     r"""The momentum trace of SGD with a Student-t weighted average (fixed dof factor).
 
@@ -202,9 +200,9 @@ def scale_by_t_sgd(momentum: float | jax.Array = 0.9, b2: float | jax.Array = 0.
                       False, accumulator_dtype)
 
 
-def scale_by_at_sgd(momentum: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
-                    eps: float | jax.Array = 1e-8, k_init: float | jax.Array = 1.0,
-                    dof_decay: float | jax.Array = 0.999, accumulator_dtype: Any | None = None, *,
+def scale_by_at_sgd(momentum: Numeric = 0.9, b2: Numeric = 0.999,
+                    eps: Numeric = 1e-8, k_init: Numeric = 1.0,
+                    dof_decay: Numeric = 0.999, accumulator_dtype: Any | None = None, *,
                     weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_sgd` with the dof factor estimated online (``k_init``, ``dof_decay`` as
     in :func:`atmom.scale_by_at_adam`); state :class:`AtMomentumState`."""
@@ -212,54 +210,40 @@ def scale_by_at_sgd(momentum: float | jax.Array = 0.9, b2: float | jax.Array = 0
                       weight_rule, True, accumulator_dtype)
 
 
-def scale_by_t_adabelief(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
-                         eps: float | jax.Array = 1e-16, eps_root: float | jax.Array = 1e-16,
-                         k_dof: float | jax.Array = 1.0, *,
+def scale_by_t_adabelief(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-16,
+                         eps_root: Numeric = 1e-16, k_dof: Numeric = 1.0, *,
                          weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
-    r"""AdaBelief with a Student-t weighted first moment of fixed dof.
-
-    :math:`D` uses AdaBelief's previous :math:`s` (the EMA of :math:`(g - m)^2`); defaults are
-    ``optax.scale_by_belief``'s, and ``k_dof=inf`` is that transformation exactly.
-
-    Args:
-        b1, b2, eps, eps_root: as in ``optax.scale_by_belief``.
-        k_dof: dof factor :math:`k > 0` (inf allowed).
+    r"""AdaBelief with a Student-t weighted first moment of fixed dof factor ``k_dof`` (> 0, inf
+    allowed); :math:`D` uses AdaBelief's previous :math:`s` (the EMA of :math:`(g - m)^2`). The
+    other arguments and the defaults are ``optax.scale_by_belief``'s; ``k_dof=inf`` is it exactly.
     """
     return _transform(_adabelief_rule(b1, b2, eps, eps_root), b1, b2, eps, k_dof, None, None,
                       weight_rule, False, eps_root=eps_root)
 
 
-def scale_by_at_adabelief(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
-                          eps: float | jax.Array = 1e-16, eps_root: float | jax.Array = 1e-16,
-                          k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999, *,
+def scale_by_at_adabelief(b1: Numeric = 0.9, b2: Numeric = 0.999,
+                          eps: Numeric = 1e-16, eps_root: Numeric = 1e-16,
+                          k_init: Numeric = 1.0, dof_decay: Numeric = 0.999, *,
                           weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_adabelief` with the dof factor estimated online."""
     return _transform(_adabelief_rule(b1, b2, eps, eps_root), b1, b2, eps, None, k_init,
                       dof_decay, weight_rule, True, eps_root=eps_root)
 
 
-def scale_by_t_yogi(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
-                    eps: float | jax.Array = 1e-3, eps_root: float | jax.Array = 0.0,
-                    initial_accumulator_value: float | jax.Array = 1e-6,
-                    k_dof: float | jax.Array = 1.0, *,
+def scale_by_t_yogi(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-3,
+                    eps_root: Numeric = 0.0, initial_accumulator_value: Numeric = 1e-6,
+                    k_dof: Numeric = 1.0, *,
                     weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
-    r"""Yogi with a Student-t weighted first moment of fixed dof.
-
-    :math:`D` uses Yogi's previous :math:`v`; defaults are ``optax.scale_by_yogi``'s, and
-    ``k_dof=inf`` is that transformation exactly.
-
-    Args:
-        b1, b2, eps, eps_root, initial_accumulator_value: as in ``optax.scale_by_yogi``.
-        k_dof: dof factor :math:`k > 0` (inf allowed).
-    """
+    r"""Yogi with a Student-t weighted first moment of fixed dof factor ``k_dof`` (> 0, inf
+    allowed); :math:`D` uses Yogi's previous :math:`v`. The other arguments and the defaults are
+    ``optax.scale_by_yogi``'s, and ``k_dof=inf`` is that transformation exactly."""
     rule = _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value)
     return _transform(rule, b1, b2, eps, k_dof, None, None, weight_rule, False, eps_root=eps_root)
 
 
-def scale_by_at_yogi(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
-                     eps: float | jax.Array = 1e-3, eps_root: float | jax.Array = 0.0,
-                     initial_accumulator_value: float | jax.Array = 1e-6,
-                     k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999, *,
+def scale_by_at_yogi(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-3,
+                     eps_root: Numeric = 0.0, initial_accumulator_value: Numeric = 1e-6,
+                     k_init: Numeric = 1.0, dof_decay: Numeric = 0.999, *,
                      weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_yogi` with the dof factor estimated online."""
     rule = _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value)
@@ -267,36 +251,27 @@ def scale_by_at_yogi(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
                       eps_root=eps_root)
 
 
-def scale_by_t_radam(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
-                     eps: float | jax.Array = 1e-8, eps_root: float | jax.Array = 0.0,
-                     threshold: float | jax.Array = 5.0, k_dof: float | jax.Array = 1.0, *,
+def scale_by_t_radam(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-8,
+                     eps_root: Numeric = 0.0, threshold: Numeric = 5.0, k_dof: Numeric = 1.0, *,
                      weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
-    r"""RAdam with a Student-t weighted first moment of fixed dof.
-
-    :math:`D` uses Adam's previous :math:`v`; defaults are ``optax.scale_by_radam``'s, and
-    ``k_dof=inf`` is that transformation exactly.
-
-    Args:
-        b1, b2, eps, eps_root, threshold: as in ``optax.scale_by_radam``.
-        k_dof: dof factor :math:`k > 0` (inf allowed).
-    """
+    r"""RAdam with a Student-t weighted first moment of fixed dof factor ``k_dof`` (> 0, inf
+    allowed); :math:`D` uses Adam's previous :math:`v`. The other arguments and the defaults are
+    ``optax.scale_by_radam``'s, and ``k_dof=inf`` is that transformation exactly."""
     return _transform(_radam_rule(b1, b2, eps, eps_root, threshold), b1, b2, eps, k_dof, None,
                       None, weight_rule, False, eps_root=eps_root)
 
 
-def scale_by_at_radam(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
-                      eps: float | jax.Array = 1e-8, eps_root: float | jax.Array = 0.0,
-                      threshold: float | jax.Array = 5.0, k_init: float | jax.Array = 1.0,
-                      dof_decay: float | jax.Array = 0.999, *,
+def scale_by_at_radam(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-8,
+                      eps_root: Numeric = 0.0, threshold: Numeric = 5.0, k_init: Numeric = 1.0,
+                      dof_decay: Numeric = 0.999, *,
                       weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_radam` with the dof factor estimated online."""
     return _transform(_radam_rule(b1, b2, eps, eps_root, threshold), b1, b2, eps, None, k_init,
                       dof_decay, weight_rule, True, eps_root=eps_root)
 
 
-def t_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
-          b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-          k_dof: float | jax.Array = 1.0, accumulator_dtype: Any | None = None, *,
+def t_sgd(learning_rate: ScalarOrSchedule, momentum: Numeric = 0.9, b2: Numeric = 0.999,
+          eps: Numeric = 1e-8, k_dof: Numeric = 1.0, accumulator_dtype: Any | None = None, *,
           weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-SGD: ``chain(scale_by_t_sgd(...), scale_by_learning_rate(lr))``; with ``k_dof=inf``
     exactly ``optax.sgd(lr, momentum)``.
@@ -310,9 +285,8 @@ def t_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
                                    weight_rule=weight_rule), learning_rate)
 
 
-def at_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
-           b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-           k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999,
+def at_sgd(learning_rate: ScalarOrSchedule, momentum: Numeric = 0.9, b2: Numeric = 0.999,
+           eps: Numeric = 1e-8, k_init: Numeric = 1.0, dof_decay: Numeric = 0.999,
            accumulator_dtype: Any | None = None, *,
            weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-SGD: ``chain(scale_by_at_sgd(...), scale_by_learning_rate(lr))``."""
@@ -320,28 +294,25 @@ def at_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
                                     weight_rule=weight_rule), learning_rate)
 
 
-def t_adabelief(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-                b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-16,
-                eps_root: float | jax.Array = 1e-16, k_dof: float | jax.Array = 1.0, *,
+def t_adabelief(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+                eps: Numeric = 1e-16, eps_root: Numeric = 1e-16, k_dof: Numeric = 1.0, *,
                 weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-AdaBelief; with ``k_dof=inf`` exactly ``optax.adabelief``."""
     return _with_lr(scale_by_t_adabelief(b1, b2, eps, eps_root, k_dof, weight_rule=weight_rule),
                     learning_rate)
 
 
-def at_adabelief(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-                 b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-16,
-                 eps_root: float | jax.Array = 1e-16, k_init: float | jax.Array = 1.0,
-                 dof_decay: float | jax.Array = 0.999, *,
+def at_adabelief(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+                 eps: Numeric = 1e-16, eps_root: Numeric = 1e-16, k_init: Numeric = 1.0,
+                 dof_decay: Numeric = 0.999, *,
                  weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-AdaBelief: AdaBelief with an online-estimated t-momentum."""
     return _with_lr(scale_by_at_adabelief(b1, b2, eps, eps_root, k_init, dof_decay,
                                           weight_rule=weight_rule), learning_rate)
 
 
-def t_yogi(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-           b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-3,
-           k_dof: float | jax.Array = 1.0, *,
+def t_yogi(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+           eps: Numeric = 1e-3, k_dof: Numeric = 1.0, *,
            weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-Yogi; with ``k_dof=inf`` exactly ``optax.yogi`` (which fixes ``eps_root=0`` and
     ``initial_accumulator_value=1e-6``; use :func:`scale_by_t_yogi` to change them)."""
@@ -349,29 +320,26 @@ def t_yogi(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
                     learning_rate)
 
 
-def at_yogi(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-            b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-3,
-            k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999, *,
+def at_yogi(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+            eps: Numeric = 1e-3, k_init: Numeric = 1.0, dof_decay: Numeric = 0.999, *,
             weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-Yogi: Yogi with an online-estimated t-momentum."""
     return _with_lr(scale_by_at_yogi(b1, b2, eps, k_init=k_init, dof_decay=dof_decay,
                                      weight_rule=weight_rule), learning_rate)
 
 
-def t_radam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-            b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-            eps_root: float | jax.Array = 0.0, threshold: float | jax.Array = 5.0,
-            k_dof: float | jax.Array = 1.0, *,
+def t_radam(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+            eps: Numeric = 1e-8, eps_root: Numeric = 0.0, threshold: Numeric = 5.0,
+            k_dof: Numeric = 1.0, *,
             weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-RAdam; with ``k_dof=inf`` exactly ``optax.radam``."""
     return _with_lr(scale_by_t_radam(b1, b2, eps, eps_root, threshold, k_dof,
                                      weight_rule=weight_rule), learning_rate)
 
 
-def at_radam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-             b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-             eps_root: float | jax.Array = 0.0, threshold: float | jax.Array = 5.0,
-             k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999, *,
+def at_radam(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+             eps: Numeric = 1e-8, eps_root: Numeric = 0.0, threshold: Numeric = 5.0,
+             k_init: Numeric = 1.0, dof_decay: Numeric = 0.999, *,
              weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-RAdam: RAdam with an online-estimated t-momentum."""
     return _with_lr(scale_by_at_radam(b1, b2, eps, eps_root, threshold, k_init, dof_decay,

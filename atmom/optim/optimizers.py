@@ -38,6 +38,7 @@ import optax
 
 from atmom.optim import tmomentum
 from atmom.optim._common import (
+    Numeric,
     ScalarOrSchedule,
     _check_common,
     _dof_args,
@@ -52,11 +53,8 @@ from atmom.optim.tmomentum import WeightRule
 
 
 class ScaleByTAdamState(NamedTuple):
-    """State of :func:`scale_by_t_adam`.
-
-    ``weight_sum`` and ``k`` are float32 vectors with one entry per parameter leaf, in
-    ``jax.tree.leaves(params)`` order (use :func:`dof_factors` to get them as a tree).
-    """
+    """State of :func:`scale_by_t_adam`; ``weight_sum`` and ``k`` are float32 vectors with one
+    entry per parameter leaf, in ``jax.tree.leaves(params)`` order (:func:`dof_factors`)."""
 
     count: jax.Array
     mu: optax.Updates
@@ -66,12 +64,8 @@ class ScaleByTAdamState(NamedTuple):
 
 
 class ScaleByAtAdamState(NamedTuple):
-    """State of :func:`scale_by_at_adam`.
-
-    ``weight_sum`` (:math:`W`), ``z_mean`` (:math:`\\bar z`), ``z_var`` (:math:`\\tilde z`) and
-    ``k`` (the current dof factor) are float32 vectors with one entry per parameter leaf, in
-    ``jax.tree.leaves(params)`` order.
-    """
+    """State of :func:`scale_by_at_adam`; ``weight_sum`` (:math:`W`), ``z_mean`` (:math:`\\bar z`),
+    ``z_var`` (:math:`\\tilde z`) and ``k`` are float32 vectors, one entry per parameter leaf."""
 
     count: jax.Array
     mu: optax.Updates
@@ -124,15 +118,12 @@ def _scale_by_t_adam_family(b1, b2, eps, k_dof, k_init, dof_decay, mu_dtype, wei
                                  weight_rule, _T_STATES, reduction)
 
 
-def scale_by_t_adam(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
-                    eps: float | jax.Array = 1e-8, k_dof: float | jax.Array = 1.0,
+def scale_by_t_adam(b1: Numeric = 0.9, b2: Numeric = 0.999,
+                    eps: Numeric = 1e-8, k_dof: Numeric = 1.0,
                     mu_dtype: Any | None = None, *, weight_rule: WeightRule = "iros2021",
                     reduction: tmomentum.Reduction = "auto") -> optax.GradientTransformation:
-    r"""Rescale updates by t-Adam: Adam with a Student-t weighted first moment of fixed dof.
-
-    Per leaf of size :math:`d` the dof is :math:`\nu = k_{dof} d`; :math:`D` uses the previous
-    :math:`m` and the previous (not bias corrected) :math:`v`, and :math:`W_0 = \beta_1/(1-\beta_1)`
-    (equations in :mod:`atmom.optim.tmomentum` and :mod:`atmom.optim.optimizers`).
+    r"""Rescale updates by t-Adam: Adam with a Student-t weighted first moment of fixed dof
+    :math:`\nu = k_{dof} d` per leaf of size :math:`d` (equations: :mod:`atmom.optim.tmomentum`).
 
     Args:
         b1: decay of the first moment, in (0, 1).
@@ -155,10 +146,9 @@ def scale_by_t_adam(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
                                    reduction)
 
 
-def scale_by_at_adam(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
-                     eps: float | jax.Array = 1e-8, k_init: float | jax.Array = 1.0,
-                     dof_decay: float | jax.Array = 0.999, mu_dtype: Any | None = None, *,
-                     weight_rule: WeightRule = "iros2021",
+def scale_by_at_adam(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-8,
+                     k_init: Numeric = 1.0, dof_decay: Numeric = 0.999, mu_dtype: Any | None = None,
+                     *, weight_rule: WeightRule = "iros2021",
                      reduction: tmomentum.Reduction = "auto") -> optax.GradientTransformation:
     r"""Rescale updates by At-Adam: t-Adam whose dof factor is estimated online per leaf.
 
@@ -185,9 +175,8 @@ def scale_by_at_adam(b1: float | jax.Array = 0.9, b2: float | jax.Array = 0.999,
                                    True, reduction)
 
 
-def t_adam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-           b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-           k_dof: float | jax.Array = 1.0, mu_dtype: Any | None = None, *,
+def t_adam(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+           eps: Numeric = 1e-8, k_dof: Numeric = 1.0, mu_dtype: Any | None = None, *,
            weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-Adam: ``chain(scale_by_t_adam(...), scale_by_learning_rate(learning_rate))``.
 
@@ -207,9 +196,8 @@ def t_adam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
                     learning_rate)
 
 
-def at_adam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-            b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-            k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999,
+def at_adam(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+            eps: Numeric = 1e-8, k_init: Numeric = 1.0, dof_decay: Numeric = 0.999,
             mu_dtype: Any | None = None, *,
             weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-Adam: ``chain(scale_by_at_adam(...), scale_by_learning_rate(learning_rate))``.
@@ -222,25 +210,22 @@ def at_adam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
                                      weight_rule=weight_rule), learning_rate)
 
 
-def t_adamw(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-            b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-            k_dof: float | jax.Array = 1.0, mu_dtype: Any | None = None,
-            weight_decay: float | jax.Array = 1e-4,
+def t_adamw(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9,
+            b2: Numeric = 0.999, eps: Numeric = 1e-8,
+            k_dof: Numeric = 1.0, mu_dtype: Any | None = None,
+            weight_decay: Numeric = 1e-4,
             mask: Any | Callable[[optax.Params], Any] | None = None, *,
             weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
-    """t-Adam with decoupled weight decay, with ``optax.adamw``'s semantics.
-
-    The update is ``-lr * (t_adam_direction + weight_decay * params)``; ``mask`` (a tree of bools
-    or a callable of the params) selects the leaves that decay, as in ``optax.adamw``.
-    """
+    """t-Adam with decoupled weight decay, with ``optax.adamw``'s semantics: the update is
+    ``-lr * (t_adam_direction + weight_decay * params)``, ``mask`` (a tree of bools or a callable
+    of the params) selects the leaves that decay."""
     return _with_lr(scale_by_t_adam(b1, b2, eps, k_dof, mu_dtype, weight_rule=weight_rule),
                     learning_rate, (weight_decay, mask))
 
 
-def at_adamw(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-             b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-             k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999,
-             mu_dtype: Any | None = None, weight_decay: float | jax.Array = 1e-4,
+def at_adamw(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+             eps: Numeric = 1e-8, k_init: Numeric = 1.0, dof_decay: Numeric = 0.999,
+             mu_dtype: Any | None = None, weight_decay: Numeric = 1e-4,
              mask: Any | Callable[[optax.Params], Any] | None = None, *,
              weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-Adam with decoupled weight decay, as :func:`t_adamw`."""
@@ -251,9 +236,8 @@ def at_adamw(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
 def _is_t_state(x: Any) -> bool:
     # Other modules' states opt in with a class attribute ``per_leaf_dof = True`` and a float32
     # vector field ``k``, one entry per params leaf.
-    return isinstance(x, _T_STATES) or (
-        isinstance(x, tuple) and getattr(type(x), "per_leaf_dof", False) is True
-    )
+    return isinstance(x, _T_STATES) or (isinstance(x, tuple)
+                                        and getattr(type(x), "per_leaf_dof", False) is True)
 
 
 def _t_states_with_path(state: optax.OptState) -> list[tuple[tuple, Any]]:
@@ -306,8 +290,7 @@ def dof_factors(state: optax.OptState, like: Any | None = None) -> Any | None:
 
 
 def student_t_weights(grads: Any, state: optax.OptState, new_state: optax.OptState, *,
-                      eps: float | jax.Array = 1e-8,
-                      reduction: tmomentum.Reduction = "auto") -> jax.Array:
+                      eps: Numeric = 1e-8, reduction: tmomentum.Reduction = "auto") -> jax.Array:
     r"""The Student-t weights :math:`w` per leaf that a t-Adam or At-Adam step gave ``grads``.
 
     A pure recompute, for diagnostics (the state does not keep :math:`w`), from the state before

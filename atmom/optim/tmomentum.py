@@ -95,15 +95,10 @@ _F32_TINY = float(np.finfo(np.float32).tiny)
 
 
 class TMomentumStats(NamedTuple):
-    """Per-leaf t-momentum statistics, each a float32 vector with one entry per leaf.
-
-    Attributes:
-        weight_sum: :math:`W`, the discounted sum of past Student-t weights.
-        z_mean: :math:`\\bar z`, running mean of :math:`\\log(D + \\epsilon)` (adaptive only; stays
-            0 for a fixed dof).
-        z_var: :math:`\\tilde z`, running variance of :math:`\\log(D + \\epsilon)` (adaptive only).
-        k: the dof factor, :math:`\\nu = k d`; ``inf`` gives Adam's momentum.
-    """
+    """Per-leaf t-momentum statistics, each a float32 vector with one entry per leaf: ``weight_sum``
+    :math:`W`, ``z_mean`` :math:`\\bar z` and ``z_var`` :math:`\\tilde z`, the running mean and
+    variance of :math:`\\log(D + \\epsilon)` (adaptive only; 0 for a fixed dof), and ``k``, the dof
+    factor (:math:`\\nu = k d`; ``inf`` gives Adam's momentum)."""
 
     weight_sum: jax.Array
     z_mean: jax.Array
@@ -179,12 +174,9 @@ def _rows_per_leaf(sizes: np.ndarray, chunk: int) -> np.ndarray:
 
 
 def _segment_plan(counts: np.ndarray, width_cap: int) -> list[np.ndarray]:
-    """Static gather indices that sum ``counts[i]`` consecutive entries per segment in levels.
-
-    Each level pads every segment to a multiple of ``width`` (pointing at an appended zero) and
-    sums rows of ``width``; after the last level every segment is one entry. Returns one
-    ``[rows, width]`` int32 index array per level.
-    """
+    """Static gather indices, one ``[rows, width]`` int32 array per level, that sum ``counts[i]``
+    consecutive entries per segment: each level pads every segment to a multiple of ``width``
+    (pointing at an appended zero) and sums rows of ``width``, until each segment is one entry."""
     plan = []
     counts = np.asarray(counts, np.int64)
     while counts.max() > 1:
@@ -299,20 +291,13 @@ def student_t_weight(mahalanobis: jax.Array, k: jax.Array, sizes: np.ndarray | f
     return jnp.where(jnp.isinf(nu), jnp.ones_like(finite_w), finite_w)
 
 
-def momentum_coefficients(
-    weight_sum: jax.Array,
-    w: jax.Array,
-    k: jax.Array,
-    b1: jax.typing.ArrayLike,
-    weight_rule: WeightRule = "iros2021",
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Mixing coefficients ``(beta, one_minus_beta, new_weight_sum)`` of the t-momentum.
-
-    The new moment is ``one_minus_beta * g + beta * m`` (lines 9-10 of Algorithm 1) and the new
-    weight sum follows ``weight_rule`` (line 11 for ``"iros2021"``). Works elementwise. Where
-    ``k`` is infinite the coefficients are ``b1`` and ``1 - b1`` computed exactly as
-    ``optax.scale_by_adam`` computes them (and :math:`W` is left as it is), so the result is
-    bit-identical to Adam's first moment.
+def momentum_coefficients(weight_sum: jax.Array, w: jax.Array, k: jax.Array,
+                          b1: jax.typing.ArrayLike, weight_rule: WeightRule = "iros2021"
+                          ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Mixing coefficients ``(beta, one_minus_beta, new_weight_sum)`` of the t-momentum,
+    elementwise: the new moment is ``one_minus_beta * g + beta * m`` (lines 9-10 of Algorithm 1),
+    the new weight sum follows ``weight_rule`` (line 11). Where ``k`` is infinite they are ``b1``
+    and ``1 - b1`` as ``optax.scale_by_adam`` computes them (:math:`W` stays): Adam, bit for bit.
     """
     check_weight_rule(weight_rule)
     is_inf = jnp.isinf(k)
