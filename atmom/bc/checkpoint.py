@@ -57,15 +57,11 @@ class DamagedCheckpointError(CheckpointError):
 
 
 def _manager(directory: str | os.PathLike, *, create: bool) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(
-        max_to_keep=_MAX_TO_KEEP,
-        create=create,
-        # Synchronous: "save returned" must mean "on disk", or resume could see a half-written run.
-        enable_async_checkpointing=False,
-    )
-    return ocp.CheckpointManager(
-        os.path.abspath(directory), options=options, item_names=("arrays", "meta")
-    )
+    # Synchronous: "save returned" must mean "on disk", or resume could see a half-written run.
+    options = ocp.CheckpointManagerOptions(max_to_keep=_MAX_TO_KEEP, create=create,
+                                           enable_async_checkpointing=False)
+    return ocp.CheckpointManager(os.path.abspath(directory), options=options,
+                                 item_names=("arrays", "meta"))
 
 
 class Checkpointer:
@@ -85,8 +81,7 @@ class Checkpointer:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def close(self) -> None:
-        """Close the manager (idempotent)."""
+    def close(self) -> None:  # idempotent
         if self._mngr is not None:
             mngr, self._mngr = self._mngr, None
             mngr.close()
