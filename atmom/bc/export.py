@@ -65,17 +65,11 @@ def _episode_arrays(e: atdata.Episode, drop_last_step: bool,
     last[-1] = True
     # An episode cut short by drop_last_step did not reach its end: truncated, not terminated.
     ended = e.next_obs is not None
-    return {
-        "observations": observations.astype(np.float32),
-        "actions": actions.astype(np.float32),
-        "rewards": rewards.astype(np.float64),
-        "terminations": last & (e.success and ended),
-        "truncations": last & (not (e.success and ended)),
-        "infos": {
-            "deviation": np.concatenate([[False], deviation]),
-            "amateur": np.full(t + 1, e.operator == "amateur"),
-        },
-    }
+    return {"observations": observations.astype(np.float32), "actions": actions.astype(np.float32),
+            "rewards": rewards.astype(np.float64), "terminations": last & (e.success and ended),
+            "truncations": last & (not (e.success and ended)),
+            "infos": {"deviation": np.concatenate([[False], deviation]),
+                      "amateur": np.full(t + 1, e.operator == "amateur")}}
 
 
 def _spaces(gym, facts, episodes):
@@ -164,24 +158,17 @@ def to_minari(source: str | os.PathLike | atdata.Dataset, dataset_id: str, *,
         existed = os.path.exists(folder)
         try:
             check_terminated()
-            # No Gymnasium env made these demos (the envs are Brax/MJX ones), so Minari has
-            # neither an env spec nor an evaluation env to record, and its two warnings
-            # about them (not those about the author's fields) would say nothing new.
+            # No Gymnasium env made these demos: Minari's two warnings about a missing env spec
+            # and evaluation env (not those about the author's fields) would say nothing new.
             warnings.filterwarnings("ignore", "`eval_env` is set to None", UserWarning)
             warnings.filterwarnings("ignore", "env_spec is None", UserWarning)
             return minari.create_dataset_from_buffers(
-                dataset_id,
-                buffers,
-                observation_space=obs_space,
-                action_space=act_space,
+                dataset_id, buffers, observation_space=obs_space, action_space=act_space,
                 algorithm_name="atmom envs.demos: scripted expert and amateur operators",
-                author=author,
-                author_email=author_email,
-                code_permalink=code_permalink,
-                description=_description(ds, facts, split, missing_obs, fill_rewards
-                                         if missing_rewards else None, bounds),
-                data_format="hdf5",
-            )
+                author=author, author_email=author_email, code_permalink=code_permalink,
+                description=_description(ds, facts, split, missing_obs,
+                                         fill_rewards if missing_rewards else None, bounds),
+                data_format="hdf5")
         except BaseException:
             # Leave no half-made dataset behind (but never touch one that was there before).
             if not existed and os.path.exists(folder):
@@ -190,10 +177,8 @@ def to_minari(source: str | os.PathLike | atdata.Dataset, dataset_id: str, *,
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m atmom.bc.export",
-        description="Export an atmom demonstration file to another tool's dataset format.",
-    )
+    p = argparse.ArgumentParser(prog="python -m atmom.bc.export", description="Export an atmom "
+                                "demonstration file to another tool's dataset format.")
     p.add_argument("file", help="the .hdf5 dataset file (atmom.bc.data format)")
     p.add_argument("--minari", metavar="DATASET_ID", required=True,
                    help="write a Minari dataset with this id, e.g. atmom/TASK/demos-v0")

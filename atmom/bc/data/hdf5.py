@@ -257,6 +257,13 @@ def _key_widths(obs_group, keys: Sequence[str]) -> list[list]:
     return [[k, 1 if obs_group[k].ndim == 1 else obs_group[k].shape[1]] for k in keys]
 
 
+def _read_env_args(data, path: str) -> Any:
+    try:
+        return json.loads(_attr(data, "env_args", path))
+    except (json.JSONDecodeError, TypeError):
+        raise DatasetError(f"{path}: /data attribute env_args is not valid JSON") from None
+
+
 def _read_obs_keys(data, path: str) -> list[str]:
     raw = _attr(data, "obs_keys", path)
     try:
@@ -291,10 +298,7 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
     obs_keys = None
     if version >= 2:
         obs_keys = _read_obs_keys(data, path)
-        try:
-            env_args = json.loads(_attr(data, "env_args", path))
-        except (json.JSONDecodeError, TypeError):
-            raise DatasetError(f"{path}: /data attribute env_args is not valid JSON") from None
+        env_args = _read_env_args(data, path)
         name = env_args.get("env_name") if isinstance(env_args, dict) else None
         if task_name(name) != task_name(file_task):
             raise DatasetError(f"{path}: /data env_args do not name the file's task {file_task!r}")
@@ -314,9 +318,8 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
             if "rewards" in g:
                 arrays["rewards"] = g["rewards"][()]
             dones = _get(g, "dones", path)[()]
-            want = np.zeros(len(dones), np.int64)
-            want[-1:] = 1
-            if dones.shape != (len(arrays["actions"]),) or not np.array_equal(dones, want):
+            last = np.arange(len(dones)) == len(dones) - 1
+            if dones.shape != (len(arrays["actions"]),) or not np.array_equal(dones, last):
                 raise DatasetError(f"{path}: {g.name}/dones must be 0 except 1 at the last step")
         if "states" in g:
             arrays["states"] = g["states"][()]
@@ -327,13 +330,12 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
     task_facts(episodes, file_task, metadata, path, obs_keys)
     if int(_attr(data, "total", path)) != sum(e.num_samples for e in episodes):
         raise DatasetError(f"{path}: /data total disagrees with the episodes")
-    mask_group = _get(f, "mask", path)
-    masks = {}
-    for key in MASK_KEYS + (ROBOMIMIC_MASK_KEYS if version >= 2 else ()):
-        masks[key] = _mask_indices(mask_group, key, {_demo_name(j): j for j in range(n)}, path)
-    for key, kind in (("expert", "expert"), ("amateur", "amateur")):
-        if any(episodes[j].operator != kind for j in masks[key]):
-            raise DatasetError(f"{path}: mask/{key} lists a non-{kind} episode")
+    mask_group, index = _get(f, "mask", path), {_demo_name(j): j for j in range(n)}
+    masks = {key: _mask_indices(mask_group, key, index, path)
+             for key in MASK_KEYS + (ROBOMIMIC_MASK_KEYS if version >= 2 else ())}
+    for kind in ("expert", "amateur"):
+        if any(episodes[j].operator != kind for j in masks[kind]):
+            raise DatasetError(f"{path}: mask/{kind} lists a non-{kind} episode")
     if set(masks["train_expert"]) | set(masks["valid_expert"]) != set(masks["expert"]):
         raise DatasetError(f"{path}: train_expert and valid_expert do not cover mask/expert")
     if set(masks["train_expert"]) & set(masks["valid_expert"]):

@@ -7,10 +7,8 @@ more (operators, deviations, splits, checksummed metadata), are read by
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 
@@ -25,6 +23,7 @@ from atmom.bc.data.hdf5 import (
     _key_widths,
     _mask_indices,
     _open,
+    _read_env_args,
     _read_obs_keys,
 )
 
@@ -59,10 +58,9 @@ def read_robomimic(path: str | os.PathLike, *, obs_keys: Sequence[str] | None = 
         when left at its default, required when named; ``None``: no validation split.
       amateur_mask: a split whose demos count as amateur; default none (all expert).
 
-    Episodes follow robomimic's order (by demo number) and are indexed from 0 in that order;
-    ``success`` is a demo's ``success`` attribute if present, else True; ``deviation`` its
-    ``deviation`` array if present, else all False. ``task`` is ``env_args["env_name"]`` (else
-    the file name); ``metadata`` holds ``task``, ``env_args`` and the ``obs_keys`` read, as
+    Episodes are indexed in robomimic's order (by demo number); ``success`` and ``deviation`` are
+    a demo's own if present, else True and all False. ``task`` is ``env_args["env_name"]`` (else
+    the file name); ``metadata`` holds ``task``, ``env_args`` and the ``obs_keys`` read as
     ``[name, width]`` pairs (a task fact: :func:`~atmom.bc.data.write` keeps the layout).
     """
     path, f = _open(path)
@@ -73,17 +71,10 @@ def read_robomimic(path: str | os.PathLike, *, obs_keys: Sequence[str] | None = 
 def _read_robomimic_open(f, path, obs_keys, valid_mask, amateur_mask) -> Dataset:
     data = _get(f, "data", path)
     names = _demo_names(data, path)
-    env_args: Any = None
-    if "env_args" in data.attrs:
-        try:
-            env_args = json.loads(_attr(data, "env_args", path))
-        except (json.JSONDecodeError, TypeError):
-            raise DatasetError(f"{path}: /data attribute env_args is not valid JSON") from None
+    env_args = _read_env_args(data, path) if "env_args" in data.attrs else None
     if obs_keys is None:
-        if "obs_keys" in data.attrs:
-            obs_keys = _read_obs_keys(data, path)
-        else:
-            obs_keys = sorted(_get(data[names[0]], "obs", path))
+        obs_keys = (_read_obs_keys(data, path) if "obs_keys" in data.attrs
+                    else sorted(_get(data[names[0]], "obs", path)))
     obs_keys = [str(k) for k in obs_keys]
     if not obs_keys:
         raise DatasetError(f"{path}: no obs keys to read")
@@ -117,15 +108,11 @@ def _read_robomimic_open(f, path, obs_keys, valid_mask, amateur_mask) -> Dataset
     if set(valid) & set(amateur):
         raise DatasetError(f"{path}: mask/{valid_mask} and mask/{amateur_mask} overlap")
     expert = tuple(i for i in range(len(episodes)) if i not in amateur)
-    masks = {
-        "expert": expert,
-        "amateur": tuple(sorted(amateur)),
-        "train_expert": tuple(i for i in expert if i not in valid),
-        "valid_expert": tuple(sorted(valid)),
-    }
-    file_task = (env_args.get("env_name") if isinstance(env_args, dict) else None) or (
-        os.path.splitext(os.path.basename(path))[0]
-    )
+    masks = {"expert": expert, "amateur": tuple(sorted(amateur)),
+             "train_expert": tuple(i for i in expert if i not in valid),
+             "valid_expert": tuple(sorted(valid))}
+    file_task = ((env_args.get("env_name") if isinstance(env_args, dict) else None)
+                 or os.path.splitext(os.path.basename(path))[0])
     metadata = {"task": str(file_task), "env_args": env_args,
                 "obs_keys": _key_widths(data[names[0]]["obs"], obs_keys)}
     return Dataset(task=str(file_task), metadata=metadata, episodes=tuple(episodes), masks=masks)
