@@ -51,12 +51,9 @@ def check_values(what: str, x) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class Episode:
-    """One demonstration: ``T`` steps of observation, action and deviation flag.
-
-    ``states`` is optional simulator state for analysis (figures); learners never need it.
-    ``rewards`` (T,) and ``next_obs`` (T, ds), the observation after each step, are optional too:
-    robomimic's loaders want ``next_obs`` by default, Minari's format needs both.
-    """
+    """One demonstration: ``T`` steps of observation, action and deviation flag; optional
+    ``states`` (simulator state, for analysis), ``rewards`` (T,) and ``next_obs`` (T, ds), the
+    observation after each step (robomimic's loaders want ``next_obs``, Minari needs both)."""
 
     obs: np.ndarray
     actions: np.ndarray
@@ -106,10 +103,8 @@ class Episode:
 
 @dataclasses.dataclass(frozen=True)
 class Dataset:
-    """A dataset in memory: its task, metadata, episodes (file order) and named splits.
-
-    ``masks[key]`` holds episode indices into ``episodes``.
-    """
+    """A dataset in memory: its task, metadata, episodes (file order) and named splits
+    (``masks[key]``: indices into ``episodes``)."""
 
     task: str
     metadata: Mapping[str, Any]
@@ -130,12 +125,8 @@ def make_masks(episodes: Sequence[Episode], n_valid_expert: int) -> dict[str, tu
         raise DatasetError(f"n_valid_expert={n_valid_expert} must be in [0, {len(expert)}] (expert "
                            "episodes)")
     n_train = len(expert) - n_valid_expert
-    return {
-        "expert": expert,
-        "amateur": amateur,
-        "train_expert": expert[:n_train],
-        "valid_expert": expert[n_train:],
-    }
+    return {"expert": expert, "amateur": amateur, "train_expert": expert[:n_train],
+            "valid_expert": expert[n_train:]}
 
 
 def task_name(task: str) -> str:
@@ -237,13 +228,9 @@ def from_arrays(obs, actions, episode_lengths: Sequence[int], *, n_valid_expert:
                 amateur: Sequence[bool] | None = None, task: str = "custom",
                 metadata: Mapping[str, Any] | None = None) -> Dataset:
     """A :class:`Dataset` from flat arrays: ``obs (N, ds)``, ``actions (N, da)``, cut into
-    consecutive episodes of ``episode_lengths`` steps (adding up to ``N``).
-
-    ``amateur[i]`` marks episode ``i`` as an amateur's (default: all expert); the last
-    ``n_valid_expert`` expert episodes form the validation split. Deviation flags are all False
-    (unknown), ``success`` True. :func:`mix` then builds the training arrays, and :func:`write`
-    saves the episodes in robomimic's layout.
-    """
+    consecutive episodes of ``episode_lengths`` steps (adding up to ``N``). ``amateur[i]`` marks
+    episode ``i`` as an amateur's (default: all expert); the last ``n_valid_expert`` expert
+    episodes validate. Deviation flags are all False (unknown), ``success`` True."""
     obs, actions = np.asarray(obs), np.asarray(actions)
     lengths = [int(n) for n in episode_lengths]
     if obs.ndim != 2 or actions.ndim != 2 or obs.shape[0] != actions.shape[0]:

@@ -14,12 +14,8 @@ from atmom.bc.data.episodes import Dataset, Episode
 
 @dataclasses.dataclass(frozen=True)
 class TrainingMix:
-    """The flat (s, a) pairs of one experiment's training set, and the expert validation set.
-
-    ``alpha`` is the amateur share of training pairs (the paper's contamination ratio). The
-    normalisation statistics are the trainer's (``atmom.bc.policy.normalization_stats`` of
-    ``obs``), stored with each policy's parameters.
-    """
+    """The flat (s, a) pairs of one experiment's training set, and the expert validation set;
+    ``alpha`` is the amateur share of training pairs (the paper's contamination ratio)."""
 
     task: str
     obs: np.ndarray
@@ -63,13 +59,9 @@ class TrainingMix:
 
 
 def select_pairs(data: TrainingMix, keep) -> TrainingMix:
-    """The mix restricted to the training pairs where ``keep`` (a boolean mask over them) holds.
-
-    The kept pairs stay in their (already shuffled) order; ``alpha``, ``n_expert`` and
-    ``n_amateur`` (episodes with at least one kept pair) describe the kept pairs, and the trainer
-    computes its normalisation statistics from them, as if they were the whole training set. The
-    validation pairs are unchanged.
-    """
+    """The mix restricted to the training pairs where ``keep`` (a boolean mask over them) holds,
+    in their order; ``alpha``, ``n_expert`` and ``n_amateur`` (episodes with a kept pair) describe
+    the kept pairs, as if they were the whole training set. The validation pairs are unchanged."""
     keep = np.asarray(keep)
     if keep.dtype != bool or keep.shape != (data.num_pairs,):
         raise ValueError(f"keep must be a boolean mask of shape ({data.num_pairs},), got "
@@ -86,14 +78,9 @@ def select_pairs(data: TrainingMix, keep) -> TrainingMix:
 
 def glitch(data: TrainingMix, rate: float, low, high, *, seed: int = 0) -> TrainingMix:
     """Sparse glitches: ``round(rate * N)`` of the ``N`` training pairs, drawn without replacement
-    (those of a lower rate among a higher one's, for one ``seed``), get an action uniform over the
-    box ``[low, high]`` (a tracking loss or an IK jump: an action unrelated to its state), and are
-    flagged in ``deviation``; the validation pairs stay clean.
-
-    The draw depends on ``seed`` and the mix alone, so a glitched mix is as reproducible as its
-    dataset. ``low``/``high`` are the action bounds a dataset file carries (its metadata's
-    ``action_low``/``action_high``).
-    """
+    from ``seed`` and the mix alone (those of a lower rate among a higher one's), get an action
+    uniform over the box ``[low, high]`` (the dataset's ``action_low``/``action_high``: an action
+    unrelated to its state) and are flagged in ``deviation``; the validation pairs stay clean."""
     low, high = (np.asarray(b, np.float32).reshape(-1) for b in (low, high))
     if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 <= rate < 1:
         raise ValueError(f"glitch rate must be a number in [0, 1), got {rate!r}")
@@ -116,21 +103,14 @@ def glitch(data: TrainingMix, rate: float, low, high, *, seed: int = 0) -> Train
 def _flatten(episodes: Sequence[Episode], dims: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     if not episodes:
         return np.zeros((0, dims[0]), np.float32), np.zeros((0, dims[1]), np.float32)
-    return (
-        np.concatenate([e.obs for e in episodes]),
-        np.concatenate([e.actions for e in episodes]),
-    )
+    return np.concatenate([e.obs for e in episodes]), np.concatenate([e.actions for e in episodes])
 
 
 def mix(dataset: Dataset, n_expert: int, n_amateur: int, *, seed: int = 0,
         n_valid: int | None = None) -> TrainingMix:
     """Build the training mix: the first ``n_expert`` train-expert and first ``n_amateur`` amateur
-    episodes, flattened to (s, a) pairs, plus the first ``n_valid`` (default: all) validation
-    episodes.
-
-    The training pairs are permuted with ``seed`` (so any prefix is a fair sample of the mix); the
-    episodes chosen do not depend on it.
-    """
+    episodes, flattened to (s, a) pairs and permuted with ``seed`` (so any prefix is a fair
+    sample), plus the first ``n_valid`` (default: all) validation episodes."""
     if not isinstance(dataset, Dataset):
         raise TypeError("mix needs a Dataset (from atmom.bc.data.read), got "
                         f"{type(dataset).__name__}")
