@@ -38,15 +38,9 @@ from atmom.bc.train import TrainConfig, _program, seed_keys
 
 @dataclasses.dataclass(frozen=True)
 class BCNDConfig:
-    """BCND: ``rounds`` rounds of weighted BC, each with the settings of ``train``.
-
-    Attributes:
-        rounds: number of policies trained in sequence (>= 1); round 0 is plain BC, so
-            ``rounds=1`` is plain BC.
-        train: the BC settings of every round (optimizer, steps, batch, network, noise,
-            validation interval). ``chunk_size`` is not used (each round is one scan), nor the
-            dof trace that ``log_dof_every`` sets.
-    """
+    """BCND: ``rounds`` (>= 1) policies trained in sequence, each with the BC settings of
+    ``train`` (but ``chunk_size``: each round is one scan, and the dof trace); round 0 is plain
+    BC."""
 
     rounds: int = 3
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
@@ -68,12 +62,10 @@ class BCNDResult(NamedTuple):
     """Output of ``train(key)`` (with a leading seed axis from :func:`fit_bcnd`).
 
     Attributes:
-        params: the last round's final policy parameters (network + normalisation statistics).
-        best_params: the last round's parameters with the lowest validation NLL.
+        params, best_params: the last round's final parameters and those of lowest validation NLL.
         best_val_nll: per round, the best validation NLL, ``(rounds,)``.
         weights: the sample weights each round trained with, ``(rounds, N)``; row 0 is all ones.
-        next_weights: the weights the last round's best policy gives, ``(N,)`` (what a further
-            round would use).
+        next_weights: the weights the last round's best policy gives, ``(N,)``.
         ess: effective sample size fraction :math:`(\\sum\\omega)^2 / (N \\sum \\omega^2)` of each
             row of ``weights``, ``(rounds,)``.
         val_nll: validation NLL every ``eval_every`` steps, ``(rounds, num_steps // eval_every)``.
@@ -97,9 +89,8 @@ def normalized_weights(log_lik: jax.Array) -> jax.Array:
 def make_train_fn(config: BCNDConfig, dims: tuple[int, int], *, step: StepFn | None = None
                   ) -> Callable[[jax.Array, TrainArrays], BCNDResult]:
     """Build ``train(key, arrays) -> BCNDResult`` for data of ``dims = (obs_dim, action_dim)``
-    (``arrays`` from ``atmom.bc.arrays.train_arrays``): all rounds in one pure function,
-    jit/vmap-able; ``step`` replaces the built-in optimizer step, as in
-    ``atmom.bc.train.make_train``."""
+    (``atmom.bc.arrays.train_arrays``): all rounds in one pure, jit/vmap-able function; ``step``
+    replaces the built-in optimizer step, as in ``atmom.bc.train.make_train``."""
     if not isinstance(config, BCNDConfig):
         raise ValueError(f"config must be a BCNDConfig, got {type(config).__name__}")
     tc = config.train
