@@ -60,5 +60,3 @@ def make_step(policy: Policy, tx: optax.GradientTransformation, *,
         return optax.apply_updates(net, updates), opt_state, value
 
     return step
-
-

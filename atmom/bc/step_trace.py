@@ -1,11 +1,8 @@
 """Step traces: what each optimizer step of a BC run saw (``make_train(..., trace_steps=True)``).
 
-Per step, the mini-batch NLL, how many of the batch's pairs are amateur deviations (and amateur
-pairs), and for t-momentum optimizers the Student-t weight :math:`w` of each leaf and its dof
-factor :math:`k`. The weight is recomputed from the gradient and the optimizer states before and
-after the step (:func:`atmom.optim.optimizers.student_t_weights`), so tracing adds no state and
-leaves the trained parameters bit-identical. ``experiments.mechanism`` plots :math:`w` against
-the batch's deviations.
+The Student-t weight is recomputed from the gradient and the optimizer states before and after
+the step (:func:`atmom.optim.optimizers.student_t_weights`), so tracing adds no state and leaves
+the trained parameters bit-identical.
 """
 
 from __future__ import annotations
@@ -26,16 +23,14 @@ class StepTrace(NamedTuple):
 
     Attributes:
         loss: the mini-batch NLL the step's gradient came from.
-        n_deviation: how many of the step's ``batch_size`` sampled pairs are flagged
-            ``data.deviation`` (an amateur's deviation from the expert behaviour), with
-            multiplicity (pairs are drawn with replacement).
+        n_deviation: how many of the step's ``batch_size`` sampled pairs (with multiplicity) are
+            flagged ``data.deviation`` (an amateur's deviation from the expert behaviour).
         n_amateur: how many are ``data.is_amateur`` (from an amateur's demo), likewise.
         weight: the Student-t weight :math:`w` of each t-momentum leaf in this step,
-            ``(n_leaves,)`` in ``jax.tree.leaves`` order
-            (:func:`atmom.optim.optimizers.student_t_weights`); None for optimizers without.
+            ``(n_leaves,)`` in ``jax.tree.leaves`` order; None for optimizers without.
         weight_median: the median of ``weight`` over the leaves; None likewise.
-        k: the dof factor :math:`k` (:math:`\nu = k d`) of each leaf this step's :math:`w`
-            used: At-Adam's new estimate, t-Adam's fixed value; None likewise.
+        k: the dof factor :math:`k` (:math:`\nu = k d`) of each leaf that this step's :math:`w`
+            used; None likewise.
     """
 
     loss: jax.Array
@@ -67,9 +62,8 @@ def _weight_fn(config, has_dof: bool) -> Callable | None:
 def make_tracer(config, has_dof: bool, batch_indices: Callable, grad: Callable) -> Callable:
     """``(arrays, old TrainState, new opt state, batch, loss) -> StepTrace`` for the run of
     ``config`` (an ``atmom.bc.train.TrainConfig``): ``batch_indices(arrays, state)`` gives the
-    step's pair indices as the trainer samples them (same key, same op), ``grad(net, batch)`` the
-    built-in step's gradient, ``has_dof`` whether the optimizer has t-momentum leaves. The arrays
-    carry the pairs' flags (``atmom.bc.arrays.train_arrays(data, trace=True)``)."""
+    step's pair indices as the trainer samples them, ``grad(net, batch)`` the built-in step's
+    gradient, ``has_dof`` whether the optimizer has t-momentum leaves."""
     weight_fn = _weight_fn(config, has_dof)
 
     def tracer(arr, state, new_opt_state, batch, loss) -> StepTrace:

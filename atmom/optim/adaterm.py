@@ -263,4 +263,3 @@ def adaterm_state(state: optax.OptState) -> ScaleByAdaTermState | None:
     if len(found) > 1:
         raise ValueError(f"state holds {len(found)} AdaTerm states")
     return found[0] if found else None
-
