@@ -24,10 +24,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def seed_mesh(devices: Sequence[jax.Device] | None = None, axis: str = "seeds") -> Mesh:
-    """A one-axis mesh over ``devices`` (default: every device of every process).
-
-    The rows of a stacked-per-seed pytree are split over its devices in the given order.
-    """
+    """A one-axis mesh over ``devices`` (default: every device of every process), over which the
+    rows of a stacked-per-seed pytree are split in the given order."""
     if not isinstance(axis, str) or not axis:
         raise ValueError(f"axis must be a non-empty string, got {axis!r}")
     devices = list(jax.devices() if devices is None else devices)
@@ -88,11 +86,8 @@ def _is_global(x) -> bool:
 
 
 def pad_rows(tree, size: int):
-    """Every leaf padded along its leading axis to ``size`` rows by repeating its last row.
-
-    Numpy leaves stay numpy (padded on the host); jax arrays are padded by a jitted program, so
-    arrays spread over several processes need no gather.
-    """
+    """Every leaf padded along its leading axis to ``size`` rows by repeating its last row (numpy
+    leaves on the host, jax arrays by a jitted program: no gather across processes)."""
     n = leading_size(tree)
     if size < n:
         raise ValueError(f"cannot pad {n} rows to fewer ({size})")
@@ -142,10 +137,8 @@ def put(tree, sharding: NamedSharding):
 
 
 def shard_rows(tree, mesh: Mesh):
-    """Pad ``tree``'s leading axis to a multiple of the device count and split it over ``mesh``.
-
-    Returns ``(sharded_tree, n)`` with ``n`` the original row count, for :func:`unpad_rows`.
-    """
+    """Pad ``tree``'s leading axis to a multiple of the device count and split it over ``mesh``:
+    ``(sharded_tree, n)``, ``n`` the original row count, for :func:`unpad_rows`."""
     n = leading_size(tree)
     return put(pad_rows(tree, padded_size(n, mesh)), row_sharding(mesh)), n
 
@@ -189,11 +182,9 @@ def shard_evaluate(evaluate_fn: Callable, mesh: Mesh) -> Callable:
 
 
 def sharded_vmap(fn: Callable[..., Any], mesh: Mesh) -> Callable[..., Any]:
-    """``jax.jit(jax.vmap(fn))`` over the leading axis of its single argument, split over ``mesh``.
-
-    E.g. ``sharded_vmap(make_train(config, data), mesh)(seed_keys(seeds))`` trains every seed at
-    once, ``len(seeds)`` free of the device count (rows are padded, then dropped).
-    """
+    """``jax.jit(jax.vmap(fn))`` over the leading axis of its single argument, split over ``mesh``
+    (any row count: rows are padded, then dropped), e.g.
+    ``sharded_vmap(make_train(config, data), mesh)(seed_keys(seeds))``."""
     rows = row_sharding(mesh)
     program = jax.jit(jax.vmap(fn), in_shardings=rows, out_shardings=rows)
 
