@@ -52,14 +52,11 @@ def run_description(config: TrainConfig, data, *, dims: tuple[int, int] | None =
     # A plug-in step agrees with the built-in one to float rounding, not bit for bit.
     plug_in = {} if step is None else {
         "step": f"{getattr(step, '__module__', '')}.{getattr(step, '__qualname__', type(step))}"}
-    return {**plug_in,
-        "optimizer_maths": tmomentum.MATHS,  # a run never resumes under other equations
-        "config": json.loads(json.dumps(described, sort_keys=True, default=str)),
-        "data": data_fingerprint(data),
-        "state_layout": hashlib.sha256(
-            _state_layout(config, check_data(data) if dims is None else dims).encode()
-        ).hexdigest(),
-    }
+    data_digest = data_fingerprint(data)
+    layout = _state_layout(config, check_data(data) if dims is None else dims)
+    return {**plug_in, "optimizer_maths": tmomentum.MATHS,  # never resumed under other equations
+            "config": json.loads(json.dumps(described, sort_keys=True, default=str)),
+            "data": data_digest, "state_layout": hashlib.sha256(layout.encode()).hexdigest()}
 
 
 def _state_layout(config: TrainConfig, dims: tuple[int, int]) -> str:
@@ -67,14 +64,12 @@ def _state_layout(config: TrainConfig, dims: tuple[int, int]) -> str:
     net = jax.eval_shape(config.policy(obs_dim, action_dim).init_net, jax.random.PRNGKey(0))
     state = jax.eval_shape(config.make_optimizer().init, net)
     # A custom transformation is known only by type: its state layout tells more of it apart.
-    return str(jax.tree.structure(state)) + str(
-        [(x.shape, str(x.dtype)) for x in jax.tree.leaves(state)]
-    )
+    return str(jax.tree.structure(state)) + str([(x.shape, str(x.dtype))
+                                                  for x in jax.tree.leaves(state)])
 
 
 def fingerprint(config: TrainConfig, data) -> str:
-    """SHA-256 of :func:`run_description`: a checkpoint of one run is only resumed by the same run
-    (whatever its ``chunk_size``)."""
+    """SHA-256 of :func:`run_description`: a checkpoint is only resumed by the same run."""
     return _digest(run_description(config, data))
 
 
@@ -111,7 +106,7 @@ def _run_mismatch(meta: Mapping[str, Any], fingerprints: Sequence[str],
 
 def check_checkpoint_dir(checkpoint_dir, *, create: bool = True) -> None:
     """Raise a one-line ``ValueError`` unless ``checkpoint_dir`` is (or, with ``create``, can be
-    made) a writable folder, so fit fails before any compute rather than after its first chunk."""
+    made) a writable folder: fit fails before any compute."""
     path = os.fspath(checkpoint_dir)
     if os.path.exists(path) and not os.path.isdir(path):
         raise ValueError(f"checkpoint_dir {path} exists and is not a directory")
@@ -225,11 +220,8 @@ class _Pieces:
         if n not in self._chunks:
             prog = self.prog
             self._chunks[n] = self._place.jit(
-                jax.vmap(lambda s, a: prog.run_blocks(s, a, n), in_axes=(0, None)),
-                1,
-                shared=1,
-                donate_argnums=0,
-            )
+                jax.vmap(lambda s, a: prog.run_blocks(s, a, n), in_axes=(0, None)), 1, shared=1,
+                donate_argnums=0)
         return self._chunks[n]
 
     def shapes(self, keys, arrays, total_blocks: int) -> tuple:
@@ -240,8 +232,7 @@ class _Pieces:
             prog = self.prog
             state_shape = jax.eval_shape(jax.vmap(prog.init), keys)
             chunk_shape = jax.eval_shape(
-                jax.vmap(lambda s: prog.run_blocks(s, arrays, total_blocks)[1]), state_shape
-            )
+                jax.vmap(lambda s: prog.run_blocks(s, arrays, total_blocks)[1]), state_shape)
             self._shapes[k] = (state_shape, chunk_shape)
         return self._shapes[k]
 
@@ -285,13 +276,9 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
     state = None
 
     run = run_description(config, data, dims=dims, step=step)
-    meta = {
-        "fingerprint": _digest(run),  # not fingerprint(): that would hash the data again
-        "run": run,
-        "seeds": seeds,
-        "num_steps": config.num_steps,
-        "eval_every": config.eval_every,
-    }
+    # _digest, not fingerprint(): that would hash the data again.
+    meta = {"fingerprint": _digest(run), "run": run, "seeds": seeds,
+            "num_steps": config.num_steps, "eval_every": config.eval_every}
     accepted = (meta["fingerprint"],)
     if checkpointer is not None:
         resumed = _resume(checkpointer, resume, config, state_shape, history, seeds,
@@ -318,13 +305,10 @@ def _fit(config: TrainConfig, data, seeds: list[int], progress: bool, checkpoint
             state, out = pieces.chunk(n)(state, arrays)
             out = place.to_host(out)
             sl = slice(done_blocks, done_blocks + n)
-            history = _Chunk(
-                _put(history.train_loss, out.train_loss, sl),
-                _put(history.val_nll, out.val_nll, sl),
-                None
-                if out.dof is None
-                else jax.tree.map(lambda h, o, sl=sl: _put(h, o, sl), history.dof, out.dof),
-            )
+            dof = None if out.dof is None else jax.tree.map(lambda h, o, sl=sl: _put(h, o, sl),
+                                                            history.dof, out.dof)
+            history = _Chunk(_put(history.train_loss, out.train_loss, sl),
+                             _put(history.val_nll, out.val_nll, sl), dof)
             done_blocks += n
             chunks_run += 1
             step = done_blocks * config.eval_every
