@@ -207,19 +207,14 @@ def save(directory: str | os.PathLike, step: int, tree, meta: Mapping[str, Any])
 
 
 def _save(mngr, directory: str, step: int, tree, meta: Mapping[str, Any]) -> None:
-    if not _is_step(step):
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
         raise ValueError(f"step must be a non-negative int, got {step!r}")
     host = jax.tree.map(np.asarray, jax.device_get(tree))
     leaves = jax.tree.leaves(host)
-    meta = {
-        **meta,
-        "format_version": FORMAT_VERSION,
-        "step": step,
-        "array_sha256": [array_digest(x) for x in leaves],
-        # What a restore checks its ``like`` tree against before orbax reads any array.
-        "array_paths": _leaf_paths(host),
-        "array_specs": [[_dtype_name(x), list(x.shape)] for x in leaves],
-    }
+    # The paths and specs are what a restore checks its ``like`` tree against before reading.
+    meta = {**meta, "format_version": FORMAT_VERSION, "step": step,
+            "array_sha256": [array_digest(x) for x in leaves], "array_paths": _leaf_paths(host),
+            "array_specs": [[_dtype_name(x), list(x.shape)] for x in leaves]}
     # Orbax on a full disk fails in many threads, each printing a traceback, and leaves its
     # temporary step folder: so the space is checked first, and a failure removes that folder.
     need = sum(x.nbytes for x in leaves) + _HEADROOM
@@ -249,10 +244,6 @@ def _save(mngr, directory: str, step: int, tree, meta: Mapping[str, Any]) -> Non
     # primary process, as orbax writes its metadata.
     if jax.process_index() == 0:
         _write_manifest(os.path.join(directory, str(step)))
-
-
-def _is_step(step) -> bool:
-    return isinstance(step, int) and not isinstance(step, bool) and step >= 0
 
 
 def _first_line(e: BaseException, limit: int = 160) -> str:
@@ -306,36 +297,28 @@ def _restore(mngr, path: str, like, expect, step, check, fallback) -> tuple[Any,
 
 
 def _restore_step(mngr, path: str, step: int, like, expect, check) -> tuple[Any, dict[str, Any]]:
-    problem = _manifest_problem(os.path.join(path, str(step)))
-    if problem:
+    if problem := _manifest_problem(os.path.join(path, str(step))):
         raise _Damage(problem)
     try:
         meta = dict(mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
                     ["meta"])
     except Exception as e:  # noqa: BLE001 - any read failure means the same to the caller
         raise _Damage(f"its metadata is unreadable ({_first_line(e)})") from None
-    version = meta.get("format_version")
+    where, version = f"checkpoint {path} step {step}", meta.get("format_version")
     if version not in _READABLE:
-        raise CheckpointError(f"checkpoint {path} step {step} has format {version!r}, expected one "
-                              f"of {_READABLE}")
+        raise CheckpointError(f"{where} has format {version!r}, expected one of {_READABLE}")
     for key, value in (expect or {}).items():
         if meta.get(key) != value:
-            raise CheckpointError(f"checkpoint {path} step {step} belongs to another run: its "
-                                  f"{key} is {_short(meta.get(key))}, this run's is "
-                                  f"{_short(value)}")
-    if check is not None:
-        problem = check(meta)
-        if problem:
-            raise CheckpointError(f"checkpoint {path} step {step} belongs to another run: "
-                                  f"{problem}")
+            raise CheckpointError(f"{where} belongs to another run: its {key} is "
+                                  f"{_short(meta.get(key))}, this run's is {_short(value)}")
+    if check is not None and (problem := check(meta)):
+        raise CheckpointError(f"{where} belongs to another run: {problem}")
     leaves, treedef = jax.tree.flatten(like)
     digests = meta.get("array_sha256")
     if version >= 2 and not isinstance(digests, list):
         raise _Damage("its metadata lacks the arrays' digests")
     if digests is not None and len(digests) != len(leaves):
-        raise CheckpointError(f"checkpoint {path} step {step} has {len(digests)} arrays, this run "
-                              f"has {len(leaves)}")
-    where = f"checkpoint {path} step {step}"
+        raise CheckpointError(f"{where} has {len(digests)} arrays, this run has {len(leaves)}")
     if version >= 3:
         _check_specs(where, meta, like, leaves)
         # The stored tree restored into ``like``'s structure (numpy arrays, as they were saved).
@@ -387,9 +370,8 @@ def _check_specs(where: str, meta: Mapping[str, Any], like, leaves) -> None:
 def _read_flat(mngr, where: str, step: int, leaves) -> list[np.ndarray]:
     """Arrays of a format 1 or 2 step: a flat dict ``leaf_00000`` ... in ``like``'s leaf order."""
     try:
-        flat = mngr.restore(step, args=ocp.args.Composite(arrays=ocp.args.StandardRestore()))[
-            "arrays"
-        ]
+        args = ocp.args.Composite(arrays=ocp.args.StandardRestore())
+        flat = mngr.restore(step, args=args)["arrays"]
     except Exception as e:  # noqa: BLE001
         raise _Damage(f"its arrays are unreadable ({_first_line(e)})") from None
     if len(flat) != len(leaves):
