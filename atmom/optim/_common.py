@@ -106,11 +106,9 @@ class _Rule(NamedTuple):
 
     init_nu: params -> the initial variance tree.
     finish: (grads, new_mu, old_mu, old_nu, count) -> (updates, new_nu, count + 1): the
-        optimizer's own second moment and update (as optax writes them), given the new first
-        moment; each tree is the list of the live leaves (:func:`_live_leaves`).
+        optimizer's own second moment and update (as optax writes them) on the live leaves.
     trace_form: the stored first moment is optax's trace ``m / (1 - b1)`` (SGD) rather than m.
-    eps_terms: ``(name, value)`` of the stabilising constants that ``finish`` adds in the params'
-        dtype, checked at init against that dtype (:func:`_check_eps_dtype`).
+    eps_terms: ``(name, value)`` of the constants ``finish`` adds in the params' dtype.
     """
 
     init_nu: Callable[[Any], Any]
@@ -127,16 +125,12 @@ def _saturate(tree: Any) -> Any:
 def _first_moment(g_leaves, mu_leaves, nu_leaves, stats, *, b1, eps, dof_decay, weight_rule,
                   trace_form, reduction="auto"):
     """The t-momentum step on lists of leaves; with ``trace_form`` the moments are traces."""
-    if not trace_form:
-        step = tmomentum.t_momentum(g_leaves, mu_leaves, nu_leaves, stats, b1=b1, eps=eps,
-                                    dof_decay=dof_decay, weight_rule=weight_rule,
-                                    reduction=reduction)
-        return step.mu, step.stats
-    # D is a statement about the mean m = (1 - b1) T, not about the trace T.
-    means = [(1 - b1) * t for t in mu_leaves]
+    # For a trace T, D is a statement about the mean m = (1 - b1) T, not about T.
+    means = [(1 - b1) * t for t in mu_leaves] if trace_form else mu_leaves
     step = tmomentum.t_momentum(g_leaves, means, nu_leaves, stats, b1=b1, eps=eps,
-                                dof_decay=dof_decay, weight_rule=weight_rule,
-                                reduction=reduction)
+                                dof_decay=dof_decay, weight_rule=weight_rule, reduction=reduction)
+    if not trace_form:
+        return step.mu, step.stats
     beta, one_minus, _ = tmomentum.momentum_coefficients(stats.weight_sum, step.weight,
                                                          step.stats.k, b1, weight_rule)
     # Exactly 1 at k = inf, so the trace is g + b1 T bit for bit, as optax.trace computes it.
@@ -179,8 +173,7 @@ def _t_momentum_transform(rule: _Rule, b1: Any, eps: Any, k0: Any, dof_decay: An
     def update_fn(updates, state, params=None):
         del params
         g_all, treedef = jax.tree.flatten(updates)
-        mu_all = treedef.flatten_up_to(state.mu)
-        nu_all = treedef.flatten_up_to(state.nu)
+        mu_all, nu_all = treedef.flatten_up_to(state.mu), treedef.flatten_up_to(state.nu)
         if adaptive:
             stats = tmomentum.TMomentumStats(state.weight_sum, state.z_mean, state.z_var, state.k)
         else:
