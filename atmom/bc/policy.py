@@ -45,8 +45,7 @@ class GaussianMLP(nn.Module):
     def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         for width in self.hidden_sizes:
             x = nn.Dense(width)(x)
-            x = nn.LayerNorm()(x)
-            x = nn.relu(x)
+            x = nn.relu(nn.LayerNorm()(x))
         out = nn.Dense(2 * self.action_dim)(x)
         mean, raw_log_std = jnp.split(out, 2, axis=-1)
         span = self.log_std_max - self.log_std_min
@@ -59,19 +58,14 @@ def normalization_stats(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     obs = np.asarray(obs, dtype=np.float64)
     if obs.ndim != 2 or obs.shape[0] == 0:
         raise ValueError(f"observations must be a non-empty (N, ds) array, got shape {obs.shape}")
-    mean = obs.mean(axis=0)
-    std = obs.std(axis=0)
-    std = np.where(std < _MIN_STD, 1.0, std)
-    return mean.astype(np.float32), std.astype(np.float32)
+    mean, std = obs.mean(axis=0), obs.std(axis=0)
+    return mean.astype(np.float32), np.where(std < _MIN_STD, 1.0, std).astype(np.float32)
 
 
 @dataclasses.dataclass(frozen=True)
 class Policy:
-    """A Gaussian MLP policy over ``action_dim`` actions from ``obs_dim`` observations.
-
-    All methods are pure functions of ``params`` and work on a single observation ``(ds,)`` or a
-    batch ``(..., ds)``; they jit and vmap (e.g. over seeds, with stacked ``params``).
-    """
+    """A Gaussian MLP policy over ``action_dim`` actions from ``obs_dim`` observations; its methods
+    are pure functions of ``params`` on one observation ``(ds,)`` or a batch ``(..., ds)``."""
 
     obs_dim: int
     action_dim: int
