@@ -246,9 +246,8 @@ def per_example_at_adam(learning_rate: ScalarOrSchedule, b1: Any = 0.9, b2: Any 
 def per_example_weights(grads: Any, state: optax.OptState, new_state: optax.OptState, *,
                         eps: Any = 1e-8) -> jax.Array:
     """The weights :math:`w_b` (float32 ``[B, n_leaves]``) that a per-example step gave
-    ``grads``: a pure recompute from the state before the step (:math:`m, s`) and the one after
-    (:math:`k`), with the optimizer's ``eps``, for diagnostics (e.g. the weight of known
-    outlying examples)."""
+    ``grads``, recomputed for diagnostics from the state before the step (:math:`m, s`), the one
+    after (:math:`k`) and the optimizer's ``eps``."""
     found = []
     for name, st in (("state", state), ("new_state", new_state)):
         inner = [x for x in t_momentum_states(st) if isinstance(x, ScaleByPerExampleTAdamState)]

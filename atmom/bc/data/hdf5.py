@@ -67,11 +67,10 @@ def _env_args_json(env_args: Mapping[str, Any]) -> str:
 def write(path: str | os.PathLike, episodes: Sequence[Episode], metadata: Mapping[str, Any], *,
           n_valid_expert: int = 0, env_args: Mapping[str, Any] | None = None,
           compress: bool = False) -> None:
-    """Write ``episodes`` to ``path`` atomically (temporary file in the same folder, then rename).
+    """Write ``episodes`` to ``path`` atomically (:mod:`atmom._io`).
 
     Args:
-      path: destination ``.hdf5`` file; an existing file is replaced only once the new one is
-        complete.
+      path: destination ``.hdf5`` file (an existing one is replaced once the new one is complete).
       episodes: the demonstrations, in the order they get numbered.
       metadata: JSON-serialisable; must contain ``task`` (str); its task facts
         (:data:`~atmom.bc.data.episodes.FACT_KEYS`: dims, ``obs_keys``, bounds), if any, must
@@ -178,11 +177,9 @@ def _guarded(path: str, f, fn):
 
 
 def read(path: str | os.PathLike, task: str | None = None) -> Dataset:
-    """Read and validate a dataset file; ``task`` (if given) must match the file's task.
-
-    The episodes are checked against the file's task facts and those of its task, if registered
-    (:func:`~atmom.bc.data.episodes.task_facts`). Files of schema version 1 (flat ``obs``) read
-    too.
+    """Read and validate a dataset file (schema version 2, or 1: flat ``obs``); ``task`` (if
+    given) must match the file's task. The episodes are checked against the file's task facts and
+    those of its task, if registered (:func:`~atmom.bc.data.episodes.task_facts`).
 
     Raises:
       DatasetError: the file is missing, truncated or corrupt, has an unknown schema version,
