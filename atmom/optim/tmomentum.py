@@ -219,10 +219,8 @@ def fused_mahalanobis_sq(grads: Sequence[jax.Array], mu: Sequence[jax.Array],
         padded.append(jnp.pad(t, (0, int(n_rows) * chunk - t.shape[0])))
     # One row reduction per group of leaves: few enough operands per concatenation that the
     # elementwise terms fuse into it instead of being written out.
-    sums = jnp.concatenate([
-        jnp.concatenate(padded[i : i + group]).reshape(-1, chunk).sum(axis=-1)
-        for i in range(0, len(padded), group)
-    ])
+    sums = jnp.concatenate([jnp.concatenate(padded[i : i + group]).reshape(-1, chunk).sum(axis=-1)
+                            for i in range(0, len(padded), group)])
     for idx in _segment_plan(rows, _SEGMENT_WIDTH):
         sums = jnp.concatenate([sums, jnp.zeros((1,), _F32)])[idx].sum(axis=-1)
     return saturate(sums)
@@ -240,8 +238,8 @@ def leaf_mahalanobis_sq(grads: Sequence[jax.Array], mu: Sequence[jax.Array],
         return fused_mahalanobis_sq(grads, mu, sigma2, eps)
     if len(grads) == 0:
         return jnp.zeros((0,), _F32)
-    triples = zip(grads, mu, sigma2, strict=True)
-    return jnp.stack([mahalanobis_sq(g, m, s, eps) for g, m, s in triples])
+    return jnp.stack([mahalanobis_sq(g, m, s, eps)
+                      for g, m, s in zip(grads, mu, sigma2, strict=True)])
 
 
 def check_weight_rule(weight_rule: str) -> None:
@@ -328,7 +326,8 @@ def t_momentum(grads: Sequence[jax.Array], mu: Sequence[jax.Array], sigma2: Sequ
                stats: TMomentumStats, *, b1: jax.typing.ArrayLike, eps: jax.typing.ArrayLike,
                dof_decay: jax.typing.ArrayLike | None = None, weight_rule: WeightRule = "iros2021",
                reduction: Reduction = "auto") -> TMomentumOutput:
-    r"""One t-momentum step for a list of leaves (the shared core of all t-momentum optimizers).
+    r"""One t-momentum step for a list of leaves (a :class:`TMomentumOutput`): the shared core of
+    all t-momentum optimizers.
 
     Args:
         grads: the gradient leaves :math:`g`.
@@ -344,9 +343,6 @@ def t_momentum(grads: Sequence[jax.Array], mu: Sequence[jax.Array], sigma2: Sequ
         reduction: how the per-leaf :math:`D` are summed: ``"per_leaf"`` (:func:`mahalanobis_sq`),
             ``"fused"`` (:func:`fused_mahalanobis_sq`) or ``"auto"`` (default: fused from
             :data:`FUSED_MIN_LEAVES` leaves on); the two agree to float32 rounding.
-
-    Returns:
-        A :class:`TMomentumOutput`.
     """
     sizes = leaf_sizes(grads)
     check_weight_rule(weight_rule)
@@ -364,9 +360,7 @@ def t_momentum(grads: Sequence[jax.Array], mu: Sequence[jax.Array], sigma2: Sequ
                                            dof_decay, eps)
     w = student_t_weight(dist, k, sizes)
     beta, one_minus, weight_sum = momentum_coefficients(stats.weight_sum, w, k, b1, weight_rule)
-    new_mu = [
-        mix_moment(g, m, beta[i], one_minus[i])
-        for i, (g, m) in enumerate(zip(grads, mu, strict=True))
-    ]
+    new_mu = [mix_moment(g, m, beta[i], one_minus[i])
+              for i, (g, m) in enumerate(zip(grads, mu, strict=True))]
     new_stats = TMomentumStats(weight_sum=weight_sum, z_mean=z_mean, z_var=z_var, k=k)
     return TMomentumOutput(mu=new_mu, stats=new_stats, mahalanobis=dist, weight=w)
