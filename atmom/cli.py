@@ -217,8 +217,7 @@ def lock_output(out: str) -> Iterator[None]:
             if os.path.samestat(os.fstat(fd), os.stat(path)):
                 break
         os.close(fd)
-    stale = _holder(fd)
-    if stale:
+    if stale := _holder(fd):
         logger.info(f"{path}: taking over the lock left by pid {stale.get('pid')} "
                     f"({stale.get('command')}), which is no longer running")
     me = {"pid": os.getpid(), "host": socket.gethostname(),

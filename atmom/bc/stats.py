@@ -76,8 +76,7 @@ class Comparison(NamedTuple):
     """Paired comparison of two rows: ``mean(a - b)`` over ``n`` seeds.
 
     Attributes:
-      point: the mean difference.
-      low, high: its ``confidence`` BCa bootstrap interval.
+      point, low, high: the mean difference and its ``confidence`` BCa bootstrap interval.
       p: two-sided p-value of "mean difference = 0" (paired t-test).
       p_equiv: TOST p-value of "|mean difference| >= margin", ``None`` without a margin.
       n: number of seeds (pairs; over all datasets).
@@ -149,9 +148,8 @@ def paired_comparison(a, b, *, margin: float | None = None, confidence: float = 
     point, low, high = bootstrap_difference(a, b, confidence, n_boot=n_boot, seed=seed,
                                             paired=True)
     d = a - b
-    p_equiv = None
-    if margin is not None:
-        p_equiv = max(_t_pvalue(d, -margin, "greater"), _t_pvalue(d, margin, "less"))
+    p_equiv = (None if margin is None else
+               max(_t_pvalue(d, -margin, "greater"), _t_pvalue(d, margin, "less")))
     return Comparison(point=float(point), low=float(low), high=float(high),
                       p=_t_pvalue(d, 0.0, "two-sided"), p_equiv=p_equiv, n=int(d.size))
 
@@ -245,8 +243,7 @@ def pool_runs(points: Sequence[float], ses: Sequence[float], *,
               confidence: float = 0.95) -> RunPool:
     """Estimates ``points`` of one difference from several runs, with standard errors ``ses``,
     pooled (module docstring: the t interval over runs and the DerSimonian-Laird estimate)."""
-    y = np.asarray(points, dtype=np.float64)
-    s = np.asarray(ses, dtype=np.float64)
+    y, s = np.asarray(points, dtype=np.float64), np.asarray(ses, dtype=np.float64)
     if y.ndim != 1 or y.shape != s.shape:
         raise ValueError(f"points and ses must be 1-D of one length, got {y.shape} and {s.shape}")
     if y.size < 2:

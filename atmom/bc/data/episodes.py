@@ -159,8 +159,8 @@ def _check_obs_keys(obs_keys, obs_dim: int, prefix: str) -> list[list]:
     try:
         keys = [[str(k), int(w)] for k, w in obs_keys]
     except (TypeError, ValueError):
-        raise DatasetError(f"{prefix}obs_keys must be (name, width) pairs, got {obs_keys!r}"
-                           ) from None
+        raise DatasetError(f"{prefix}obs_keys must be (name, width) pairs, got "
+                           f"{obs_keys!r}") from None
     names = [k for k, _ in keys]
     if not keys or len(set(names)) != len(names) or any(not k or "/" in k for k in names):
         raise DatasetError(f"{prefix}obs_keys need distinct non-empty names without '/', "
