@@ -111,8 +111,7 @@ class ScaleByAdaTermState(NamedTuple):
 
 def _leaf_step(g, m, v, s, nu, b1, b2, eps, eps2):
     """The elementwise part for one leaf (float32); ``nu`` is that leaf's scalar dof."""
-    g = g.astype(_F32)
-    m, v, s = m.astype(_F32), v.astype(_F32), s.astype(_F32)
+    g, m, v, s = g.astype(_F32), m.astype(_F32), v.astype(_F32), s.astype(_F32)
     diff = g - m
     delta = jnp.minimum(diff * diff, _F32_MAX)
     sigma2 = jnp.minimum(v + s, _F32_MAX)
@@ -196,8 +195,7 @@ def scale_by_adaterm(b1: Numeric = 0.9, b2: Numeric = 0.9,
         del params
         g_all, treedef = jax.tree.flatten(updates)
         m_all, v_all, s_all = (treedef.flatten_up_to(x) for x in (state.mu, state.nu, state.floor))
-        b1_, b2_ = jnp.asarray(b1, _F32), jnp.asarray(b2, _F32)
-        eps_ = jnp.asarray(eps, _F32)
+        b1_, b2_, eps_ = jnp.asarray(b1, _F32), jnp.asarray(b2, _F32), jnp.asarray(eps, _F32)
         eps2 = eps_ * eps_
         count = optax.safe_increment(state.count)
         # Integer and empty leaves pass through (atmom.optim._common._live_leaves).
@@ -209,10 +207,8 @@ def scale_by_adaterm(b1: Numeric = 0.9, b2: Numeric = 0.9,
         steps = [_leaf_step(g, m, v, s, k_old[i], b1_, b2_, eps_, eps2)
                  for i, (g, m, v, s) in enumerate(zip(*leaves, strict=True))]
         dbar, tau1, tau2 = (jnp.stack([x[j] for x in steps]) for j in (3, 4, 5))
-        k = _dof_step(k_old, dbar, jnp.asarray(k_dof, _F32), eps_,
-                      jnp.asarray(dof_decay, _F32))
-        bias1 = (1 - tau1) * bias1_old + tau1
-        bias2 = (1 - tau2) * bias2_old + tau2
+        k = _dof_step(k_old, dbar, jnp.asarray(k_dof, _F32), eps_, jnp.asarray(dof_decay, _F32))
+        bias1, bias2 = (1 - tau1) * bias1_old + tau1, (1 - tau2) * bias2_old + tau2
         if adaptive_bias_correction:
             c1, c2 = bias1, bias2
         else:
@@ -230,9 +226,8 @@ def scale_by_adaterm(b1: Numeric = 0.9, b2: Numeric = 0.9,
             k = _put(state.k, live, k)
             bias1, bias2 = _put(state.bias1, live, bias1), _put(state.bias2, live, bias2)
         unflat = lambda xs: jax.tree.unflatten(treedef, xs)
-        new_state = ScaleByAdaTermState(count, unflat(mus), unflat(vs), unflat(ss), k, bias1,
-                                        bias2)
-        return unflat(out), new_state
+        return unflat(out), ScaleByAdaTermState(count, unflat(mus), unflat(vs), unflat(ss), k,
+                                                bias1, bias2)
 
     return optax.GradientTransformation(init_fn, update_fn)
 
