@@ -156,9 +156,8 @@ def _t_momentum_transform(rule: _Rule, b1: Any, eps: Any, k0: Any, dof_decay: An
     mu_dtype = None if mu_dtype is None else jax.dtypes.canonicalize_dtype(mu_dtype)
 
     def make_state(count, mu, nu, stats):
-        if adaptive:
-            return adaptive_state(count, mu, nu, stats.weight_sum, stats.z_mean, stats.z_var,
-                                  stats.k)
+        if adaptive:  # TMomentumStats' fields in the states' order
+            return adaptive_state(count, mu, nu, *stats)
         return fixed_state(count, mu, nu, stats.weight_sum, stats.k)
 
     def init_fn(params):
