@@ -183,12 +183,10 @@ def _scale_by_per_example(b1, b2, eps, k0, dof_decay, mu_dtype) -> optax.Gradien
                            m if mu_dtype is None else m.astype(mu_dtype), v, s))
         out, mu, nu, s2 = (treedef.unflatten([x[j] for x in leaves]) for j in range(4))
 
-        def keep(new, old):  # inactive leaves keep their statistics
-            return jnp.where(active, new, old)
-
+        keep = lambda new, old: jnp.where(active, new, old)  # inactive leaves keep their stats
         return out, ScaleByPerExampleTAdamState(
-            count, mu, nu, s2, keep(weight_sum, state.weight_sum),
-            keep(z_mean, state.z_mean), keep(z_var, state.z_var), keep(k, state.k))
+            count, mu, nu, s2, keep(weight_sum, state.weight_sum), keep(z_mean, state.z_mean),
+            keep(z_var, state.z_var), keep(k, state.k))
 
     return optax.GradientTransformation(init_fn, update_fn)
 

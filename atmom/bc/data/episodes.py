@@ -81,10 +81,9 @@ class Episode:
                                f"{actions.shape[0]}, deviation {deviation.shape[0]}")
         if self.operator not in OPERATORS:
             raise DatasetError(f"operator must be one of {OPERATORS}, got {self.operator!r}")
-        object.__setattr__(self, "obs", obs)
-        object.__setattr__(self, "actions", actions)
-        object.__setattr__(self, "deviation", deviation)
-        object.__setattr__(self, "success", bool(self.success))
+        for name, x in (("obs", obs), ("actions", actions), ("deviation", deviation),
+                        ("success", bool(self.success))):
+            object.__setattr__(self, name, x)
         for name, want in (("states", None), ("rewards", (t,)), ("next_obs", obs.shape)):
             x = getattr(self, name)
             if x is None:
