@@ -155,20 +155,14 @@ def _file_digest(path: str) -> str:
 
 
 def _step_files(step_dir: str) -> list[str]:
-    out = []
-    for root, _, files in os.walk(step_dir):
-        for name in files:
-            rel = os.path.relpath(os.path.join(root, name), step_dir)
-            if rel != MANIFEST:
-                out.append(rel)
-    return sorted(out)
+    rels = (os.path.relpath(os.path.join(root, name), step_dir)
+            for root, _, files in os.walk(step_dir) for name in files)
+    return sorted(rel for rel in rels if rel != MANIFEST)
 
 
 def _write_manifest(step_dir: str) -> None:
-    files = {}
-    for rel in _step_files(step_dir):
-        full = os.path.join(step_dir, rel)
-        files[rel] = [os.path.getsize(full), _file_digest(full)]
+    paths = {rel: os.path.join(step_dir, rel) for rel in _step_files(step_dir)}
+    files = {rel: [os.path.getsize(p), _file_digest(p)] for rel, p in paths.items()}
     atomic_write_bytes(os.path.join(step_dir, MANIFEST),
                        json.dumps({"files": files}, sort_keys=True).encode())
 

@@ -104,10 +104,7 @@ def pad_rows(tree, size: int):
 
 
 def _pad_device(x: jax.Array, size: int) -> jax.Array:
-    def pad(v):
-        return jnp.concatenate([v, jnp.repeat(v[-1:], size - v.shape[0], axis=0)])
-
-    return jax.jit(pad)(x)
+    return jax.jit(lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], size - v.shape[0], 0)]))(x)
 
 
 def unpad_rows(tree, n: int):
