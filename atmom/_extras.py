@@ -61,11 +61,8 @@ def needs_extra(extra: str, what: str | None = None) -> Iterator[None]:
         top = (err.name or "").partition(".")[0]
         if top not in PROVIDED_BY or isinstance(err, MissingExtraError):
             raise
-        who = what or f"atmom[{extra}]"
-        dist = PROVIDED_BY[top][1]
-        raise MissingExtraError(
-            f"{who} needs {dist}, which is not installed: {hint}", name=err.name
-        ) from None
+        raise MissingExtraError(f"{what or f'atmom[{extra}]'} needs {PROVIDED_BY[top][1]}, which "
+                                f"is not installed: {hint}", name=err.name) from None
 
 
 def missing(extra: str) -> list[str]:
@@ -109,7 +106,6 @@ def _command(prog: str, module: str, extra: str, not_needed: tuple[str, ...] = (
 
 
 def export_command() -> int:
-    """``atmom-export``: ``python -m atmom.bc.export`` (needs ``atmom[minari]``; of ``[bc]`` only
-    h5py)."""
+    """``atmom-export``: ``python -m atmom.bc.export`` (``[minari]``; of ``[bc]`` only h5py)."""
     return _command("atmom-export", "atmom.bc.export", "minari",
                     not_needed=("flax", "orbax-checkpoint", "tqdm"))
