@@ -124,10 +124,11 @@ def to_minari(source: str | os.PathLike | atdata.Dataset, dataset_id: str, *,
       DatasetError: the source is invalid or lacks what Minari needs (and no fallback is given).
       ValueError: Minari refuses the id (bad syntax, or the dataset exists).
     """
-    with needs_extra("minari", "atmom.bc.export (Minari datasets)"):
+    with needs_extra("minari", "atmom.bc.export (Minari datasets)"):  # the optional extra
         import gymnasium as gym
         import minari
         from minari.data_collector import EpisodeBuffer
+        from minari.storage.datasets_root_dir import get_dataset_path
     ds = source if isinstance(source, atdata.Dataset) else atdata.read(source)
     episodes = ds.episodes if split is None else ds.split(split)
     if not episodes:
@@ -152,8 +153,6 @@ def to_minari(source: str | os.PathLike | atdata.Dataset, dataset_id: str, *,
     facts = atdata.task_facts(ds.episodes, ds.task, ds.metadata)
     obs_space, act_space, bounds = _spaces(gym, facts, episodes)
     with warnings.catch_warnings(), _datasets_root(root):
-        from minari.storage.datasets_root_dir import get_dataset_path
-
         folder = get_dataset_path(dataset_id)
         existed = os.path.exists(folder)
         try:
