@@ -1,9 +1,7 @@
 r"""BCND-style iterative reweighting: a label-free robust-BC baseline that is not an optimizer.
 
-Behavioral cloning from noisy demonstrations (Sasaki & Yamashina, ICLR 2021) trusts a sample in
-proportion to how likely the previously learned policy finds it: noisy actions are rare under a
-policy fitted mostly to the consistent (expert) majority, so they lose weight round by round.
-Round :math:`r = 0, \dots, R-1` trains a fresh policy :math:`\pi_r` on the weighted NLL
+Behavioral cloning from noisy demonstrations (Sasaki & Yamashina, ICLR 2021): round
+:math:`r = 0, \dots, R-1` trains a fresh policy :math:`\pi_r` on the weighted NLL
 
 .. math::
 
@@ -12,23 +10,10 @@ Round :math:`r = 0, \dots, R-1` trains a fresh policy :math:`\pi_r` on the weigh
     \omega^{(0)} \equiv 1, \qquad
     \omega^{(r+1)}_i = N \frac{\pi_r(a_i \mid s_i)}{\sum_j \pi_r(a_j \mid s_j)}
 
-so the weights have mean 1 over the :math:`N` training samples (computed from log-likelihoods with
-a log-sum-exp, since Gaussian densities span many orders of magnitude). Mini-batches, state-noise
-augmentation :math:`\tilde s = s + \eta \epsilon` and the optimizer (plain Adam by default) are
-those of :mod:`atmom.bc.train`; every round picks its best parameters by validation NLL like
-``atmom.bc.train`` does, and the round's best policy defines the next weights (on the clean
-observations, no noise).
-
-Differences from the paper, on purpose: one policy per round and seed instead of an ensemble of
-:math:`K` policies averaged into the weights (the seeds here are independent repetitions), and a
-fixed number of rounds.
-
-``make_train(config, data) -> train(key)`` is pure and vmaps over seeds like
-:func:`atmom.bc.train.make_train` (``make_train_fn(config, dims) -> train(key, arrays)`` with the
-data as an argument); ``fit_bcnd(config, data, seeds)`` runs it jitted and vmapped, one compiled
-program for every dataset of a shape. Each round is :mod:`atmom.bc.train`'s own loop with
-per-sample weights on its NLL (``Policy.nll(..., weights)``), so BCND and plain BC share every
-step but the weights.
+(weights of mean 1, from log-likelihoods with a log-sum-exp; :math:`\pi_r` is the round's best
+policy by validation NLL, on the clean observations). Each round is :mod:`atmom.bc.train`'s own
+loop with per-sample weights on its NLL. On purpose one policy per round and seed instead of the
+paper's ensemble of :math:`K`, and a fixed number of rounds (``docs/beyond.md``, "BCND").
 
 Reference:
     Sasaki, Yamashina, "Behavioral cloning from noisy demonstrations", ICLR 2021.
@@ -53,15 +38,9 @@ from atmom.bc.train import TrainConfig, _program, seed_keys
 
 @dataclasses.dataclass(frozen=True)
 class BCNDConfig:
-    """BCND: ``rounds`` rounds of weighted BC, each with the settings of ``train``.
-
-    Attributes:
-        rounds: number of policies trained in sequence (>= 1); round 0 is plain BC, so
-            ``rounds=1`` is plain BC.
-        train: the BC settings of every round (optimizer, steps, batch, network, noise,
-            validation interval). ``chunk_size`` is not used (each round is one scan), nor the
-            dof trace that ``log_dof_every`` sets.
-    """
+    """BCND: ``rounds`` (>= 1) policies trained in sequence, each with the BC settings of
+    ``train`` (but ``chunk_size``: each round is one scan, and the dof trace); round 0 is plain
+    BC."""
 
     rounds: int = 3
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
@@ -83,12 +62,10 @@ class BCNDResult(NamedTuple):
     """Output of ``train(key)`` (with a leading seed axis from :func:`fit_bcnd`).
 
     Attributes:
-        params: the last round's final policy parameters (network + normalisation statistics).
-        best_params: the last round's parameters with the lowest validation NLL.
+        params, best_params: the last round's final parameters and those of lowest validation NLL.
         best_val_nll: per round, the best validation NLL, ``(rounds,)``.
         weights: the sample weights each round trained with, ``(rounds, N)``; row 0 is all ones.
-        next_weights: the weights the last round's best policy gives, ``(N,)`` (what a further
-            round would use).
+        next_weights: the weights the last round's best policy gives, ``(N,)``.
         ess: effective sample size fraction :math:`(\\sum\\omega)^2 / (N \\sum \\omega^2)` of each
             row of ``weights``, ``(rounds,)``.
         val_nll: validation NLL every ``eval_every`` steps, ``(rounds, num_steps // eval_every)``.
@@ -112,9 +89,8 @@ def normalized_weights(log_lik: jax.Array) -> jax.Array:
 def make_train_fn(config: BCNDConfig, dims: tuple[int, int], *, step: StepFn | None = None
                   ) -> Callable[[jax.Array, TrainArrays], BCNDResult]:
     """Build ``train(key, arrays) -> BCNDResult`` for data of ``dims = (obs_dim, action_dim)``
-    (``arrays`` from ``atmom.bc.arrays.train_arrays``): all rounds in one pure function,
-    jit/vmap-able; ``step`` replaces the built-in optimizer step, as in
-    ``atmom.bc.train.make_train``."""
+    (``atmom.bc.arrays.train_arrays``): all rounds in one pure, jit/vmap-able function; ``step``
+    replaces the built-in optimizer step, as in ``atmom.bc.train.make_train``."""
     if not isinstance(config, BCNDConfig):
         raise ValueError(f"config must be a BCNDConfig, got {type(config).__name__}")
     tc = config.train

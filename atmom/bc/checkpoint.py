@@ -1,24 +1,14 @@
 """Checkpoints of training runs with orbax: a pytree of arrays plus JSON metadata per step.
 
 Layout: ``<directory>/<step>/{arrays,meta}``, managed by one ``orbax.checkpoint.CheckpointManager``
-per folder: :class:`Checkpointer` keeps it open for a run's lifetime (``fit`` makes one, saves
-every chunk through it and closes it at the end, also on an exception or Ctrl-C); the module
-functions :func:`save`, :func:`restore`, :func:`latest_step` and :func:`all_steps` open one for a
-single call. Orbax writes each step into a temporary directory and renames it when complete, so a
-crash mid-write never leaves a step that looks finished. The tree is stored as it is
-(``ocp.args.StandardSave``, arrays named by their path in the tree) and restored with
-``ocp.args.StandardRestore`` into the structure of a caller-given ``like`` tree (arrays or
-shape-dtype structs), after the leaf count, paths, shapes and dtypes recorded in the step's
-metadata are checked against it; ``expect`` entries are compared with the stored metadata. Any
-mismatch, a missing step or an unreadable checkpoint raises one clear error.
-
-Orbax does not notice a changed byte: a flipped bit in an array file restores as a wrong value. So
-each step's metadata holds the SHA-256 of every array (checked after reading them), and once the
-step is committed a manifest of its files' sizes and digests is written beside it
-(``<step>/files.sha256.json``), checked before orbax reads anything: a truncated, missing or changed
-file is named in one line instead of failing inside orbax's concurrent reads (whose aborted reads
-print a traceback each on stderr). A damaged step raises :class:`CheckpointError` naming the newest
-intact step; ``fallback=True`` restores that one instead.
+per folder: :class:`Checkpointer` keeps it open for a run (``fit``), the module functions open
+one for a single call. Orbax writes each step into a temporary directory and renames it when
+complete. The tree is stored as it is (arrays named by their path) and restored into the
+structure of a caller-given ``like`` tree after the paths, shapes and dtypes recorded in the
+step's metadata are checked against it. Orbax does not notice a changed byte, so each step holds
+the SHA-256 of every array and, beside it, a manifest of its files' sizes and digests
+(``files.sha256.json``), checked before orbax reads anything: a damaged step raises
+:class:`DamagedCheckpointError` naming the newest intact step, which ``fallback=True`` restores.
 """
 
 from __future__ import annotations
@@ -42,8 +32,8 @@ from atmom._io import atomic_write_bytes, writing
 with needs_extra("bc", __name__):
     import orbax.checkpoint as ocp
 
-# 3: the tree as it is (arrays named by their paths), with each array's path, dtype and shape in
-# the metadata. 2: a flat tree (leaf_00000 ...) with per-array SHA-256. 1: no digests. All read.
+# 3: the tree as it is, each array's path, dtype and shape in the metadata. 2: a flat tree
+# (leaf_00000 ...) with per-array SHA-256. 1: no digests. All read.
 FORMAT_VERSION = 3
 _READABLE = (1, 2, 3)
 MANIFEST = "files.sha256.json"
@@ -58,10 +48,8 @@ class CheckpointError(ValueError):
 
 
 class DamagedCheckpointError(CheckpointError):
-    """A checkpoint step's files or arrays are not what was written (truncated, changed, missing).
-
-    ``intact_step`` is the newest older step that verifies, or None.
-    """
+    """A checkpoint step's files or arrays are not what was written (truncated, changed, missing);
+    ``intact_step`` is the newest older step that verifies, or None."""
 
     def __init__(self, message: str, step: int, intact_step: int | None = None):
         super().__init__(message)
@@ -69,26 +57,17 @@ class DamagedCheckpointError(CheckpointError):
 
 
 def _manager(directory: str | os.PathLike, *, create: bool) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(
-        max_to_keep=_MAX_TO_KEEP,
-        create=create,
-        # Synchronous: "save returned" must mean "on disk", or resume could see a half-written run.
-        enable_async_checkpointing=False,
-    )
-    return ocp.CheckpointManager(
-        os.path.abspath(directory), options=options, item_names=("arrays", "meta")
-    )
+    # Synchronous: "save returned" must mean "on disk", or resume could see a half-written run.
+    options = ocp.CheckpointManagerOptions(max_to_keep=_MAX_TO_KEEP, create=create,
+                                           enable_async_checkpointing=False)
+    return ocp.CheckpointManager(os.path.abspath(directory), options=options,
+                                 item_names=("arrays", "meta"))
 
 
 class Checkpointer:
     """The checkpoints of one folder through one orbax ``CheckpointManager``, open until
-    :meth:`close` (or the end of a ``with`` block): a run saves every chunk through the same
-    manager instead of setting one up per save.
-
-    ``create=False`` opens an existing folder only (:class:`CheckpointError` if it is missing).
-    Steps moved in or out of the folder by anything else than this object are seen after
-    :meth:`reload`.
-    """
+    :meth:`close` (or the end of a ``with`` block). ``create=False`` opens an existing folder only
+    (:class:`CheckpointError` if it is missing)."""
 
     def __init__(self, directory: str | os.PathLike, *, create: bool = True):
         self.directory = os.path.abspath(os.fspath(directory))
@@ -102,8 +81,7 @@ class Checkpointer:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def close(self) -> None:
-        """Close the manager (idempotent)."""
+    def close(self) -> None:  # idempotent
         if self._mngr is not None:
             mngr, self._mngr = self._mngr, None
             mngr.close()
@@ -131,15 +109,9 @@ class Checkpointer:
         (JSON-able) as step ``step``; returns once it is on disk with its manifest."""
         _save(self.manager, self.directory, step, tree, meta)
 
-    def restore(
-        self,
-        like,
-        *,
-        expect: Mapping[str, Any] | None = None,
-        step: int | None = None,
-        check: Callable[[Mapping[str, Any]], str | None] | None = None,
-        fallback: bool = False,
-    ) -> tuple[Any, dict[str, Any]]:
+    def restore(self, like, *, expect: Mapping[str, Any] | None = None, step: int | None = None,
+                check: Callable[[Mapping[str, Any]], str | None] | None = None,
+                fallback: bool = False) -> tuple[Any, dict[str, Any]]:
         """As the module function :func:`restore`, through this object's manager."""
         return _restore(self.manager, self.directory, like, expect, step, check, fallback)
 
@@ -183,28 +155,21 @@ def _file_digest(path: str) -> str:
 
 
 def _step_files(step_dir: str) -> list[str]:
-    out = []
-    for root, _, files in os.walk(step_dir):
-        for name in files:
-            rel = os.path.relpath(os.path.join(root, name), step_dir)
-            if rel != MANIFEST:
-                out.append(rel)
-    return sorted(out)
+    rels = (os.path.relpath(os.path.join(root, name), step_dir)
+            for root, _, files in os.walk(step_dir) for name in files)
+    return sorted(rel for rel in rels if rel != MANIFEST)
 
 
 def _write_manifest(step_dir: str) -> None:
-    files = {}
-    for rel in _step_files(step_dir):
-        full = os.path.join(step_dir, rel)
-        files[rel] = [os.path.getsize(full), _file_digest(full)]
+    paths = {rel: os.path.join(step_dir, rel) for rel in _step_files(step_dir)}
+    files = {rel: [os.path.getsize(p), _file_digest(p)] for rel, p in paths.items()}
     atomic_write_bytes(os.path.join(step_dir, MANIFEST),
                        json.dumps({"files": files}, sort_keys=True).encode())
 
 
 def _manifest_problem(step_dir: str) -> str | None:
     """What differs between a step's files and its manifest; None when they agree or when the step
-    has no manifest (a run killed between orbax's commit and the manifest; the array digests
-    still guard it)."""
+    has no manifest (killed before writing it: the array digests still guard it)."""
     path = os.path.join(step_dir, MANIFEST)
     if not os.path.exists(path):
         return None
@@ -224,7 +189,6 @@ def _manifest_problem(step_dir: str) -> str | None:
     return None
 
 
-
 def _leaf_paths(tree) -> list[str]:
     return [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
 
@@ -237,22 +201,16 @@ def save(directory: str | os.PathLike, step: int, tree, meta: Mapping[str, Any])
 
 
 def _save(mngr, directory: str, step: int, tree, meta: Mapping[str, Any]) -> None:
-    if not _is_step(step):
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
         raise ValueError(f"step must be a non-negative int, got {step!r}")
     host = jax.tree.map(np.asarray, jax.device_get(tree))
     leaves = jax.tree.leaves(host)
-    meta = {
-        **meta,
-        "format_version": FORMAT_VERSION,
-        "step": step,
-        "array_sha256": [array_digest(x) for x in leaves],
-        # What a restore checks its ``like`` tree against before orbax reads any array.
-        "array_paths": _leaf_paths(host),
-        "array_specs": [[_dtype_name(x), list(x.shape)] for x in leaves],
-    }
-    # Orbax on a full disk fails in many threads, each printing a traceback (some after save
-    # returns: "Event loop is closed"), and leaves its temporary step folder: so the space is
-    # checked first, and a failure still removes that folder and raises one error.
+    # The paths and specs are what a restore checks its ``like`` tree against before reading.
+    meta = {**meta, "format_version": FORMAT_VERSION, "step": step,
+            "array_sha256": [array_digest(x) for x in leaves], "array_paths": _leaf_paths(host),
+            "array_specs": [[_dtype_name(x), list(x.shape)] for x in leaves]}
+    # Orbax on a full disk fails in many threads, each printing a traceback, and leaves its
+    # temporary step folder: so the space is checked first, and a failure removes that folder.
     need = sum(x.nbytes for x in leaves) + _HEADROOM
     if shutil.disk_usage(directory).free < need:
         raise OSError(errno.ENOSPC, f"No space left on device (a checkpoint step needs about "
@@ -276,14 +234,10 @@ def _save(mngr, directory: str, step: int, tree, meta: Mapping[str, Any]) -> Non
                               f"{_first_line(e)}") from None
     finally:
         absl.setLevel(level)
-    # Every process of a multi-process run calls save (orbax's save is collective) and all see
-    # the same files: one manifest, from the primary process, as orbax writes its metadata.
+    # Every process of a multi-process run calls save (it is collective): one manifest, from the
+    # primary process, as orbax writes its metadata.
     if jax.process_index() == 0:
         _write_manifest(os.path.join(directory, str(step)))
-
-
-def _is_step(step) -> bool:
-    return isinstance(step, int) and not isinstance(step, bool) and step >= 0
 
 
 def _first_line(e: BaseException, limit: int = 160) -> str:
@@ -296,22 +250,15 @@ class _Damage(Exception):
     """Internal: one step failed to verify (message without the step's name)."""
 
 
-def restore(
-    directory: str | os.PathLike,
-    like,
-    *,
-    expect: Mapping[str, Any] | None = None,
-    step: int | None = None,
-    check: Callable[[Mapping[str, Any]], str | None] | None = None,
-    fallback: bool = False,
-) -> tuple[Any, dict[str, Any]]:
-    """Read checkpoint ``step`` (default: latest) into the structure of ``like``.
+def restore(directory: str | os.PathLike, like, *, expect: Mapping[str, Any] | None = None,
+            step: int | None = None, check: Callable[[Mapping[str, Any]], str | None] | None = None,
+            fallback: bool = False) -> tuple[Any, dict[str, Any]]:
+    """Read checkpoint ``step`` (default: latest) into the structure of ``like`` (arrays or
+    shape-dtype structs): ``(tree, meta)`` with numpy leaves, ``meta["step"]`` the step read.
 
-    Returns ``(tree, meta)`` with numpy leaves (``meta["step"]`` is the step read). ``like`` may
-    hold arrays or shape-dtype structs. ``check(meta)`` may return why the checkpoint does not
-    belong to the caller's run (raised as a :class:`CheckpointError`). A damaged step raises
-    :class:`DamagedCheckpointError` naming the newest intact older step; with ``fallback=True``
-    that step is restored instead (still raising when there is none).
+    ``expect`` entries must equal the stored metadata's, and ``check(meta)`` may return why the
+    checkpoint is not the caller's run (each a :class:`CheckpointError`). A damaged step raises
+    :class:`DamagedCheckpointError`; ``fallback=True`` restores the newest intact older one.
     """
     with Checkpointer(directory, create=False) as c:
         return c.restore(like, expect=expect, step=step, check=check, fallback=fallback)
@@ -336,50 +283,36 @@ def _restore(mngr, path: str, like, expect, step, check, fallback) -> tuple[Any,
                 return result
             intact = older
             break
-        if intact is None:
-            hint = "no older step is intact"
-        else:
-            hint = f"newest intact step: {intact} (fallback=True resumes from it)"
+        hint = ("no older step is intact" if intact is None else
+                f"newest intact step: {intact} (fallback=True resumes from it)")
         raise DamagedCheckpointError(
             f"checkpoint {path} step {step} is damaged: {damage}; {hint}", step, intact
         ) from None
 
 
 def _restore_step(mngr, path: str, step: int, like, expect, check) -> tuple[Any, dict[str, Any]]:
-    problem = _manifest_problem(os.path.join(path, str(step)))
-    if problem:
+    if problem := _manifest_problem(os.path.join(path, str(step))):
         raise _Damage(problem)
     try:
         meta = dict(mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
                     ["meta"])
     except Exception as e:  # noqa: BLE001 - any read failure means the same to the caller
         raise _Damage(f"its metadata is unreadable ({_first_line(e)})") from None
-    version = meta.get("format_version")
+    where, version = f"checkpoint {path} step {step}", meta.get("format_version")
     if version not in _READABLE:
-        raise CheckpointError(
-            f"checkpoint {path} step {step} has format {version!r}, expected one of {_READABLE}"
-        )
+        raise CheckpointError(f"{where} has format {version!r}, expected one of {_READABLE}")
     for key, value in (expect or {}).items():
         if meta.get(key) != value:
-            raise CheckpointError(
-                f"checkpoint {path} step {step} belongs to another run: its {key} is "
-                f"{_short(meta.get(key))}, this run's is {_short(value)}"
-            )
-    if check is not None:
-        problem = check(meta)
-        if problem:
-            raise CheckpointError(
-                f"checkpoint {path} step {step} belongs to another run: {problem}"
-            )
+            raise CheckpointError(f"{where} belongs to another run: its {key} is "
+                                  f"{_short(meta.get(key))}, this run's is {_short(value)}")
+    if check is not None and (problem := check(meta)):
+        raise CheckpointError(f"{where} belongs to another run: {problem}")
     leaves, treedef = jax.tree.flatten(like)
     digests = meta.get("array_sha256")
     if version >= 2 and not isinstance(digests, list):
         raise _Damage("its metadata lacks the arrays' digests")
     if digests is not None and len(digests) != len(leaves):
-        raise CheckpointError(
-            f"checkpoint {path} step {step} has {len(digests)} arrays, this run has {len(leaves)}"
-        )
-    where = f"checkpoint {path} step {step}"
+        raise CheckpointError(f"{where} has {len(digests)} arrays, this run has {len(leaves)}")
     if version >= 3:
         _check_specs(where, meta, like, leaves)
         # The stored tree restored into ``like``'s structure (numpy arrays, as they were saved).
@@ -406,10 +339,8 @@ def _check_array(where: str, i: int, dtype, shape, ref) -> None:
     # By name: bfloat16 and the other ml_dtypes have no distinct numpy type string.
     stored, ours = str(np.dtype(dtype)) if not isinstance(dtype, str) else dtype, _dtype_name(ref)
     if tuple(shape) != tuple(ref.shape) or stored != ours:
-        raise CheckpointError(
-            f"{where}: array {i} is {stored}{list(shape)}, this run "
-            f"expects {ours}{list(ref.shape)}"
-        )
+        raise CheckpointError(f"{where}: array {i} is {stored}{list(shape)}, this run "
+                              f"expects {ours}{list(ref.shape)}")
 
 
 def _dtype_name(x) -> str:
@@ -426,17 +357,15 @@ def _check_specs(where: str, meta: Mapping[str, Any], like, leaves) -> None:
     ours = _leaf_paths(like)
     for i, (stored, mine) in enumerate(zip(paths, ours, strict=True)):
         if stored != mine:
-            raise CheckpointError(
-                f"{where}: array {i} is {_short(stored)} there, {_short(mine)} in this run's tree"
-            )
+            raise CheckpointError(f"{where}: array {i} is {_short(stored)} there, {_short(mine)} "
+                                  "in this run's tree")
 
 
 def _read_flat(mngr, where: str, step: int, leaves) -> list[np.ndarray]:
     """Arrays of a format 1 or 2 step: a flat dict ``leaf_00000`` ... in ``like``'s leaf order."""
     try:
-        flat = mngr.restore(step, args=ocp.args.Composite(arrays=ocp.args.StandardRestore()))[
-            "arrays"
-        ]
+        args = ocp.args.Composite(arrays=ocp.args.StandardRestore())
+        flat = mngr.restore(step, args=args)["arrays"]
     except Exception as e:  # noqa: BLE001
         raise _Damage(f"its arrays are unreadable ({_first_line(e)})") from None
     if len(flat) != len(leaves):

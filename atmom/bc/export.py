@@ -1,27 +1,14 @@
-"""Export a demonstration dataset to another tool's format: a Minari dataset (Farama's offline-RL
-datasets, ``minari`` 0.5).
+"""Export a demonstration dataset as a Minari dataset (Farama's offline-RL datasets, ``minari``
+0.5): ``python -m atmom.bc.export demos/TASK.hdf5 --minari atmom/TASK/demos-v0`` or
+:func:`to_minari`, under Minari's datasets folder (``MINARI_DATASETS_PATH``, else
+``~/.minari/datasets``; ``--root`` picks another).
 
-``python -m atmom.bc.export demos/TASK.hdf5 --minari atmom/TASK/demos-v0`` writes the dataset
-under Minari's datasets folder (``MINARI_DATASETS_PATH``, else ``~/.minari/datasets``; ``--root``
-picks another), where ``minari.load_dataset("atmom/TASK/demos-v0")`` reads it. In Python::
-
-    from atmom.bc import export
-    export.to_minari("demos/TASK.hdf5", "atmom/TASK/demos-v0")
-
-Each episode becomes one Minari episode, in file order: ``observations`` (T + 1, ds), the
-observation before every step and after the last (``next_obs``), ``actions`` (T, da),
-``rewards``, ``terminations`` (True at the last step of a successful demo), ``truncations`` (True
-at the last step of an unsuccessful one, which ran out its step budget) and ``infos`` with
-``deviation`` and ``amateur`` (T + 1,) flags (entry ``t + 1`` belongs to step ``t``, entry 0 to
-the reset, as Gymnasium returns them). Minari needs the observation after the last step and the
-rewards; a file without them is refused unless ``drop_last_step`` (each episode loses its last
-action, whose next observation is unknown) and ``fill_rewards`` (a constant reward) say how to do
-without.
-
-The spaces are ``Box`` es with the dataset's task facts (:func:`atmom.bc.data.task_facts`): the
-action bounds (the env's: its actuators' control ranges), else the range of the recorded actions;
-the observation bounds where the task knows them, else unbounded components. The description says
-which. No Gymnasium env is registered (the envs are Brax/MJX ones).
+One Minari episode per episode, in file order: ``observations`` (T + 1, ds) with the one after
+the last step from ``next_obs``, ``actions``, ``rewards``, ``terminations`` / ``truncations`` at
+the last step of a successful / unsuccessful demo, and ``infos`` with ``deviation`` and
+``amateur`` (T + 1,) flags (entry 0 belongs to the reset). The spaces are ``Box`` es with the
+dataset's task facts, else the recorded actions' range and unbounded observations
+(``docs/demos.md``, "Minari").
 """
 
 from __future__ import annotations
@@ -59,9 +46,8 @@ def _datasets_root(root: str | os.PathLike | None) -> Iterator[None]:
             os.environ["MINARI_DATASETS_PATH"] = previous
 
 
-def _episode_arrays(
-    e: atdata.Episode, drop_last_step: bool, fill_rewards: float | None
-) -> dict[str, Any] | None:
+def _episode_arrays(e: atdata.Episode, drop_last_step: bool,
+                    fill_rewards: float | None) -> dict[str, Any] | None:
     """One episode as Minari's buffers, or None when dropping its last step leaves nothing."""
     obs, actions, deviation, rewards = e.obs, e.actions, e.deviation, e.rewards
     if e.next_obs is not None:
@@ -79,17 +65,11 @@ def _episode_arrays(
     last[-1] = True
     # An episode cut short by drop_last_step did not reach its end: truncated, not terminated.
     ended = e.next_obs is not None
-    return {
-        "observations": observations.astype(np.float32),
-        "actions": actions.astype(np.float32),
-        "rewards": rewards.astype(np.float64),
-        "terminations": last & (e.success and ended),
-        "truncations": last & (not (e.success and ended)),
-        "infos": {
-            "deviation": np.concatenate([[False], deviation]),
-            "amateur": np.full(t + 1, e.operator == "amateur"),
-        },
-    }
+    return {"observations": observations.astype(np.float32), "actions": actions.astype(np.float32),
+            "rewards": rewards.astype(np.float64), "terminations": last & (e.success and ended),
+            "truncations": last & (not (e.success and ended)),
+            "infos": {"deviation": np.concatenate([[False], deviation]),
+                      "amateur": np.full(t + 1, e.operator == "amateur")}}
 
 
 def _spaces(gym, facts, episodes):
@@ -122,18 +102,11 @@ def _description(ds: atdata.Dataset, facts, split: str | None, dropped: bool, fi
     return " ".join(lines)
 
 
-def to_minari(
-    source: str | os.PathLike | atdata.Dataset,
-    dataset_id: str,
-    *,
-    root: str | os.PathLike | None = None,
-    split: str | None = None,
-    drop_last_step: bool = False,
-    fill_rewards: float | None = None,
-    author: str | None = None,
-    author_email: str | None = None,
-    code_permalink: str | None = None,
-):
+def to_minari(source: str | os.PathLike | atdata.Dataset, dataset_id: str, *,
+              root: str | os.PathLike | None = None, split: str | None = None,
+              drop_last_step: bool = False, fill_rewards: float | None = None,
+              author: str | None = None, author_email: str | None = None,
+              code_permalink: str | None = None):
     """Write ``source`` (a dataset file or a :class:`~atmom.bc.data.Dataset`) as the Minari
     dataset ``dataset_id`` and return it (a ``minari.MinariDataset``).
 
@@ -151,10 +124,11 @@ def to_minari(
       DatasetError: the source is invalid or lacks what Minari needs (and no fallback is given).
       ValueError: Minari refuses the id (bad syntax, or the dataset exists).
     """
-    with needs_extra("minari", "atmom.bc.export (Minari datasets)"):
+    with needs_extra("minari", "atmom.bc.export (Minari datasets)"):  # the optional extra
         import gymnasium as gym
         import minari
         from minari.data_collector import EpisodeBuffer
+        from minari.storage.datasets_root_dir import get_dataset_path
     ds = source if isinstance(source, atdata.Dataset) else atdata.read(source)
     episodes = ds.episodes if split is None else ds.split(split)
     if not episodes:
@@ -162,15 +136,13 @@ def to_minari(
     missing_obs = any(e.next_obs is None for e in episodes)
     missing_rewards = any(e.rewards is None for e in episodes)
     if missing_obs and not drop_last_step:
-        raise atdata.DatasetError(
-            "episodes have no next_obs, and Minari needs the observation after the last step: "
-            "export a file written with next_obs, or pass drop_last_step=True (--drop-last-step)"
-        )
+        raise atdata.DatasetError("episodes have no next_obs, and Minari needs the observation "
+                                  "after the last step: export a file written with next_obs, or "
+                                  "pass drop_last_step=True (--drop-last-step)")
     if missing_rewards and fill_rewards is None:
-        raise atdata.DatasetError(
-            "episodes have no rewards, which Minari needs: export a file written with rewards, "
-            "or pass fill_rewards=<constant> (--fill-rewards)"
-        )
+        raise atdata.DatasetError("episodes have no rewards, which Minari needs: export a file "
+                                  "written with rewards, or pass fill_rewards=<constant> "
+                                  "(--fill-rewards)")
     buffers = []
     for e in episodes:
         arrays = _episode_arrays(e, drop_last_step, fill_rewards)
@@ -181,30 +153,21 @@ def to_minari(
     facts = atdata.task_facts(ds.episodes, ds.task, ds.metadata)
     obs_space, act_space, bounds = _spaces(gym, facts, episodes)
     with warnings.catch_warnings(), _datasets_root(root):
-        from minari.storage.datasets_root_dir import get_dataset_path
-
         folder = get_dataset_path(dataset_id)
         existed = os.path.exists(folder)
         try:
             check_terminated()
-            # No Gymnasium env made these demos (the envs are Brax/MJX ones), so Minari has
-            # neither an env spec nor an evaluation env to record, and its two warnings
-            # about them (not those about the author's fields) would say nothing new.
+            # No Gymnasium env made these demos: Minari's two warnings about a missing env spec
+            # and evaluation env (not those about the author's fields) would say nothing new.
             warnings.filterwarnings("ignore", "`eval_env` is set to None", UserWarning)
             warnings.filterwarnings("ignore", "env_spec is None", UserWarning)
             return minari.create_dataset_from_buffers(
-                dataset_id,
-                buffers,
-                observation_space=obs_space,
-                action_space=act_space,
+                dataset_id, buffers, observation_space=obs_space, action_space=act_space,
                 algorithm_name="atmom envs.demos: scripted expert and amateur operators",
-                author=author,
-                author_email=author_email,
-                code_permalink=code_permalink,
-                description=_description(ds, facts, split, missing_obs, fill_rewards
-                                         if missing_rewards else None, bounds),
-                data_format="hdf5",
-            )
+                author=author, author_email=author_email, code_permalink=code_permalink,
+                description=_description(ds, facts, split, missing_obs,
+                                         fill_rewards if missing_rewards else None, bounds),
+                data_format="hdf5")
         except BaseException:
             # Leave no half-made dataset behind (but never touch one that was there before).
             if not existed and os.path.exists(folder):
@@ -213,10 +176,8 @@ def to_minari(
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m atmom.bc.export",
-        description="Export an atmom demonstration file to another tool's dataset format.",
-    )
+    p = argparse.ArgumentParser(prog="python -m atmom.bc.export", description="Export an atmom "
+                                "demonstration file to another tool's dataset format.")
     p.add_argument("file", help="the .hdf5 dataset file (atmom.bc.data format)")
     p.add_argument("--minari", metavar="DATASET_ID", required=True,
                    help="write a Minari dataset with this id, e.g. atmom/TASK/demos-v0")
@@ -240,17 +201,10 @@ def _main(argv) -> int:
         with warnings.catch_warnings():
             # Minari warns about every optional metadata field left out; the CLI has flags.
             warnings.simplefilter("ignore", UserWarning)
-            dataset = to_minari(
-                args.file,
-                args.minari,
-                root=args.root,
-                split=args.split,
-                drop_last_step=args.drop_last_step,
-                fill_rewards=args.fill_rewards,
-                author=args.author,
-                author_email=args.author_email,
-                code_permalink=args.code_permalink,
-            )
+            dataset = to_minari(args.file, args.minari, root=args.root, split=args.split,
+                                drop_last_step=args.drop_last_step, fill_rewards=args.fill_rewards,
+                                author=args.author, author_email=args.author_email,
+                                code_permalink=args.code_permalink)
     except (ValueError, OSError, ModuleNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -1,22 +1,15 @@
 """The imitator: a Gaussian MLP policy, its negative log-likelihood loss, and ``act``.
 
-The network follows the paper's BC setup (Ilboudo, Kobayashi, Sugimoto, "Adaptive t-momentum-based
-optimization for unknown ratio of outliers in amateur data in imitation learning"): five hidden
-Linear layers of 100 units, each followed by LayerNorm and ReLU, and a linear head giving the mean
-``mu(s)`` and the diagonal log standard deviation ``log sigma(s)`` of a Gaussian over actions,
-
-    pi(a | s) = N(a; mu(s), diag(sigma(s)^2)),
-
-    log sigma = l_min + (l_max - l_min) * (tanh(z) + 1) / 2,
-
-so the log-std stays inside ``[l_min, l_max]`` with a smooth gradient everywhere. The loss is the
-mean negative log-likelihood of the demonstrated actions,
+The paper's BC network (Ilboudo, Kobayashi, Sugimoto, IROS 2021): five hidden Linear layers of
+100 units, each followed by LayerNorm and ReLU, and a linear head giving the mean ``mu(s)`` and
+the diagonal log standard deviation of ``pi(a | s) = N(a; mu(s), diag(sigma(s)^2))``, with
+``log sigma = l_min + (l_max - l_min) * (tanh(z) + 1) / 2`` inside ``[l_min, l_max]``. The loss:
 
     NLL = 1/B sum_b sum_j [ (a_bj - mu_bj)^2 / (2 sigma_bj^2) + log sigma_bj + log(2 pi) / 2 ].
 
-Observations are standardised with training-set statistics that travel with the parameters:
-``params = {"net": <flax params>, "obs_mean": (ds,), "obs_std": (ds,)}``. Only ``params["net"]``
-is ever given to an optimizer (see ``atmom.bc.train``), so the statistics are never updated.
+Observations are standardised with training-set statistics that travel with the parameters,
+``params = {"net": <flax params>, "obs_mean": (ds,), "obs_std": (ds,)}``; only ``params["net"]``
+is given to an optimizer.
 """
 
 from __future__ import annotations
@@ -52,8 +45,7 @@ class GaussianMLP(nn.Module):
     def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         for width in self.hidden_sizes:
             x = nn.Dense(width)(x)
-            x = nn.LayerNorm()(x)
-            x = nn.relu(x)
+            x = nn.relu(nn.LayerNorm()(x))
         out = nn.Dense(2 * self.action_dim)(x)
         mean, raw_log_std = jnp.split(out, 2, axis=-1)
         span = self.log_std_max - self.log_std_min
@@ -66,19 +58,14 @@ def normalization_stats(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     obs = np.asarray(obs, dtype=np.float64)
     if obs.ndim != 2 or obs.shape[0] == 0:
         raise ValueError(f"observations must be a non-empty (N, ds) array, got shape {obs.shape}")
-    mean = obs.mean(axis=0)
-    std = obs.std(axis=0)
-    std = np.where(std < _MIN_STD, 1.0, std)
-    return mean.astype(np.float32), std.astype(np.float32)
+    mean, std = obs.mean(axis=0), obs.std(axis=0)
+    return mean.astype(np.float32), np.where(std < _MIN_STD, 1.0, std).astype(np.float32)
 
 
 @dataclasses.dataclass(frozen=True)
 class Policy:
-    """A Gaussian MLP policy over ``action_dim`` actions from ``obs_dim`` observations.
-
-    All methods are pure functions of ``params`` and work on a single observation ``(ds,)`` or a
-    batch ``(..., ds)``; they jit and vmap (e.g. over seeds, with stacked ``params``).
-    """
+    """A Gaussian MLP policy over ``action_dim`` actions from ``obs_dim`` observations; its methods
+    are pure functions of ``params`` on one observation ``(ds,)`` or a batch ``(..., ds)``."""
 
     obs_dim: int
     action_dim: int
@@ -88,17 +75,15 @@ class Policy:
 
     def __post_init__(self):
         if self.obs_dim < 1 or self.action_dim < 1:
-            raise ValueError(
-                f"obs_dim and action_dim must be >= 1, got {self.obs_dim} and {self.action_dim}"
-            )
+            raise ValueError(f"obs_dim and action_dim must be >= 1, got {self.obs_dim} and "
+                             f"{self.action_dim}")
         object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
         sizes = self.hidden_sizes
         if not sizes or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in sizes):
             raise ValueError(f"hidden_sizes must be non-empty positive ints, got {sizes}")
         if not self.log_std_min < self.log_std_max:
-            raise ValueError(
-                f"need log_std_min < log_std_max, got {self.log_std_min} >= {self.log_std_max}"
-            )
+            raise ValueError(f"need log_std_min < log_std_max, got {self.log_std_min} >= "
+                             f"{self.log_std_max}")
 
     @property
     def module(self) -> GaussianMLP:
@@ -113,9 +98,8 @@ class Policy:
         mean = jnp.zeros(self.obs_dim) if obs_mean is None else jnp.asarray(obs_mean)
         std = jnp.ones(self.obs_dim) if obs_std is None else jnp.asarray(obs_std)
         if mean.shape != (self.obs_dim,) or std.shape != (self.obs_dim,):
-            raise ValueError(
-                f"obs_mean/obs_std must have shape ({self.obs_dim},), got {mean.shape}, {std.shape}"
-            )
+            raise ValueError(f"obs_mean/obs_std must have shape ({self.obs_dim},), got "
+                             f"{mean.shape}, {std.shape}")
         return {"net": self.init_net(key), "obs_mean": mean, "obs_std": std}
 
     def normalize(self, params: dict, obs: jax.Array) -> jax.Array:
@@ -145,9 +129,8 @@ class Policy:
 
     def _check_obs(self, obs) -> None:
         if obs.ndim < 1 or obs.shape[-1] != self.obs_dim:
-            raise ValueError(
-                f"observations must end in dimension {self.obs_dim}, got shape {obs.shape}"
-            )
+            raise ValueError(f"observations must end in dimension {self.obs_dim}, got shape "
+                             f"{obs.shape}")
 
 
 def gaussian_nll(mean: jax.Array, log_std: jax.Array, actions: jax.Array) -> jax.Array:

@@ -1,21 +1,14 @@
 """Many seeds (and models) over many devices, with JAX's own sharding.
 
-Every batched program of atmom -- ``jax.vmap(train)`` over seed keys, ``evaluate`` over stacked
-models -- is a map over a leading axis with no communication between its rows. Putting that axis on
-a :class:`jax.sharding.Mesh` (``NamedSharding(mesh, P(axis))``) and everything else replicated
-(``NamedSharding(mesh, P())``) lets XLA's partitioner give each device its own block of rows:
-
-    rows 0 .. n-1  ->  pad to n' = ceil(n / D) * D  ->  device d holds rows [d n'/D, (d+1) n'/D)
-
-for ``D = mesh.size`` devices. Padding repeats the last row (a valid seed key, model or training
-state, so the padded rows compute finite, ordinary values); their results are dropped again, so any
-row count works on any device count and the kept rows are those of the unpadded run. The dataset,
-the normalisation statistics and the evaluation start keys are replicated on every device.
-
-A mesh may span several hosts: call ``jax.distributed.initialize()`` first, then ``seed_mesh()``
-covers ``jax.devices()`` (all processes' devices). Host arrays are placed with
-``jax.make_array_from_callback`` (each process supplies only its own devices' rows of the same
-global array) and read back with :func:`to_host`, which gathers across processes when needed.
+Every batched program of atmom (``jax.vmap(train)`` over seed keys, ``evaluate`` over stacked
+models) maps over a leading axis whose rows never talk to each other. That axis goes on a
+:class:`jax.sharding.Mesh` (``NamedSharding(mesh, P(axis))``), everything else is replicated, and
+XLA's partitioner gives each device its own block of rows. ``n`` rows are padded to a multiple of
+the device count by repeating the last row (a valid key, model or state), whose results are
+dropped again, so any row count works on any device count. Across hosts
+(``jax.distributed.initialize()`` first), host arrays are placed with
+``jax.make_array_from_callback`` and gathered back with :func:`to_host`. How to use it, and what
+is sharded: ``docs/scaling.md``.
 """
 
 from __future__ import annotations
@@ -26,14 +19,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def seed_mesh(devices: Sequence[jax.Device] | None = None, axis: str = "seeds") -> Mesh:
-    """A one-axis mesh over ``devices`` (default: every device of every process).
-
-    The rows of a stacked-per-seed pytree are split over its devices in the given order.
-    """
+    """A one-axis mesh over ``devices`` (default: every device of every process), over which the
+    rows of a stacked-per-seed pytree are split in the given order."""
     if not isinstance(axis, str) or not axis:
         raise ValueError(f"axis must be a non-empty string, got {axis!r}")
     devices = list(jax.devices() if devices is None else devices)
@@ -84,10 +76,8 @@ def leading_size(tree) -> int:
     if None in sizes or len(sizes) != 1:
         shown = sorted(s for s in sizes if s is not None)
         scalar = " and scalar leaves" if None in sizes else ""
-        raise ValueError(
-            f"expected a stacked pytree (one leading axis shared by every leaf), got leading "
-            f"sizes {shown}{scalar}"
-        )
+        raise ValueError("expected a stacked pytree (one leading axis shared by every leaf), got "
+                         f"leading sizes {shown}{scalar}")
     return int(sizes.pop())
 
 
@@ -96,11 +86,8 @@ def _is_global(x) -> bool:
 
 
 def pad_rows(tree, size: int):
-    """Every leaf padded along its leading axis to ``size`` rows by repeating its last row.
-
-    Numpy leaves stay numpy (padded on the host); jax arrays are padded by a jitted program, so
-    arrays spread over several processes need no gather.
-    """
+    """Every leaf padded along its leading axis to ``size`` rows by repeating its last row (numpy
+    leaves on the host, jax arrays by a jitted program: no gather across processes)."""
     n = leading_size(tree)
     if size < n:
         raise ValueError(f"cannot pad {n} rows to fewer ({size})")
@@ -117,10 +104,7 @@ def pad_rows(tree, size: int):
 
 
 def _pad_device(x: jax.Array, size: int) -> jax.Array:
-    def pad(v):
-        return jnp.concatenate([v, jnp.repeat(v[-1:], size - v.shape[0], axis=0)])
-
-    return jax.jit(pad)(x)
+    return jax.jit(lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], size - v.shape[0], 0)]))(x)
 
 
 def unpad_rows(tree, n: int):
@@ -150,10 +134,8 @@ def put(tree, sharding: NamedSharding):
 
 
 def shard_rows(tree, mesh: Mesh):
-    """Pad ``tree``'s leading axis to a multiple of the device count and split it over ``mesh``.
-
-    Returns ``(sharded_tree, n)`` with ``n`` the original row count, for :func:`unpad_rows`.
-    """
+    """Pad ``tree``'s leading axis to a multiple of the device count and split it over ``mesh``:
+    ``(sharded_tree, n)``, ``n`` the original row count, for :func:`unpad_rows`."""
     n = leading_size(tree)
     return put(pad_rows(tree, padded_size(n, mesh)), row_sharding(mesh)), n
 
@@ -167,8 +149,6 @@ def to_host(tree):
     """Numpy copies of every leaf, gathered from all processes where an array spans several."""
     leaves = jax.tree.leaves(tree)
     if any(_is_global(x) for x in leaves):
-        from jax.experimental import multihost_utils
-
         return multihost_utils.process_allgather(tree, tiled=True)
     return jax.device_get(tree)
 
@@ -199,11 +179,9 @@ def shard_evaluate(evaluate_fn: Callable, mesh: Mesh) -> Callable:
 
 
 def sharded_vmap(fn: Callable[..., Any], mesh: Mesh) -> Callable[..., Any]:
-    """``jax.jit(jax.vmap(fn))`` over the leading axis of its single argument, split over ``mesh``.
-
-    E.g. ``sharded_vmap(make_train(config, data), mesh)(seed_keys(seeds))`` trains every seed at
-    once, ``len(seeds)`` free of the device count (rows are padded, then dropped).
-    """
+    """``jax.jit(jax.vmap(fn))`` over the leading axis of its single argument, split over ``mesh``
+    (any row count: rows are padded, then dropped), e.g.
+    ``sharded_vmap(make_train(config, data), mesh)(seed_keys(seeds))``."""
     rows = row_sharding(mesh)
     program = jax.jit(jax.vmap(fn), in_shardings=rows, out_shardings=rows)
 
@@ -214,19 +192,6 @@ def sharded_vmap(fn: Callable[..., Any], mesh: Mesh) -> Callable[..., Any]:
     return run
 
 
-__all__ = [
-    "leading_size",
-    "num_shards",
-    "pad_rows",
-    "padded_size",
-    "put",
-    "replicate",
-    "replicated",
-    "row_sharding",
-    "seed_mesh",
-    "shard_evaluate",
-    "shard_rows",
-    "sharded_vmap",
-    "to_host",
-    "unpad_rows",
-]
+__all__ = ["leading_size", "num_shards", "pad_rows", "padded_size", "put", "replicate",
+           "replicated", "row_sharding", "seed_mesh", "shard_evaluate", "shard_rows",
+           "sharded_vmap", "to_host", "unpad_rows"]

@@ -1,15 +1,6 @@
-"""Internal pieces shared by the optimizer modules (:mod:`atmom.optim.optimizers`,
-:mod:`atmom.optim.family`, :mod:`atmom.optim.adaterm`); not public API, names may change.
-
-- hyperparameter checks that work on Python numbers and pass traced values through
-  (``_check``, ``_check_common``, ``_check_eps_dtype``, ``_dof_args``);
-- ``_live_leaves``, ``_take``, ``_put``: the leaves an optimizer updates (float and non-empty) and
-  the others, which pass through;
-- ``_Rule``: what a base method (Adam, SGD, AdaBelief, Yogi, RAdam) adds around the first moment;
-- ``_t_momentum_transform``: any ``_Rule`` with its first moment replaced by t-momentum
-  (:mod:`atmom.optim.tmomentum`), fixed or adaptive dof, as one optax transformation;
-- ``_with_lr``: the optax alias shape, ``chain(scale_by_x(...), scale_by_learning_rate(lr))``.
-"""
+"""Internal pieces shared by the optimizer modules (not public API): hyperparameter checks that
+pass traced values through, the leaves an optimizer updates, and ``_t_momentum_transform``, any
+base method's ``_Rule`` with its first moment replaced by the t-momentum."""
 
 from __future__ import annotations
 
@@ -25,6 +16,8 @@ import optax
 from atmom.optim import tmomentum
 from atmom.optim.tmomentum import WeightRule
 
+# A hyperparameter: a Python number, or an array (traced, e.g. under optax.inject_hyperparams).
+Numeric = float | jax.Array
 ScalarOrSchedule = float | jax.Array | optax.Schedule
 
 
@@ -53,12 +46,8 @@ def _check_common(b1: Any, b2: Any, eps: Any, weight_rule: str) -> None:
 
 
 def _check_eps_dtype(name: str, value: Any, tree: Any) -> None:
-    """Refuse a positive ``value`` that the dtype of a float leaf of ``tree`` flushes to zero.
-
-    Such a term (Adam's eps in ``sqrt(v_hat) + eps``, say) is added in the params' dtype, so with
-    float16 params the default 1e-8 is 0 and a zero gradient gives 0 / 0 = NaN; ``optax.adam``
-    refuses the same setup. Traced values (e.g. under ``inject_hyperparams``) are not checked.
-    """
+    """Refuse a positive ``value`` that the dtype of a float leaf of ``tree`` flushes to zero
+    (float16's 1e-8 in ``sqrt(v_hat) + eps`` is 0: 0 / 0 = NaN), as ``optax.adam`` does."""
     v = _concrete(value)
     if v is None or v <= 0.0:
         return
@@ -68,11 +57,9 @@ def _check_eps_dtype(name: str, value: Any, tree: Any) -> None:
             continue
         tiny = float(jnp.finfo(dtype).tiny)
         if v < tiny:
-            raise ValueError(
-                f"{name}={v:g} is below the smallest normal {dtype} number ({tiny:g}) and would "
-                f"be flushed to zero in the {dtype} optimizer state: use {name} >= {tiny:g} or "
-                "float32 params"
-            )
+            raise ValueError(f"{name}={v:g} is below the smallest normal {dtype} number ({tiny:g}) "
+                             f"and would be flushed to zero in the {dtype} optimizer state: use "
+                             f"{name} >= {tiny:g} or float32 params")
 
 
 def _dof_args(k_dof: Any, k_init: Any, dof_decay: Any, adaptive: bool) -> tuple[Any, Any]:
@@ -86,15 +73,8 @@ def _dof_args(k_dof: Any, k_init: Any, dof_decay: Any, adaptive: bool) -> tuple[
 
 
 def _live_leaves(leaves: Sequence[Any]) -> tuple[int, ...] | None:
-    """Indices of the leaves an optimizer updates, or None when it is every leaf.
-
-    Integer and boolean leaves (a step counter or a mask kept among the params) and empty ones
-    pass through: a zero update, their moments and per-leaf statistics as they were. So an int
-    leaf never changes the float leaves' steps, and an empty one (d = 0, where the per-leaf
-    statistics would be 0 / 0) keeps them finite. ``optax.adam`` updates an int leaf as if it
-    were float and apply_updates truncates the result back into it (its state changes dtype
-    under ``lax.scan``); a zero update is the well-defined form of leaving it alone.
-    """
+    """Indices of the leaves an optimizer updates, or None when it is every leaf: integer,
+    boolean and empty leaves pass through (a zero update, their statistics as they were)."""
     live = tuple(i for i, x in enumerate(leaves)
                  if jnp.issubdtype(jnp.result_type(x), jnp.inexact) and np.size(x) > 0)
     return None if len(live) == len(leaves) else live
@@ -122,15 +102,13 @@ def _put(old: Any, live: tuple[int, ...] | None, new: Any) -> Any:
 
 
 class _Rule(NamedTuple):
-    """What distinguishes one optimizer with a t-momentum first moment (this module, family.py).
+    """What distinguishes one optimizer with a t-momentum first moment.
 
     init_nu: params -> the initial variance tree.
     finish: (grads, new_mu, old_mu, old_nu, count) -> (updates, new_nu, count + 1): the
-        optimizer's own second moment and update (as optax writes them), given the new first
-        moment; each tree is the list of the live leaves (:func:`_live_leaves`).
+        optimizer's own second moment and update (as optax writes them) on the live leaves.
     trace_form: the stored first moment is optax's trace ``m / (1 - b1)`` (SGD) rather than m.
-    eps_terms: ``(name, value)`` of the stabilising constants that ``finish`` adds in the params'
-        dtype, checked at init against that dtype (:func:`_check_eps_dtype`).
+    eps_terms: ``(name, value)`` of the constants ``finish`` adds in the params' dtype.
     """
 
     init_nu: Callable[[Any], Any]
@@ -147,16 +125,12 @@ def _saturate(tree: Any) -> Any:
 def _first_moment(g_leaves, mu_leaves, nu_leaves, stats, *, b1, eps, dof_decay, weight_rule,
                   trace_form, reduction="auto"):
     """The t-momentum step on lists of leaves; with ``trace_form`` the moments are traces."""
-    if not trace_form:
-        step = tmomentum.t_momentum(g_leaves, mu_leaves, nu_leaves, stats, b1=b1, eps=eps,
-                                    dof_decay=dof_decay, weight_rule=weight_rule,
-                                    reduction=reduction)
-        return step.mu, step.stats
-    # D is a statement about the mean m = (1 - b1) T, not about the trace T.
-    means = [(1 - b1) * t for t in mu_leaves]
+    # For a trace T, D is a statement about the mean m = (1 - b1) T, not about T.
+    means = [(1 - b1) * t for t in mu_leaves] if trace_form else mu_leaves
     step = tmomentum.t_momentum(g_leaves, means, nu_leaves, stats, b1=b1, eps=eps,
-                                dof_decay=dof_decay, weight_rule=weight_rule,
-                                reduction=reduction)
+                                dof_decay=dof_decay, weight_rule=weight_rule, reduction=reduction)
+    if not trace_form:
+        return step.mu, step.stats
     beta, one_minus, _ = tmomentum.momentum_coefficients(stats.weight_sum, step.weight,
                                                          step.stats.k, b1, weight_rule)
     # Exactly 1 at k = inf, so the trace is g + b1 T bit for bit, as optax.trace computes it.
@@ -166,17 +140,9 @@ def _first_moment(g_leaves, mu_leaves, nu_leaves, stats, *, b1, eps, dof_decay, 
     return new, step.stats
 
 
-def _t_momentum_transform(
-    rule: _Rule,
-    b1: Any,
-    eps: Any,
-    k0: Any,
-    dof_decay: Any | None,
-    mu_dtype: Any,
-    weight_rule: WeightRule,
-    states: tuple[type, type],
-    reduction: tmomentum.Reduction = "auto",
-) -> optax.GradientTransformation:
+def _t_momentum_transform(rule: _Rule, b1: Any, eps: Any, k0: Any, dof_decay: Any | None,
+                          mu_dtype: Any, weight_rule: WeightRule, states: tuple[type, type],
+                          reduction: tmomentum.Reduction = "auto") -> optax.GradientTransformation:
     """Any optimizer ``rule`` with its first moment replaced by the t-momentum.
 
     ``dof_decay=None`` gives the fixed-dof version with state ``states[0]`` (fields count, mu, nu,
@@ -190,9 +156,8 @@ def _t_momentum_transform(
     mu_dtype = None if mu_dtype is None else jax.dtypes.canonicalize_dtype(mu_dtype)
 
     def make_state(count, mu, nu, stats):
-        if adaptive:
-            return adaptive_state(count, mu, nu, stats.weight_sum, stats.z_mean, stats.z_var,
-                                  stats.k)
+        if adaptive:  # TMomentumStats' fields in the states' order
+            return adaptive_state(count, mu, nu, *stats)
         return fixed_state(count, mu, nu, stats.weight_sum, stats.k)
 
     def init_fn(params):
@@ -207,8 +172,7 @@ def _t_momentum_transform(
     def update_fn(updates, state, params=None):
         del params
         g_all, treedef = jax.tree.flatten(updates)
-        mu_all = treedef.flatten_up_to(state.mu)
-        nu_all = treedef.flatten_up_to(state.nu)
+        mu_all, nu_all = treedef.flatten_up_to(state.mu), treedef.flatten_up_to(state.nu)
         if adaptive:
             stats = tmomentum.TMomentumStats(state.weight_sum, state.z_mean, state.z_var, state.k)
         else:
@@ -236,11 +200,8 @@ def _t_momentum_transform(
     return optax.GradientTransformation(init_fn, update_fn)
 
 
-def _with_lr(
-    tx: optax.GradientTransformation,
-    learning_rate: ScalarOrSchedule,
-    decay: tuple[Any, Any] | None = None,
-) -> optax.GradientTransformationExtraArgs:
+def _with_lr(tx: optax.GradientTransformation, learning_rate: ScalarOrSchedule,
+             decay: tuple[Any, Any] | None = None) -> optax.GradientTransformationExtraArgs:
     """``chain(tx, scale_by_learning_rate(lr))``; with ``decay=(weight_decay, mask)`` the
     decoupled weight decay goes between them, where ``optax.adamw`` puts it."""
     middle = () if decay is None else (optax.add_decayed_weights(*decay),)

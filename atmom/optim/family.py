@@ -14,9 +14,7 @@ variance estimate *before* this step,
 
 and :math:`W` as in :mod:`atmom.optim.tmomentum`. With ``k_dof=inf`` the weight is 1, the mixing
 coefficients are exactly :math:`\beta_1, 1-\beta_1` and every optimizer here is bit-identical to
-its optax counterpart (tested with ``assert_array_equal``; Yogi's from optax 0.2.9 on, which starts
-its first moment at 0 as the t-momentum does, where 0.2.5-0.2.8 start it at
-``initial_accumulator_value``).
+its optax counterpart (Yogi's from optax 0.2.9 on, which starts its first moment at 0).
 
 The second moments and updates (optax 0.2 definitions):
 
@@ -42,11 +40,8 @@ The second moments and updates (optax 0.2 definitions):
   :math:`r_t = \sqrt{(\rho_t-4)(\rho_t-2)\rho_\infty / ((\rho_\infty-4)(\rho_\infty-2)\rho_t)}`.
 
 :math:`\epsilon` (the optimizer's own ``eps``) also regularises :math:`D` and the dof estimator,
-as in t-Adam. Numerics follow :mod:`atmom.optim.optimizers`: finite gradients of any magnitude keep
-the
-state finite (second moments saturate at the largest value of their dtype), non-finite ones
-propagate (wrap in ``optax.apply_if_finite`` to skip them). All numeric hyperparameters are
-traced, so ``optax.inject_hyperparams`` works. Nesterov momentum is not offered.
+as in t-Adam. Numerics, traced hyperparameters and the keyword-only ``weight_rule`` are those of
+:mod:`atmom.optim.optimizers`. Nesterov momentum is not offered.
 
 References:
     Ilboudo, Kobayashi, Sugimoto, IEEE TNNLS 2020 (t-momentum); IROS 2021 (At-momentum).
@@ -66,6 +61,7 @@ import jax.numpy as jnp
 import optax
 
 from atmom.optim._common import (
+    Numeric,
     ScalarOrSchedule,
     _check,
     _check_common,
@@ -78,11 +74,9 @@ from atmom.optim.tmomentum import WeightRule
 
 
 class TMomentumState(NamedTuple):
-    """State of the fixed-dof transformations here (``scale_by_t_sgd`` ... ``scale_by_t_radam``).
-
-    ``mu`` is the first moment (for SGD: the trace, optax's ``TraceState.trace``), ``nu`` the
-    optimizer's variance estimate; ``weight_sum`` and ``k`` are float32 vectors with one entry per
-    parameter leaf, as in :class:`atmom.ScaleByTAdamState`.
+    """State of the fixed-dof transformations here: ``mu`` the first moment (for SGD the trace,
+    optax's ``TraceState.trace``), ``nu`` the optimizer's variance estimate, ``weight_sum`` and
+    ``k`` float32 vectors with one entry per parameter leaf, as in :class:`atmom.ScaleByTAdamState`.
     """
 
     count: jax.Array
@@ -110,18 +104,21 @@ class AtMomentumState(NamedTuple):
     per_leaf_dof = True
 
 
-def _transform(rule: _Rule, b1, eps, k0, dof_decay, mu_dtype,
-               weight_rule: WeightRule) -> optax.GradientTransformation:
-    return _t_momentum_transform(rule, b1, eps, k0, dof_decay, mu_dtype, weight_rule,
+def _transform(rule: _Rule, b1, b2, eps, k_dof, k_init, dof_decay, weight_rule: WeightRule,
+               adaptive: bool, mu_dtype=None, eps_root=None) -> optax.GradientTransformation:
+    """``rule`` as a t-momentum transformation (fixed dof ``k_dof``, or ``adaptive``), after the
+    hyperparameters' checks."""
+    _check_common(b1, b2, eps, weight_rule)
+    if eps_root is not None:
+        _check("eps_root", eps_root, lambda v: v >= 0.0 and math.isfinite(v), "finite and >= 0")
+    k0, decay = _dof_args(k_dof, k_init, dof_decay, adaptive)
+    return _t_momentum_transform(rule, b1, eps, k0, decay, mu_dtype, weight_rule,
                                  (TMomentumState, AtMomentumState))
 
 
 def _bias_corrected(mu, nu, b1, b2, count_inc):
     return (optax.tree.bias_correction(mu, b1, count_inc),
             optax.tree.bias_correction(nu, b2, count_inc))
-
-
-# ------------------------------------------------------------------------------ the four rules
 
 
 def _sgd_rule(momentum, b2) -> _Rule:
@@ -147,6 +144,9 @@ def _adabelief_rule(b1, b2, eps, eps_root) -> _Rule:
 
 
 def _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value) -> _Rule:
+    _check("initial_accumulator_value", initial_accumulator_value,
+           lambda v: v > 0.0 and math.isfinite(v), "finite and > 0")
+
     def finish(g, mu, old_mu, v, count):
         del old_mu
         v = jax.tree.map(lambda x, v: v - (1 - b2) * jnp.sign(v - x * x) * (x * x), g, v)
@@ -178,209 +178,100 @@ def _radam_rule(b1, b2, eps, eps_root, threshold) -> _Rule:
     return _Rule(optax.tree.zeros_like, finish, eps_terms=(("eps", eps), ("eps_root", eps_root)))
 
 
-# ------------------------------------------------------------------------- public transforms
-
-
-def _check_eps_root(eps_root):
-    _check("eps_root", eps_root, lambda v: v >= 0.0 and math.isfinite(v), "finite and >= 0")
-
-
-def _sgd(momentum, b2, eps, k_dof, k_init, dof_decay, accumulator_dtype, weight_rule, adaptive):
-    _check_common(momentum, b2, eps, weight_rule)
-    k0, decay = _dof_args(k_dof, k_init, dof_decay, adaptive)
-    return _transform(_sgd_rule(momentum, b2), momentum, eps, k0, decay, accumulator_dtype,
-                      weight_rule)
-
-
-def scale_by_t_sgd(
-    momentum: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    k_dof: float | jax.Array = 1.0,
-    accumulator_dtype: Any | None = None,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_t_sgd(momentum: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-8,
+                   k_dof: Numeric = 1.0, accumulator_dtype: Any | None = None, *,
+                   weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     r"""The momentum trace of SGD with a Student-t weighted average (fixed dof factor).
 
-    :math:`T \leftarrow eta T + rac{1-eta}{1-\mu} g` with the t-momentum coefficient
-    :math:`eta` (module docstring); ``k_dof=inf`` gives ``optax.trace(momentum)`` exactly.
+    :math:`T \leftarrow \beta T + \frac{1-\beta}{1-\mu} g` with the t-momentum coefficient
+    :math:`\beta` (module docstring); ``k_dof=inf`` gives ``optax.trace(momentum)`` exactly.
 
     Args:
-        momentum: :math:`\mu` of ``optax.trace``, the t-momentum's :math:`eta_1`, in (0, 1).
+        momentum: :math:`\mu` of ``optax.trace``, the t-momentum's :math:`\beta_1`, in (0, 1).
         b2: decay of the EMA of squared deviations :math:`(g - m)^2` that :math:`D` uses.
         eps: added to that variance in :math:`D`.
         k_dof: dof factor :math:`k > 0` (inf allowed).
         accumulator_dtype: dtype of the trace, as in ``optax.trace``.
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"`` (see :mod:`atmom.optim.tmomentum`).
 
     Returns:
         An ``optax.GradientTransformation`` with state :class:`TMomentumState`.
     """
-    return _sgd(momentum, b2, eps, k_dof, None, None, accumulator_dtype, weight_rule, False)
+    return _transform(_sgd_rule(momentum, b2), momentum, b2, eps, k_dof, None, None, weight_rule,
+                      False, accumulator_dtype)
 
 
-def scale_by_at_sgd(
-    momentum: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    accumulator_dtype: Any | None = None,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_at_sgd(momentum: Numeric = 0.9, b2: Numeric = 0.999,
+                    eps: Numeric = 1e-8, k_init: Numeric = 1.0,
+                    dof_decay: Numeric = 0.999, accumulator_dtype: Any | None = None, *,
+                    weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_sgd` with the dof factor estimated online (``k_init``, ``dof_decay`` as
     in :func:`atmom.scale_by_at_adam`); state :class:`AtMomentumState`."""
-    return _sgd(momentum, b2, eps, None, k_init, dof_decay, accumulator_dtype, weight_rule, True)
+    return _transform(_sgd_rule(momentum, b2), momentum, b2, eps, None, k_init, dof_decay,
+                      weight_rule, True, accumulator_dtype)
 
 
-def _adabelief(b1, b2, eps, eps_root, k_dof, k_init, dof_decay, weight_rule, adaptive):
-    _check_common(b1, b2, eps, weight_rule)
-    _check_eps_root(eps_root)
-    k0, decay = _dof_args(k_dof, k_init, dof_decay, adaptive)
-    return _transform(_adabelief_rule(b1, b2, eps, eps_root), b1, eps, k0, decay, None,
-                      weight_rule)
-
-
-def scale_by_t_adabelief(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-16,
-    eps_root: float | jax.Array = 1e-16,
-    k_dof: float | jax.Array = 1.0,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
-    r"""AdaBelief with a Student-t weighted first moment of fixed dof.
-
-    :math:`D` uses AdaBelief's previous :math:`s` (the EMA of :math:`(g - m)^2`); defaults are
-    ``optax.scale_by_belief``'s, and ``k_dof=inf`` is that transformation exactly.
-
-    Args:
-        b1, b2, eps, eps_root: as in ``optax.scale_by_belief``.
-        k_dof: dof factor :math:`k > 0` (inf allowed).
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``.
+def scale_by_t_adabelief(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-16,
+                         eps_root: Numeric = 1e-16, k_dof: Numeric = 1.0, *,
+                         weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
+    r"""AdaBelief with a Student-t weighted first moment of fixed dof factor ``k_dof`` (> 0, inf
+    allowed); :math:`D` uses AdaBelief's previous :math:`s` (the EMA of :math:`(g - m)^2`). The
+    other arguments and the defaults are ``optax.scale_by_belief``'s; ``k_dof=inf`` is it exactly.
     """
-    return _adabelief(b1, b2, eps, eps_root, k_dof, None, None, weight_rule, False)
+    return _transform(_adabelief_rule(b1, b2, eps, eps_root), b1, b2, eps, k_dof, None, None,
+                      weight_rule, False, eps_root=eps_root)
 
 
-def scale_by_at_adabelief(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-16,
-    eps_root: float | jax.Array = 1e-16,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_at_adabelief(b1: Numeric = 0.9, b2: Numeric = 0.999,
+                          eps: Numeric = 1e-16, eps_root: Numeric = 1e-16,
+                          k_init: Numeric = 1.0, dof_decay: Numeric = 0.999, *,
+                          weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_adabelief` with the dof factor estimated online."""
-    return _adabelief(b1, b2, eps, eps_root, None, k_init, dof_decay, weight_rule, True)
+    return _transform(_adabelief_rule(b1, b2, eps, eps_root), b1, b2, eps, None, k_init,
+                      dof_decay, weight_rule, True, eps_root=eps_root)
 
 
-def _yogi(b1, b2, eps, eps_root, init_acc, k_dof, k_init, dof_decay, weight_rule, adaptive):
-    _check_common(b1, b2, eps, weight_rule)
-    _check_eps_root(eps_root)
-    _check("initial_accumulator_value", init_acc, lambda v: v > 0.0 and math.isfinite(v),
-           "finite and > 0")
-    k0, decay = _dof_args(k_dof, k_init, dof_decay, adaptive)
-    return _transform(_yogi_rule(b1, b2, eps, eps_root, init_acc), b1, eps, k0, decay, None,
-                      weight_rule)
+def scale_by_t_yogi(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-3,
+                    eps_root: Numeric = 0.0, initial_accumulator_value: Numeric = 1e-6,
+                    k_dof: Numeric = 1.0, *,
+                    weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
+    r"""Yogi with a Student-t weighted first moment of fixed dof factor ``k_dof`` (> 0, inf
+    allowed); :math:`D` uses Yogi's previous :math:`v`. The other arguments and the defaults are
+    ``optax.scale_by_yogi``'s, and ``k_dof=inf`` is that transformation exactly."""
+    rule = _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value)
+    return _transform(rule, b1, b2, eps, k_dof, None, None, weight_rule, False, eps_root=eps_root)
 
 
-def scale_by_t_yogi(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-3,
-    eps_root: float | jax.Array = 0.0,
-    initial_accumulator_value: float | jax.Array = 1e-6,
-    k_dof: float | jax.Array = 1.0,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
-    r"""Yogi with a Student-t weighted first moment of fixed dof.
-
-    :math:`D` uses Yogi's previous :math:`v`; defaults are ``optax.scale_by_yogi``'s, and
-    ``k_dof=inf`` is that transformation exactly.
-
-    Args:
-        b1, b2, eps, eps_root, initial_accumulator_value: as in ``optax.scale_by_yogi``.
-        k_dof: dof factor :math:`k > 0` (inf allowed).
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``.
-    """
-    return _yogi(b1, b2, eps, eps_root, initial_accumulator_value, k_dof, None, None,
-                 weight_rule, False)
-
-
-def scale_by_at_yogi(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-3,
-    eps_root: float | jax.Array = 0.0,
-    initial_accumulator_value: float | jax.Array = 1e-6,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_at_yogi(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-3,
+                     eps_root: Numeric = 0.0, initial_accumulator_value: Numeric = 1e-6,
+                     k_init: Numeric = 1.0, dof_decay: Numeric = 0.999, *,
+                     weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_yogi` with the dof factor estimated online."""
-    return _yogi(b1, b2, eps, eps_root, initial_accumulator_value, None, k_init, dof_decay,
-                 weight_rule, True)
+    rule = _yogi_rule(b1, b2, eps, eps_root, initial_accumulator_value)
+    return _transform(rule, b1, b2, eps, None, k_init, dof_decay, weight_rule, True,
+                      eps_root=eps_root)
 
 
-def _radam(b1, b2, eps, eps_root, threshold, k_dof, k_init, dof_decay, weight_rule, adaptive):
-    _check_common(b1, b2, eps, weight_rule)
-    _check_eps_root(eps_root)
-    k0, decay = _dof_args(k_dof, k_init, dof_decay, adaptive)
-    return _transform(_radam_rule(b1, b2, eps, eps_root, threshold), b1, eps, k0, decay, None,
-                      weight_rule)
+def scale_by_t_radam(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-8,
+                     eps_root: Numeric = 0.0, threshold: Numeric = 5.0, k_dof: Numeric = 1.0, *,
+                     weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
+    r"""RAdam with a Student-t weighted first moment of fixed dof factor ``k_dof`` (> 0, inf
+    allowed); :math:`D` uses Adam's previous :math:`v`. The other arguments and the defaults are
+    ``optax.scale_by_radam``'s, and ``k_dof=inf`` is that transformation exactly."""
+    return _transform(_radam_rule(b1, b2, eps, eps_root, threshold), b1, b2, eps, k_dof, None,
+                      None, weight_rule, False, eps_root=eps_root)
 
 
-def scale_by_t_radam(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    eps_root: float | jax.Array = 0.0,
-    threshold: float | jax.Array = 5.0,
-    k_dof: float | jax.Array = 1.0,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
-    r"""RAdam with a Student-t weighted first moment of fixed dof.
-
-    :math:`D` uses Adam's previous :math:`v`; defaults are ``optax.scale_by_radam``'s, and
-    ``k_dof=inf`` is that transformation exactly.
-
-    Args:
-        b1, b2, eps, eps_root, threshold: as in ``optax.scale_by_radam``.
-        k_dof: dof factor :math:`k > 0` (inf allowed).
-        weight_rule: ``"iros2021"`` (default) or ``"tnnls2020"``.
-    """
-    return _radam(b1, b2, eps, eps_root, threshold, k_dof, None, None, weight_rule, False)
-
-
-def scale_by_at_radam(
-    b1: float | jax.Array = 0.9,
-    b2: float | jax.Array = 0.999,
-    eps: float | jax.Array = 1e-8,
-    eps_root: float | jax.Array = 0.0,
-    threshold: float | jax.Array = 5.0,
-    k_init: float | jax.Array = 1.0,
-    dof_decay: float | jax.Array = 0.999,
-    *,
-    weight_rule: WeightRule = "iros2021",
-) -> optax.GradientTransformation:
+def scale_by_at_radam(b1: Numeric = 0.9, b2: Numeric = 0.999, eps: Numeric = 1e-8,
+                      eps_root: Numeric = 0.0, threshold: Numeric = 5.0, k_init: Numeric = 1.0,
+                      dof_decay: Numeric = 0.999, *,
+                      weight_rule: WeightRule = "iros2021") -> optax.GradientTransformation:
     """:func:`scale_by_t_radam` with the dof factor estimated online."""
-    return _radam(b1, b2, eps, eps_root, threshold, None, k_init, dof_decay, weight_rule, True)
+    return _transform(_radam_rule(b1, b2, eps, eps_root, threshold), b1, b2, eps, None, k_init,
+                      dof_decay, weight_rule, True, eps_root=eps_root)
 
 
-# ------------------------------------------------------------------------------------ aliases
-
-
-def t_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
-          b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-          k_dof: float | jax.Array = 1.0, accumulator_dtype: Any | None = None, *,
+def t_sgd(learning_rate: ScalarOrSchedule, momentum: Numeric = 0.9, b2: Numeric = 0.999,
+          eps: Numeric = 1e-8, k_dof: Numeric = 1.0, accumulator_dtype: Any | None = None, *,
           weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-SGD: ``chain(scale_by_t_sgd(...), scale_by_learning_rate(lr))``; with ``k_dof=inf``
     exactly ``optax.sgd(lr, momentum)``.
@@ -394,9 +285,8 @@ def t_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
                                    weight_rule=weight_rule), learning_rate)
 
 
-def at_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
-           b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-           k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999,
+def at_sgd(learning_rate: ScalarOrSchedule, momentum: Numeric = 0.9, b2: Numeric = 0.999,
+           eps: Numeric = 1e-8, k_init: Numeric = 1.0, dof_decay: Numeric = 0.999,
            accumulator_dtype: Any | None = None, *,
            weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-SGD: ``chain(scale_by_at_sgd(...), scale_by_learning_rate(lr))``."""
@@ -404,28 +294,25 @@ def at_sgd(learning_rate: ScalarOrSchedule, momentum: float | jax.Array = 0.9,
                                     weight_rule=weight_rule), learning_rate)
 
 
-def t_adabelief(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-                b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-16,
-                eps_root: float | jax.Array = 1e-16, k_dof: float | jax.Array = 1.0, *,
+def t_adabelief(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+                eps: Numeric = 1e-16, eps_root: Numeric = 1e-16, k_dof: Numeric = 1.0, *,
                 weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-AdaBelief; with ``k_dof=inf`` exactly ``optax.adabelief``."""
     return _with_lr(scale_by_t_adabelief(b1, b2, eps, eps_root, k_dof, weight_rule=weight_rule),
                     learning_rate)
 
 
-def at_adabelief(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-                 b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-16,
-                 eps_root: float | jax.Array = 1e-16, k_init: float | jax.Array = 1.0,
-                 dof_decay: float | jax.Array = 0.999, *,
+def at_adabelief(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+                 eps: Numeric = 1e-16, eps_root: Numeric = 1e-16, k_init: Numeric = 1.0,
+                 dof_decay: Numeric = 0.999, *,
                  weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-AdaBelief: AdaBelief with an online-estimated t-momentum."""
     return _with_lr(scale_by_at_adabelief(b1, b2, eps, eps_root, k_init, dof_decay,
                                           weight_rule=weight_rule), learning_rate)
 
 
-def t_yogi(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-           b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-3,
-           k_dof: float | jax.Array = 1.0, *,
+def t_yogi(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+           eps: Numeric = 1e-3, k_dof: Numeric = 1.0, *,
            weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-Yogi; with ``k_dof=inf`` exactly ``optax.yogi`` (which fixes ``eps_root=0`` and
     ``initial_accumulator_value=1e-6``; use :func:`scale_by_t_yogi` to change them)."""
@@ -433,29 +320,26 @@ def t_yogi(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
                     learning_rate)
 
 
-def at_yogi(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-            b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-3,
-            k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999, *,
+def at_yogi(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+            eps: Numeric = 1e-3, k_init: Numeric = 1.0, dof_decay: Numeric = 0.999, *,
             weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-Yogi: Yogi with an online-estimated t-momentum."""
     return _with_lr(scale_by_at_yogi(b1, b2, eps, k_init=k_init, dof_decay=dof_decay,
                                      weight_rule=weight_rule), learning_rate)
 
 
-def t_radam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-            b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-            eps_root: float | jax.Array = 0.0, threshold: float | jax.Array = 5.0,
-            k_dof: float | jax.Array = 1.0, *,
+def t_radam(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+            eps: Numeric = 1e-8, eps_root: Numeric = 0.0, threshold: Numeric = 5.0,
+            k_dof: Numeric = 1.0, *,
             weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """t-RAdam; with ``k_dof=inf`` exactly ``optax.radam``."""
     return _with_lr(scale_by_t_radam(b1, b2, eps, eps_root, threshold, k_dof,
                                      weight_rule=weight_rule), learning_rate)
 
 
-def at_radam(learning_rate: ScalarOrSchedule, b1: float | jax.Array = 0.9,
-             b2: float | jax.Array = 0.999, eps: float | jax.Array = 1e-8,
-             eps_root: float | jax.Array = 0.0, threshold: float | jax.Array = 5.0,
-             k_init: float | jax.Array = 1.0, dof_decay: float | jax.Array = 0.999, *,
+def at_radam(learning_rate: ScalarOrSchedule, b1: Numeric = 0.9, b2: Numeric = 0.999,
+             eps: Numeric = 1e-8, eps_root: Numeric = 0.0, threshold: Numeric = 5.0,
+             k_init: Numeric = 1.0, dof_decay: Numeric = 0.999, *,
              weight_rule: WeightRule = "iros2021") -> optax.GradientTransformationExtraArgs:
     """At-RAdam: RAdam with an online-estimated t-momentum."""
     return _with_lr(scale_by_at_radam(b1, b2, eps, eps_root, threshold, k_init, dof_decay,

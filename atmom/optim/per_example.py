@@ -30,22 +30,12 @@ examples :math:`g_1 \dots g_B`, the previous first moment :math:`m`, Adam's seco
         u = \frac{m / (1-\beta_1^t)}{\sqrt{v / (1-\beta_2^t)} + \epsilon}
 
 Line numbers are those of Algorithm 1 of Ilboudo et al. (2021), equations those of its Section
-III. Each example is an observation of weight :math:`1/B` in the t-EMA's weighted mean, so that
-:math:`\nu \to \infty` is Adam's EMA of the batch mean (what fixes :math:`W`'s decay, Eq.
-tadam_modW) and :math:`B = 1` is Algorithm 1. :math:`\tilde z, \bar z` pool the batch as one group
-of weight :math:`1 - \lambda` (the pooled variance of Chan, Golub & LeVeque 1983): :math:`\lambda`
-keeps its time constant in steps, and :math:`V_B` brings the spread of :math:`\log D` across
-examples. :math:`s`, not Adam's :math:`v`, is the metric of :math:`D` since examples spread about
-:math:`B` times more than their mean; :math:`v` is Adam's on :math:`\bar g`, so the step size is
-Adam's. At :math:`B = 1` this is At-Adam (t-Adam for a fixed :math:`k`) to float rounding; with
-``k_dof=inf``, Adam on the batch mean. The reasons at length: ``docs/optimizers.md``.
-
-Guards: an all-tiny batch (:math:`\sum_b w_b` below the smallest normal float32) is averaged
-uniformly; leaves of size 0 or of a non-float dtype (an int parameter's gradient may be float0)
-keep their statistics and get a zero update in the params' dtype; :math:`D_b, v, s` saturate and
-:math:`W` is floored as in :mod:`atmom.optim.tmomentum`. A gradient without the batch axis (from
-a batch-gradient caller) fails at the first update with a one-line ``ValueError``: every leaf
-must be shaped ``(B, *params_leaf.shape)``. Put the transform first in a chain.
+III; :math:`\tilde z, \bar z` pool the batch as one group of weight :math:`1 - \lambda` (the pooled
+variance of Chan, Golub & LeVeque 1983). At :math:`B = 1` this is At-Adam (t-Adam for a fixed
+:math:`k`) to float rounding; with ``k_dof=inf``, Adam on the batch mean (the choices and guards:
+``docs/optimizers.md``). A gradient without the batch axis fails at the first update with a
+one-line ``ValueError``: every leaf must be shaped ``(B, *params_leaf.shape)``. Put the transform
+first in a chain.
 
 References:
     Ilboudo, Kobayashi, Sugimoto, IROS 2021 (At-momentum, Algorithm 1); Ilboudo et al., IEEE
@@ -193,19 +183,16 @@ def _scale_by_per_example(b1, b2, eps, k0, dof_decay, mu_dtype) -> optax.Gradien
                            m if mu_dtype is None else m.astype(mu_dtype), v, s))
         out, mu, nu, s2 = (treedef.unflatten([x[j] for x in leaves]) for j in range(4))
 
-        def keep(new, old):  # inactive leaves keep their statistics
-            return jnp.where(active, new, old)
-
+        keep = lambda new, old: jnp.where(active, new, old)  # inactive leaves keep their stats
         return out, ScaleByPerExampleTAdamState(
-            count, mu, nu, s2, keep(weight_sum, state.weight_sum),
-            keep(z_mean, state.z_mean), keep(z_var, state.z_var), keep(k, state.k))
+            count, mu, nu, s2, keep(weight_sum, state.weight_sum), keep(z_mean, state.z_mean),
+            keep(z_var, state.z_var), keep(k, state.k))
 
     return optax.GradientTransformation(init_fn, update_fn)
 
 
-def scale_by_per_example_t_adam(b1: Any = 0.9, b2: Any = 0.999, eps: Any = 1e-8,
-                                k_dof: Any = 1.0, mu_dtype: Any | None = None
-                                ) -> optax.GradientTransformation:
+def scale_by_per_example_t_adam(b1: Any = 0.9, b2: Any = 0.999, eps: Any = 1e-8, k_dof: Any = 1.0,
+                                mu_dtype: Any | None = None) -> optax.GradientTransformation:
     """Per-example t-Adam (module docstring) with the fixed dof factor ``k_dof`` (``inf``: Adam
     on the batch mean). Arguments as :func:`atmom.scale_by_t_adam`; state
     :class:`ScaleByPerExampleTAdamState`."""
@@ -257,9 +244,8 @@ def per_example_at_adam(learning_rate: ScalarOrSchedule, b1: Any = 0.9, b2: Any 
 def per_example_weights(grads: Any, state: optax.OptState, new_state: optax.OptState, *,
                         eps: Any = 1e-8) -> jax.Array:
     """The weights :math:`w_b` (float32 ``[B, n_leaves]``) that a per-example step gave
-    ``grads``: a pure recompute from the state before the step (:math:`m, s`) and the one after
-    (:math:`k`), with the optimizer's ``eps``, for diagnostics (e.g. the weight of known
-    outlying examples)."""
+    ``grads``, recomputed for diagnostics from the state before the step (:math:`m, s`), the one
+    after (:math:`k`) and the optimizer's ``eps``."""
     found = []
     for name, st in (("state", state), ("new_state", new_state)):
         inner = [x for x in t_momentum_states(st) if isinstance(x, ScaleByPerExampleTAdamState)]

@@ -51,12 +51,9 @@ def check_values(what: str, x) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class Episode:
-    """One demonstration: ``T`` steps of observation, action and deviation flag.
-
-    ``states`` is optional simulator state for analysis (figures); learners never need it.
-    ``rewards`` (T,) and ``next_obs`` (T, ds), the observation after each step, are optional too:
-    robomimic's loaders want ``next_obs`` by default, Minari's format needs both.
-    """
+    """One demonstration: ``T`` steps of observation, action and deviation flag; optional
+    ``states`` (simulator state, for analysis), ``rewards`` (T,) and ``next_obs`` (T, ds), the
+    observation after each step (robomimic's loaders want ``next_obs``, Minari needs both)."""
 
     obs: np.ndarray
     actions: np.ndarray
@@ -74,24 +71,19 @@ class Episode:
         actions = np.asarray(self.actions, np.float32)
         deviation = np.asarray(self.deviation, bool)
         if obs.ndim != 2 or actions.ndim != 2 or deviation.ndim != 1:
-            raise DatasetError(
-                f"episode arrays need shapes (T, ds), (T, da), (T,); got obs {obs.shape}, "
-                f"actions {actions.shape}, deviation {deviation.shape}"
-            )
+            raise DatasetError("episode arrays need shapes (T, ds), (T, da), (T,); got obs "
+                               f"{obs.shape}, actions {actions.shape}, deviation {deviation.shape}")
         t = obs.shape[0]
         if t == 0:
             raise DatasetError("episode has no steps")
         if actions.shape[0] != t or deviation.shape[0] != t:
-            raise DatasetError(
-                f"episode arrays disagree on length: obs {t}, actions {actions.shape[0]}, "
-                f"deviation {deviation.shape[0]}"
-            )
+            raise DatasetError(f"episode arrays disagree on length: obs {t}, actions "
+                               f"{actions.shape[0]}, deviation {deviation.shape[0]}")
         if self.operator not in OPERATORS:
             raise DatasetError(f"operator must be one of {OPERATORS}, got {self.operator!r}")
-        object.__setattr__(self, "obs", obs)
-        object.__setattr__(self, "actions", actions)
-        object.__setattr__(self, "deviation", deviation)
-        object.__setattr__(self, "success", bool(self.success))
+        for name, x in (("obs", obs), ("actions", actions), ("deviation", deviation),
+                        ("success", bool(self.success))):
+            object.__setattr__(self, name, x)
         for name, want in (("states", None), ("rewards", (t,)), ("next_obs", obs.shape)):
             x = getattr(self, name)
             if x is None:
@@ -110,10 +102,8 @@ class Episode:
 
 @dataclasses.dataclass(frozen=True)
 class Dataset:
-    """A dataset in memory: its task, metadata, episodes (file order) and named splits.
-
-    ``masks[key]`` holds episode indices into ``episodes``.
-    """
+    """A dataset in memory: its task, metadata, episodes (file order) and named splits
+    (``masks[key]``: indices into ``episodes``)."""
 
     task: str
     metadata: Mapping[str, Any]
@@ -131,16 +121,11 @@ def make_masks(episodes: Sequence[Episode], n_valid_expert: int) -> dict[str, tu
     expert = tuple(i for i, e in enumerate(episodes) if e.operator == "expert")
     amateur = tuple(i for i, e in enumerate(episodes) if e.operator == "amateur")
     if not 0 <= n_valid_expert <= len(expert):
-        raise DatasetError(
-            f"n_valid_expert={n_valid_expert} must be in [0, {len(expert)}] (expert episodes)"
-        )
+        raise DatasetError(f"n_valid_expert={n_valid_expert} must be in [0, {len(expert)}] (expert "
+                           "episodes)")
     n_train = len(expert) - n_valid_expert
-    return {
-        "expert": expert,
-        "amateur": amateur,
-        "train_expert": expert[:n_train],
-        "valid_expert": expert[n_train:],
-    }
+    return {"expert": expert, "amateur": amateur, "train_expert": expert[:n_train],
+            "valid_expert": expert[n_train:]}
 
 
 def task_name(task: str) -> str:
@@ -156,20 +141,16 @@ def _check_shapes(episodes: Sequence[Episode], prefix: str = "") -> tuple[int, i
     ds, da = episodes[0].obs.shape[1], episodes[0].actions.shape[1]
     for i, e in enumerate(episodes):
         if e.obs.shape[1] != ds or e.actions.shape[1] != da:
-            raise DatasetError(
-                f"{prefix}episode {i} has obs/action dims {e.obs.shape[1]}/{e.actions.shape[1]}, "
-                f"episode 0 has {ds}/{da}"
-            )
+            raise DatasetError(f"{prefix}episode {i} has obs/action dims "
+                               f"{e.obs.shape[1]}/{e.actions.shape[1]}, episode 0 has {ds}/{da}")
     # A file either has a field for every episode or for none, so that a loader asking for it
     # (robomimic's next_obs, Minari's rewards) works on every demo.
     for field in ("rewards", "next_obs"):
         have = [getattr(e, field) is not None for e in episodes]
         if any(have) and not all(have):
-            raise DatasetError(
-                f"{prefix}episode {have.index(not have[0])} "
-                f"{'lacks' if have[0] else 'has'} {field}, episode 0 "
-                f"{'has' if have[0] else 'lacks'} it (all episodes or none)"
-            )
+            raise DatasetError(f"{prefix}episode {have.index(not have[0])} "
+                               f"{'lacks' if have[0] else 'has'} {field}, episode 0 "
+                               f"{'has' if have[0] else 'lacks'} it (all episodes or none)")
     return ds, da
 
 
@@ -177,8 +158,8 @@ def _check_obs_keys(obs_keys, obs_dim: int, prefix: str) -> list[list]:
     try:
         keys = [[str(k), int(w)] for k, w in obs_keys]
     except (TypeError, ValueError):
-        raise DatasetError(f"{prefix}obs_keys must be (name, width) pairs, got {obs_keys!r}"
-                           ) from None
+        raise DatasetError(f"{prefix}obs_keys must be (name, width) pairs, got "
+                           f"{obs_keys!r}") from None
     names = [k for k, _ in keys]
     if not keys or len(set(names)) != len(names) or any(not k or "/" in k for k in names):
         raise DatasetError(f"{prefix}obs_keys need distinct non-empty names without '/', "
@@ -242,50 +223,28 @@ def task_facts(episodes: Sequence[Episode], task: str, metadata: Mapping[str, An
     return facts
 
 
-def from_arrays(
-    obs,
-    actions,
-    episode_lengths: Sequence[int],
-    *,
-    n_valid_expert: int = 0,
-    amateur: Sequence[bool] | None = None,
-    task: str = "custom",
-    metadata: Mapping[str, Any] | None = None,
-) -> Dataset:
+def from_arrays(obs, actions, episode_lengths: Sequence[int], *, n_valid_expert: int = 0,
+                amateur: Sequence[bool] | None = None, task: str = "custom",
+                metadata: Mapping[str, Any] | None = None) -> Dataset:
     """A :class:`Dataset` from flat arrays: ``obs (N, ds)``, ``actions (N, da)``, cut into
-    consecutive episodes of ``episode_lengths`` steps (adding up to ``N``).
-
-    ``amateur[i]`` marks episode ``i`` as an amateur's (default: all expert); the last
-    ``n_valid_expert`` expert episodes form the validation split. Deviation flags are all False
-    (unknown), ``success`` True. :func:`mix` then builds the training arrays, and :func:`write`
-    saves the episodes in robomimic's layout.
-    """
+    consecutive episodes of ``episode_lengths`` steps (adding up to ``N``). ``amateur[i]`` marks
+    episode ``i`` as an amateur's (default: all expert); the last ``n_valid_expert`` expert
+    episodes validate. Deviation flags are all False (unknown), ``success`` True."""
     obs, actions = np.asarray(obs), np.asarray(actions)
     lengths = [int(n) for n in episode_lengths]
     if obs.ndim != 2 or actions.ndim != 2 or obs.shape[0] != actions.shape[0]:
-        raise DatasetError(
-            f"obs and actions must be (N, ds) and (N, da) with the same N, got {obs.shape} "
-            f"and {actions.shape}"
-        )
+        raise DatasetError("obs and actions must be (N, ds) and (N, da) with the same N, got "
+                           f"{obs.shape} and {actions.shape}")
     if any(n < 1 for n in lengths) or sum(lengths) != obs.shape[0]:
-        raise DatasetError(
-            f"episode_lengths must be positive and add up to {obs.shape[0]} (the number of "
-            f"steps), got {sum(lengths)} in {len(lengths)} episodes"
-        )
+        raise DatasetError(f"episode_lengths must be positive and add up to {obs.shape[0]} (the "
+                           f"number of steps), got {sum(lengths)} in {len(lengths)} episodes")
     flags = [False] * len(lengths) if amateur is None else [bool(a) for a in amateur]
     if len(flags) != len(lengths):
         raise DatasetError(f"amateur has {len(flags)} flags for {len(lengths)} episodes")
     starts = np.cumsum([0, *lengths])
-    episodes = tuple(
-        Episode(
-            obs=obs[a:b],
-            actions=actions[a:b],
-            deviation=np.zeros(b - a, bool),
-            success=True,
-            operator="amateur" if flag else "expert",
-        )
-        for a, b, flag in zip(starts[:-1], starts[1:], flags, strict=True)
-    )
+    episodes = tuple(Episode(obs=obs[a:b], actions=actions[a:b], deviation=np.zeros(b - a, bool),
+                             success=True, operator="amateur" if flag else "expert")
+                     for a, b, flag in zip(starts[:-1], starts[1:], flags, strict=True))
     task = task_name(task)
     registered = TASK_FACTS.get(task, {})
     meta = {"task": task, **{k: v for k, v in registered.items() if k in FACT_KEYS},

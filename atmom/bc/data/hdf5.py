@@ -1,5 +1,5 @@
 """The dataset file: :func:`write` and :func:`read` of atmom's HDF5 file in robomimic's layout
-(the layout, its versions and checksums are described in :mod:`atmom.bc.data`)."""
+(the layout, its versions and checksums: ``docs/demos.md``, "File format")."""
 
 from __future__ import annotations
 
@@ -37,8 +37,7 @@ _LIBVER = ("v110", "v110")
 # Fletcher-32 checksums on every array, so a damaged file fails to read instead of loading noise
 # (the v110 format already checksums its metadata); no timestamps, so bytes are reproducible.
 _DSET = {"track_times": False, "fletcher32": True}
-# write(..., compress=True): gzip (deflate, deterministic) after the byte shuffle, for files a
-# study commits.
+# write(..., compress=True): gzip (deterministic) after the byte shuffle, for committed files.
 _GZIP = {"compression": "gzip", "compression_opts": 9, "shuffle": True}
 # How to make a file of the current version from an old one.
 _REGENERATE = "regenerate it with `python -m envs.demos --task TASK --out PATH`"
@@ -50,10 +49,8 @@ def _demo_name(i: int) -> str:
 
 def _robomimic_masks(masks: Mapping[str, tuple[int, ...]]) -> dict[str, tuple[int, ...]]:
     """robomimic's ``train`` (every demo a model may train on) and ``valid`` splits."""
-    return {
-        "train": tuple(sorted(masks["train_expert"] + masks["amateur"])),
-        "valid": tuple(masks["valid_expert"]),
-    }
+    return {"train": tuple(sorted(masks["train_expert"] + masks["amateur"])),
+            "valid": tuple(masks["valid_expert"])}
 
 
 def _env_args_json(env_args: Mapping[str, Any]) -> str:
@@ -67,20 +64,13 @@ def _env_args_json(env_args: Mapping[str, Any]) -> str:
         raise DatasetError(f"env_args is not JSON-serialisable: {err}") from None
 
 
-def write(
-    path: str | os.PathLike,
-    episodes: Sequence[Episode],
-    metadata: Mapping[str, Any],
-    *,
-    n_valid_expert: int = 0,
-    env_args: Mapping[str, Any] | None = None,
-    compress: bool = False,
-) -> None:
-    """Write ``episodes`` to ``path`` atomically (temporary file in the same folder, then rename).
+def write(path: str | os.PathLike, episodes: Sequence[Episode], metadata: Mapping[str, Any], *,
+          n_valid_expert: int = 0, env_args: Mapping[str, Any] | None = None,
+          compress: bool = False) -> None:
+    """Write ``episodes`` to ``path`` atomically (:mod:`atmom._io`).
 
     Args:
-      path: destination ``.hdf5`` file; an existing file is replaced only once the new one is
-        complete.
+      path: destination ``.hdf5`` file (an existing one is replaced once the new one is complete).
       episodes: the demonstrations, in the order they get numbered.
       metadata: JSON-serialisable; must contain ``task`` (str); its task facts
         (:data:`~atmom.bc.data.episodes.FACT_KEYS`: dims, ``obs_keys``, bounds), if any, must
@@ -171,9 +161,8 @@ def _open(path: str | os.PathLike):
     try:
         return path, h5py.File(path, "r")
     except OSError as err:
-        raise DatasetError(
-            f"{path}: not a readable HDF5 file (truncated or corrupt?): {err}"
-        ) from None
+        raise DatasetError(f"{path}: not a readable HDF5 file (truncated or corrupt?): "
+                           f"{err}") from None
 
 
 def _guarded(path: str, f, fn):
@@ -188,11 +177,9 @@ def _guarded(path: str, f, fn):
 
 
 def read(path: str | os.PathLike, task: str | None = None) -> Dataset:
-    """Read and validate a dataset file; ``task`` (if given) must match the file's task.
-
-    The episodes are checked against the file's task facts and those of its task, if registered
-    (:func:`~atmom.bc.data.episodes.task_facts`). Files of schema version 1 (flat ``obs``) read
-    too.
+    """Read and validate a dataset file (schema version 2, or 1: flat ``obs``); ``task`` (if
+    given) must match the file's task. The episodes are checked against the file's task facts and
+    those of its task, if registered (:func:`~atmom.bc.data.episodes.task_facts`).
 
     Raises:
       DatasetError: the file is missing, truncated or corrupt, has an unknown schema version,
@@ -218,13 +205,25 @@ def _check_raw(arrays: Mapping[str, np.ndarray], success, operator) -> None:
         if name in arrays and not np.issubdtype(np.asarray(arrays[name]).dtype, np.floating):
             raise DatasetError(f"{name} must be floating point, got dtype {arrays[name].dtype}")
     if not _is_flag(arrays["deviation"]):
-        raise DatasetError(
-            f"deviation must be booleans, got dtype {np.asarray(arrays['deviation']).dtype}"
-        )
+        raise DatasetError("deviation must be booleans, got dtype "
+                           f"{np.asarray(arrays['deviation']).dtype}")
     if np.ndim(success) != 0 or not _is_flag(success):
         raise DatasetError(f"attribute success must be a boolean, got {success!r}")
     if not isinstance(operator, str):
         raise DatasetError(f"attribute operator must be a string, got {operator!r}")
+
+
+def _episode(g, arrays: dict, success, operator, num_samples: int | None, path: str) -> Episode:
+    """The :class:`Episode` of the demo group ``g`` from its ``arrays`` (errors name the demo),
+    checked against its recorded ``num_samples`` (None: none recorded)."""
+    try:
+        _check_raw(arrays, success, operator)
+        e = Episode(success=bool(success), operator=operator, **arrays)
+    except DatasetError as err:
+        raise DatasetError(f"{path}: {g.name}: {err}") from None
+    if num_samples is not None and num_samples != e.num_samples:
+        raise DatasetError(f"{path}: {g.name} num_samples disagrees with its arrays")
+    return e
 
 
 def _concat_obs(g, group: str, keys: Sequence[str], path: str) -> np.ndarray:
@@ -239,10 +238,8 @@ def _concat_obs(g, group: str, keys: Sequence[str], path: str) -> np.ndarray:
         if x.ndim == 1:
             x = x[:, None]
         if x.ndim != 2:
-            raise DatasetError(
-                f"{path}: {og.name}/{k} has shape {x.shape}; only (T,) or (T, w) keys are read "
-                "(choose low-dimensional obs keys)"
-            )
+            raise DatasetError(f"{path}: {og.name}/{k} has shape {x.shape}; only (T,) or (T, w) "
+                               "keys are read (choose low-dimensional obs keys)")
         if parts and x.shape[0] != parts[0].shape[0]:
             raise DatasetError(f"{path}: {og.name}/{k} has {x.shape[0]} steps, not {len(parts[0])}")
         parts.append(x)
@@ -255,6 +252,13 @@ def _concat_obs(g, group: str, keys: Sequence[str], path: str) -> np.ndarray:
 def _key_widths(obs_group, keys: Sequence[str]) -> list[list]:
     """``[name, width]`` of each obs key of a demo, as read (a (T,) key is one wide)."""
     return [[k, 1 if obs_group[k].ndim == 1 else obs_group[k].shape[1]] for k in keys]
+
+
+def _read_env_args(data, path: str) -> Any:
+    try:
+        return json.loads(_attr(data, "env_args", path))
+    except (json.JSONDecodeError, TypeError):
+        raise DatasetError(f"{path}: /data attribute env_args is not valid JSON") from None
 
 
 def _read_obs_keys(data, path: str) -> list[str]:
@@ -271,10 +275,8 @@ def _read_obs_keys(data, path: str) -> list[str]:
 def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
     version = _attr(f, "schema_version", path)
     if int(version) not in READABLE_VERSIONS:
-        raise DatasetError(
-            f"{path}: schema version {int(version)} not supported (this reader: "
-            f"{', '.join(map(str, READABLE_VERSIONS))}); {_REGENERATE}"
-        )
+        raise DatasetError(f"{path}: schema version {int(version)} not supported (this reader: "
+                           f"{', '.join(map(str, READABLE_VERSIONS))}); {_REGENERATE}")
     version = int(version)
     file_task = str(_attr(f, "task", path))
     if task is not None and task_name(task) != task_name(file_task):
@@ -293,10 +295,7 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
     obs_keys = None
     if version >= 2:
         obs_keys = _read_obs_keys(data, path)
-        try:
-            env_args = json.loads(_attr(data, "env_args", path))
-        except (json.JSONDecodeError, TypeError):
-            raise DatasetError(f"{path}: /data attribute env_args is not valid JSON") from None
+        env_args = _read_env_args(data, path)
         name = env_args.get("env_name") if isinstance(env_args, dict) else None
         if task_name(name) != task_name(file_task):
             raise DatasetError(f"{path}: /data env_args do not name the file's task {file_task!r}")
@@ -316,42 +315,24 @@ def _read_open(f: h5py.File, path: str, task: str | None) -> Dataset:
             if "rewards" in g:
                 arrays["rewards"] = g["rewards"][()]
             dones = _get(g, "dones", path)[()]
-            want = np.zeros(len(dones), np.int64)
-            want[-1:] = 1
-            if dones.shape != (len(arrays["actions"]),) or not np.array_equal(dones, want):
+            last = np.arange(len(dones)) == len(dones) - 1
+            if dones.shape != (len(arrays["actions"]),) or not np.array_equal(dones, last):
                 raise DatasetError(f"{path}: {g.name}/dones must be 0 except 1 at the last step")
         if "states" in g:
             arrays["states"] = g["states"][()]
-        success, operator = _attr(g, "success", path), _attr(g, "operator", path)
-        try:
-            _check_raw(arrays, success, operator)
-            e = Episode(
-                obs=arrays["obs"],
-                actions=arrays["actions"],
-                deviation=arrays["deviation"],
-                success=bool(success),
-                operator=operator,
-                states=arrays.get("states"),
-                rewards=arrays.get("rewards"),
-                next_obs=arrays.get("next_obs"),
-            )
-        except DatasetError as err:
-            raise DatasetError(f"{path}: {g.name}: {err}") from None
-        if int(_attr(g, "num_samples", path)) != e.num_samples:
-            raise DatasetError(f"{path}: {g.name} num_samples disagrees with its arrays")
-        episodes.append(e)
+        episodes.append(_episode(g, arrays, _attr(g, "success", path), _attr(g, "operator", path),
+                                 int(_attr(g, "num_samples", path)), path))
     if obs_keys is not None and n:
         obs_keys = _key_widths(data[_demo_name(0)]["obs"], obs_keys)
     task_facts(episodes, file_task, metadata, path, obs_keys)
     if int(_attr(data, "total", path)) != sum(e.num_samples for e in episodes):
         raise DatasetError(f"{path}: /data total disagrees with the episodes")
-    mask_group = _get(f, "mask", path)
-    masks = {}
-    for key in MASK_KEYS + (ROBOMIMIC_MASK_KEYS if version >= 2 else ()):
-        masks[key] = _mask_indices(mask_group, key, {_demo_name(j): j for j in range(n)}, path)
-    for key, kind in (("expert", "expert"), ("amateur", "amateur")):
-        if any(episodes[j].operator != kind for j in masks[key]):
-            raise DatasetError(f"{path}: mask/{key} lists a non-{kind} episode")
+    mask_group, index = _get(f, "mask", path), {_demo_name(j): j for j in range(n)}
+    masks = {key: _mask_indices(mask_group, key, index, path)
+             for key in MASK_KEYS + (ROBOMIMIC_MASK_KEYS if version >= 2 else ())}
+    for kind in ("expert", "amateur"):
+        if any(episodes[j].operator != kind for j in masks[kind]):
+            raise DatasetError(f"{path}: mask/{kind} lists a non-{kind} episode")
     if set(masks["train_expert"]) | set(masks["valid_expert"]) != set(masks["expert"]):
         raise DatasetError(f"{path}: train_expert and valid_expert do not cover mask/expert")
     if set(masks["train_expert"]) & set(masks["valid_expert"]):

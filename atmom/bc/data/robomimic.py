@@ -7,24 +7,23 @@ more (operators, deviations, splits, checksummed metadata), are read by
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 
 from atmom._extras import needs_extra
-from atmom.bc.data.episodes import Dataset, DatasetError, Episode, _check_shapes
+from atmom.bc.data.episodes import Dataset, DatasetError, _check_shapes
 from atmom.bc.data.hdf5 import (
     _attr,
-    _check_raw,
     _concat_obs,
+    _episode,
     _get,
     _guarded,
     _key_widths,
     _mask_indices,
     _open,
+    _read_env_args,
     _read_obs_keys,
 )
 
@@ -44,13 +43,8 @@ def _demo_names(data, path: str) -> list[str]:
     return names
 
 
-def read_robomimic(
-    path: str | os.PathLike,
-    *,
-    obs_keys: Sequence[str] | None = None,
-    valid_mask: str | None = "valid",
-    amateur_mask: str | None = None,
-) -> Dataset:
+def read_robomimic(path: str | os.PathLike, *, obs_keys: Sequence[str] | None = None,
+                   valid_mask: str | None = "valid", amateur_mask: str | None = None) -> Dataset:
     """Read any HDF5 file in robomimic's layout (``data/demo_<n>/obs/<key>``, ``actions``,
     ``mask/<split>``), e.g. one that another tool wrote, as a :class:`Dataset`.
 
@@ -64,10 +58,9 @@ def read_robomimic(
         when left at its default, required when named; ``None``: no validation split.
       amateur_mask: a split whose demos count as amateur; default none (all expert).
 
-    Episodes follow robomimic's order (by demo number) and are indexed from 0 in that order;
-    ``success`` is a demo's ``success`` attribute if present, else True; ``deviation`` its
-    ``deviation`` array if present, else all False. ``task`` is ``env_args["env_name"]`` (else
-    the file name); ``metadata`` holds ``task``, ``env_args`` and the ``obs_keys`` read, as
+    Episodes are indexed in robomimic's order (by demo number); ``success`` and ``deviation`` are
+    a demo's own if present, else True and all False. ``task`` is ``env_args["env_name"]`` (else
+    the file name); ``metadata`` holds ``task``, ``env_args`` and the ``obs_keys`` read as
     ``[name, width]`` pairs (a task fact: :func:`~atmom.bc.data.write` keeps the layout).
     """
     path, f = _open(path)
@@ -78,17 +71,10 @@ def read_robomimic(
 def _read_robomimic_open(f, path, obs_keys, valid_mask, amateur_mask) -> Dataset:
     data = _get(f, "data", path)
     names = _demo_names(data, path)
-    env_args: Any = None
-    if "env_args" in data.attrs:
-        try:
-            env_args = json.loads(_attr(data, "env_args", path))
-        except (json.JSONDecodeError, TypeError):
-            raise DatasetError(f"{path}: /data attribute env_args is not valid JSON") from None
+    env_args = _read_env_args(data, path) if "env_args" in data.attrs else None
     if obs_keys is None:
-        if "obs_keys" in data.attrs:
-            obs_keys = _read_obs_keys(data, path)
-        else:
-            obs_keys = sorted(_get(data[names[0]], "obs", path))
+        obs_keys = (_read_obs_keys(data, path) if "obs_keys" in data.attrs
+                    else sorted(_get(data[names[0]], "obs", path)))
     obs_keys = [str(k) for k in obs_keys]
     if not obs_keys:
         raise DatasetError(f"{path}: no obs keys to read")
@@ -106,23 +92,8 @@ def _read_robomimic_open(f, path, obs_keys, valid_mask, amateur_mask) -> Dataset
         if "states" in g and g["states"].ndim == 2:
             arrays["states"] = g["states"][()]
         success = _attr(g, "success", path) if "success" in g.attrs else True
-        try:
-            _check_raw(arrays, success, "expert")
-            e = Episode(
-                obs=arrays["obs"],
-                actions=arrays["actions"],
-                deviation=arrays["deviation"],
-                success=bool(success),
-                operator="expert",
-                states=arrays.get("states"),
-                rewards=arrays.get("rewards"),
-                next_obs=arrays.get("next_obs"),
-            )
-        except DatasetError as err:
-            raise DatasetError(f"{path}: {g.name}: {err}") from None
-        if "num_samples" in g.attrs and int(_attr(g, "num_samples", path)) != e.num_samples:
-            raise DatasetError(f"{path}: {g.name} num_samples disagrees with its arrays")
-        episodes.append(e)
+        recorded = int(_attr(g, "num_samples", path)) if "num_samples" in g.attrs else None
+        episodes.append(_episode(g, arrays, success, "expert", recorded, path))
     index = {name: i for i, name in enumerate(names)}
     mask_group = f["mask"] if "mask" in f else {}
     amateur: tuple[int, ...] = ()
@@ -137,15 +108,11 @@ def _read_robomimic_open(f, path, obs_keys, valid_mask, amateur_mask) -> Dataset
     if set(valid) & set(amateur):
         raise DatasetError(f"{path}: mask/{valid_mask} and mask/{amateur_mask} overlap")
     expert = tuple(i for i in range(len(episodes)) if i not in amateur)
-    masks = {
-        "expert": expert,
-        "amateur": tuple(sorted(amateur)),
-        "train_expert": tuple(i for i in expert if i not in valid),
-        "valid_expert": tuple(sorted(valid)),
-    }
-    file_task = (env_args.get("env_name") if isinstance(env_args, dict) else None) or (
-        os.path.splitext(os.path.basename(path))[0]
-    )
+    masks = {"expert": expert, "amateur": tuple(sorted(amateur)),
+             "train_expert": tuple(i for i in expert if i not in valid),
+             "valid_expert": tuple(sorted(valid))}
+    file_task = ((env_args.get("env_name") if isinstance(env_args, dict) else None)
+                 or os.path.splitext(os.path.basename(path))[0])
     metadata = {"task": str(file_task), "env_args": env_args,
                 "obs_keys": _key_widths(data[names[0]]["obs"], obs_keys)}
     return Dataset(task=str(file_task), metadata=metadata, episodes=tuple(episodes), masks=masks)
