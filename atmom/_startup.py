@@ -1,7 +1,7 @@
-"""Ctrl-C or SIGTERM while ``python -m`` imports one of the project's command lines: one line
-and exit 130 or 143 at once (nothing is written yet; ``atmom.cli.guarded`` takes over once the
-command runs). Only while Python locates a ``-m`` module of ``atmom``, ``envs`` or
-``experiments``: importing atmom in any other program changes no signal handling.
+"""Ctrl-C or SIGTERM while ``python -m`` or a console script imports one of the project's command
+lines: one line and exit 130 or 143 at once (nothing is written yet; ``atmom.cli.guarded`` takes
+over once the command runs). Only in a ``-m`` module of ``atmom``, ``envs`` or ``experiments``
+or a console script of ours: importing atmom in any other program changes no signal handling.
 """
 
 import os
@@ -9,7 +9,10 @@ import signal
 import sys
 
 _argv = getattr(sys, "orig_argv", [])
-PROG = (_argv[_argv.index("-m") + 1] if sys.argv[:1] == ["-m"] and "-m" in _argv[:-1] else "")
+# pyproject.toml's console scripts, by the module whose main() each runs.
+SCRIPTS = {"atmom-export": "atmom.bc.export"}
+PROG = (_argv[_argv.index("-m") + 1] if sys.argv[:1] == ["-m"] and "-m" in _argv[:-1]
+        else SCRIPTS.get(os.path.basename(sys.argv[0]) if sys.argv else "", ""))
 
 
 def _exit_now(signum, frame):

@@ -20,7 +20,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 
 from atmom import _startup
 from atmom._io import abandon_writes, writing
@@ -208,10 +208,10 @@ def lock_output(out: str) -> Iterator[None]:
         except BlockingIOError:
             holder = _holder(fd)
             os.close(fd)
+            command = " ".join(str(holder.get("command")).split())[:160]  # one line
             raise OutputLocked(errno.EBUSY, f"in use by another process (pid {holder.get('pid')} "
                                f"on {holder.get('host')} since {holder.get('since')}: "
-                               f"{str(holder.get('command'))[:160]}); wait for it or choose "
-                               "another output", out) from None
+                               f"{command}); wait for it or choose another output", out) from None
         # Its last holder may have removed the file between our open and flock: lock the new one.
         with contextlib.suppress(FileNotFoundError):
             if os.path.samestat(os.fstat(fd), os.stat(path)):
@@ -270,3 +270,21 @@ def positive_int(text: str) -> int:
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
     return value
+
+
+def report_main(parser: argparse.ArgumentParser, argv: Sequence[str] | None,
+                go: Callable[[argparse.Namespace], int],
+                writes: Callable[[argparse.Namespace], str | None] = lambda args: None) -> int:
+    """Run a report command (it prints a report and may write one output, ``writes(args)``):
+    ``--quiet`` (no log lines; the report is still printed), the output's lock and
+    :func:`guarded`'s one-line errors and signals."""
+    parser.add_argument("--quiet", action="store_true", help="no log lines (the report stays)")
+    args = parser.parse_args(argv)
+
+    def run() -> int:
+        quiet(args.quiet)
+        out = writes(args)
+        with lock_output(out) if out else contextlib.nullcontext():
+            return go(args)
+
+    return guarded(parser.prog.removeprefix("python -m "), run)

@@ -27,6 +27,8 @@ from collections.abc import Sequence
 import jax.numpy as jnp
 import numpy as np
 
+from atmom.cli import report_main
+
 from . import demos, tasks
 
 # Feature names, in observation order (see envs/qbchain.py, envs/dclaw.py).
@@ -176,7 +178,10 @@ def main(argv=None) -> int:
                    help="the env's default config instead of the experiments' calibrated one")
     p.add_argument("--hold-report", action="store_true",
                    help="instead: how the operators hold the solved state (--runs/2 each)")
-    args = p.parse_args(argv)
+    return report_main(p, argv, lambda args: _main(p, args))
+
+
+def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.runs <= 1:
         p.error(f"--runs must be at least 2, got {args.runs}")
     spec = tasks.get(args.task)

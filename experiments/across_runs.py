@@ -31,6 +31,7 @@ import os
 import sys
 from collections.abc import Sequence
 
+from atmom.cli import report_main
 from experiments.length_effect import emit, load_arms
 
 
@@ -143,7 +144,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--experiment", required=True, choices=sorted(SPECS),
                    help="the experiment the runs share")
     p.add_argument("--out", help="also write the comparison as JSON to this file")
-    args = p.parse_args(argv)
+    return report_main(p, argv, lambda args: _main(p, args), writes=lambda args: args.out)
+
+
+def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if len(args.folders) < 2:
         p.error(f"give at least 2 result folders, got {len(args.folders)}")
     for folder in args.folders:

@@ -25,6 +25,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from atmom._io import atomic_write_text
+from atmom.cli import report_main
 
 MANIFEST = "MANIFEST.json"
 MANIFEST_VERSION = 1
@@ -236,7 +237,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         description="Check that every row of a result folder trained on the data its datasets "
                     "give today, and that no claim compares arms trained on different data.")
     p.add_argument("out", help="a result folder (with datasets/ and <experiment>/rows/)")
-    args = p.parse_args(argv)
+    return report_main(p, argv, lambda args: _main(p, args))
+
+
+def _main(p, args) -> int:
     if not os.path.isdir(os.path.join(args.out, "datasets")):
         p.error(f"{args.out} has no datasets/ folder")
     problems, verdict = check_folder(args.out)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from atmom.cli import report_main
 from experiments.config import Mix
 
 SHARES = (0.25, 0.5, 0.75)
@@ -197,14 +198,18 @@ def format_against(records: list[dict], reference_label: str) -> str:
 
 def main(argv=None) -> int:
     import argparse
-    import json
 
     p = argparse.ArgumentParser(
         prog="python -m experiments.dose",
         description="Each row of a dose-response result against a reference row, paired by seed.")
     p.add_argument("result", help="a dose experiment's result file, e.g. DIR/qbchain_dose.json")
     p.add_argument("--reference", default="adam", help="the row to compare with (default: adam)")
-    args = p.parse_args(argv)
+    return report_main(p, argv, lambda args: _main(p, args))
+
+
+def _main(p, args) -> int:
+    import json
+
     try:
         with open(args.result) as f:
             payload = json.load(f)

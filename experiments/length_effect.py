@@ -28,6 +28,8 @@ import sys
 
 import numpy as np
 
+from atmom.cli import report_main
+
 METRICS = ("success", "val_nll")
 
 
@@ -205,7 +207,10 @@ def main(argv=None) -> int:
     p.add_argument("short", help="result folder of the shorter run")
     p.add_argument("long", help="result folder of the longer run")
     p.add_argument("--out", help="also write the comparison as JSON to this file")
-    args = p.parse_args(argv)
+    return report_main(p, argv, lambda args: _main(p, args), writes=lambda args: args.out)
+
+
+def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     try:
         payload = length_effect(args.experiment, load_arms(args.short, args.experiment),
                                 load_arms(args.long, args.experiment))

@@ -35,6 +35,7 @@ import sys
 
 import numpy as np
 
+from atmom.cli import report_main
 from experiments.length_effect import (
     METRICS,
     _ci,
@@ -195,7 +196,10 @@ def main(argv=None) -> int:
     p.add_argument("--verdicts", action="store_true",
                    help="also judge each run's claims as a decisive study and compare verdicts")
     p.add_argument("--out", help="also write the comparison as JSON to this file")
-    args = p.parse_args(argv)
+    return report_main(p, argv, lambda args: _main(p, args), writes=lambda args: args.out)
+
+
+def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     for folder in (args.first, args.second):
         if not os.path.isdir(folder):
             p.error(f"{folder} is not a folder")

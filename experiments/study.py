@@ -23,6 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from atmom.cli import report_main
 from experiments import claims as claimlib
 from experiments import results, runner
 from experiments.claims import Claim
@@ -190,20 +191,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m experiments.study --out DIR [--only NAME ...]``: the interim report of a
     decisive study in ``DIR`` (written to ``DIR/interim.md`` and ``DIR/interim.json``)."""
     import argparse
-    import json
     import os
 
-    from atmom._io import atomic_write_text
     from experiments import ALL_NAMES
-    from experiments.specs import SPECS
 
     p = argparse.ArgumentParser(prog="python -m experiments.study",
                                 description="Judge what a decisive study has computed so far.")
     p.add_argument("--out", required=True, help="the study's result folder")
     p.add_argument("--only", nargs="+", choices=ALL_NAMES, default=list(ALL_NAMES))
-    args = p.parse_args(argv)
-    if not os.path.isdir(args.out):
-        p.error(f"--out {args.out} does not exist")
+
+    def folder(args) -> str:  # checked before its lock is taken in it
+        if not os.path.isdir(args.out):
+            p.error(f"--out {args.out} does not exist")
+        return args.out
+
+    return report_main(p, argv, _main, writes=folder)
+
+
+def _main(args) -> int:
+    import json
+    import os
+
+    from atmom._io import atomic_write_text
+    from experiments.specs import SPECS
+
     items = [(SPECS[n], SPECS[n].config("decisive", out=args.out)) for n in args.only]
     rows = interim(items)
     atomic_write_text(os.path.join(args.out, "interim.json"),

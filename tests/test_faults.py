@@ -618,6 +618,47 @@ def test_low_precision_params_never_give_silent_nan(name, dtype):
 # --------------------------------------------------------------------------- output and logging
 
 
+def _command_modules() -> list[str]:
+    """Every ``python -m`` command of atmom, envs and experiments (a module with a main block)."""
+    found = []
+    for package in ("atmom", "envs", "experiments"):
+        for path in sorted(Path(ROOT, package).rglob("*.py")):
+            if 'if __name__ == "__main__":' in path.read_text():
+                found.append(".".join(path.relative_to(ROOT).with_suffix("").parts))
+    return found
+
+
+@pytest.mark.parametrize("module", _command_modules())
+def test_every_command_has_quiet(module, capsys):
+    # The report commands (across_runs, rerun, dose, digests, the expert and audit reports ...)
+    # had no --quiet, no output lock and no signal handling.
+    import importlib
+
+    with pytest.raises(SystemExit) as info:
+        importlib.import_module(module).main(["--help"])
+    assert info.value.code == 0
+    assert "--quiet" in capsys.readouterr().out, module
+
+
+def test_a_report_command_refuses_an_output_in_use(tmp_path, capsys):
+    from experiments import across_runs
+
+    out = tmp_path / "cmp.json"
+    proc = subprocess.Popen([sys.executable, "-c", LOCK_HOLDER, str(out)], cwd=ROOT,
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        code = across_runs.main([str(tmp_path), str(tmp_path), "--experiment", "qbchain_clean",
+                                 "--out", str(out)])
+    finally:
+        proc.kill()
+        proc.wait(timeout=60)
+        proc.stdout.close()
+    assert code != 0
+    assert f"in use by another process (pid {proc.pid}" in _one_line(capsys.readouterr().err)
+    assert not out.exists()
+
+
 def test_cli_output_goes_through_logging_and_quiet_keeps_warnings(capsys):
     # The packages log (one logger each); a command line shows info and up on stderr, one line a
     # record, --quiet only warnings; outside a command line nothing is added to the loggers.
@@ -763,6 +804,25 @@ def test_ctrl_c_while_a_cli_imports_is_one_line(tmp_path, cmd):
     assert list(tmp_path.iterdir()) == []
     # Importing atmom elsewhere (here: under pytest) left Python's own handler alone.
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_ctrl_c_while_a_console_script_imports_is_one_line(tmp_path):
+    # A console script's wrapper imports atmom before guarded runs: a traceback before.
+    script = tmp_path / "bin" / "atmom-export"
+    script.parent.mkdir()
+    script.write_text("import sys\nfrom atmom._extras import export_command\n"
+                      "sys.exit(export_command())\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = subprocess.Popen([sys.executable, str(script), str(out / "d.hdf5"), "--minari",
+                             "atmom/x-v0"], cwd=out, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "atmom.bc.export: interrupted (Ctrl-C)" in _one_line(err)
+    assert list(out.iterdir()) == []
 
 
 @pytest.fixture

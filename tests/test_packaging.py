@@ -339,6 +339,9 @@ SCRIPTS = {"atmom-export": ("minari", ["demos.hdf5", "--minari", "atmom/demos-v0
 
 def test_console_scripts_are_atmom_commands_of_an_extra():
     assert set(PROJECT["scripts"]) == set(SCRIPTS)
+    from atmom import _startup  # the scripts whose start-up it guards (Ctrl-C while importing)
+
+    assert set(_startup.SCRIPTS) == set(SCRIPTS)
     for script, target in PROJECT["scripts"].items():
         # In the wheel: nothing of envs/ or experiments/, which are not installed.
         assert target.startswith("atmom."), (script, target)

@@ -374,7 +374,7 @@ def rollout(env, operator, key: jax.Array, miss_grasp=False, length: int | None 
     return out
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
     """``python -m envs.operators.dclaw_expert``: success rate and steps over random starts."""
     from envs.operators.report import expert_cli
 
@@ -382,9 +382,10 @@ def main(argv=None) -> None:
         last = err[:, -1]
         return f"final |angle error|: median {np.median(last):.3f}  max {last.max():.3f} rad"
 
-    expert_cli(argv, description=main.__doc__, task="dclaw_turn", make_expert=DClawExpert,
-               rollout=rollout, miss_help="botch the first stroke", extra_line=final_error)
+    return expert_cli(argv, prog="envs.operators.dclaw_expert", description=main.__doc__,
+                      task="dclaw_turn", make_expert=DClawExpert, rollout=rollout,
+                      miss_help="botch the first stroke", extra_line=final_error)
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

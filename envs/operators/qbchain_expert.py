@@ -207,13 +207,14 @@ def rollout(env, expert: QbChainExpert, key: jax.Array, miss_grasp: bool = False
     return out
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
     """``python -m envs.operators.qbchain_expert``: success rate and steps over random starts."""
     from envs.operators.report import expert_cli
 
-    expert_cli(argv, description=main.__doc__, task="qbchain_pick_drop", make_expert=QbChainExpert,
-               rollout=rollout, miss_help="botch the first grasp")
+    return expert_cli(argv, prog="envs.operators.qbchain_expert", description=main.__doc__,
+                      task="qbchain_pick_drop", make_expert=QbChainExpert, rollout=rollout,
+                      miss_help="botch the first grasp")
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

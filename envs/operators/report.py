@@ -13,28 +13,35 @@ from collections.abc import Callable, Sequence
 import jax
 import numpy as np
 
+from atmom.cli import report_main
+
 
 def expert_cli(
     argv: Sequence[str] | None,
     *,
+    prog: str,
     description: str,
     task: str,
     make_expert: Callable,
     rollout: Callable,
     miss_help: str,
     extra_line: Callable[[np.ndarray], str] | None = None,
-) -> None:
+) -> int:
     """Parse ``--episodes/--seed/--miss-grasp``, roll the expert out and print its statistics.
 
     ``extra_line`` turns the rollout's second output (episodes x steps) into one more line.
     """
-    import envs
-
-    parser = argparse.ArgumentParser(description=description)
+    parser = argparse.ArgumentParser(prog=f"python -m {prog}", description=description)
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--miss-grasp", action="store_true", help=miss_help)
-    args = parser.parse_args(argv)
+    return report_main(parser, argv, lambda args: _report(parser, args, task, make_expert, rollout,
+                                                    extra_line))
+
+
+def _report(parser, args, task, make_expert, rollout, extra_line) -> int:
+    import envs
+
     if args.episodes <= 0:
         parser.error(f"--episodes must be positive, got {args.episodes}")
     env = envs.make(task)
@@ -53,3 +60,4 @@ def expert_cli(
     if extra_line is not None:
         print(extra_line(extra))
     print(f"deviation steps per episode: {dev.sum(1).mean():.1f}")
+    return 0
