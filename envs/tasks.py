@@ -51,7 +51,7 @@ class TaskSpec:
         ``_obs``): a dataset file stores each as ``obs/<key>``.
       calibrated_env_config: the env keywords of the task variant the experiments run (qbchain:
         the cube at its nominal pose, fixed by a calibration pilot with plain Adam, see
-        docs/experiments.md; D'Claw: none, the defaults).
+        docs/results/calibration_pilot/; D'Claw: none, the defaults).
       n_train_expert, n_valid_expert, n_amateur: the paper's dataset sizes.
       obs_noise: eta, the Gaussian state noise of training (the paper: qbchain 0.03, D'Claw 0).
       episode_budget: control steps per episode and per evaluation run (qbchain 40, D'Claw 200),

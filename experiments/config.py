@@ -38,7 +38,7 @@ class Scale(NamedTuple):
 
 
 # The quick preset: the same structure with fewer models, runs and steps, so that all six
-# experiments finish within minutes on a 2-core CPU (see docs/experiments.md for the timing).
+# experiments finish within minutes on a 2-core CPU (its last timing: CHANGELOG.md).
 QUICK = Scale(3, 5, 4000)
 # The paper preset's training length: the paper trains a fixed number of epochs; we train a fixed
 # number of minibatch steps, long enough that every optimizer passes its best validation NLL (the
@@ -100,7 +100,8 @@ def v2_calibration(task: str, path: str | None = None) -> tuple[int, dict]:
 def calibrated_env(task: str) -> dict:
     """The env config the task's experiments use: its ``envs.tasks`` entry's
     ``calibrated_env_config``, fixed by the calibration pilot with plain Adam only
-    (docs/experiments.md; qbchain's cube at its nominal pose, D'Claw's default randomization).
+    (docs/results/calibration_pilot/; qbchain's cube at its nominal pose, D'Claw's default
+    randomization).
     Read lazily: importing this module stays free of JAX and MuJoCo."""
     from envs.tasks import get
 
