@@ -40,8 +40,8 @@ class Scale(NamedTuple):
 # The quick preset: the same structure with fewer models, runs and steps, so that all six
 # experiments finish within minutes on a 2-core CPU (its last timing: CHANGELOG.md).
 QUICK = Scale(3, 5, 4000)
-# The paper preset's training length: the paper trains a fixed number of epochs; we train a fixed
-# number of minibatch steps, long enough that every optimizer passes its best validation NLL (the
+# The paper preset's training length: the paper states none; we train a fixed number of
+# minibatch steps, long enough that every optimizer passes its best validation NLL (the
 # t-momentum ones get there about 2x later than Adam), and evaluate the best parameters.
 PAPER_STEPS = 20_000
 # The decisive preset's training length per task (short names; others: PAPER_STEPS), from the
