@@ -108,32 +108,9 @@ class TrainConfig:
         object.__setattr__(
             self, "optimizer_kwargs", MappingProxyType(dict(sorted(self.optimizer_kwargs.items())))
         )
-        if isinstance(self.optimizer, str):
-            if self.optimizer not in OPTIMIZER_NAMES:
-                raise ValueError(
-                    f"unknown optimizer {self.optimizer!r}; known: {', '.join(OPTIMIZER_NAMES)} "
-                    "(or pass an optax.GradientTransformation)"
-                )
-            params = inspect.signature(optimizer_by_name(self.optimizer)).parameters
-            allowed = set(params) - {"learning_rate"}
-            unknown = sorted(set(self.optimizer_kwargs) - allowed)
-            if unknown:
-                raise ValueError(
-                    f"optimizer_kwargs {unknown} are not arguments of {self.optimizer}; "
-                    f"allowed: {sorted(allowed)}"
-                )
-        elif isinstance(self.optimizer, optax.GradientTransformation):
-            if self.optimizer_kwargs:
-                raise ValueError("optimizer_kwargs only apply to a named optimizer")
-        else:
-            raise ValueError(
-                f"optimizer must be a name or an optax.GradientTransformation, got "
-                f"{type(self.optimizer).__name__}"
-            )
-        if not (isinstance(self.learning_rate, int | float) and self.learning_rate > 0):
-            raise ValueError(f"learning_rate must be a positive number, got {self.learning_rate!r}")
-        if not math.isfinite(self.learning_rate):
-            raise ValueError(f"learning_rate must be finite, got {self.learning_rate!r}")
+        if not (isinstance(self.learning_rate, int | float) and 0 < self.learning_rate < math.inf):
+            raise ValueError(f"learning_rate must be a positive finite number, got "
+                             f"{self.learning_rate!r}")
         for name in ("batch_size", "num_steps", "eval_every", "log_dof_every", "chunk_size",
                      "val_batch_size"):
             value = getattr(self, name)
@@ -148,19 +125,33 @@ class TrainConfig:
             raise ValueError(f"obs_noise must be a finite number >= 0, got {self.obs_noise!r}")
         if not isinstance(self.per_example_grads, bool):
             raise ValueError(f"per_example_grads must be a bool, got {self.per_example_grads!r}")
-        # A batch optimizer handed per-example gradients would broadcast them silently.
-        named = isinstance(self.optimizer, str)
-        if named and (self.optimizer in PER_EXAMPLE) != self.per_example_grads:
-            raise ValueError(f"optimizer {self.optimizer!r} needs per_example_grads="
-                             f"{self.optimizer in PER_EXAMPLE}")
         # Policy validates the network fields; build one now so bad ones fail at config time.
         self.policy(1, 1)
-        if isinstance(self.optimizer, str):
-            try:
-                # The optimizer checks its own hyperparameters (ranges, types) when built.
-                self.make_optimizer()
-            except (TypeError, ValueError) as e:
-                raise ValueError(f"bad optimizer_kwargs for {self.optimizer}: {e}") from e
+        if isinstance(self.optimizer, optax.GradientTransformation):
+            if self.optimizer_kwargs:
+                raise ValueError("optimizer_kwargs only apply to a named optimizer")
+            return
+        if not isinstance(self.optimizer, str):
+            raise ValueError(f"optimizer must be a name or an optax.GradientTransformation, got "
+                             f"{type(self.optimizer).__name__}")
+        if self.optimizer not in OPTIMIZER_NAMES:
+            known = ", ".join(OPTIMIZER_NAMES)
+            raise ValueError(f"unknown optimizer {self.optimizer!r}; known: {known} (or pass an "
+                             "optax.GradientTransformation)")
+        allowed = set(inspect.signature(optimizer_by_name(self.optimizer)).parameters)
+        allowed.discard("learning_rate")
+        if unknown := sorted(set(self.optimizer_kwargs) - allowed):
+            raise ValueError(f"optimizer_kwargs {unknown} are not arguments of {self.optimizer}; "
+                             f"allowed: {sorted(allowed)}")
+        # A batch optimizer handed per-example gradients would broadcast them silently.
+        if (self.optimizer in PER_EXAMPLE) != self.per_example_grads:
+            raise ValueError(f"optimizer {self.optimizer!r} needs per_example_grads="
+                             f"{self.optimizer in PER_EXAMPLE}")
+        try:
+            # The optimizer checks its own hyperparameters (ranges, types) when built.
+            self.make_optimizer()
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"bad optimizer_kwargs for {self.optimizer}: {e}") from e
 
     def __hash__(self):  # the kwargs mapping as sorted items, so that configs key caches
         return hash(tuple((k, tuple(v.items()) if isinstance(v, Mapping) else v)
@@ -213,9 +204,6 @@ def _check_seeds(seeds: Sequence[int]) -> list[int]:
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds has duplicates: {seeds}")
     return [int(s) for s in seeds]
-
-
-# ------------------------------------------------------------------------------------------ data
 
 
 # Most validation samples per forward pass. XLA's CPU backend hands a pass of a few thousand
@@ -352,32 +340,34 @@ def _run_blocks(progs: Sequence[_Program], states: tuple, arr: TrainArrays, n_bl
     return jax.lax.scan(block, tuple(states), None, length=n_blocks)
 
 
-def _program(config: TrainConfig, dims: tuple[int, int], step: StepFn | None = None,
-             trace_steps: bool = False) -> _Program:
-    """The pieces of ``config``'s run on data of ``dims = (obs_dim, action_dim)``, stepping with
-    ``step`` (default: :func:`make_step` of the config). ``trace_steps`` makes ``update`` return
-    a :class:`StepTrace` instead of None.
-
-    Over 100 lines because its pieces (sample, update, validate, finish) are closures over one
-    set of constants (policy, optimizer, step, batch size, noise), which keeps each of them a
-    pure function of (arrays, state) that ``_run_blocks`` can scan without passing them."""
+def _check_program_args(config, dims, step, trace_steps) -> None:
+    """One-line errors for bad arguments of :func:`_program`."""
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
     if not isinstance(trace_steps, bool):
         raise ValueError(f"trace_steps must be a bool, got {trace_steps!r}")
     if not (isinstance(dims, tuple) and len(dims) == 2 and all(_is_int(d) and d > 0 for d in dims)):
         raise ValueError(f"dims must be (obs_dim, action_dim), two positive ints, got {dims!r}")
+    if step is not None and not callable(step):
+        raise ValueError(f"step must be a function (net, opt_state, batch) -> (net, opt_state, "
+                         f"loss), got {type(step).__name__}")
+    if step is not None and (config.per_example_grads or trace_steps):
+        what = "per_example_grads" if config.per_example_grads else "trace_steps"
+        raise ValueError(f"{what} needs the built-in step's gradients, and a step given to the "
+                         "trainer replaces it: leave step unset")
+
+
+def _program(config: TrainConfig, dims: tuple[int, int], step: StepFn | None = None,
+             trace_steps: bool = False) -> _Program:
+    """The pieces of ``config``'s run on data of ``dims = (obs_dim, action_dim)``, stepping with
+    ``step`` (default: :func:`make_step` of the config). ``trace_steps`` makes ``update`` return
+    a :class:`StepTrace` instead of None. The pieces are closures over one set of constants
+    (policy, optimizer, step, batch size, noise), each a pure function of (arrays, state)."""
+    _check_program_args(config, dims, step, trace_steps)
     policy = config.policy(*dims)
     tx = config.make_optimizer()
     if step is None:
         step = make_step(policy, tx, per_example=config.per_example_grads)
-    elif not callable(step):
-        raise ValueError(f"step must be a function (net, opt_state, batch) -> (net, opt_state, "
-                         f"loss), got {type(step).__name__}")
-    elif config.per_example_grads or trace_steps:
-        what = "per_example_grads" if config.per_example_grads else "trace_steps"
-        raise ValueError(f"{what} needs the built-in step's gradients, and a step given to the "
-                         "trainer replaces it: leave step unset")
     net_shapes = jax.eval_shape(policy.init_net, jax.random.PRNGKey(0))
     has_dof = jax.eval_shape(dof_factors, jax.eval_shape(tx.init, net_shapes)) is not None
     batch, eta = config.batch_size, float(config.obs_noise)
@@ -449,18 +439,16 @@ def _program(config: TrainConfig, dims: tuple[int, int], step: StepFn | None = N
         return state, _Chunk(jnp.sum(loss_sums) / config.eval_every, v, dof)
 
     def finish(state: TrainState, chunk: _Chunk, arr: TrainArrays) -> TrainResult:
-        n_eval = config.num_steps // config.eval_every
-        steps = (jnp.arange(1, n_eval + 1, dtype=jnp.int32)) * config.eval_every
-        dof, dof_step = None, None
-        if has_dof:
-            dof = jax.tree.map(lambda x: x.reshape(-1), chunk.dof)
-            n_dof = config.num_steps // config.log_dof_every
-            dof_step = jnp.arange(1, n_dof + 1, dtype=jnp.int32) * config.log_dof_every
-        # (blocks, eval_every, ...) -> (num_steps, ...).
+        def every(n: int) -> jax.Array:  # steps n, 2n, ..., num_steps
+            return jnp.arange(1, config.num_steps // n + 1, dtype=jnp.int32) * n
+
+        # (blocks, per block, ...) -> (records or steps, ...); no dof or trace: None stays None.
+        dof = jax.tree.map(lambda x: x.reshape(-1), chunk.dof)
         trace = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), chunk.trace)
+        metrics = Metrics(every(config.eval_every), chunk.train_loss, chunk.val_nll)
         return TrainResult(full(state.net, arr), full(state.best_net, arr), state.best_step,
-                           state.best_val_nll, Metrics(steps, chunk.train_loss, chunk.val_nll),
-                           dof_step, dof, trace)
+                           state.best_val_nll, metrics,
+                           every(config.log_dof_every) if has_dof else None, dof, trace)
 
     return _Program(config, policy, init, sample, update, record, validate, finish)
 
