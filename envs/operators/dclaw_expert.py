@@ -220,6 +220,9 @@ class DClawExpert:
             prong=prong, count=jnp.int32(0))
 
     def act(self, op_state: DClawExpertState, env_state, rng: jax.Array):
+        """One step of the scripted controller. One function of ~100 lines: it is traced, every
+        phase's command below is computed from the same fingertip geometry and jnp.select picks
+        the current phase's, so splitting it would pass that geometry between the pieces."""
         del rng
         cfg, g = self.config, self.geometry
         info = env_state.info
