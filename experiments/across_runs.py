@@ -31,16 +31,16 @@ import os
 import sys
 from collections.abc import Sequence
 
+from experiments import claims as claimlib
+from experiments.claims import format_difference
+from experiments.config import condition_key
 from experiments.length_effect import emit, load_arms
+from experiments.specs import SPECS
 
 
 def run_claims(folder: str, name: str) -> list[dict]:
     """The claims of experiment ``name`` compared on the arms stored in ``folder`` (those whose
     arms are all there), each with its standard error ``se`` and its arms' training settings."""
-    from experiments import claims as claimlib
-    from experiments.config import condition_key
-    from experiments.specs import SPECS
-
     if name not in SPECS:
         raise ValueError(f"unknown experiment {name!r}; known: {', '.join(SPECS)}")
     spec = SPECS[name]
@@ -64,6 +64,7 @@ def run_claims(folder: str, name: str) -> list[dict]:
 def across_runs(name: str, runs: Sequence[tuple[str, list[dict]]]) -> dict:
     """Experiment ``name``'s claims over ``runs`` (``(label, run_claims(...))`` each), pooled
     where at least two runs have the claim with a positive standard error."""
+    # JAX and scipy.stats: 3.5 s on a 2-core CPU; this module imports without them
     from atmom.bc import stats
 
     if len(runs) < 2:
@@ -101,8 +102,6 @@ def _scale(metric: str) -> float:
 
 
 def format_markdown(payload: dict) -> str:
-    from experiments.claims import format_difference
-
     runs = payload["runs"]
     out = [f"{payload['experiment']}: each run's estimate on its own models (A − B, 95 % CI, "
            "models; success in points)", "",
@@ -135,8 +134,6 @@ def format_markdown(payload: dict) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from experiments.specs import SPECS
-
     p = argparse.ArgumentParser(prog="python -m experiments.across_runs",
                                 description=__doc__.splitlines()[0])
     p.add_argument("folders", nargs="+", help="result folders, one per run (at least 2)")

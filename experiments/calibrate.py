@@ -56,12 +56,19 @@ import math
 import os
 import sys
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from experiments import results
-from experiments.runner import log, timer
+from atmom._io import atomic_write_bytes, atomic_write_text
+from atmom.bc import evaluate as ev
+from atmom.cli import check_terminated, guarded, positive_int
+from experiments import cli, results, rows, training
+from experiments.config import calibrated_env
+from experiments.runner import Cache, log, success_flags, timer
 
 # JAX, MuJoCo and the envs are imported inside the functions that use them: with them at the top
 # a bad flag took 19 s to report on the 2-core CPU under load, without them 5 s.
@@ -227,6 +234,7 @@ def knob_env_config(s: float, knob: str = "reset") -> dict[str, float]:
     """D'Claw's env at knob value ``s``: with ``"reset"`` (and ``"budget"``, at s = 1) each of
     :data:`KNOB_FIELDS` is its ``DClawConfig`` default times ``s``, the damping noise at most
     :data:`DAMPING_CAP`; with ``"target"`` the defaults and a random target of half-width ``s``."""
+    # envs (MuJoCo, Brax): 5.3 s beyond JAX on a 2-core CPU, not at import
     from envs.dclaw import DClawConfig
 
     if knob == "target":
@@ -313,22 +321,27 @@ def choose_budget(rates: Mapping[int, float], band: tuple[float, float],
 # ------------------------------------------------------------------------------- stage settings
 
 
-def short_name(task: str) -> str:
+def _task(task: str):
+    """The task's ``envs.tasks`` entry. envs (MuJoCo, Brax) is imported here: 5.3 s beyond JAX on
+    a 2-core CPU, which this module's import does without."""
     from envs.tasks import get
 
-    return get(task).short_name
+    return get(task)
+
+
+def short_name(task: str) -> str:
+    return _task(task).short_name
 
 
 def env_config(task: str, s: float | None, knob: str = "reset") -> dict:
     """The env config of a stage: the task's calibrated config, with D'Claw's knob at ``s``."""
-    from experiments.config import calibrated_env
-
     if (s is None) != (short_name(task) != KNOB_TASK):
         raise ValueError(f"the knob applies to {KNOB_TASK} only (task {task}, s={s})")
     return {**calibrated_env(task), **({} if s is None else knob_env_config(s, knob))}
 
 
 def generator_config(task: str, s: float | None, seed: int, rules: Rules):
+    # envs (MuJoCo, Brax): 5.3 s beyond JAX on a 2-core CPU, not at import
     from envs.demos import GeneratorConfig
 
     sizes = (rules.sizes or {}).get(short_name(task))
@@ -341,9 +354,7 @@ def generator_config(task: str, s: float | None, seed: int, rules: Rules):
 
 def mixes(task: str, rules: Rules) -> tuple[tuple[int, int], tuple[int, int]]:
     """``(n_expert, n_amateur)`` of the experts-only and the largest mix."""
-    from envs.tasks import get
-
-    spec = get(task)
+    spec = _task(task)
     n_e, _, n_a = (rules.sizes or {}).get(short_name(task)) or (
         spec.n_train_expert, spec.n_valid_expert, spec.n_amateur)
     return (n_e, 0), (n_e, n_a)
@@ -355,21 +366,16 @@ def mix_label(m: tuple[int, int]) -> str:
 
 def train_config(task: str, rules: Rules):
     """Plain Adam as the study's Adam row, at the task's eta; chunks of one length step."""
-    from envs.tasks import get
-    from experiments import rows
-
     return rows.train_config(rows.get("adam"), learning_rate=rules.learning_rate,
                              num_steps=rules.max_steps_of(short_name(task)),
-                             batch_size=rules.batch_size, obs_noise=float(get(task).obs_noise),
+                             batch_size=rules.batch_size, obs_noise=float(_task(task).obs_noise),
                              eval_every=rules.eval_every, log_dof_every=rules.eval_every,
                              chunk_size=rules.length_step)
 
 
 def stage_identity(task: str, s: float | None, seed: int, rules: Rules) -> dict:
     """Everything that determines a stage's numbers (its file's fingerprint)."""
-    from envs.tasks import get
-
-    spec = get(task)
+    spec = _task(task)
     return {
         "task": spec.name, "s": s, "seed": seed,
         "generator": json.loads(json.dumps(generator_config(task, s, seed, rules).to_dict())),
@@ -432,10 +438,6 @@ class Programs:
     GPU their compiling overlaps the demo rollouts and the training."""
 
     def __init__(self, cache=None):
-        from concurrent.futures import ThreadPoolExecutor
-
-        from experiments.runner import Cache
-
         self.cache = Cache() if cache is None else cache
         self._train: dict = {}
         self._compiled: dict = {}
@@ -444,8 +446,7 @@ class Programs:
     def training(self, tc, dims: tuple[int, int]):
         """Jitted ``init(keys [mixes, models])`` and ``chunk(state, arrays [mixes])`` (one length
         step of every mix's models)."""
-        import jax
-
+        # the [bc] extra (flax): 0.3 s beyond JAX on a 2-core CPU, not at import
         from atmom.bc.train import make_train_chunks
 
         key = (tc, dims)
@@ -457,8 +458,6 @@ class Programs:
         return self._train[key]
 
     def _key(self, kind: str, fn, args) -> tuple:
-        import jax
-
         shapes = tuple((tuple(x.shape), str(x.dtype)) for x in jax.tree.leaves(args))
         return kind, id(fn), str(jax.tree.structure(args)), shapes
 
@@ -493,15 +492,11 @@ def stage_shapes(task: str, rules: Rules, gen, tc):
     """``(keys, abstract arrays, abstract evaluation params, evaluation keys)`` of a stage, known
     before its dataset: the pairs tiled to ``fixed_pairs``, the validation pairs padded to
     ``n_valid x budget``, the dims from the task's facts."""
-    import jax
-    import jax.numpy as jnp
-
-    from atmom.bc import evaluate as ev
+    # the [bc] extra (flax): 0.3 s beyond JAX on a 2-core CPU, not at import
     from atmom.bc.arrays import TrainArrays
     from atmom.bc.train import seed_keys
-    from envs.tasks import get
 
-    spec = get(task)
+    spec = _task(task)
     facts = spec.facts()
     ds, da, n_val = facts["obs_dim"], facts["action_dim"], gen.n_valid * spec.episode_budget
 
@@ -526,8 +521,7 @@ def stage_shapes(task: str, rules: Rules, gen, tc):
 
 def stage_programs(task: str, s, rules: Rules, programs: Programs, gen, tc):
     """The stage's training init and chunk and its evaluator, their compilation started."""
-    import jax
-
+    # envs (MuJoCo, Brax): 5.3 s beyond JAX on a 2-core CPU, not at import
     from envs.demos import episode_budget
 
     keys, arrays, params, eval_keys = stage_shapes(task, rules, gen, tc)
@@ -561,8 +555,7 @@ def dataset_info(dataset, path: str, out: str) -> dict:
 def padded_arrays(data, n_val: int):
     """``data``'s :class:`TrainArrays` with the validation pairs padded to ``n_val`` rows of
     weight 0, so datasets with other validation counts run the same compiled program."""
-    import jax.numpy as jnp
-
+    # the [bc] extra (flax): 0.3 s beyond JAX on a 2-core CPU, not at import
     from atmom.bc.arrays import train_arrays
 
     arr = train_arrays(data)
@@ -582,11 +575,6 @@ def train_stage(init, chunk, keys, arrays, programs: Programs, grid: list[int]):
     Returns the validation curves ``[mixes, models, records]``, the experts-only mix's best
     parameters (net) as of each grid length ``[G, models, ...]``, their best steps ``[G,
     models]`` and timings."""
-    import jax
-    import jax.numpy as jnp
-
-    from atmom.cli import check_terminated
-
     init_c, c0 = programs.compiled("init", init, keys)
     state = init_c(keys)
     chunk_c, c1 = programs.compiled("chunk", chunk, state, arrays)
@@ -609,11 +597,6 @@ def evaluate_stage(rules: Rules, programs: Programs, evaluate, eval_keys, nets, 
                    picks: list[int], budget: int) -> tuple[np.ndarray, np.ndarray, dict]:
     """Success ``[len(picks), models, runs]`` (and non-finite runs) of the experts-only models'
     snapshots ``picks`` (grid indices), each model on its fresh starts; one evaluator call."""
-    import jax
-    import jax.numpy as jnp
-
-    from experiments.runner import success_flags
-
     g, m = len(picks), rules.models
     net = jax.tree.map(lambda x: x[jnp.asarray(picks)].reshape(g * m, *x.shape[2:]), nets)
     params = {"net": net, "obs_mean": jnp.tile(arrays.obs_mean[0], (g * m, 1)),
@@ -633,17 +616,16 @@ def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
                   programs: Programs, progress: bool) -> dict:
     """One stage: the calibration dataset, both mixes trained, the length rule, success at
     every grid length (or at L only). Over 60 lines: it is the stage's recipe, step by step."""
+    # h5py (the [bc] extra) and envs (MuJoCo, Brax: 5.3 s beyond JAX on a 2-core CPU): not at
+    # import
     from atmom.bc import data as atdata
-    from atmom.bc import evaluate as ev
     from envs import demos
-    from envs.tasks import get
-    from experiments import training
 
     label = short_name(task) + ("" if s is None else f" s={s:g}")
     total, t = timer(), timer()
     entry: dict[str, Any] = {"task": short_name(task), "s": s, "seed": seed,
                              "env_config": env_config(task, s, rules.knob)}
-    gen, spec, tc = generator_config(task, s, seed, rules), get(task), train_config(task, rules)
+    gen, spec, tc = generator_config(task, s, seed, rules), _task(task), train_config(task, rules)
     # Compiling starts now, from the shapes, and goes on while the dataset is made.
     init, chunk, keys, evaluate, eval_keys = stage_programs(task, s, rules, programs, gen, tc)
     try:
@@ -712,9 +694,6 @@ def compute_stage(task: str, s: float | None, seed: int, rules: Rules, out: str,
 
 
 def _stack(arrays):
-    import jax
-    import jax.numpy as jnp
-
     return jax.tree.map(lambda *x: jnp.stack(x), *arrays)
 
 
@@ -735,8 +714,6 @@ def stage_rate(stage: dict) -> float | None:
 
 def run_stage(task, s, seed, rules, out, programs, progress, force) -> dict:
     """The stage from its file (same settings), else computed and written atomically."""
-    from atmom._io import atomic_write_bytes
-
     identity = stage_identity(task, s, seed, rules)
     path = stage_path(out, task, s, rules.knob)
     if not force:
@@ -858,8 +835,6 @@ def markdown(pay: dict) -> str:
 def run(tasks: Sequence[str], rules: Rules, out: str, *, progress: bool = True,
         force: bool = False, programs: Programs | None = None) -> dict:
     """Calibrate ``tasks`` into ``out``; returns calibration.json's payload."""
-    from atmom._io import atomic_write_text
-
     results.code_revision()  # now, before the checkout can move on
     total = timer()
     programs = Programs() if programs is None else programs
@@ -890,15 +865,13 @@ def projection(tasks: Sequence[str], rules: Rules) -> list[str]:
     (an upper bound) and with the training and evaluation programs compiling behind the dataset
     and the training (:class:`Programs`). D'Claw takes one stage (its first knob value in the band)
     up to every grid value and the midpoint."""
-    from envs.tasks import get
-
     lines = ["| task | stages | model-steps a stage | evaluation env-steps a stage | "
              "demo env-steps a stage (at least) | projected s a stage: serial, overlapped |",
              "|---|---|---|---|---|---|"]
     low = mid = high = 0.0
     n_min = n_max = 0
     for task in tasks:
-        spec, name = get(task), short_name(task)
+        spec, name = _task(task), short_name(task)
         n_stages = len(rules.knob_grid) + 1 if name == KNOB_TASK else 1
         l_max = rules.max_steps_of(name)
         g = l_max // rules.length_step if rules.success_at == "all" else 1
@@ -936,8 +909,6 @@ def projection(tasks: Sequence[str], rules: Rules) -> list[str]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from atmom.cli import positive_int
-
     defaults = Rules()
     p = argparse.ArgumentParser(prog="python -m experiments.calibrate",
                                 description=__doc__.splitlines()[0])
@@ -972,9 +943,6 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from atmom.cli import guarded
-    from experiments import cli
-
     prog = "experiments.calibrate"
     parser = _parser()
     args = parser.parse_args(argv)
@@ -988,6 +956,7 @@ def main(argv=None) -> int:
     except ValueError as err:
         parser.error(str(err))
     if KNOB_TASK in tasks:
+        # envs (MuJoCo, Brax): 5.3 s beyond JAX on a 2-core CPU, not at import
         from envs.dclaw import make_config
 
         for s in rules.knob_grid:

@@ -34,6 +34,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from experiments.config import condition_key
+
 KINDS = ("greater", "equivalent")
 # metric -> sign that makes larger better
 METRICS = {"success": 1.0, "success_last_step": 1.0, "val_nll": -1.0, "action_mse": -1.0,
@@ -114,10 +116,16 @@ def per_model(entry: dict, metric: str) -> np.ndarray:
     return sign * np.asarray([math.nan if v is None else v for v in values], float)
 
 
+def _stats():
+    """:mod:`atmom.bc.stats`, imported on first use: with JAX and SciPy's stats it costs 3 s on a
+    2-core CPU, which reading the claims (experiments.specs) does without."""
+    from atmom.bc import stats
+
+    return stats
+
+
 def arm_keys(claim: Claim, mixes: Sequence) -> list[str]:
     """The condition keys (``mix/row``) of the claim's arms, ``a`` first."""
-    from experiments.config import condition_key
-
     return [condition_key(mixes[i].label, row) for i, row in claim.arms()]
 
 
@@ -145,7 +153,7 @@ def paired_values(claim: Claim, mixes: Sequence, conditions: dict[str, dict]):
 def compare(claim: Claim, mixes: Sequence, conditions: dict[str, dict], *, seed: int = 0) -> dict:
     """The claim's paired comparison, without a verdict (that needs the study: :func:`verdicts`);
     over datasets, models and starts where the conditions have replicates."""
-    from atmom.bc import stats
+    stats = _stats()
 
     claim = claim.resolved(len(mixes))
     keys = arm_keys(claim, mixes)
@@ -197,7 +205,7 @@ def replicate_outcomes(entry: dict, metric: str) -> dict[int, np.ndarray]:
 
 def _compare_hierarchical(claim: Claim, keys: list[str], conditions: dict[str, dict]) -> dict:
     """:func:`compare` over datasets, paired models and starts (module docstring)."""
-    from atmom.bc import stats
+    stats = _stats()
 
     for key in keys:
         if key not in conditions:
@@ -253,7 +261,7 @@ def claim_power(judged: dict, family: int, alpha: float = ALPHA) -> dict | None:
     """A hierarchical claim's power at Holm's first-step level ``alpha / family`` from its own
     variance components: of the two-sided test at a true :data:`POWER_EFFECT`, and of TOST at a
     true 0 within its margin (``atmom.bc.stats.power``); None without components."""
-    from atmom.bc import stats
+    stats = _stats()
 
     comps, design = judged.get("variance_components"), judged.get("design")
     if comps is None or design is None:
@@ -284,7 +292,7 @@ def verdicts(judged: Sequence[dict], *, alpha: float = ALPHA, scope: str = "stud
     family's size in advance (a plan's): a study judged before all its claims are in is adjusted
     as if the missing ones had p = 1, so no verdict is easier than the complete study's.
     """
-    from atmom.bc import stats
+    stats = _stats()
 
     out = [dict(j) for j in judged]
     for family in FAMILIES:

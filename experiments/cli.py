@@ -12,8 +12,12 @@ import os
 import warnings
 from collections.abc import Callable, Sequence
 
+import jax
+
+from atmom._extras import MissingExtraError, require
+from atmom.cli import guarded, lock_output, positive_int, quiet
 from experiments import config as cfglib
-from experiments import results
+from experiments import dose, results, study
 from experiments import rows as rowtable
 from experiments.config import ExperimentConfig
 
@@ -111,7 +115,6 @@ def make_deterministic() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if flag not in flags.split():
         os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
-    import jax
 
     jax.config.update("jax_default_matmul_precision", "highest")
 
@@ -131,7 +134,7 @@ def check_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> No
         if name not in known:
             parser.error(f"--optimizers: unknown optimizer {name!r}; known: {', '.join(known)}")
     if args.grad_kernel is not None:
-        import atmom_cpu  # the opt-in plug-in: only a run that asks for it imports it
+        import atmom_cpu  # the opt-in plug-in (0.43 s beyond JAX on a 2-core CPU), only if asked
 
         reason = atmom_cpu.unavailable_reason()
         if reason:
@@ -158,8 +161,6 @@ def check_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> No
         parser.error(f"--dataset-seeds must be distinct non-negative ints, got "
                      f"{' '.join(map(str, seeds))}")
     if args.devices is not None and args.devices > 1:
-        import jax
-
         if args.devices > jax.device_count():
             parser.error(f"--devices {args.devices}: JAX sees only {jax.device_count()} "
                          f"{jax.default_backend()} device(s)")
@@ -186,8 +187,6 @@ def overrides(args: argparse.Namespace, base: ExperimentConfig) -> dict:
         if getattr(args, flag) is not None:
             out[flag] = getattr(args, flag)
     if getattr(args, "skills", None) is not None:
-        from experiments import dose
-
         if not dose.is_dose(base.mixes):
             raise ValueError("--skills only applies to the dose-response experiments "
                              "(qbchain_dose, dclaw_dose)")
@@ -255,8 +254,6 @@ MP4_DISTRIBUTIONS = ("imageio", "imageio-ffmpeg")
 
 
 def require_extra(parser: argparse.ArgumentParser, prog: str) -> None:
-    from atmom._extras import MissingExtraError, require
-
     try:  # before minutes of work, not after them
         require("experiments", prog, not_needed=MP4_DISTRIBUTIONS)
     except MissingExtraError as err:
@@ -266,8 +263,6 @@ def require_extra(parser: argparse.ArgumentParser, prog: str) -> None:
 def enable_compilation_cache(folder: str) -> None:
     """Keep compiled XLA programs in ``folder`` (unless a cache is already configured), so repeated
     programs -- the same optimizer on another same-shaped mix, a re-run -- skip compilation."""
-    import jax
-
     if jax.config.jax_compilation_cache_dir:
         return
     os.makedirs(folder, exist_ok=True)
@@ -281,8 +276,6 @@ def enable_compilation_cache(folder: str) -> None:
 
 def experiment_main(spec, argv: Sequence[str] | None = None) -> int:
     """The CLI of one experiment (``python -m experiments.<name>``)."""
-    from atmom.cli import guarded, lock_output, quiet
-
     prog = f"experiments.{spec.name}"
     parser = build_parser(f"python -m {prog}", spec.description)
 
@@ -294,8 +287,6 @@ def experiment_main(spec, argv: Sequence[str] | None = None) -> int:
         with lock_output(cfg.out):
             enable_compilation_cache(os.path.join(cfg.out, ".cache", "jax"))
             if cfg.preset == "decisive":
-                from experiments import study
-
                 study.run_study([(spec, cfg)], progress=not args.quiet, force=args.force,
                                 max_models=args.max_models, pilot=args.pilot_models)
             else:
@@ -310,7 +301,7 @@ def tool_parser(prog: str, description: str, *, seeds: int, steps: int,
     """The flags shared by the study tools beside the experiments (``experiments.mechanism``,
     ``experiments.training_length``): the task (a registered short name, ``envs.tasks``),
     models, steps and learning rate, the result folder, the dataset cache and ``--quiet``."""
-    from atmom.cli import positive_int
+    # envs (MuJoCo, Brax): 5.3 s beyond JAX on a 2-core CPU, not at import
     from envs.tasks import ALIASES
 
     p = argparse.ArgumentParser(prog=f"python -m {prog}", description=description)
@@ -331,8 +322,6 @@ def tool_main(prog: str, parser: argparse.ArgumentParser, args: argparse.Namespa
     rate, the result folder usable, the ``[experiments]`` extra installed), with the compilation
     cache under ``--out``, its lock (``atmom.cli.lock_output``) and ``atmom.cli.guarded``'s
     one-line errors; ``args.data_dir`` defaults to ``OUT/datasets``."""
-    from atmom.cli import guarded, lock_output, quiet
-
     def run() -> int:
         quiet(args.quiet)
         if not 0 < args.learning_rate < float("inf"):

@@ -102,6 +102,7 @@ def calibrated_env(task: str) -> dict:
     ``calibrated_env_config``, fixed by the calibration pilot with plain Adam only
     (docs/experiments.md; qbchain's cube at its nominal pose, D'Claw's default randomization).
     Read lazily: importing this module stays free of JAX and MuJoCo."""
+    # envs (MuJoCo, Brax) with JAX: 7.9 s on a 2-core CPU; this module imports without it
     from envs.tasks import get
 
     return dict(get(task).calibrated_env_config)
@@ -274,6 +275,7 @@ class ExperimentConfig:
     compact_datasets: bool = False
 
     def __post_init__(self):
+        # envs (MuJoCo, Brax) with JAX: 7.9 s on a 2-core CPU; this module imports without it
         from envs.demos import GeneratorConfig, task_name
         from envs.tasks import ALIASES
 
@@ -344,7 +346,7 @@ class ExperimentConfig:
         if self.video is not None and not 0 <= self.video < self.seeds:
             raise ValueError(f"--video model index {self.video} not in [0, {self.seeds})")
         if self.devices > 1:
-            import jax
+            import jax  # JAX: 2.6 s on a 2-core CPU; this module imports without it
 
             if self.devices > jax.device_count():
                 raise ValueError(f"devices={self.devices} but JAX sees {jax.device_count()} "

@@ -17,6 +17,7 @@ different data. It prints one line per problem and a verdict, and exits 1 if it 
 
 from __future__ import annotations
 
+import argparse
 import glob
 import hashlib
 import json
@@ -25,6 +26,8 @@ import sys
 from collections.abc import Callable, Sequence
 
 from atmom._io import atomic_write_text
+from experiments import training
+from experiments.config import Mix
 
 MANIFEST = "MANIFEST.json"
 MANIFEST_VERSION = 1
@@ -67,6 +70,8 @@ def load_dataset(path: str, generator, load_or_generate: Callable[[], object]):
     With one, the file (made by ``load_or_generate()`` if missing) must hash to the entry's
     SHA-256 and be of the entry's generator, else a one-line ``ValueError``; a pinned file is
     never regenerated in place."""
+    # h5py (the [bc] extra) and envs (MuJoCo, Brax: 5.3 s beyond JAX on a 2-core CPU): not at
+    # import
     from atmom.bc import data as atdata
     from envs import demos
 
@@ -125,10 +130,10 @@ def _row_files(out: str) -> list[str]:
 
 def _today(out: str, identity: dict, entry: dict, cache: dict):
     """``(dataset file name, TrainingMix)`` the row's mix is today, from ``out/datasets``."""
+    # h5py (the [bc] extra) and envs (MuJoCo, Brax: 5.3 s beyond JAX on a 2-core CPU): not at
+    # import
     from atmom.bc import data as atdata
     from envs.demos import GeneratorConfig
-    from experiments import training
-    from experiments.config import Mix
 
     generator = GeneratorConfig(**identity["dataset"])
     name = training.dataset_filename(generator)
@@ -229,8 +234,6 @@ def _claim_problem(arms: Sequence[tuple], rows: dict) -> tuple[str, str] | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import argparse
-
     p = argparse.ArgumentParser(
         prog="python -m experiments.digests",
         description="Check that every row of a result folder trained on the data its datasets "

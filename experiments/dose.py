@@ -25,9 +25,13 @@ the reference row (default Adam) on the same mix, paired by seed (:func:`against
 
 from __future__ import annotations
 
+import argparse
+import json
+
 import numpy as np
 
-from experiments.config import Mix
+from experiments.claims import per_model
+from experiments.config import Mix, condition_key
 
 SHARES = (0.25, 0.5, 0.75)
 SKILLS = (0.25, 0.5, 1.0)
@@ -83,6 +87,7 @@ def keep_mask(is_amateur: np.ndarray, episode_index: np.ndarray, target: int,
 
 def meet_share(data, share: float, seed: int):
     """``data`` (an ``atmom.bc.data.TrainingMix``) with its amateur pairs cut to ``share``."""
+    # JAX: 2.6 s on a 2-core CPU; this module imports without it
     from atmom.bc.data import select_pairs
 
     n_expert_pairs = int((~np.asarray(data.is_amateur, bool)).sum())
@@ -92,6 +97,7 @@ def meet_share(data, share: float, seed: int):
 
 def drop_flagged(data):
     """``data`` without its deviation-flagged pairs (the oracle row's training set)."""
+    # JAX: 2.6 s on a 2-core CPU; this module imports without it
     from atmom.bc.data import select_pairs
 
     return select_pairs(data, ~np.asarray(data.deviation, bool))
@@ -112,8 +118,6 @@ def panels(mix_list, rows, conditions: dict[str, dict]) -> dict:
     ``(share, mean, low, high)`` of success (bootstrap 95 % over models) and of the best
     validation NLL (mean over models, normal 95 %). The expert-only mix is share 0 of every
     panel."""
-    from experiments.config import condition_key
-
     skills = sorted({m.skill for m in mix_list if m.amateur_share is not None})
     base = [m for m in mix_list if m.amateur_share is None and m.n_amateur == 0]
     out = {}
@@ -143,9 +147,8 @@ def against(payload: dict, reference: str = "adam") -> list[dict]:
     (``<out>/<task>_dose.json``): success in points (row - reference, 95 % BCa over the seeds
     both trained) and best validation NLL (row - reference: negative = the row fits the held-out
     expert pairs better). Exploratory: no verdicts and no multiple-comparison correction."""
+    # JAX and scipy.stats: 3.5 s on a 2-core CPU; this module imports without them
     from atmom.bc.stats import paired_comparison
-    from experiments.claims import per_model
-    from experiments.config import condition_key
 
     mixes = payload.get("config", {}).get("mixes", [])
     if not any(m.get("amateur_share") is not None for m in mixes):
@@ -196,9 +199,6 @@ def format_against(records: list[dict], reference_label: str) -> str:
 
 
 def main(argv=None) -> int:
-    import argparse
-    import json
-
     p = argparse.ArgumentParser(
         prog="python -m experiments.dose",
         description="Each row of a dose-response result against a reference row, paired by seed.")

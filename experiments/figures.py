@@ -7,13 +7,21 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from experiments import rows as rowtable
+from experiments.plotting import draw_success_bars, figure_size
 
-def _new_figure(figsize: tuple[float, float]):
+
+def _figure(figsize: tuple[float, float]):
     """A figure drawn without pyplot, so that an experiment never switches the backend of the
     process it runs in (a notebook keeps showing its own figures)."""
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # matplotlib: the [experiments] extra
 
-    fig = Figure(figsize=figsize)
+    return Figure(figsize=figsize)
+
+
+def _new_figure(figsize: tuple[float, float]):
+    """:func:`_figure` with one subplot."""
+    fig = _figure(figsize)
     return fig, fig.add_subplot()
 
 
@@ -31,9 +39,6 @@ def bar_figure(title: str, mixes: Sequence[str], rows: Sequence[str],
     :meth:`SuccessSummary.to_dict`. Drawn by :func:`experiments.plotting.draw_success_bars`, which
     also plots a results file (:func:`experiments.plotting.plot_results`).
     """
-    from experiments import rows as rowtable
-    from experiments.plotting import draw_success_bars, figure_size
-
     fig, ax = _new_figure(figure_size(len(mixes), len(rows)))
     draw_success_bars(ax, mixes, rows, rates, {r: rowtable.label(r) for r in rows}, title)
     return _figure_bytes(fig)
@@ -78,13 +83,11 @@ def dose_figure(title: str, panels: dict, labels: dict[str, str]) -> bytes:
     ``panels`` is :func:`experiments.dose.panels`'s: ``{skill: {row: {"success": [(share, mean,
     lo, hi), ...], "val_nll": [...]}}}``; ``labels`` names the rows.
     """
-    from matplotlib.figure import Figure
-
     skills = list(panels)
     n = max(1, len(skills))
     nll_lim = _robust_limits([p[1] for sk in panels.values() for r in sk.values()
                               for p in r.get("val_nll", [])])
-    fig = Figure(figsize=(3.6 * n + 2.2, 6.4))
+    fig = _figure((3.6 * n + 2.2, 6.4))
     axes = fig.subplots(2, n, squeeze=False, sharex=True)
     rows = list(labels)
     colors = {r: f"C{k % 10}" for k, r in enumerate(rows)}
@@ -132,7 +135,7 @@ REGIME_SHARE_RANGE = (-1.0, 1.0)
 def _share_cell(ax, x: int, y: int, share: dict | None, same_as: str | None) -> None:
     """One cell of a regime heat map: its printed share and interval, "no gap" hatched, or the
     row that a row not trained at this batch size equals."""
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Rectangle  # matplotlib: the [experiments] extra
 
     def num(v):
         return f"{v:.2f}" if abs(v) < 10 else f"{v:.0f}"
@@ -161,12 +164,10 @@ def regime_figure(title: str, panels: Sequence[dict], labels: dict[str, str],
     this panel equals there); ``labels`` name the rows (in order); ``gap_unit`` "points" shows
     the success gap in points under each training set.
     """
-    from matplotlib.figure import Figure
-
     rows = list(labels)
     n = max(1, len(panels))
     width = max(len(p["mixes"]) for p in panels) if panels else 1
-    fig = Figure(figsize=(1.0 * width * n + 3.0, 0.5 * len(rows) + 2.4))
+    fig = _figure((1.0 * width * n + 3.0, 0.5 * len(rows) + 2.4))
     axes = fig.subplots(1, n, squeeze=False, sharey=True)[0]
     scale = 100.0 if gap_unit == "points" else 1.0
     image = None

@@ -28,6 +28,8 @@ import sys
 
 import numpy as np
 
+from experiments.specs import SPECS
+
 METRICS = ("success", "val_nll")
 
 
@@ -51,6 +53,7 @@ def load_arms(folder: str, name: str) -> dict[tuple[str, str], dict]:
     entry, seed-range chunks merged in seed order. From the row files
     (``<folder>/<name>/rows/``), or where there are none from the results JSON
     (``<folder>/<name>.json``, whose conditions hold the same merged entries)."""
+    # JAX: 2.6 s on a 2-core CPU; this module imports without it
     from experiments import results, runner
 
     files = sorted(glob.glob(os.path.join(folder, name, "rows", "*.json")))
@@ -96,6 +99,7 @@ def steps_of(arms: dict[tuple[str, str], dict]) -> int:
 
 
 def _compare(a: dict[int, float], b: dict[int, float]):
+    # JAX and scipy.stats: 3.5 s on a 2-core CPU; this module imports without them
     from atmom.bc.stats import paired_comparison
 
     seeds = sorted(set(a) & set(b))
@@ -120,8 +124,6 @@ def metric_change(first: dict, second: dict, metric: str,
 
 def length_effect(name: str, short: dict, long: dict) -> dict:
     """The comparison of experiment ``name``'s arms ``short`` and ``long`` (:func:`load_arms`)."""
-    from experiments.specs import SPECS
-
     if name not in SPECS:
         raise ValueError(f"unknown experiment {name!r}; known: {', '.join(SPECS)}")
     steps = (steps_of(short), steps_of(long))
@@ -143,8 +145,6 @@ def claim_changes(name: str, first: dict, second: dict,
     """Every success claim of experiment ``name`` whose arms both runs hold: its difference
     (``a - b``) in each run (under ``labels``) and its ``change``, the second's minus the first's,
     paired by seed over the seeds all four arms share."""
-    from experiments.specs import SPECS
-
     # The paper preset's mixes are the decisive study's; claims_for resolves and labels them.
     cfg = SPECS[name].config("paper")
     claims = []
@@ -197,8 +197,6 @@ def format_markdown(payload: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from experiments.specs import SPECS
-
     p = argparse.ArgumentParser(prog="python -m experiments.length_effect",
                                 description=__doc__.splitlines()[0])
     p.add_argument("--experiment", required=True, choices=sorted(SPECS))
@@ -218,6 +216,7 @@ def emit(parser: argparse.ArgumentParser, out: str | None, payload, markdown: st
     """A comparison CLI's ending: the payload as JSON to ``out`` (atomically; an unwritable path
     is the parser's one-line error), the markdown to stdout."""
     if out:
+        # JAX: 2.6 s on a 2-core CPU; this module imports without it
         from atmom._io import atomic_write_text
 
         try:

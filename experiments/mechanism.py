@@ -27,11 +27,15 @@ from __future__ import annotations
 
 import argparse
 import io
+import json
 import os
 import sys
 import time
 
 import numpy as np
+
+from experiments import rows as rowtable
+from experiments.training import leaf_names, main_mix
 
 # The robust rows of experiments.rows.PAPER_ROWS (Adam has no Student-t weight).
 ROWS = ("t_adam", "at_adam_0.9", "at_adam_0.999")
@@ -95,6 +99,14 @@ def _slope(y: np.ndarray, x: np.ndarray) -> float:
     return float(np.mean((x - x.mean()) * (y - y.mean())) / vx) if vx > 0 else float("nan")
 
 
+def _spearmanr(a, b):
+    """``scipy.stats.spearmanr(a, b)``; scipy.stats is imported here (0.9 s on a 2-core CPU),
+    so that this module imports without it."""
+    from scipy.stats import spearmanr
+
+    return spearmanr(a, b)
+
+
 def weight_statistics(w: np.ndarray, counts: np.ndarray, seed: int = 0,
                       n_boot: int = BOOTSTRAP, block: int = BLOCK) -> dict:
     """How ``w [seeds, steps]`` relates to the flagged ``counts [seeds, steps]``.
@@ -104,12 +116,10 @@ def weight_statistics(w: np.ndarray, counts: np.ndarray, seed: int = 0,
     Intervals are moving-block bootstraps (blocks of ``block`` steps within each seed, the same
     resamples for every statistic), since consecutive weights are not independent.
     """
-    from scipy.stats import spearmanr
-
     w = np.asarray(w, np.float64)
     counts = np.asarray(counts)
     logw = np.log(np.maximum(w, np.finfo(np.float64).tiny))
-    rho = float(spearmanr(w.reshape(-1), counts.reshape(-1)).statistic)
+    rho = float(_spearmanr(w.reshape(-1), counts.reshape(-1)).statistic)
     m0, m1, diff = _zero_vs_some(w.reshape(-1), counts.reshape(-1))
     slope = _slope(logw.reshape(-1), counts.reshape(-1))
     rng = np.random.default_rng(seed)
@@ -119,7 +129,7 @@ def weight_statistics(w: np.ndarray, counts: np.ndarray, seed: int = 0,
         idx = np.stack([_block_resample(n_steps, rng, block) for _ in range(n_seeds)])
         rows = np.arange(n_seeds)[:, None]
         wb, cb, lb = w[rows, idx].reshape(-1), counts[rows, idx].reshape(-1), logw[rows, idx]
-        boot[b] = (float(spearmanr(wb, cb).statistic), _zero_vs_some(wb, cb)[2],
+        boot[b] = (float(_spearmanr(wb, cb).statistic), _zero_vs_some(wb, cb)[2],
                    _slope(lb.reshape(-1), cb))
     return {
         "spearman_rho": rho, "spearman_rho_ci": _ci(boot[:, 0]),
@@ -149,11 +159,9 @@ def per_count_summary(w: np.ndarray, counts: np.ndarray, cap: int = MAX_COUNT_BI
 def per_leaf_spearman(weight: np.ndarray, counts: np.ndarray, burn_in: int) -> list[float]:
     """Spearman's rho of each leaf's detrended w (``weight [seeds, steps, leaves]``) with the
     flagged counts, over the steps after ``burn_in``."""
-    from scipy.stats import spearmanr
-
     c = counts[:, burn_in:].reshape(-1)
-    return [float(spearmanr(running_median_ratio(weight[..., i])[:, burn_in:].reshape(-1),
-                            c).statistic) for i in range(weight.shape[-1])]
+    return [float(_spearmanr(running_median_ratio(weight[..., i])[:, burn_in:].reshape(-1),
+                             c).statistic) for i in range(weight.shape[-1])]
 
 
 def analyse(traces: dict, counts: np.ndarray, amateur: np.ndarray, batch_size: int,
@@ -161,8 +169,6 @@ def analyse(traces: dict, counts: np.ndarray, amateur: np.ndarray, batch_size: i
     """The JSON ``analysis`` of the traces (``traces[row]`` holds ``weight_median``, ``loss``:
     ``[seeds, steps]``, and ``weight``: ``[seeds, steps, leaves]``), over the steps after
     ``burn_in``."""
-    from scipy.stats import spearmanr
-
     keep = slice(burn_in, None)
     c = counts[:, keep]
     out = {"flagged_per_batch": count_distribution(c, batch_size),
@@ -174,7 +180,7 @@ def analyse(traces: dict, counts: np.ndarray, amateur: np.ndarray, batch_size: i
         out["rows"][row] = {
             "median_w": float(np.median(w)),
             # Consistency across models: each seed's own rho (detrended w vs flagged count).
-            "per_seed_spearman_detrended": [float(spearmanr(r, k).statistic)
+            "per_seed_spearman_detrended": [float(_spearmanr(r, k).statistic)
                                             for r, k in zip(ratio, c, strict=True)],
             "raw": weight_statistics(w, c),
             "detrended": weight_statistics(ratio, c),
@@ -185,8 +191,8 @@ def analyse(traces: dict, counts: np.ndarray, amateur: np.ndarray, batch_size: i
                 per_leaf_spearman(tr["weight"], counts, burn_in), strict=True)),
             # For contrast: what w does follow. Spearman over all kept steps.
             "spearman_detrended_w_vs_amateur_pairs": float(
-                spearmanr(ratio.reshape(-1), amateur[:, keep].reshape(-1)).statistic),
-            "spearman_detrended_w_vs_batch_loss": float(spearmanr(
+                _spearmanr(ratio.reshape(-1), amateur[:, keep].reshape(-1)).statistic),
+            "spearman_detrended_w_vs_batch_loss": float(_spearmanr(
                 ratio.reshape(-1), running_median_residual(tr["loss"])[:, keep].reshape(-1)
             ).statistic),
         }
@@ -196,7 +202,7 @@ def analyse(traces: dict, counts: np.ndarray, amateur: np.ndarray, batch_size: i
 def running_median_residual(x: np.ndarray, window: int = WINDOW) -> np.ndarray:
     """``x`` minus its centred running median over ``window`` steps (per row): the batch NLL's
     step-to-step part, without its decline over training."""
-    from scipy.ndimage import median_filter
+    from scipy.ndimage import median_filter  # 0.3 s on a 2-core CPU, not at this import
 
     x = np.asarray(x, np.float64)
     return x - median_filter(x, size=(1, window), mode="nearest")
@@ -208,17 +214,15 @@ def running_median_residual(x: np.ndarray, window: int = WINDOW) -> np.ndarray:
 def train_traces(task: str, seeds: int, steps: int, data_dir: str, batch_size: int,
                  learning_rate: float, progress: bool) -> dict:
     """Train the robust rows on the task's mix with step traces; returns the numpy traces."""
-    import jax
+    import jax  # JAX: 2.6 s on a 2-core CPU; this module imports without it
 
     from atmom.bc.train import make_train_many, seed_keys
-    from experiments import rows
-    from experiments.training import leaf_names, main_mix
 
     path, mix, data, eta = main_mix(task, data_dir, progress)
     eval_every = steps // 10 if steps % 10 == 0 else steps
-    configs = [rows.train_config(rows.get(r), learning_rate=learning_rate, num_steps=steps,
-                                 batch_size=batch_size, eval_every=eval_every,
-                                 log_dof_every=eval_every, chunk_size=steps, obs_noise=eta)
+    configs = [rowtable.train_config(rowtable.get(r), learning_rate=learning_rate,
+                                     num_steps=steps, batch_size=batch_size, eval_every=eval_every,
+                                     log_dof_every=eval_every, chunk_size=steps, obs_noise=eta)
                for r in ROWS]
     t0 = time.perf_counter()
     net = jax.eval_shape(configs[0].policy(data.obs.shape[1], data.actions.shape[1]).init_net,
@@ -250,12 +254,10 @@ def train_traces(task: str, seeds: int, steps: int, data_dir: str, batch_size: i
 def figure_png(payload: dict, traces: dict, counts: np.ndarray, burn_in: int) -> bytes:
     """Median w against the batch's flagged pairs, per row (raw and detrended), beside the
     distribution of flagged pairs per batch."""
-    import matplotlib
+    import matplotlib  # the [experiments] extra
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from experiments import rows as rowtable
 
     cap = MAX_COUNT_BIN
     c = np.minimum(counts[:, burn_in:], cap).reshape(-1)
@@ -312,6 +314,7 @@ def figure_png(payload: dict, traces: dict, counts: np.ndarray, burn_in: int) ->
 def run(task: str, seeds: int, steps: int, out: str, data_dir: str, burn_in: int,
         batch_size: int = 32, learning_rate: float = 1e-3, progress: bool = True) -> dict:
     """Train, analyse, and write the JSON, the figure and the traces under ``out``."""
+    # JAX: 2.6 s on a 2-core CPU; this module imports without it
     from atmom._io import atomic_path
     from experiments import results
 
@@ -338,7 +341,7 @@ def traces_path(out: str, task: str) -> str:
 
 def finish(out: str, payload: dict, traces: dict) -> dict:
     """Analyse ``traces`` and write the JSON and the figure (both rendered before either lands)."""
-    from experiments import results
+    from experiments import results  # JAX: 2.6 s on a 2-core CPU; this module imports without it
 
     counts = traces[ROWS[0]]["n_deviation"]
     amateur = traces[ROWS[0]]["n_amateur"]
@@ -358,8 +361,6 @@ def finish(out: str, payload: dict, traces: dict) -> dict:
 
 def reanalyse(out: str, task: str) -> dict:
     """Redo the statistics and the figure of an earlier run under ``out`` from its traces."""
-    import json
-
     json_path = os.path.join(out, f"mechanism_{task}.json")
     try:
         with open(json_path) as f:
@@ -395,6 +396,7 @@ def format_summary(payload: dict) -> str:
 
 
 def parser() -> argparse.ArgumentParser:
+    # JAX: 2.6 s on a 2-core CPU; this module imports without it
     from atmom.cli import positive_int
     from experiments import cli
 
@@ -421,7 +423,7 @@ def check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
 
 
 def main(argv=None) -> int:
-    from experiments import cli
+    from experiments import cli  # JAX: 2.6 s on a 2-core CPU; this module imports without it
 
     p = parser()
     args = p.parse_args(argv)

@@ -54,7 +54,7 @@ def draw_success_bars(ax, mixes: Sequence[str], rows: Sequence[str], rates: dict
     ``bootstrap_95``); ``labels[row]`` the legend text. The per-model rates are drawn as dots over
     each bar, so the spread behind the interval is visible.
     """
-    import matplotlib
+    import matplotlib  # the [experiments] extra
 
     width = 0.8 / len(rows)
     x = np.arange(len(mixes))
@@ -90,7 +90,8 @@ def _plot_one(payload: dict, ax) -> Any:
     rows = list(dict.fromkeys(c["optimizer"] for c in payload["conditions"]))
     rates = {c["key"]: c["success"] for c in payload["conditions"]}
     if ax is None:
-        from matplotlib.figure import Figure  # not pyplot: the caller's backend stays as it is
+        # The [experiments] extra; not pyplot: the caller's backend stays as it is.
+        from matplotlib.figure import Figure
 
         fig = Figure(figsize=figure_size(len(mixes), len(rows)))
         ax = fig.add_subplot()

@@ -48,12 +48,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from atmom._io import atomic_path, atomic_write_bytes
+from atmom.cli import guarded, lock_output, positive_int, quiet
+from atmom.optim.optimizers import PER_EXAMPLE
 from experiments import claims as claimlib
+from experiments import cli, digests, figures, reproduce, results, runner, training
 from experiments import config as cfglib
-from experiments import results
 from experiments import rows as rowtable
 from experiments.claims import Claim
 from experiments.config import ExperimentConfig, Mix, condition_key
+from experiments.runner import CI_CLAIMS_HIERARCHICAL
 from experiments.specs import PAPER_FOUR, ExperimentSpec
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -157,9 +161,6 @@ def stage_datasets(cfg: ExperimentConfig, source: str | None = DATASETS) -> list
     ``<out>/datasets/``, each checked against ``source``'s manifest first (a one-line
     ``ValueError`` if it differs); files already there stay. The runner pins the copies in the
     output's own manifest when it reads them. Returns the names copied."""
-    from atmom._io import atomic_path
-    from experiments import digests, training
-
     if source is None or not os.path.isdir(source):
         return []
     manifest = digests.read_manifest(source)
@@ -194,6 +195,7 @@ def fieller(x, y, confidence: float = CONFIDENCE) -> dict:
     it is unbounded and none is given. Returns ``point`` (None when ``mean(y) = 0``), ``low``,
     ``high``, ``gap``, the means, the t interval of ``mean(y)`` and the units' count.
     """
+    # scipy.special: 0.26 s beyond JAX on a 2-core CPU, not at import
     from scipy.special import stdtrit
 
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
@@ -386,8 +388,6 @@ def analyze(task: str, payloads: dict[int, dict]) -> dict:
 
 
 def _intervals() -> str:
-    from experiments.runner import CI_CLAIMS_HIERARCHICAL
-
     return CI_CLAIMS_HIERARCHICAL.split(";")[0]
 
 
@@ -398,8 +398,6 @@ def result_path(out: str, task: str) -> str:
 def write_analysis(out: str, analysis: dict) -> list[str]:
     """Write ``regime_<task>.json`` (sealed), ``regime_<task>.md`` and the figure, each
     atomically, all three rendered before the first is written."""
-    from atmom._io import atomic_write_bytes
-
     task = analysis["task"]
     data, md = results.sealed(analysis), summary_markdown(analysis).encode()
     png = figure(analysis)
@@ -485,8 +483,6 @@ def figure_panels(analysis: dict, metric: str = "success") -> list[dict]:
 
 def figure(analysis: dict, metric: str = "success") -> bytes:
     """The regime map's figure from its analysis (a results file's contents)."""
-    from experiments import figures
-
     labels = {r: analysis["row_labels"].get(r) or rowtable.label(r) for r in ROBUST_ROWS}
     per = analysis["design"]["per_batch_size"]
     any_b = next(iter(per.values()))
@@ -542,8 +538,6 @@ def _ratio(kind: str, batch_size: int) -> float:
 
 
 def _kind(row: rowtable.Row) -> str:
-    from atmom.optim.optimizers import PER_EXAMPLE
-
     if row.optimizer in PER_EXAMPLE:
         return "per_example"
     return "adam" if row.optimizer == "adam" else "t_momentum"
@@ -561,8 +555,6 @@ def projection(configs: Sequence[ExperimentConfig]) -> dict:
     """``experiments.reproduce.plan`` of the configs with per experiment its training calls,
     sequential steps and model-steps, and the projected seconds on one GPU of training (batch
     and per-example rows apart), evaluation and compilation (the comment above)."""
-    from experiments import reproduce
-
     out = reproduce.plan(configs)
     for e, cfg in zip(out["experiments"], configs, strict=True):
         d = len(cfg.dataset_seeds)
@@ -586,8 +578,6 @@ def projection(configs: Sequence[ExperimentConfig]) -> dict:
 
 def dry_run(configs: Sequence[ExperimentConfig], source: str | None = DATASETS) -> str:
     """:func:`projection` as text, with the dataset files ``source`` has for the configs."""
-    from experiments import training
-
     p = projection(configs)
     lines = ["| experiment | B | steps | lr | training calls | sequential steps | model-steps | "
              "env-steps | GPU: train batch rows | per-example rows | evaluation |",
@@ -613,14 +603,10 @@ def dry_run(configs: Sequence[ExperimentConfig], source: str | None = DATASETS) 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from atmom.cli import guarded
-
     return guarded("experiments.regime", lambda: _main(argv))
 
 
 def _parser() -> argparse.ArgumentParser:
-    from atmom.cli import positive_int
-
     p = argparse.ArgumentParser(prog="python -m experiments.regime",
                                 description=__doc__.split("\n")[0])
     p.add_argument("--tasks", nargs="+", choices=TASKS, default=list(DEFAULT_TASKS))
@@ -663,8 +649,6 @@ def _configs(parser, args) -> list[tuple[str, list[ExperimentConfig]]]:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    from atmom.cli import lock_output, quiet
-
     parser = _parser()
     args = parser.parse_args(argv)
     quiet(args.quiet)
@@ -676,7 +660,6 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.dry_run:
         print(dry_run([c for _, cs in configs for c in cs], args.datasets))
         return 0
-    from experiments import cli, runner
 
     if not args.analyze_only:
         cli.require_extra(parser, "experiments.regime")
@@ -700,8 +683,6 @@ def run_experiments(cfgs: Sequence[ExperimentConfig], *, source: str | None = DA
                     progress: bool = True, force: bool = False, cache=None) -> dict[int, dict]:
     """Run each config's experiment (its datasets first copied from ``source``:
     :func:`stage_datasets`), resumable per row; their payloads by batch size."""
-    from experiments import runner
-
     cache, payloads = runner.Cache() if cache is None else cache, {}
     for cfg in cfgs:
         stage_datasets(cfg, source)
@@ -711,8 +692,6 @@ def run_experiments(cfgs: Sequence[ExperimentConfig], *, source: str | None = DA
 
 
 def _run(cfgs: list[ExperimentConfig], args) -> dict[int, dict]:
-    from experiments import cli
-
     cli.enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
     return run_experiments(cfgs, source=args.datasets, progress=not args.quiet,
                            force=args.force)
@@ -728,8 +707,6 @@ def _load(cfgs: list[ExperimentConfig]) -> dict[int, dict]:
 
 
 def _redraw(parser, args) -> int:
-    from atmom._io import atomic_write_bytes
-
     for task in args.tasks:
         path = result_path(args.out, task)
         if not os.path.exists(path):

@@ -22,7 +22,19 @@ import sys
 import time
 from collections.abc import Sequence
 
-from experiments import ALL_NAMES, EXTRA_NAMES, NAMES, V2_NAMES, cli, results, runner
+from atmom._io import atomic_write_text
+from atmom.cli import check_writable_folder, guarded, lock_output, quiet
+from experiments import (
+    ALL_NAMES,
+    EXTRA_NAMES,
+    NAMES,
+    V2_NAMES,
+    cli,
+    results,
+    runner,
+    study,
+    training,
+)
 from experiments import claims as claimlib
 from experiments.config import V2_PRIMARY_FAMILY
 from experiments.specs import SPECS
@@ -218,8 +230,8 @@ def plan(configs: Sequence) -> dict:
     and key shape; demo rollouts: one per task variant and batch size); the dataset files and
     the fewest env-steps their generation takes (every episode to its budget, in whole
     batches)."""
+    # envs (MuJoCo, Brax): 5.3 s beyond JAX on a 2-core CPU, not at import
     from envs.tasks import get as get_task
-    from experiments import training
 
     programs = {"training": set(), "evaluation": set(), "demo rollouts": set()}
     datasets, experiments = {}, []
@@ -283,14 +295,10 @@ def dry_run(configs: Sequence) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from atmom.cli import guarded
-
     return guarded("experiments.reproduce", lambda: _main(argv))
 
 
 def _summary_only(parser, args) -> None:
-    from atmom.cli import check_writable_folder
-
     given = [f"--{f.replace('_', '-')}" for f in cli._RUN_FLAGS if getattr(args, f) is not None]
     if given:
         parser.error(f"{', '.join(given)} only apply when experiments run, not with "
@@ -305,8 +313,6 @@ def _summary_only(parser, args) -> None:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    from atmom.cli import lock_output, quiet
-
     parser = cli.build_parser("python -m experiments.reproduce", __doc__, study=True)
     args = cli.parse_args(parser, argv)
     quiet(args.quiet)
@@ -338,8 +344,6 @@ def _run(parser, args, names, configs, t0: float) -> int:
         cli.enable_compilation_cache(os.path.join(args.out, ".cache", "jax"))
         cache = runner.Cache()
         if args.preset == "decisive":
-            from experiments import study
-
             study.run_study([(SPECS[c.name], c) for c in configs], progress=not args.quiet,
                             force=args.force, max_models=args.max_models,
                             pilot=args.pilot_models, cache=cache)
@@ -355,7 +359,6 @@ def _run(parser, args, names, configs, t0: float) -> int:
     if not found:
         parser.error(f"no results in {args.out!r} to summarise")
     path = os.path.join(args.out, "summary.md")
-    from atmom._io import atomic_write_text
 
     atomic_write_text(path, summary_markdown(found, wall))
     runner.log(not args.quiet, f"wrote {path}" + (f" ({wall / 60:.1f} min)" if wall else ""))

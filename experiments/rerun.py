@@ -35,6 +35,7 @@ import sys
 
 import numpy as np
 
+from experiments.claims import format_difference
 from experiments.length_effect import (
     METRICS,
     _ci,
@@ -43,6 +44,7 @@ from experiments.length_effect import (
     load_arms,
     metric_change,
 )
+from experiments.specs import SPECS
 
 LABELS = ("first", "second")
 
@@ -57,8 +59,6 @@ def _correlation(a: list[float], b: list[float]) -> float | None:
 
 def compare_runs(name: str, first: dict, second: dict) -> dict:
     """The comparison of experiment ``name``'s arms in two runs (:func:`load_arms` of each)."""
-    from experiments.specs import SPECS
-
     if name not in SPECS:
         raise ValueError(f"unknown experiment {name!r}; known: {', '.join(SPECS)}")
     shared = sorted(set(first) & set(second))
@@ -84,8 +84,7 @@ def compare_runs(name: str, first: dict, second: dict) -> dict:
 def study_verdicts(folder: str, names: list[str]) -> list[dict]:
     """The claims of experiments ``names`` judged on the rows in ``folder`` as a decisive
     study (:func:`experiments.study.interim`; claims whose arms are missing come as "not run")."""
-    from experiments import study
-    from experiments.specs import SPECS
+    from experiments import study  # JAX: 2.6 s on a 2-core CPU; this module imports without it
 
     return study.interim([(SPECS[n], SPECS[n].config("decisive", out=folder)) for n in names])
 
@@ -122,8 +121,6 @@ def compare_verdicts(first: list[dict], second: list[dict]) -> dict[str, list[di
 
 
 def _verdict_cell(side: dict | None, metric: str | None) -> str:
-    from experiments.claims import format_difference
-
     if side is None:
         return "–"
     if side["verdict"] == "not run":
@@ -177,15 +174,11 @@ def format_markdown(payloads: list[dict]) -> str:
 
 
 def _experiments_in(folder: str) -> set[str]:
-    from experiments.specs import SPECS
-
     return {n for n in SPECS if os.path.isdir(os.path.join(folder, n, "rows"))
             or os.path.isfile(os.path.join(folder, f"{n}.json"))}
 
 
 def main(argv=None) -> int:
-    from experiments.specs import SPECS
-
     p = argparse.ArgumentParser(prog="python -m experiments.rerun",
                                 description=__doc__.splitlines()[0])
     p.add_argument("first", help="result folder of one run")

@@ -28,10 +28,12 @@ import re
 import subprocess
 import sys
 
+import jax
 import numpy as np
 
+import atmom
 from atmom._io import atomic_write_bytes
-from atmom.cli import check_terminated
+from atmom.cli import check_terminated, check_writable_folder
 
 SCHEMA_VERSION = 2
 # Result files this code summarises (1: no paired tests recorded).
@@ -216,10 +218,6 @@ def cpu_info() -> dict:
 def environment_info() -> dict:
     """Package versions, the code's git revision, Python, platform, processor, JAX devices and
     numerics: what a run's float rounding may depend on."""
-    import jax
-
-    import atmom
-
     versions = {}
     for pkg in ("jax", "jaxlib", "optax", "flax", "mujoco", "mujoco-mjx", "brax",
                 "numpy", "h5py", "matplotlib"):
@@ -249,7 +247,6 @@ def check_out_dir(out: str) -> None:
         os.makedirs(out, exist_ok=True)
     except OSError as err:
         raise ValueError(f"cannot create output folder {out!r}: {err.strerror}") from None
-    from atmom.cli import check_writable_folder
 
     check_writable_folder(out, "output folder")
 

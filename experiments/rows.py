@@ -96,6 +96,7 @@ DEFAULT_LEARNING_RATE = 1e-3
 
 
 def registry_names() -> tuple[str, ...]:
+    # JAX: 2.6 s on a 2-core CPU; this module imports without it
     from atmom.optim.optimizers import OPTIMIZER_REGISTRY
 
     return tuple(OPTIMIZER_REGISTRY)
@@ -146,6 +147,7 @@ def train_config(row: Row, *, learning_rate: float = DEFAULT_LEARNING_RATE, **fi
     """The ``atmom.bc.train.TrainConfig`` of ``row`` with the given shared training ``fields``
     (and ``learning_rate``, unless the row is one of a learning-rate sweep); a row whose
     optimizer takes per-example gradients (``atmom.optim.optimizers.PER_EXAMPLE``) gets them."""
+    # JAX: 2.6 s on a 2-core CPU; this module imports without it
     from atmom.bc.train import TrainConfig
     from atmom.optim.optimizers import PER_EXAMPLE
 

@@ -12,6 +12,7 @@ import dataclasses
 from collections.abc import Sequence
 
 from experiments import config as cfglib
+from experiments import dose
 from experiments import rows as rowtable
 from experiments.claims import Claim
 from experiments.config import ExperimentConfig, Mix
@@ -57,6 +58,7 @@ class ExperimentSpec:
         :data:`experiments.config.V2`'s replicates, fresh starts and models, the training steps
         and env config of the v2 calibration file (:func:`experiments.config.v2_calibration`).
         """
+        # envs (MuJoCo, Brax) with JAX: 7.9 s on a 2-core CPU; this module imports without it
         from envs.demos import GeneratorConfig
 
         if preset not in cfglib.PRESETS:
@@ -116,13 +118,13 @@ class ExperimentSpec:
         """Train, evaluate and judge ``cfg`` with this experiment's claims (those that apply to
         it) under its title (or ``title``): :func:`experiments.runner.run`, resumable per row.
         Returns the payload written to ``<out>/<name>.json``."""
-        from experiments import runner
+        from experiments import runner  # JAX: 2.6 s on a 2-core CPU; this module imports without it
 
         return runner.run(cfg, self.claims_for(cfg), title=self.title if title is None else title,
                           progress=progress, cache=cache, force=force)
 
     def main(self, argv: Sequence[str] | None = None) -> int:
-        from experiments import cli
+        from experiments import cli  # JAX: 2.6 s on a 2-core CPU; this module imports without it
 
         return cli.experiment_main(self, argv)
 
@@ -215,19 +217,16 @@ LEARNING_RATES = (3e-4, 1e-3, 3e-3)
 
 
 def _lr_rows() -> tuple[str, ...]:
-    from experiments.rows import with_learning_rate
-
-    return tuple(with_learning_rate(r, lr) for lr in LEARNING_RATES for r in PAPER_FOUR)
+    return tuple(rowtable.with_learning_rate(r, lr) for lr in LEARNING_RATES for r in PAPER_FOUR)
 
 
 def _lr_claims() -> tuple[Claim, ...]:
     # Not the paper's: whether its central comparison on mixed data depends on the one learning
     # rate (1e-3) every row trains with elsewhere.
-    from experiments.rows import with_learning_rate
-
     return tuple(
         Claim("{mix_a}: {a} > {b}",
-              (0, with_learning_rate("at_adam_0.999", lr)), (0, with_learning_rate("adam", lr)),
+              (0, rowtable.with_learning_rate("at_adam_0.999", lr)),
+              (0, rowtable.with_learning_rate("adam", lr)),
               family="secondary")
         for lr in LEARNING_RATES)
 
@@ -236,8 +235,6 @@ def _dose_spec(task: str, name: str, paper_seeds: int, paper_runs: int) -> Exper
     # Exploratory (no claims): the paper states nothing testable about a share of amateur pairs at
     # a controlled skill (docs/experiments.md, "Dose-response"). The paper's four rows, then
     # AdaTerm, the oracle and BCND on the same data, seeds and evaluation.
-    from experiments import dose
-
     n, pool = dose.N_EXPERT[task], dose.N_AMATEUR_POOL[task]
     shares = "/".join(f"{100 * p:g}" for p in (0.0, *dose.SHARES))
     skills = "/".join(f"{k:g}" for k in dose.SKILLS)

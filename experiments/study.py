@@ -18,15 +18,20 @@ a rerun decides the same sizes from the same pilot files.
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
+import os
 from collections.abc import Sequence
 
 import numpy as np
 
+from atmom._io import atomic_write_text
+from experiments import ALL_NAMES, results, runner
 from experiments import claims as claimlib
-from experiments import results, runner
 from experiments.claims import Claim
 from experiments.config import ExperimentConfig
+from experiments.specs import SPECS
 
 # The budget cap's default: models per arm.
 MAX_MODELS = 256
@@ -78,7 +83,7 @@ def _pilot_sd(ctx: runner.Context, claim: Claim, pilot: int) -> float:
 def size_claim(sd: float, *, pilot: int, max_models: int, half_width: float) -> tuple[int, int]:
     """``(models needed, models used)`` per arm for a claim whose pilot difference has SD ``sd``:
     the needed count for the half-width, used as at least the pilot and at most the cap."""
-    from atmom.bc import stats
+    from atmom.bc import stats  # scipy.stats: 1.25 s beyond JAX on a 2-core CPU, not at import
 
     needed = pilot if not math.isfinite(sd) else int(stats.models_needed(
         sd, half_width=half_width, minimum=10))
@@ -189,14 +194,6 @@ def interim_markdown(rows: Sequence[dict]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m experiments.study --out DIR [--only NAME ...]``: the interim report of a
     decisive study in ``DIR`` (written to ``DIR/interim.md`` and ``DIR/interim.json``)."""
-    import argparse
-    import json
-    import os
-
-    from atmom._io import atomic_write_text
-    from experiments import ALL_NAMES
-    from experiments.specs import SPECS
-
     p = argparse.ArgumentParser(prog="python -m experiments.study",
                                 description="Judge what a decisive study has computed so far.")
     p.add_argument("--out", required=True, help="the study's result folder")

@@ -22,6 +22,9 @@ import time
 
 import numpy as np
 
+from experiments import rows
+from experiments.training import main_mix
+
 ROWS = ("adam", "t_adam", "at_adam_0.9", "at_adam_0.999")
 PEAK_SHARE = 0.8  # share of models that must peak before the last quarter of the run
 
@@ -68,12 +71,10 @@ def choose_length(table: list[dict], share: float = PEAK_SHARE) -> int | None:
 
 def run(task: str, seeds: int, steps: int, eval_every: int, out: str, data_dir: str,
         learning_rate: float = 1e-3, progress: bool = True) -> dict:
-    import jax
+    import jax  # JAX: 2.6 s on a 2-core CPU; this module imports without it
 
     from atmom._io import atomic_write_bytes
     from atmom.bc.train import make_train_many, seed_keys
-    from experiments import rows
-    from experiments.training import main_mix
 
     _, mix, data, eta = main_mix(task, data_dir, progress)
     configs = [rows.train_config(rows.get(r), learning_rate=learning_rate, num_steps=steps,
@@ -119,7 +120,7 @@ def format_table(payload: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from atmom.cli import positive_int
+    from atmom.cli import positive_int  # JAX: 2.6 s on a 2-core CPU; this module imports without it
     from experiments import cli
 
     p = cli.tool_parser("experiments.training_length", __doc__.splitlines()[0], seeds=16,
