@@ -53,7 +53,7 @@ import jax
 import numpy as np
 import scaling  # benchmarks/scaling.py, beside this script
 
-from atmom.bc.train import seed_keys
+from atmom.bc.train import make_train, make_train_many, seed_keys
 from experiments.rows import PAPER_ROWS, train_config
 
 OBS_DIM, ACT_DIM = 12, 4
@@ -98,7 +98,7 @@ def _step(cfg, kernel: str | None):
     """The plug-in step of ``kernel`` for ``cfg`` (None: the built-in step)."""
     if kernel is None:
         return None
-    import atmom_cpu  # the opt-in plug-in, only for --grad-kernel
+    import atmom_cpu  # the opt-in plug-in (0.43 s beyond JAX on a 2-core CPU): --grad-kernel
 
     update = (cfg.optimizer, cfg.optimizer_kwargs, cfg.learning_rate) \
         if kernel == "cpu_step" else None
@@ -122,8 +122,6 @@ def _config(name: str, args) -> object:
 
 
 def bench_seeds(args, data) -> list[dict]:
-    from atmom.bc.train import make_train
-
     rows = []
     kernels = [None, *args.grad_kernel]
     cfg = _config(args.scale_optimizer, args)
@@ -157,8 +155,6 @@ def bench_seeds(args, data) -> list[dict]:
 
 
 def bench_grid(args, data) -> list[dict]:
-    from atmom.bc.train import make_train, make_train_many
-
     n = args.grid_seeds
     keys = seed_keys(range(1, n + 1))
     kernels = [None, *args.grad_kernel]
@@ -210,7 +206,7 @@ def bench_grid(args, data) -> list[dict]:
 
 
 def bench_torch(args, data) -> list[dict]:
-    try:
+    try:  # the [reference] extra
         import torch
         from tmomentum.optimizers import TAdam
     except ImportError as e:

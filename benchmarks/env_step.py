@@ -34,12 +34,13 @@ import sys
 import time
 
 import _checkout  # noqa: F401  (envs/, experiments/ from the checkout)
+import numpy as np
 
 
 def _load(task: str, impl: str = "jax", n_envs: int = 1, contacts_per_env: int = 16,
           njmax: int | None = None):
     """The task's env; under Warp with a contact pool for ``n_envs`` envs stepped in one vmap."""
-    import envs
+    import envs  # 7.9 s with JAX on a 2-core CPU: each spawned child imports this module
 
     if impl == "jax":
         return envs.make(task)
@@ -55,6 +56,7 @@ def _jax_worker(task: str, batch: int, steps: int, repeats: int, queue, xla_flag
         os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:cpus])
     if xla_flags:
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {xla_flags}".strip()
+    # JAX (and atmom, envs below) only now, after this child's affinity and XLA_FLAGS.
     import jax
     import jax.numpy as jnp
 
@@ -161,9 +163,9 @@ def bench_jax(task: str, batch: int, steps: int, repeats: int, timeout: float,
 
 
 def bench_mujoco_c(task: str, batch: int, steps: int, nthread: int, repeats: int = 1) -> dict:
+    # Not at the top: each spawned child imports this module (JAX and envs: 7.9 s on a 2-core CPU).
     import jax
     import mujoco
-    import numpy as np
     from mujoco import rollout
 
     env = _load(task)
@@ -222,7 +224,9 @@ def _positive_ints(text: str) -> list[int]:
 
 
 def main(argv=None) -> None:
-    import envs  # the task registry (its names are the --task choices); jax loads with it
+    # The task registry (its names are the --task choices); jax loads with it. Not at the top:
+    # each spawned child imports this module (JAX and envs: 7.9 s on a 2-core CPU).
+    import envs
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="all", choices=[*envs.REGISTRY, *envs.ALIASES, "all"])

@@ -221,7 +221,7 @@ def bench_bc_jax(steps: int, batch: int) -> float:
 
 
 def bench_bc_torch(steps: int, batch: int) -> float | None:
-    try:
+    try:  # the [reference] extra
         import torch
         from tmomentum.optimizers import TAdam
     except ImportError:

@@ -25,6 +25,7 @@ import math
 import platform
 import sys
 import time
+import types
 
 import _checkout  # noqa: F401  (experiments/ from the checkout)
 import jax
@@ -40,8 +41,6 @@ ROWS = ("adam", "at_adam_0.999", "pe_at_adam_0.999")
 
 
 def _data(n_train: int, n_val: int):
-    import types
-
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(n_train + n_val, DIMS[0])).astype(np.float32)
     actions = np.tanh(obs @ rng.normal(size=DIMS) / 3).astype(np.float32)

@@ -37,7 +37,8 @@ import jax
 import numpy as np
 
 from atmom.bc import sharding as shd
-from atmom.bc.train import seed_keys
+from atmom.bc.evaluate import eval_keys, make_evaluate
+from atmom.bc.train import TrainConfig, make_train, seed_keys
 from experiments.rows import PAPER_ROWS, train_config
 
 DEFAULT_SEEDS = (1, 16, 256, 1024, 4096)
@@ -68,8 +69,6 @@ def _best_of(fn, repeats: int) -> float:
 
 
 def bench_train(args, mesh, obs_dim: int, act_dim: int, n: int) -> dict:
-    from atmom.bc.train import make_train
-
     config = train_config(
         PAPER_ROWS["at_adam_0.999"],
         num_steps=args.steps,
@@ -98,11 +97,8 @@ def bench_train(args, mesh, obs_dim: int, act_dim: int, n: int) -> dict:
 
 
 def bench_eval(args, mesh, env, n: int) -> dict:
-    from atmom.bc.evaluate import eval_keys, make_evaluate
-    from atmom.bc.train import TrainConfig
-
     if args.impl == "warp":
-        import envs
+        import envs  # as in main
 
         # Warp's contact pool serves every env of one vmapped step: models (padded) x runs.
         pool = args.contacts_per_env * shd.padded_size(n, mesh) * args.runs
@@ -183,7 +179,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    import envs
+    import envs  # after the arguments: envs costs 5.3 s beyond JAX on a 2-core CPU
 
     env = envs.make(args.task)
     if args.budget is None:

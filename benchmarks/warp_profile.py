@@ -36,6 +36,8 @@ import _checkout  # noqa: F401  (envs/, experiments/ from the checkout)
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("XLA_PYTHON_CLIENT_ALLOCATOR", "platform")
 
+import jax  # noqa: E402
+import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import envs  # noqa: E402
@@ -46,8 +48,6 @@ from atmom.cli import positive_int  # noqa: E402
 def reset_states(env, n: int, seed: int = 0) -> dict[str, np.ndarray]:
     """qpos, qvel, act and ctrl of ``n`` resets of ``env`` (an ``impl="warp"`` env, whose
     ``naconmax`` covers ``n``), as host arrays."""
-    import jax
-
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), n))
     d = state.pipeline_state
     out = {k: np.asarray(getattr(d, k)) for k in ("qpos", "qvel", "act", "ctrl")}
@@ -68,7 +68,6 @@ def _flatten(trace: dict, depth: int = 0, out: list | None = None) -> list:
 def profile(task: str, nworld: int, contacts_per_env: int, njmax: int | None, steps: int,
             repeats: int, trace_steps: int, overrides: list[str], reset_batch: int,
             seed: int = 0) -> dict:
-    import mujoco
     import mujoco.mjx.third_party.mujoco_warp as mjw
     import warp as wp
     from mujoco.mjx.third_party.mujoco_warp._src import warp_util
