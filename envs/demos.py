@@ -36,8 +36,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
+import atmom
+from atmom._extras import needs_extra
 from atmom.bc import data as atdata
 from atmom.cli import check_seed, check_terminated, check_writable_folder, guarded, lock_output
 from atmom.cli import quiet as quiet_logs
@@ -45,6 +48,9 @@ from atmom.cli import quiet as quiet_logs
 from . import make
 from .operators.amateur import Amateur, AmateurConfig
 from .tasks import ALIASES, REGISTRY, task_name
+
+with needs_extra("bc", __name__):
+    from tqdm import tqdm
 
 KINDS = ("expert", "amateur")
 # What the generator records. 1: demos cut at the first success (files without the key);
@@ -340,8 +346,6 @@ class Generator:
                     f"amateur episodes (seed {config.seed})")
         bar = None
         if progress is not False:
-            from tqdm import tqdm
-
             total = config.n_expert + config.n_amateur
             bar = tqdm(total=total, desc=config.task, unit="ep", file=sys.stderr,
                        disable=None if progress is None else False)
@@ -392,10 +396,6 @@ def metadata(config: GeneratorConfig, summary: Summary, env=None) -> dict[str, A
     """The file's metadata: only deterministic facts (no timings), so bytes depend on the seed;
     with the task's facts (``TaskSpec.facts``: dims, obs keys, bounds), which the file's readers
     check it against."""
-    import mujoco
-
-    import atmom
-
     env = make(config.task, **config.env_config) if env is None else env
     env_cfg = getattr(env, "config", None)
     env_dict = dataclasses.asdict(env_cfg) if dataclasses.is_dataclass(env_cfg) else {}

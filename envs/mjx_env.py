@@ -26,8 +26,10 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from brax.envs.base import Env
 from mujoco import mjx
+from mujoco.mjx.warp import mjwp_types  # the MuJoCo Warp that MJX itself runs
 
 IMPLS = ("jax", "warp")
 
@@ -51,8 +53,6 @@ def check_impl(impl, naconmax, njmax) -> None:
 def _iteration_caps() -> int:
     """Warp's overflow bits for reaching the solver's iteration caps, which the XMLs set on purpose
     (speed): not an overflow of any buffer."""
-    from mujoco.mjx.warp import mjwp_types  # the MuJoCo Warp that MJX itself runs
-
     return int(mjwp_types.OverflowType.ITERATIONS | mjwp_types.OverflowType.LS_ITERATIONS)
 
 
@@ -68,9 +68,6 @@ def _warp_impl(data: mjx.Data, fn: str):
 def warp_overflows(data: mjx.Data) -> str:
     """Names of the buffer overflows (contacts or constraint rows dropped) that any env of a Warp
     ``data`` flagged, joined by ``|``; ``""`` when the buffers held."""
-    import numpy as np
-    from mujoco.mjx.warp import mjwp_types
-
     overflow = _warp_impl(data, "warp_overflows").overflow
     bits = int(np.bitwise_or.reduce(np.asarray(overflow).ravel())) & ~_iteration_caps()
     return "|".join(f.name for f in mjwp_types.OverflowType
@@ -86,8 +83,6 @@ def warp_usage(data: mjx.Data) -> dict[str, jax.Array]:
     ``contacts_max_env``: the most contacts of any one env; ``rows_max_env``: the most constraint
     rows of any one env (compare with ``njmax``). Record it along an episode to size the buffers.
     """
-    import jax.numpy as jnp
-
     d = _warp_impl(data, "warp_usage")
     n_envs = d.nefc.shape[0]
     nacon = d.nacon.reshape(-1)[0]
@@ -192,7 +187,7 @@ class MjxTaskEnv(Env):
     @property
     def spec(self):
         """This task's ``envs.tasks.TaskSpec``."""
-        from envs import tasks
+        from envs import tasks  # not at the top: envs.tasks imports the env modules, and so this one
 
         return tasks.get(self.task_name)
 

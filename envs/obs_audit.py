@@ -27,6 +27,8 @@ from collections.abc import Sequence
 import jax.numpy as jnp
 import numpy as np
 
+from atmom.bc.evaluate import eval_keys
+
 from . import demos, tasks
 
 # Feature names, in observation order (see envs/qbchain.py, envs/dclaw.py).
@@ -95,8 +97,6 @@ def audit(task: str, *, n_expert: int | None = None, n_amateur: int | None = Non
           env_config: dict | None = None, generator: demos.Generator | None = None):
     """``(rows, info)``: the audit of ``task``'s dataset (its default sizes, hold and the
     experiments' calibrated env config unless given) against ``eval_runs`` expert rollouts."""
-    from atmom.bc.evaluate import eval_keys
-
     spec = tasks.get(task)
     env_config = dict(spec.calibrated_env_config if env_config is None else env_config)
     # One batch shape for generation and evaluation rollouts: one compilation.

@@ -23,6 +23,7 @@ from pathlib import Path  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from atmom._extras import needs_extra  # noqa: E402
 from atmom._io import atomic_path  # noqa: E402
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
@@ -148,8 +149,6 @@ def write_video(frames, path, fps: float = 10.0) -> Path:
     # Written under a temporary name beside it and renamed when complete (atmom._io).
     with atomic_path(path, suffix=suffix) as tmp:
         if suffix == ".gif":
-            from atmom._extras import needs_extra
-
             with needs_extra("experiments", "write_video's GIF"):
                 from PIL import Image
 

@@ -41,6 +41,7 @@ import mujoco
 import numpy as np
 
 from envs.dclaw import N_FINGERS, wrap_angle
+from envs.operators.report import expert_cli
 
 APPROACH, ENGAGE, PUSH, RETREAT, DONE = range(5)
 # Turning past the target by less than this still counts as overshoot, not as a long way to go.
@@ -379,8 +380,6 @@ def rollout(env, operator, key: jax.Array, miss_grasp=False, length: int | None 
 
 def main(argv=None) -> None:
     """``python -m envs.operators.dclaw_expert``: success rate and steps over random starts."""
-    from envs.operators.report import expert_cli
-
     def final_error(err):
         last = err[:, -1]
         return f"final |angle error|: median {np.median(last):.3f}  max {last.max():.3f} rad"

@@ -38,6 +38,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from envs.operators.report import expert_cli
+
 REACH, DESCEND, CLOSE, LIFT, CARRY, RELEASE, DONE = range(7)
 PHASE_NAMES = ("reach", "descend", "close", "lift", "carry", "release", "done")
 
@@ -209,8 +211,6 @@ def rollout(env, expert: QbChainExpert, key: jax.Array, miss_grasp: bool = False
 
 def main(argv=None) -> None:
     """``python -m envs.operators.qbchain_expert``: success rate and steps over random starts."""
-    from envs.operators.report import expert_cli
-
     expert_cli(argv, description=main.__doc__, task="qbchain_pick_drop", make_expert=QbChainExpert,
                rollout=rollout, miss_help="botch the first grasp")
 

@@ -13,6 +13,8 @@ from collections.abc import Callable, Sequence
 import jax
 import numpy as np
 
+import envs
+
 
 def expert_cli(
     argv: Sequence[str] | None,
@@ -28,8 +30,6 @@ def expert_cli(
 
     ``extra_line`` turns the rollout's second output (episodes x steps) into one more line.
     """
-    import envs
-
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
