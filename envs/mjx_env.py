@@ -187,7 +187,8 @@ class MjxTaskEnv(Env):
     @property
     def spec(self):
         """This task's ``envs.tasks.TaskSpec``."""
-        from envs import tasks  # not at the top: envs.tasks imports the env modules, and so this one
+        # Not at the top: envs.tasks imports the env modules, and so this one (a circle).
+        from envs import tasks
 
         return tasks.get(self.task_name)
 
