@@ -68,6 +68,7 @@ def _flatten(trace: dict, depth: int = 0, out: list | None = None) -> list:
 def profile(task: str, nworld: int, contacts_per_env: int, njmax: int | None, steps: int,
             repeats: int, trace_steps: int, overrides: list[str], reset_batch: int,
             seed: int = 0) -> dict:
+    # MuJoCo Warp: the [warp] extra
     import mujoco.mjx.third_party.mujoco_warp as mjw
     import warp as wp
     from mujoco.mjx.third_party.mujoco_warp._src import warp_util

@@ -156,7 +156,7 @@ def write_video(frames, path, fps: float = 10.0) -> Path:
             images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
                            duration=max(int(round(1000 / fps)), 10), loop=0)
         else:
-            try:
+            try:  # the [experiments] extra
                 import imageio.v2 as imageio
                 import imageio_ffmpeg  # noqa: F401  (imageio's MP4 backend)
             except ImportError as err:

@@ -60,11 +60,10 @@ class ExperimentSpec:
         """
         # envs (MuJoCo, Brax) with JAX: 7.9 s on a 2-core CPU; this module imports without it
         from envs.demos import GeneratorConfig
+        from envs.tasks import get as get_task
 
         if preset not in cfglib.PRESETS:
             raise ValueError(f"unknown preset {preset!r}; known: {', '.join(cfglib.PRESETS)}")
-        from envs.tasks import get as get_task
-
         quick, v2, v2_steps = cfglib.QUICK, {}, None
         env_config = cfglib.calibrated_env(self.task)
         if preset == "v2":
