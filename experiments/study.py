@@ -18,16 +18,21 @@ a rerun decides the same sizes from the same pilot files.
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
+import os
 from collections.abc import Sequence
 
 import numpy as np
 
+from atmom._io import atomic_write_text
 from atmom.cli import report_main
+from experiments import ALL_NAMES, results, runner
 from experiments import claims as claimlib
-from experiments import results, runner
 from experiments.claims import Claim
 from experiments.config import ExperimentConfig
+from experiments.specs import SPECS
 
 # The budget cap's default: models per arm.
 MAX_MODELS = 256
@@ -79,7 +84,7 @@ def _pilot_sd(ctx: runner.Context, claim: Claim, pilot: int) -> float:
 def size_claim(sd: float, *, pilot: int, max_models: int, half_width: float) -> tuple[int, int]:
     """``(models needed, models used)`` per arm for a claim whose pilot difference has SD ``sd``:
     the needed count for the half-width, used as at least the pilot and at most the cap."""
-    from atmom.bc import stats
+    from atmom.bc import stats  # scipy.stats: 1.25 s beyond JAX on a 2-core CPU, not at import
 
     needed = pilot if not math.isfinite(sd) else int(stats.models_needed(
         sd, half_width=half_width, minimum=10))
@@ -190,11 +195,6 @@ def interim_markdown(rows: Sequence[dict]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m experiments.study --out DIR [--only NAME ...]``: the interim report of a
     decisive study in ``DIR`` (written to ``DIR/interim.md`` and ``DIR/interim.json``)."""
-    import argparse
-    import os
-
-    from experiments import ALL_NAMES
-
     p = argparse.ArgumentParser(prog="python -m experiments.study",
                                 description="Judge what a decisive study has computed so far.")
     p.add_argument("--out", required=True, help="the study's result folder")
@@ -209,12 +209,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(args) -> int:
-    import json
-    import os
-
-    from atmom._io import atomic_write_text
-    from experiments.specs import SPECS
-
     items = [(SPECS[n], SPECS[n].config("decisive", out=args.out)) for n in args.only]
     rows = interim(items)
     atomic_write_text(os.path.join(args.out, "interim.json"),

@@ -41,6 +41,7 @@ import mujoco
 import numpy as np
 
 from envs.dclaw import N_FINGERS, wrap_angle
+from envs.operators.report import expert_cli
 
 APPROACH, ENGAGE, PUSH, RETREAT, DONE = range(5)
 # Turning past the target by less than this still counts as overshoot, not as a long way to go.
@@ -220,6 +221,9 @@ class DClawExpert:
             prong=prong, count=jnp.int32(0))
 
     def act(self, op_state: DClawExpertState, env_state, rng: jax.Array):
+        """One step of the scripted controller. One function of ~100 lines: it is traced, every
+        phase's command below is computed from the same fingertip geometry and jnp.select picks
+        the current phase's, so splitting it would pass that geometry between the pieces."""
         del rng
         cfg, g = self.config, self.geometry
         info = env_state.info
@@ -376,8 +380,6 @@ def rollout(env, operator, key: jax.Array, miss_grasp=False, length: int | None 
 
 def main(argv=None) -> int:
     """``python -m envs.operators.dclaw_expert``: success rate and steps over random starts."""
-    from envs.operators.report import expert_cli
-
     def final_error(err):
         last = err[:, -1]
         return f"final |angle error|: median {np.median(last):.3f}  max {last.max():.3f} rad"

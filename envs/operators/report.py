@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 import jax
 import numpy as np
 
+import envs
 from atmom.cli import report_main
 
 
@@ -40,7 +41,6 @@ def expert_cli(
 
 
 def _report(parser, args, task, make_expert, rollout, extra_line) -> int:
-    import envs
 
     if args.episodes <= 0:
         parser.error(f"--episodes must be positive, got {args.episodes}")
