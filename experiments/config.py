@@ -237,8 +237,8 @@ class ExperimentConfig:
 
     With several replicates or fresh starts (:attr:`hierarchical`) a claim's interval is
     estimated over datasets, paired models and starts (``atmom.bc.stats.hierarchical_comparison``);
-    each replicate trains its models in one program with the others (``experiments.training.
-    train_replicates``), which supports the built-in step on one device and plain BC only.
+    every missing arm and replicate trains in a few calls of one program and evaluates in chunks
+    (``experiments.pool``), which supports the built-in step on one device and plain BC only.
     """
 
     name: str

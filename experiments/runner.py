@@ -26,11 +26,16 @@ import logging
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
+from atmom.bc import evaluate as ev
+from atmom.bc import sharding
 from experiments import claims as claimlib
 from experiments import digests, results, training
 from experiments import rows as rowtable
@@ -85,7 +90,7 @@ class Cache:
         env_config = dict(env_config or {})
         key = json.dumps([task, env_config], sort_keys=True, default=str)
         if key not in self.envs:
-            import envs
+            import envs  # MuJoCo and the task models (about 5 s): only where an env is built
 
             self.envs[key] = envs.make(task, **env_config)
         return self.envs[key]
@@ -117,16 +122,12 @@ class Cache:
     def evaluator(self, env, policy, budget: int, record_qpos: bool = False, mesh=None):
         """The compiled evaluator; with ``mesh``, its model axis split over the mesh's devices
         (``atmom.bc.sharding.shard_evaluate``), one per mesh."""
-        from atmom.bc.evaluate import make_evaluate
-
         key = (id(env), policy, budget, record_qpos, mesh)
         if key not in self.evaluators:
-            fn = make_evaluate(env, policy.act, budget=budget, record_qpos=record_qpos,
+            fn = ev.make_evaluate(env, policy.act, budget=budget, record_qpos=record_qpos,
                                max_envs=max_envs())
             if mesh is not None:
-                from atmom.bc.sharding import shard_evaluate
-
-                fn = shard_evaluate(fn, mesh)
+                fn = sharding.shard_evaluate(fn, mesh)
             self.evaluators[key] = fn
         return self.evaluators[key]
 
@@ -135,8 +136,6 @@ def max_envs() -> int | None:
     """Envs per vmapped evaluation step: a multi-core CPU can stall on a vmapped MJX step of
     >= 1024 qbchain envs (XLA's CPU runtime; docs/benchmarks.md), so at most 512 there; a GPU
     takes them all."""
-    import jax
-
     return CPU_MAX_ENVS if jax.default_backend() == "cpu" else None
 
 
@@ -186,9 +185,7 @@ class Context:
 
     @property
     def success_rule(self) -> str:
-        from atmom.bc.evaluate import success_rule_of
-
-        return success_rule_of(self.cache.env(self.cfg.task, self.cfg.dataset.env_config))
+        return ev.success_rule_of(self.cache.env(self.cfg.task, self.cfg.dataset.env_config))
 
     def policy(self, env):
         if self._policy is None:
@@ -240,44 +237,14 @@ class Context:
                    for r in self.replicas)
 
     def identity(self, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> dict:
-        """Everything that determines a row chunk's numbers (its fingerprint's input): the
-        config, and the digest of the data it trains on."""
-        cfg = self.cfg
-        row_id = {"key": row.key, "optimizer": row.optimizer, "kwargs": dict(row.kwargs),
-                  "method": row.method}
-        if row.data != "all":  # only then: the rows stored before the field keep their identity
-            row_id["data"] = row.data
-        # A row's plug-in step only when set: the rows stored before the field keep their identity.
-        kernel = training.row_kernel(cfg, row)
-        # Replicates or fresh starts: the starts and the training keys (experiments.training.
-        # replicate_keys) differ from a single dataset's rows.
-        design = {"starts": cfg.starts, "train_keys": "seed x dataset seed"} \
-            if cfg.hierarchical else {}
-        return {
-            **({} if kernel is None else {"grad_kernel": kernel}),
-            "task": cfg.task,
-            "dataset": cfg.mix_dataset(i, self.replicate).to_dict(),
-            "mix": cfg.mixes[i].label,
-            "digest": self.digest(i, row.data),
-            "fixed_pairs": cfg.fixed_pairs,
-            "row": row_id,
-            "train": self.train_configs[row.key].to_dict(),
-            "bcnd_rounds": cfg.bcnd_rounds if row.method == "bcnd" else None,
-            "seeds": list(seeds),
-            "runs": cfg.runs,
-            **design,
-            "budget": self.budget,
-            # What "success" means (envs.tasks): rows judged under another rule are recomputed.
-            "success_rule": self.success_rule,
-            "params": cfg.params,
-            "record_dof": cfg.record_dof,
-            "impl": cfg.impl,
-            "deterministic": cfg.deterministic,
-        }
+        """Everything that determines a row chunk's numbers (its fingerprint's input):
+        :func:`row_identity` with the digest of the data it trains on."""
+        return row_identity(self.cfg, i, row, seeds, self.replicate,
+                            digest=self.digest(i, row.data), budget=self.budget,
+                            success_rule=self.success_rule)
 
     def row_file(self, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> str:
-        return results.row_path(self.cfg.out, self.cfg.name, self.cfg.mixes[i].label, row.key,
-                                *seeds, dataset_seed=self.dataset_seed)
+        return row_file(self.cfg, i, row, seeds, self.replicate)
 
     def load_stored(self, i: int, row: rowtable.Row, seeds: tuple[int, int]) -> bool:
         """Put the unit's stored entry into ``done`` if its file was computed under the unit's
@@ -292,6 +259,65 @@ class Context:
         if entry is not None:
             self.done.setdefault((i, row.key), {})[seeds] = entry
         return entry is not None
+
+
+def row_identity(cfg: ExperimentConfig, i: int, row: rowtable.Row, seeds: tuple[int, int],
+                 replicate: int, *, digest: str, budget: int, success_rule: str) -> dict:
+    """The identity of the row chunk of mix ``i``, ``row`` and ``seeds`` on replicate
+    ``replicate``: the config, the ``digest`` of the data it trains on (``Context.digest``), the
+    evaluation ``budget`` and the task's ``success_rule``."""
+    row_id = {"key": row.key, "optimizer": row.optimizer, "kwargs": dict(row.kwargs),
+              "method": row.method}
+    if row.data != "all":  # only then: the rows stored before the field keep their identity
+        row_id["data"] = row.data
+    # A row's plug-in step only when set: the rows stored before the field keep their identity.
+    kernel = training.row_kernel(cfg, row)
+    # Replicates or fresh starts: the starts and the training keys (experiments.training.
+    # replicate_keys) differ from a single dataset's rows.
+    design = {"starts": cfg.starts, "train_keys": "seed x dataset seed"} \
+        if cfg.hierarchical else {}
+    return {
+        **({} if kernel is None else {"grad_kernel": kernel}),
+        "task": cfg.task,
+        "dataset": cfg.mix_dataset(i, replicate).to_dict(),
+        "mix": cfg.mixes[i].label,
+        "digest": digest,
+        "fixed_pairs": cfg.fixed_pairs,
+        "row": row_id,
+        "train": training.train_config(cfg, row).to_dict(),
+        "bcnd_rounds": cfg.bcnd_rounds if row.method == "bcnd" else None,
+        "seeds": list(seeds),
+        "runs": cfg.runs,
+        **design,
+        "budget": budget,
+        # What "success" means (envs.tasks): rows judged under another rule are recomputed.
+        "success_rule": success_rule,
+        "params": cfg.params,
+        "record_dof": cfg.record_dof,
+        "impl": cfg.impl,
+        "deterministic": cfg.deterministic,
+    }
+
+
+def row_file(cfg: ExperimentConfig, i: int, row: rowtable.Row, seeds: tuple[int, int],
+             replicate: int) -> str:
+    return results.row_path(cfg.out, cfg.name, cfg.mixes[i].label, row.key, *seeds,
+                            dataset_seed=cfg.dataset_seeds[replicate])
+
+
+def is_stored(cfg: ExperimentConfig, i: int, row: rowtable.Row, seeds: tuple[int, int],
+              replicate: int, *, budget: int, success_rule: str) -> bool:
+    """Whether the row file of this chunk holds a row of its identity, with whatever data digest
+    it records (what a dry run can tell without the data; a run checks the digest too)."""
+    path = row_file(cfg, i, row, seeds, replicate)
+    try:
+        with open(path) as f:
+            digest = json.load(f)["identity"]["digest"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    return results.load_row(path, row_identity(cfg, i, row, seeds, replicate, digest=digest,
+                                               budget=budget, success_rule=success_rule)) \
+        is not None
 
 
 def _refuse_other_data(path: str, identity: dict) -> None:
@@ -334,10 +360,6 @@ def eval_keys(ctxs: Sequence[Context], seeds: list[int]):
     """The evaluation keys of ``seeds``' models on each of ``ctxs``' replicates: the shared
     ``[R]`` (seeds ``1..runs``), or with fresh starts ``[D x M, R]``
     (``atmom.bc.evaluate.fresh_keys`` of each replicate's dataset seed)."""
-    import jax.numpy as jnp
-
-    from atmom.bc import evaluate as ev
-
     cfg = ctxs[0].cfg
     if cfg.starts == "shared":
         return ev.eval_keys(cfg.eval_seeds)
@@ -349,11 +371,6 @@ def compute_rows(ctxs: Sequence[Context], i: int, row: rowtable.Row,
                  seeds: tuple[int, int]) -> list[dict]:
     """Train and evaluate one chunk of one row on each replicate of ``ctxs`` (contexts of one
     config), all replicates in one training program and one rollout: their JSON entries."""
-    import jax
-    import jax.numpy as jnp
-
-    from atmom.bc import sharding
-
     ctx, cfg, k = ctxs[0], ctxs[0].cfg, len(ctxs)
     seed_list = list(range(seeds[0], seeds[1] + 1))
     n = len(seed_list)
@@ -373,10 +390,12 @@ def compute_rows(ctxs: Sequence[Context], i: int, row: rowtable.Row,
     rollouts = jax.device_get(ctx.cache.evaluator(env, policy, ctx.budget, mesh=ctx.mesh)(
         stacked, eval_keys(ctxs, training.padding_seeds(seed_list, n_run))))
     eval_s = t()
-    entries = []
+    entries, environment = [], results.environment_info()
     for d, (c, result) in enumerate(zip(ctxs, trained, strict=True)):
         mine = jax.tree.map(lambda x, d=d: x[d * n_run: d * n_run + n], rollouts)
-        entry = _entry(c, i, row, seed_list, result, params[d], mine, policy)
+        val = c.mix(i, row.data)[0]
+        mse = training.action_mse(policy, params[d], val.val_obs, val.val_actions)
+        entry = row_entry(c, i, row, seed_list, result, mine, mse=mse, environment=environment)
         # A program's time, shared out: the conditions' sums stay the study's.
         entry["timings"] = {"train_s": train_s / k, "eval_s": eval_s / k}
         if k > 1:
@@ -390,12 +409,13 @@ def compute_rows(ctxs: Sequence[Context], i: int, row: rowtable.Row,
     return entries
 
 
-def _entry(ctx: Context, i: int, row: rowtable.Row, seed_list: list[int], result, params,
-           rollouts, policy) -> dict:
-    """The JSON entry of one replicate's chunk from its training result and rollouts."""
+def row_entry(ctx: Context, i: int, row: rowtable.Row, seed_list: list[int], result,
+              rollouts, *, mse: list[float | None], environment: dict) -> dict:
+    """The JSON entry of one replicate's chunk from its training result, rollouts, action MSE
+    per model and ``environment`` (``results.environment_info``)."""
     cfg = ctx.cfg
     mix = cfg.mixes[i]
-    data, n_pairs, alpha = ctx.mix(i, row.data)
+    _, n_pairs, alpha = ctx.mix(i, row.data)
     flags = success_flags(rollouts)
     entry = {
         "key": condition_key(mix.label, row.key),
@@ -418,11 +438,10 @@ def _entry(ctx: Context, i: int, row: rowtable.Row, seed_list: list[int], result
         # Runs whose physics went NaN/inf: counted as failures in "success".
         "nonfinite_per_run": np.asarray(rollouts.nonfinite, int).tolist(),
         "val_nll": result.val_nll,
-        "action_mse": {"per_seed": training.action_mse(policy, params, data.val_obs,
-                                                       data.val_actions)},
+        "action_mse": {"per_seed": mse},
         # Where the chunk ran: not part of its identity (a rerun elsewhere reuses it), but two
         # runs of one identity differ in their numbers when this differs (docs/results/rerun/).
-        "environment": results.environment_info(),
+        "environment": environment,
         **result.extra,
     }
     if cfg.starts == "fresh":
@@ -482,17 +501,12 @@ def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, 
     log_skipped(ctx, name, total - sum(len(t[3]) for t in todo), total)
     if not todo:
         return
-    from tqdm.auto import tqdm
-
     bar = tqdm(total=sum(len(t[3]) for t in todo), desc=name, unit="row",
                disable=None if ctx.progress else True, file=sys.stderr)
     try:
-        for i, row, seeds, missing in todo:
+        for (i, row, seeds, missing), entries in _computed(ctx, todo, bar):
             key = condition_key(ctx.cfg.mixes[i].label, row.key)
-            bar.set_postfix_str(f"{key} seeds {seeds[0]}-{seeds[1]}")
             identities = [r.identity(i, row, seeds) for r in missing]
-            entries = ([compute_row(missing[0], i, row, seeds)] if len(missing) == 1
-                       else compute_rows(missing, i, row, seeds))
             for r, identity, entry in zip(missing, identities, entries, strict=True):
                 results.write_row(r.row_file(i, row, seeds), identity, entry)
                 r.done.setdefault((i, row.key), {})[seeds] = entry
@@ -510,6 +524,25 @@ def run_units(ctx: Context, units: Sequence[tuple[int, rowtable.Row, tuple[int, 
         bar.close()
 
 
+def _computed(ctx: Context, todo: list, bar) -> Iterator[tuple[tuple, list[dict]]]:
+    """``(unit, entries)`` of each unit of ``todo`` as it is done: a replicated experiment's all
+    together in a few compiled programs (:func:`experiments.pool.compute`), else one unit after
+    another (:func:`compute_row`, :func:`compute_rows`)."""
+    if ctx.cfg.hierarchical:
+        from experiments import pool  # which builds on this module: imported here, not above
+
+        bar.set_postfix_str(f"{len(todo)} arms pooled")
+        for u, entries in pool.compute(ctx, todo):
+            yield todo[u], entries
+        return
+    for unit in todo:
+        i, row, seeds, missing = unit
+        bar.set_postfix_str(f"{condition_key(ctx.cfg.mixes[i].label, row.key)} "
+                            f"seeds {seeds[0]}-{seeds[1]}")
+        yield unit, ([compute_row(missing[0], i, row, seeds)] if len(missing) == 1
+                     else compute_rows(missing, i, row, seeds))
+
+
 def _concat(chunks: list[dict], path: Sequence[str]) -> list:
     out = []
     for c in chunks:
@@ -523,8 +556,6 @@ def _concat(chunks: list[dict], path: Sequence[str]) -> list:
 def merge_chunks(chunks: list[dict]) -> dict:
     """One condition's entry from its chunks (in seed order): per-run arrays concatenated over
     models, summaries (rates, both intervals) computed over all of them."""
-    from atmom.bc import evaluate as ev
-
     first = chunks[0]
     out = {k: v for k, v in first.items() if not k.endswith("_per_run") and k != "environment"}
     if any("environment" in c for c in chunks):  # rows written before it was recorded: none
@@ -756,10 +787,7 @@ def run(cfg: ExperimentConfig, claims: Sequence[claimlib.Claim] = (), *, title: 
 def render_video(ctx: Context, env, policy, params, index: int, key: str) -> str:
     """Roll out the model at ``index`` of ``params`` in evaluation run 1 with joint positions
     kept, and render it."""
-    import jax
-
-    from atmom.bc import evaluate as ev
-    from envs import render
+    from envs import render  # MuJoCo's renderer: only for a video
 
     cfg = ctx.cfg
     one = jax.tree.map(lambda x: x[index: index + 1], params)

@@ -18,6 +18,9 @@ from experiments import config as cfglib
 from experiments import rows as rowtable
 from experiments.config import ExperimentConfig
 
+# JAX and atmom are imported where they are used: configs, plans and dry runs import this module
+# without them (importing jax takes about 1.4 s on a 2-core CPU).
+
 
 def train_config(cfg: ExperimentConfig, row: rowtable.Row):
     """The ``atmom.bc.train.TrainConfig`` of ``row`` under this experiment: its optimizer and
@@ -264,10 +267,10 @@ def train_row(cfg: ExperimentConfig, row: rowtable.Row, data, seeds: list[int], 
     result = sharding.unpad_rows(
         atfit.fit(tc, data, run_seeds, progress=False, mesh=mesh, step=step), n)
     kernel = {} if step is None else {"grad_kernel": row_kernel(cfg, row)}
-    return _bc_row(result, {**tc.to_dict(), **kernel})
+    return bc_row(result, {**tc.to_dict(), **kernel})
 
 
-def _bc_row(result, train_config: dict) -> RowResult:
+def bc_row(result, train_config: dict) -> RowResult:
     """A plain-BC ``TrainResult`` (leading seed axis) as a :class:`RowResult`."""
     val = _val_section(result.metrics.step[0], result.metrics.val_nll, result.best_val_nll,
                        result.best_step)
@@ -287,6 +290,16 @@ def pad_validation(arrays, n: int):
     return arrays._replace(val_obs=np.asarray(arrays.val_obs)[idx],
                            val_actions=np.asarray(arrays.val_actions)[idx],
                            val_weights=(np.arange(n) < v).astype(np.float32))
+
+
+def stack_datasets(arrays: list, val_pairs: int = 0):
+    """``TrainArrays`` of datasets of one shape stacked on a new leading axis, on the host, their
+    validation pairs padded to one count of at least ``val_pairs`` (:func:`pad_validation`)."""
+    import jax
+
+    v = max(val_pairs, *(a.val_obs.shape[0] for a in arrays))
+    return jax.tree.map(lambda *x: np.stack([np.asarray(y) for y in x]),
+                        *(pad_validation(a, v) for a in arrays))
 
 
 def replicate_keys(seeds: list[int], dataset_seeds: list[int]):
@@ -337,15 +350,61 @@ def train_replicates(cfg: ExperimentConfig, row: rowtable.Row, datas: list, seed
     tc = train_config(cfg, row) if tc is None else tc
     n = len(seeds)
     run_seeds = seeds if pad_to is None or pad_to <= n else padding_seeds(seeds, pad_to)
-    arrays = [train_arrays(d) for d in datas]
-    v = max(val_pairs, *(a.val_obs.shape[0] for a in arrays))
-    stacked = jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(y) for y in x])),
-                           *(pad_validation(a, v) for a in arrays))
-    result = stacked_program(tc, dims_of(arrays[0]))(replicate_keys(run_seeds, dataset_seeds),
-                                                     stacked)
+    stacked = jax.tree.map(jnp.asarray, stack_datasets([train_arrays(d) for d in datas],
+                                                       val_pairs))
+    result = stacked_program(tc, dims_of(stacked))(replicate_keys(run_seeds, dataset_seeds),
+                                                   stacked)
     jax.block_until_ready(result.params)
-    return [_bc_row(jax.tree.map(lambda x, d=d: x[d, :n], result), tc.to_dict())
+    return [bc_row(jax.tree.map(lambda x, d=d: x[d, :n], result), tc.to_dict())
             for d in range(len(datas))]
+
+
+def block_keys(seeds, dataset_seeds):
+    """Training keys ``[U, S]`` of blocks of models, block ``u`` the seeds ``seeds[u]`` on dataset
+    seed ``dataset_seeds[u]`` (uint32 ``[U, S]`` and ``[U]``, traceable): each the key
+    :func:`replicate_keys` gives that (seed, dataset seed)."""
+    import jax
+
+    from atmom.bc.train import TRAIN_ROOT
+
+    root = jax.random.PRNGKey(TRAIN_ROOT)  # atmom.bc.train.seed_keys' root
+
+    def one(s, d):
+        return jax.random.fold_in(jax.random.fold_in(root, s), d)
+
+    return jax.vmap(jax.vmap(one, in_axes=(0, None)))(seeds, dataset_seeds)
+
+
+_pool_programs: dict = {}  # (TrainConfigs, dims, params) -> jitted run
+
+
+def pool_program(configs: tuple, dims: tuple[int, int], params: str = "best"):
+    """``run(stacked, blocks) -> (TrainResult, ...)``, jitted: the blocks of every row config
+    ``configs[c]``, ``blocks[c] = (seeds [U, S], dataset seeds [U], dataset index [U])``, train
+    side by side in one program, block ``u`` on dataset ``index[u]`` of ``stacked``
+    (``TrainArrays`` stacked over datasets), with the keys of :func:`block_keys`. Each result
+    keeps only the evaluated parameters (``params``: ``"final"`` or ``"best"``) as its
+    ``params``. One program per configs, dims and shapes serves every call of them."""
+    key = (configs, dims, params)
+    if key not in _pool_programs:
+        import jax
+
+        from atmom.bc.train import make_train_fn
+
+        trains = [jax.vmap(jax.vmap(make_train_fn(tc, dims), in_axes=(0, None)))
+                  for tc in configs]
+
+        def run(stacked, blocks):
+            out = []
+            for train, (seeds, dataset_seeds, index) in zip(trains, blocks, strict=True):
+                arrays = jax.tree.map(lambda x, index=index: x[index], stacked)
+                r = train(block_keys(seeds, dataset_seeds), arrays)
+                kept = r.params if params == "final" else r.best_params
+                out.append(r._replace(params=kept, best_params=None, trace=None))
+            return tuple(out)
+
+        _pool_programs[key] = jax.jit(run)
+    return _pool_programs[key]
 
 
 def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh, keep: int, step
@@ -388,18 +447,26 @@ def _train_bcnd(cfg: ExperimentConfig, tc, data, seeds: list[int], mesh, keep: i
                      extra)
 
 
+def mean_action_error(policy, params, obs, actions, weights=None):
+    """One model's mean over held-out pairs (weighted by ``weights``, 0 for a padding pair, when
+    given) and action dimensions of the squared error of the policy's mean action against the
+    expert's action; traceable."""
+    import jax.numpy as jnp
+
+    squared = (policy.act(params, obs) - actions) ** 2
+    if weights is None:
+        return jnp.mean(squared)
+    return jnp.sum(weights * jnp.mean(squared, axis=-1)) / jnp.sum(weights)
+
+
 def action_mse(policy, params, obs, actions) -> list[float | None]:
-    """Per model (leading axis of ``params``), the mean over held-out pairs and action dimensions
-    of the squared error of the policy's mean action against the expert's action."""
+    """:func:`mean_action_error` of each model (leading axis of ``params``)."""
     import jax
     import jax.numpy as jnp
 
     obs, actions = jnp.asarray(obs), jnp.asarray(actions)
-
-    def one(p):
-        return jnp.mean((policy.act(p, obs) - actions) ** 2)
-
-    return [finite_or_none(v) for v in np.asarray(jax.jit(jax.vmap(one))(params))]
+    per_model = jax.jit(jax.vmap(lambda p: mean_action_error(policy, p, obs, actions)))
+    return [finite_or_none(v) for v in np.asarray(per_model(params))]
 
 
 def leaf_names(tree) -> list[str]:

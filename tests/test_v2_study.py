@@ -18,7 +18,7 @@ from atmom.bc import data as atdata
 from atmom.bc import stats
 from experiments import claims as claimlib
 from experiments import config as cfglib
-from experiments import digests, reproduce, results, runner, tiny
+from experiments import digests, pool, reproduce, results, runner, tiny
 from experiments.claims import Claim
 from experiments.config import Mix
 from experiments.specs import SPECS, V2_SPECS
@@ -114,10 +114,34 @@ def test_v2_preset_and_its_dry_run(v2_calibration, tmp_path, capsys):
     # per task.
     assert plan["programs"] == {"training": 14, "evaluation": 4, "demo rollouts": 2}
     assert plan["datasets"] == 2 * d
+    # Pooled: per experiment one training program of a loop per row config, one call at 200
+    # steps; one evaluation program per task (chunks of 327 models x 50 starts).
+    assert plan["pooled_programs"] == {"training": 3, "training loops": 12, "evaluation": 2}
+    for name, per_mix in models.items():
+        q = by_name[name]["pool"]
+        assert (q["rows_done"], q["rows_left"]) == (0, d * len(per_mix) * 4)
+        assert q["training_calls"] == 1 and q["kept_model_steps"] == d * sum(per_mix) * 200
+        assert q["env_steps"] == -(-d * sum(per_mix) // 327) * 327 * sizes.runs * (
+            40 if name.startswith("v2_qbchain") else 200)
+        assert q["train_s"] > 0 and q["eval_s"] > 0
     assert reproduce.main(["--preset", "v2", "--dry-run", "--out", str(tmp_path / "o")]) == 0
     out = capsys.readouterr().out
     assert "compiled programs: 20 (14 training, 4 evaluation, 2 demo rollouts)" in out
+    assert "pooled programs: 3 training (12 loops), 2 evaluation; 2 demo rollouts" in out
     assert not (tmp_path / "o").exists()
+    # A row stored under its identity counts as done, whatever data digest it records.
+    cfg = configs[0]
+    row = cfg.rows[0]
+    seeds = (1, cfg.models(row.key, 0))
+    identity = runner.row_identity(cfg, 0, row, seeds, 3, digest="d" * 16, budget=40,
+                                   success_rule="ever")
+    results.write_row(runner.row_file(cfg, 0, row, seeds, 3), identity, {"stand-in": 1})
+    q = reproduce.plan(configs[:1])["experiments"][0]["pool"]
+    assert (q["rows_done"], q["rows_left"]) == (1, d * 12 - 1)
+    other = runner.row_identity(cfg, 0, row, seeds, 4, digest="d" * 16, budget=40,
+                                success_rule="ever")
+    results.write_row(runner.row_file(cfg, 0, row, seeds, 4), {**other, "runs": 9}, {})
+    assert reproduce.plan(configs[:1])["experiments"][0]["pool"]["rows_done"] == 1
 
 
 def test_replicate_and_starts_flags(tmp_path, capsys):
@@ -267,7 +291,11 @@ def fake_rows(monkeypatch):
         return [{"key": f"{c.cfg.mixes[i].label}/{row.key}", "digest": c.digest(i)}
                 for c in ctxs]
 
-    monkeypatch.setattr(runner, "compute_rows", compute)
+    def pooled(ctx, todo):  # experiments.pool.compute: every unit's missing replicates
+        for u, (i, row, seeds, missing) in enumerate(todo):
+            yield u, compute(missing, i, row, seeds)
+
+    monkeypatch.setattr(pool, "compute", pooled)
     monkeypatch.setattr(runner, "compute_row", lambda ctx, i, row, seeds: compute(
         [ctx], i, row, seeds)[0])
     return calls, digest_of
@@ -429,3 +457,55 @@ def test_tiny_replicated_study_end_to_end(tmp_path, experiment_cache, tiny_datas
     assert "4 of 4 claims compare arms trained on different data" in verdict
     with pytest.raises(ValueError, match="trained on data of digest 0000000000000000"):
         SPECS["qbchain_mix"].run(cfg, progress=False, cache=experiment_cache)
+
+
+# --------------------------------------------------------------------------- the pool
+
+
+def test_pool_layout_deals_every_configs_blocks_to_calls_of_one_shape():
+    # Two configs: 24 and 8 models a job (blocks of 8), 8 a job; 16 replicates.
+    jobs = [(0, 24)] * 16 + [(0, 8)] * 32 + [(1, 8)] * 48
+    lay = pool.layout(jobs, steps=60_000, cap=21_000_000)  # 6.1e7 model-steps: 3 calls
+    assert lay.block == (8, 8) and lay.calls == 3 and lay.per_call == (27, 16)
+    assert [b for b in lay.blocks[0] if b[0] == 1] == [(1, 0), (1, 8), (1, 16)]
+    assert lay.models() == 3 * (27 + 16) * 8  # 1 padding block of config 0
+    # Model counts without a common block of 8: blocks of their gcd; one call when it fits.
+    lay = pool.layout([(0, 6), (0, 4), (1, 24)], steps=10, cap=1000)
+    assert lay.block == (2, 24) and lay.calls == 1 and lay.per_call == (5, 1)
+    # Never more calls than a config has blocks.
+    assert pool.layout([(0, 2)], steps=10**6, cap=10).calls == 1
+
+
+@pytest.mark.slow
+def test_pooled_rows_equal_unpooled_ones_and_later_calls_compile_nothing(
+        tmp_path, experiment_cache, tiny_datasets, monkeypatch):
+    """Two replicates, two rows of 4 and 2 models, trained in two calls and evaluated in chunks
+    of 3 models: each row's numbers are compute_rows' (one arm at a time) to float rounding,
+    and the run compiles its one training program and one chunk program only."""
+    from test_row_training import _Compiles
+
+    tiny_datasets("qbchain", tmp_path)
+    monkeypatch.setitem(pool.CALL_MODEL_STEPS, "cpu", 6 * 20)  # 12 models x 20 steps: 2 calls
+    monkeypatch.setitem(pool.EVAL_ENVS, "cpu", 3 * 3)  # 3 models x 3 runs a chunk
+    cfg = _tiny(tmp_path, dataset_seeds=(0, 1), starts="fresh", seeds=4, runs=3,
+                row_seeds=(("t_adam", 2),))
+    ctx = runner.prepare(cfg, experiment_cache, progress=False)
+    units = [(0, row, (1, cfg.models(row.key, 0))) for row in cfg.rows]
+    runner.run_units(ctx, units)  # the tiny programs that the datasets' mixes compile, once
+    with _Compiles() as compiles:
+        runner.run_units(runner.prepare(dataclasses.replace(cfg, name="again"),
+                                        experiment_cache, progress=False), units)
+    assert compiles.events == []  # every later call and chunk of the same shapes: nothing new
+    for i, row, seeds in units:
+        want = runner.compute_rows(ctx.replicas, i, row, seeds)
+        for r, w in zip(ctx.replicas, want, strict=True):
+            got = r.done[(i, row.key)][seeds]
+            assert got["seeds"] == w["seeds"] and got["digest"] == w["digest"]
+            for k in ("success_per_run", "ever_success_per_run", "success_last_step_per_run",
+                      "nonfinite_per_run"):
+                assert got[k] == w[k], k
+            assert got["val_nll"]["best_step"] == w["val_nll"]["best_step"]
+            np.testing.assert_allclose(got["val_nll"]["per_seed"], w["val_nll"]["per_seed"],
+                                       rtol=1e-5)
+            np.testing.assert_allclose(got["action_mse"]["per_seed"],
+                                       w["action_mse"]["per_seed"], rtol=1e-5)

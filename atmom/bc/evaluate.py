@@ -145,9 +145,18 @@ def fresh_keys(seeds: Sequence[int], runs: int, *, dataset: int = 0) -> jax.Arra
     for name, v, low in (("runs", runs, 1), ("dataset", dataset, 0)):
         if not isinstance(v, int) or isinstance(v, bool) or v < low:
             raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
-    root = jax.random.fold_in(jax.random.PRNGKey(FRESH_ROOT), dataset)
-    per_seed = _fold_each(root, _seed_array(seeds))
-    return jax.vmap(lambda k: _fold_each(k, jnp.arange(runs, dtype=jnp.uint32)))(per_seed)
+    seeds = _seed_array(seeds)
+    return fresh_key_rows(jnp.full(seeds.shape, dataset, jnp.uint32), seeds, runs)
+
+
+def fresh_key_rows(datasets: jax.Array, seeds: jax.Array, runs: int) -> jax.Array:
+    """:func:`fresh_keys` of models from several datasets: row ``m`` is that of training seed
+    ``seeds[m]`` on dataset ``datasets[m]`` (uint32 arrays ``[M]``, traceable, so a jitted
+    caller computes the keys of any models without compiling again)."""
+    root = jax.random.PRNGKey(FRESH_ROOT)
+    per_model = jax.vmap(lambda d, s: jax.random.fold_in(jax.random.fold_in(root, d), s))(
+        jnp.asarray(datasets, jnp.uint32), jnp.asarray(seeds, jnp.uint32))
+    return jax.vmap(lambda k: _fold_each(k, jnp.arange(runs, dtype=jnp.uint32)))(per_model)
 
 
 def _qpos(state) -> jax.Array:
@@ -506,6 +515,7 @@ __all__ = [
     "bootstrap_interval",
     "eval_keys",
     "evaluate",
+    "fresh_key_rows",
     "fresh_keys",
     "make_evaluate",
     "score",
