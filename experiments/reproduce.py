@@ -17,12 +17,23 @@ complete under ``--out`` with the same settings are reused (``--force`` recomput
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
 from collections.abc import Sequence
 
-from experiments import ALL_NAMES, EXTRA_NAMES, NAMES, V2_NAMES, cli, results, runner
+from experiments import (
+    ALL_NAMES,
+    EXTRA_NAMES,
+    NAMES,
+    V2_NAMES,
+    cli,
+    pool,
+    results,
+    runner,
+    training,
+)
 from experiments import claims as claimlib
 from experiments.config import V2_PRIMARY_FAMILY
 from experiments.specs import SPECS
@@ -210,18 +221,50 @@ def summary_markdown(results_by_name: dict[str, dict], wall_s: float | None = No
     return "\n".join(lines + timing) + "\n"
 
 
+# The dry run's projection on one H100, from measured rates (the pool's work: experiments.pool):
+# * training: model-steps/s of one training loop of M models (At-Adam 0.999, the 5x100 net,
+#   batch 32; `python benchmarks/scaling.py` on one H100, 2026-12-12, docs/scaling.md), in log M
+#   between the points; a pooled call's loops (one per row config) run one after another;
+# * evaluation: env-steps/s through atmom.bc.evaluate at E envs (qbchain, JAX physics, the same
+#   run), in log E. D'Claw is counted at qbchain's rate: its env step alone is 4x qbchain's at
+#   4 096 envs (docs/benchmarks.md, "Env step"), so its figure is an upper bound;
+# * compiling: 7 s a training loop (6.6-7.3 s, the same run), 30 s an evaluation program
+#   (26-32 s, the same run); a demo rollout program 80 s and 6 s a dataset after it (the first
+#   and later qbchain datasets of docs/results/v2/v2_call1.log, one H200).
+# Not counted: host work (mixes, row files), measured apart (docs/benchmarks.md).
+H100_TRAIN_RATE = {1: 8_124, 64: 247_714, 1_024: 715_879, 4_096: 759_805}
+H100_EVAL_RATE = {640: 13_343, 10_240: 80_027, 40_960: 109_599}
+H100_COMPILE_S = {"training loop": 7.0, "evaluation": 30.0, "demo rollouts": 80.0}
+H100_DATASET_S = 6.0
+
+
+def rate(table: dict[int, float], n: int) -> float:
+    """``table`` (size: rate) at ``n``, linear in log size between its points, flat beyond."""
+    sizes = sorted(table)
+    if n <= sizes[0] or n >= sizes[-1]:
+        return table[sizes[0] if n <= sizes[0] else sizes[-1]]
+    lo = max(x for x in sizes if x <= n)
+    hi = min(x for x in sizes if x >= n)
+    if lo == hi:
+        return table[lo]
+    w = math.log(n / lo) / math.log(hi / lo)
+    return table[lo] + w * (table[hi] - table[lo])
+
+
 def plan(configs: Sequence) -> dict:
     """What running ``configs`` from nothing computes, with chunks padded as on a GPU
-    (``pad_models`` ``"auto"`` as ``"pow2"``): per experiment its training calls, model-steps
-    (padding models included) and evaluated env-steps; the distinct compiled programs (training:
-    one per row config, shape, replicates stacked and models; evaluation: one per env, models
-    and key shape; demo rollouts: one per task variant and batch size); the dataset files and
-    the fewest env-steps their generation takes (every episode to its budget, in whole
-    batches)."""
-    from envs.tasks import get as get_task
-    from experiments import training
+    (``pad_models`` ``"auto"`` as ``"pow2"``), one call per row and mix: per experiment its
+    training calls, model-steps (padding models included) and evaluated env-steps; the distinct
+    compiled programs (training: one per row config, shape, replicates stacked and models;
+    evaluation: one per env, models and key shape; demo rollouts: one per task variant and batch
+    size); the dataset files and the fewest env-steps their generation takes (every episode to
+    its budget, in whole batches). A replicated experiment (``hierarchical``) runs pooled
+    (:mod:`experiments.pool`): its ``pool`` entry says what of it is left (rows already stored
+    in its ``out`` count as done) and what that costs on one H100 (:func:`_pooled`)."""
+    from envs.tasks import get as get_task  # the envs package imports MuJoCo (about 5 s)
 
     programs = {"training": set(), "evaluation": set(), "demo rollouts": set()}
+    pooled = {"training": set(), "training loops": set(), "evaluation": set()}
     datasets, experiments = {}, []
     for cfg in configs:
         spec = get_task(cfg.task)
@@ -249,6 +292,8 @@ def plan(configs: Sequence) -> dict:
                 row["model_steps"] += d * n_run * cfg.steps
                 row["kept_model_steps"] += d * n * cfg.steps
                 row["env_steps"] += d * n_run * cfg.runs * budget
+        if cfg.hierarchical:
+            row["pool"] = _pooled(cfg, dims, budget, spec.success_rule, pooled)
         experiments.append(row)
     demo_steps = 0
     for g, budget in datasets.values():
@@ -256,11 +301,55 @@ def plan(configs: Sequence) -> dict:
         episodes = g.n_expert + g.n_amateur
         demo_steps += -(-episodes // g.batch_size) * g.batch_size * budget
     return {"experiments": experiments, "programs": {k: len(v) for k, v in programs.items()},
-            "datasets": len(datasets), "demo_env_steps": demo_steps}
+            "pooled_programs": {k: len(v) for k, v in pooled.items()},
+            "datasets": len(datasets), "demo_env_steps": demo_steps,
+            "dataset_files": {f: g for f, (g, _) in datasets.items()}}
+
+
+def _pooled(cfg, dims: tuple[int, int], budget: int, success_rule: str, programs: dict) -> dict:
+    """The pool's work on ``cfg``'s rows not yet stored under ``cfg.out`` (as
+    ``experiments.pool.compute`` lays it out on a GPU): its training calls, model-steps (padding
+    included, and of kept models), env-steps, the programs it adds to ``programs``, the rows
+    done and to do, and the projected seconds on one H100 of training and evaluation."""
+    configs, jobs, done = [], [], 0
+    for i in range(len(cfg.mixes)):
+        for r in cfg.rows:
+            seeds = (1, cfg.models(r.key, i))
+            tc = training.train_config(cfg, r)
+            for rep in range(len(cfg.dataset_seeds)):
+                if runner.is_stored(cfg, i, r, seeds, rep, budget=budget,
+                                    success_rule=success_rule):
+                    done += 1
+                    continue
+                if tc not in configs:
+                    configs.append(tc)
+                jobs.append((configs.index(tc), seeds[1]))
+    out = {"rows_done": done, "rows_left": len(jobs), "training_calls": 0, "model_steps": 0,
+           "kept_model_steps": 0, "env_steps": 0, "train_s": 0.0, "eval_s": 0.0}
+    if not jobs:
+        return out
+    lay = pool.layout(jobs, cfg.steps, pool.CALL_MODEL_STEPS["gpu"])
+    models = sum(n for _, n in jobs)
+    chunk = pool.chunk_size(models, cfg.runs, pool.EVAL_ENVS["gpu"])
+    evaluated = -(-models // chunk) * chunk
+    loops = [u * s for u, s in zip(lay.per_call, lay.block, strict=True)]
+    # Fixed pairs: every job's datasets stack in one group (experiments.pool.compute).
+    programs["training"].add((tuple(configs), dims, cfg.params, lay.per_call, lay.block,
+                              cfg.fixed_pairs))
+    programs["training loops"].update((tc, dims, m) for tc, m in zip(configs, loops,
+                                                                     strict=True))
+    programs["evaluation"].add((cfg.task, repr(sorted(cfg.dataset.env_config.items())), budget,
+                                chunk, cfg.runs, cfg.starts))
+    out.update(training_calls=lay.calls, model_steps=lay.models() * cfg.steps,
+               kept_model_steps=models * cfg.steps, env_steps=evaluated * cfg.runs * budget,
+               train_s=lay.calls * sum(m * cfg.steps / rate(H100_TRAIN_RATE, m) for m in loops),
+               eval_s=evaluated * cfg.runs * budget / rate(H100_EVAL_RATE, chunk * cfg.runs))
+    return out
 
 
 def dry_run(configs: Sequence) -> str:
-    """:func:`plan` as text."""
+    """:func:`plan` as text; for replicated experiments the pool's work and its projection on
+    one H100 (the rates above)."""
     p = plan(configs)
     lines = ["| experiment | task | replicates | steps | training calls | model-steps "
              "(kept models) | evaluated env-steps |", "|---|---|---|---|---|---|---|"]
@@ -279,7 +368,43 @@ def dry_run(configs: Sequence) -> str:
               f"evaluation: {total['env_steps']:.4g} env-steps",
               f"datasets: {p['datasets']} files, at least {p['demo_env_steps']:.3g} env-steps to "
               "generate those not in --out yet"]
+    pooled = [(e, c) for e, c in zip(p["experiments"], configs, strict=True) if "pool" in e]
+    if pooled:
+        lines += ["", *_pool_lines(p, pooled)]
     return "\n".join(lines)
+
+
+def _pool_lines(p: dict, pooled: list) -> list[str]:
+    """The dry run's text of the pooled experiments (:func:`_pooled`) and their projection."""
+    lines = ["Replicated experiments run pooled (experiments.pool): what is left, projected on "
+             "one H100", "", "| experiment | rows done | rows left | training calls | "
+             "model-steps (kept models) | env-steps | training | evaluation |",
+             "|---|---|---|---|---|---|---|---|"]
+    for e, _ in pooled:
+        q = e["pool"]
+        lines.append(f"| {e['name']} | {q['rows_done']} | {q['rows_left']} | "
+                     f"{q['training_calls']} | {q['model_steps']:.3g} "
+                     f"({q['kept_model_steps']:.3g}) | {q['env_steps']:.3g} | "
+                     f"{q['train_s'] / 60:.1f} min | {q['eval_s'] / 60:.1f} min |")
+    progs = p["pooled_programs"]
+    out = pooled[0][1].out  # one --out for the whole run
+    missing = {f: g for f, g in p["dataset_files"].items()
+               if not os.path.exists(os.path.join(out, "datasets", f))}
+    demo_programs = len({(g.task, repr(sorted(g.env_config.items())), g.batch_size)
+                         for g in missing.values()})
+    compile_s = (H100_COMPILE_S["training loop"] * progs["training loops"]
+                 + H100_COMPILE_S["evaluation"] * progs["evaluation"]
+                 + H100_COMPILE_S["demo rollouts"] * demo_programs)
+    work_s = sum(e["pool"]["train_s"] + e["pool"]["eval_s"] for e, _ in pooled)
+    data_s = H100_DATASET_S * max(0, len(missing) - demo_programs)
+    lines += ["", f"pooled programs: {progs['training']} training ({progs['training loops']} "
+              f"loops), {progs['evaluation']} evaluation; {demo_programs} demo rollouts for "
+              f"the {len(missing)} dataset files not in --out",
+              f"projected on one H100: {(compile_s + work_s + data_s) / 60:.0f} min = compiling "
+              f"{compile_s / 60:.1f} + training and evaluation {work_s / 60:.1f} + datasets "
+              f"{data_s / 60:.1f} (rates: experiments.reproduce, H100_*; host work not "
+              "counted)"]
+    return lines
 
 
 def main(argv: Sequence[str] | None = None) -> int:
