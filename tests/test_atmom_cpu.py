@@ -98,6 +98,7 @@ _STEP_CASES = [
 ]
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 @needs_kernel
 @pytest.mark.parametrize("optimizer,kwargs", _STEP_CASES)
 def test_update_call_equals_the_optax_update(optimizer, kwargs):
@@ -171,6 +172,7 @@ class _GeluPolicy(Policy):
         return _GeluMLP(self.hidden_sizes, self.action_dim, self.log_std_min, self.log_std_max)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 @needs_kernel
 def test_make_step_refuses_another_network_or_optimizer():
     relu, gelu = Policy(6, 2, (16, 16)), _GeluPolicy(6, 2, (16, 16))

@@ -161,6 +161,7 @@ def test_batched_nll_equals_one_pass(problem):
     assert problem[0].obs.shape[0] % 3 and problem[0].val_obs.shape[0] % 3
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_a_round_is_the_train_loop_with_weights(problem):
     # Round r trains with atmom.bc.train's own loop from fold_in(key, r): round 0's weights are
     # all ones, so its policy is plain BC's from that key, bit for bit.
@@ -173,6 +174,7 @@ def test_a_round_is_the_train_loop_with_weights(problem):
     np.testing.assert_array_equal(res.val_nll[0], plain.metrics.val_nll)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_weighted_nll():
     policy = TrainConfig(hidden_sizes=(8,)).policy(3, 2)
     params = {"net": policy.init_net(jax.random.PRNGKey(0)), "obs_mean": jnp.zeros(3),

@@ -129,6 +129,7 @@ def test_truncated_and_corrupt_files(tmp_path, written):
         data.read(tmp_path / "missing.hdf5")
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_any_flipped_byte_is_detected_or_harmless(tmp_path, written):
     path, _ = written
     raw = path.read_bytes()

@@ -76,6 +76,7 @@ def test_shapes_and_dtypes(env, reset, step):
     np.testing.assert_allclose(o[26], float(s2.metrics["angle_error"]), atol=1e-6)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_determinism_by_seed(reset, step, env):
     a = reset(jax.random.PRNGKey(3))
     b = reset(jax.random.PRNGKey(3))
@@ -115,6 +116,7 @@ def test_vmap_and_brax_wrappers_match_loop(env, reset, step):
         np.testing.assert_allclose(sb.obs[j], s.obs, rtol=1e-3, atol=3e-3)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_random_actions_1000_steps_no_nan(env, reset, step):
     lo, hi = np.asarray(env.ctrl_range[0]), np.asarray(env.ctrl_range[1])
     rng = np.random.default_rng(0)
@@ -139,6 +141,7 @@ def test_done_at_budget(env, reset, step):
     assert float(s.done) == 1.0 and int(s.info["step"]) == env.config.episode_length
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 @pytest.mark.parametrize(
     "theta, expected",
     [(math.pi + 0.05, 1.0), (math.pi - 0.05, 1.0), (-math.pi + 0.05, 1.0),

@@ -45,6 +45,7 @@ def _config(**kw):
     return demos.GeneratorConfig("qbchain", **{**base, **kw})
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_collect_keeps_first_successes_whatever_the_batching():
     # Bookkeeping only: the synthetic records are exact per key (real physics is only
     # reproducible for a fixed batch size, see envs/demos.py).

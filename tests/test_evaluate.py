@@ -158,6 +158,7 @@ def test_max_envs_groups_models_and_matches_one_batch(env, evaluate_fn):
             ev.make_evaluate(env, act, budget=5, max_envs=bad)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_fresh_keys_give_each_model_its_own_starts(env, evaluate_fn):
     keys = ev.fresh_keys([1, 2, 3], 4)
     assert keys.shape == (3, 4, 2)
@@ -192,6 +193,7 @@ def test_fresh_keys_give_each_model_its_own_starts(env, evaluate_fn):
             ev.fresh_keys([1], **{"runs": 2, **bad})
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_map_in_groups_equals_one_call():
     xs = {"a": jnp.arange(7.0), "b": jnp.arange(14.0).reshape(7, 2)}
     traces = []

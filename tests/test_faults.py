@@ -450,6 +450,7 @@ sys.exit(guarded("prog", work))
 """
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_ctrl_c_during_a_long_compiled_call_exits_within_a_second_or_two(tmp_path):
     # A Ctrl-C used to wait for the compiled call that was running (a training chunk of minutes).
     # The command runs in a worker thread: the main thread acts on the signal at once, and after
@@ -640,6 +641,7 @@ def test_every_command_has_quiet(module, capsys):
     assert "--quiet" in capsys.readouterr().out, module
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_a_report_command_refuses_an_output_in_use(tmp_path, capsys):
     from experiments import across_runs
 
@@ -765,6 +767,7 @@ with lock_output(sys.argv[1]):
 """
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_a_lock_left_by_a_killed_process_is_stale(tmp_path, caplog):
     # flock's lock ends with its holder, however it ends: a file left by a SIGKILL-ed holder is
     # taken over, with a line naming the holder that left it.

@@ -108,6 +108,7 @@ def test_state_fields_and_statistics_dtypes():
     np.testing.assert_array_equal(t.k, 2.5)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_mu_dtype_is_respected():
     p = params(jnp.bfloat16)
     tx = atmom.scale_by_at_adam(mu_dtype=jnp.float32)
@@ -149,6 +150,7 @@ def test_dof_factors():
         atmom.dof_factors(t, like={"only": 1.0})
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_student_t_weights_pass_the_int_and_empty_leaves_through():
     floats = {"b": MIXED_PARAMS["b"], "w": MIXED_PARAMS["w"]}
     g_floats = grads(jax.random.PRNGKey(5), floats)

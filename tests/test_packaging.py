@@ -146,6 +146,7 @@ def test_bc_submodules_are_attributes_of_the_package():
         atmom.bc.nope  # noqa: B018
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_each_missing_bc_package_is_named():
     proc = run_without(("h5py",), """
         try:
@@ -169,6 +170,7 @@ def test_envs_without_their_extra_names_the_extra(blocked):
     assert line.endswith('which is not installed: pip install "atmom[envs]"'), line
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_reproduce_without_its_extra_stops_before_any_work(tmp_path):
     out = tmp_path / "results"
     proc = run_without(("matplotlib",), """
@@ -197,6 +199,7 @@ def test_a_broken_installed_package_keeps_its_own_error():
         pass
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_missing_lists_what_an_extra_lacks():
     from atmom import _extras
 
@@ -272,6 +275,7 @@ def test_every_import_is_declared():
     assert undeclared == {}
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_the_core_modules_import_only_core_dependencies():
     core = _requirement_names(PROJECT["dependencies"])
     # The modules `import atmom` loads, read from a fresh interpreter.

@@ -215,6 +215,7 @@ def test_vmap_over_seeds_equals_a_loop():
             np.testing.assert_allclose(a, b[i], rtol=1e-6, atol=1e-12)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_docstring_examples_run():
     result = doctest.testmod(per_example, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0

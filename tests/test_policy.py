@@ -23,6 +23,7 @@ def params(policy):
     return policy.init(jax.random.PRNGKey(0), rng.normal(size=OBS_DIM), 1 + rng.random(OBS_DIM))
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_default_network_is_the_papers_five_by_hundred():
     net = Policy(OBS_DIM, ACT_DIM).init_net(jax.random.PRNGKey(0))
     dense = sorted(k for k in net if k.startswith("Dense"))
@@ -32,6 +33,7 @@ def test_default_network_is_the_papers_five_by_hundred():
     assert kernels == [(12, 100)] + [(100, 100)] * 4 + [(100, 2 * ACT_DIM)]
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_act_without_key_is_the_mean_for_single_and_batched_obs(policy, params):
     obs = jax.random.normal(jax.random.PRNGKey(1), (7, OBS_DIM))
     mean, _ = policy.distribution(params, obs)
@@ -43,6 +45,7 @@ def test_act_without_key_is_the_mean_for_single_and_batched_obs(policy, params):
     np.testing.assert_allclose(single, mean[3], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_act_with_key_samples_the_gaussian(policy, params):
     obs = jax.random.normal(jax.random.PRNGKey(2), (OBS_DIM,))
     mean, log_std = policy.distribution(params, obs)
@@ -70,6 +73,7 @@ def test_log_std_stays_inside_its_bounds(policy, params):
     np.testing.assert_allclose(ls, 1.0)  # saturates at the upper bound, finite
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_nll_is_the_gaussian_negative_log_likelihood(policy, params):
     key_o, key_a = jax.random.split(jax.random.PRNGKey(7))
     obs = jax.random.normal(key_o, (5, OBS_DIM))
@@ -83,6 +87,7 @@ def test_nll_is_the_gaussian_negative_log_likelihood(policy, params):
     np.testing.assert_allclose(per_sample, math.log(2 * math.pi), rtol=1e-6)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_observations_are_normalised_with_the_stored_statistics(policy, params):
     obs = jax.random.normal(jax.random.PRNGKey(8), (3, OBS_DIM))
     identity = {**params, "obs_mean": jnp.zeros(OBS_DIM), "obs_std": jnp.ones(OBS_DIM)}

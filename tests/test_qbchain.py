@@ -48,6 +48,7 @@ def test_shapes_and_dtypes(env, reset, step):
     np.testing.assert_allclose(state.obs[8:], d.actuator_force, rtol=1e-6)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_determinism_by_seed(reset, step):
     a, b = reset(jax.random.PRNGKey(3)), reset(jax.random.PRNGKey(3))
     c = reset(jax.random.PRNGKey(4))

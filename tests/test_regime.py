@@ -328,6 +328,7 @@ def test_analysis_of_synthetic_experiments(analysis):
     assert analysis["design"]["per_batch_size"]["4"]["examples"] == 640
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_written_map_redraws_from_its_file(analysis, tmp_path, capsys):
     paths = regime.write_analysis(str(tmp_path), analysis)
     assert [os.path.basename(p) for p in paths] == ["regime_qbchain.json", "regime_qbchain.md",

@@ -40,6 +40,7 @@ def test_replicates_flag_errors(tmp_path, args, n, message):
     assert not out.exists()  # nothing made before the error
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_replicates_skips_complete_runs_and_compares(tmp_path):
     out = tmp_path / "series"
     for run in ("run1", "run2"):

@@ -60,6 +60,7 @@ def test_fused_matches_per_leaf_on_many_mixed_leaves(fused_fn):
     assert fused[2] == 0.0  # the empty leaf
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 @pytest.mark.parametrize(("chunk", "group"), [(1, 16), (3, 1), (4, 2), (64, 100)])
 def test_small_chunks_exercise_several_segment_levels(chunk, group):
     # 5000 / 4 = 1250 rows for one leaf: three levels of width 32 before one entry per leaf.
@@ -127,6 +128,7 @@ def test_fused_under_vmap_keeps_examples_apart():
         np.testing.assert_allclose(fused[s], per, rtol=1e-5)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_auto_switches_at_the_threshold():
     n = tmomentum.FUSED_MIN_LEAVES
     g, m, v = _tree(6, [(33,), (), (1100,)] * (n // 3 + 1))

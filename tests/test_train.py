@@ -76,6 +76,7 @@ def test_vmap_over_seeds_equals_a_loop_and_seeds_are_reproducible(adam_run):
     assert not np.allclose(res.metrics.val_nll[0], res.metrics.val_nll[1])
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_best_params_are_those_of_the_lowest_validation_nll(adam_run, data):
     cfg, _, res = adam_run
     policy = cfg.policy(12, 4)
@@ -361,6 +362,7 @@ def two_datasets(data):
     return cfg, other, keys, train, first, second
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_data_as_arguments_compile_once_for_every_dataset_of_a_shape(data, two_datasets):
     cfg, other, keys, train, first, second = two_datasets
     assert train._cache_size() == 1
@@ -439,6 +441,7 @@ def _mean_over_samples():
     return optax.GradientTransformation(lambda params: optax.EmptyState(), update), seen
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 @pytest.mark.parametrize("weighted", [False, True])
 def test_per_example_gradients_reduced_by_the_optimizer_equal_the_batch_step(data, weighted):
     mean, seen = _mean_over_samples()
@@ -478,6 +481,7 @@ def test_per_example_optimizers_need_per_example_grads():
         TrainConfig(optimizer="adam", per_example_grads=True)
 
 
+@pytest.mark.slow  # over 1 s warm on a 2-core CPU: kept out of the fast tier
 def test_per_example_step_hands_each_samples_gradient():
     policy = Policy(3, 2, (8,))
     net = policy.init_net(jax.random.PRNGKey(0))
