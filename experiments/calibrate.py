@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -63,7 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from atmom._io import atomic_write_bytes, atomic_write_text
+from atmom._io import atomic_write_bytes, atomic_write_text, file_sha256
 from atmom.bc import evaluate as ev
 from atmom.cli import check_terminated, guarded, positive_int
 from experiments import cli, results, rows, training
@@ -533,14 +532,6 @@ def stage_programs(task: str, s, rules: Rules, programs: Programs, gen, tc):
     evaluate = programs.cache.evaluator(env, policy, episode_budget(env))
     programs.prefetch("evaluate", evaluate, params, eval_keys)
     return init, chunk, keys, evaluate, eval_keys
-
-
-def file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def dataset_info(dataset, path: str, out: str) -> dict:

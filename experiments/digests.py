@@ -19,27 +19,18 @@ from __future__ import annotations
 
 import argparse
 import glob
-import hashlib
 import json
 import os
 import sys
 from collections.abc import Callable, Sequence
 
-from atmom._io import atomic_write_text
+from atmom._io import atomic_write_text, file_sha256
 from atmom.cli import report_main
 from experiments import training
 from experiments.config import Mix
 
 MANIFEST = "MANIFEST.json"
 MANIFEST_VERSION = 1
-
-
-def file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def read_manifest(folder: str) -> dict:

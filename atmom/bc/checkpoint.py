@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from atmom._extras import needs_extra
-from atmom._io import atomic_write_bytes, writing
+from atmom._io import atomic_write_bytes, file_sha256, writing
 
 with needs_extra("bc", __name__):
     import orbax.checkpoint as ocp
@@ -146,14 +146,6 @@ def array_digest(x: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def _file_digest(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _step_files(step_dir: str) -> list[str]:
     rels = (os.path.relpath(os.path.join(root, name), step_dir)
             for root, _, files in os.walk(step_dir) for name in files)
@@ -162,7 +154,7 @@ def _step_files(step_dir: str) -> list[str]:
 
 def _write_manifest(step_dir: str) -> None:
     paths = {rel: os.path.join(step_dir, rel) for rel in _step_files(step_dir)}
-    files = {rel: [os.path.getsize(p), _file_digest(p)] for rel, p in paths.items()}
+    files = {rel: [os.path.getsize(p), file_sha256(p)] for rel, p in paths.items()}
     atomic_write_bytes(os.path.join(step_dir, MANIFEST),
                        json.dumps({"files": files}, sort_keys=True).encode())
 
@@ -184,7 +176,7 @@ def _manifest_problem(step_dir: str) -> str | None:
             return f"file {rel} is missing"
         if os.path.getsize(full) != size:
             return f"file {rel} has {os.path.getsize(full)} bytes, {size} were written (truncated?)"
-        if _file_digest(full) != digest:
+        if file_sha256(full) != digest:
             return f"file {rel} differs from what was written (SHA-256 mismatch)"
     return None
 
